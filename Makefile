@@ -1,0 +1,55 @@
+# unibtf: two commands do all the set-up on a fresh machine.
+#   make demo   installs into .venv and runs the main job on the embedded default
+#   make test   installs (with the test extras, chromium, libllvm19) and runs the tests
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+TSTAMP  := $(VENV)/.installed-test
+SYSSTAMP:= $(VENV)/.installed-system
+
+.PHONY: demo test test-fast bench install install-test system-deps clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# torch==2.13.0 takes the CPU wheel that lies on disk here; a bare `torch` would pull CUDA.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e .
+	touch $@
+
+install: $(STAMP)
+
+# Debian packages for the real renderer and browser tests (skipped when not root / no apt).
+$(SYSSTAMP): | $(BIN)/python
+	@if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	  (dpkg -s libllvm19 chromium >/dev/null 2>&1) || \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19 chromium >/dev/null) \
+	  || echo "warning: could not install libllvm19/chromium; mitsuba and browser tests will skip"; \
+	else echo "note: not root or no apt-get; mitsuba and browser tests may skip"; fi
+	touch $@
+
+system-deps: $(SYSSTAMP)
+
+$(TSTAMP): $(STAMP) $(SYSSTAMP)
+	$(BIN)/pip install -q -e '.[all]'
+	touch $@
+
+install-test: $(TSTAMP)
+
+demo: $(STAMP)
+	$(BIN)/unibtf demo
+
+test: $(TSTAMP)
+	$(BIN)/python -m pytest -q
+
+test-fast: $(TSTAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: $(TSTAMP)
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,78 @@
+"""The ``unibtf`` command line: a thin layer over the library.
+
+Each subcommand lives in its own module here (one dataclass, see `command`); this
+module discovers them, builds the argparse tree and turns deliberate errors
+(`UnibtfError`, missing files) into one-line messages instead of tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import pkgutil
+import sys
+
+from ..errors import UnibtfError
+from .command import COMMANDS, add_to_parser, description
+
+__all__ = ["main", "build_parser"]
+
+_NOT_COMMANDS = {"command"}
+
+
+def _discover() -> None:
+    for info in pkgutil.iter_modules(__path__):
+        if info.name not in _NOT_COMMANDS and not info.name.startswith("_"):
+            importlib.import_module(f"{__name__}.{info.name}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    _discover()
+    parser = argparse.ArgumentParser(
+        prog="unibtf",
+        description="unibtf: one neural codec for all measured materials (BTFs). "
+                    "Encode any BTF to latent maps with one universal network; decode, "
+                    "render, evaluate and export them.",
+        epilog="Run 'unibtf COMMAND --help' for the options of a command. "
+               "Start with 'unibtf demo'.",
+    )
+    from .. import __version__
+
+    parser.add_argument("--version", action="version", version=f"unibtf {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in sorted(COMMANDS):
+        cls = COMMANDS[name]
+        short, long = description(cls)
+        p = sub.add_parser(name, help=short, description=long,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        add_to_parser(cls, p)
+        p.set_defaults(_command=cls)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    cls = getattr(ns, "_command", None)
+    if cls is None:
+        parser.print_help()
+        return 0
+    kwargs = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)}
+    try:
+        result = cls(**kwargs).main()
+    except UnibtfError as e:
+        print(f"unibtf {cls.command_name}: error: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"unibtf {cls.command_name}: error: {e.filename or e}: no such file or folder",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"unibtf {cls.command_name}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""How a CLI subcommand is declared: a dataclass whose fields are its flags.
+
+A subcommand module in `unibtf.cli` defines one dataclass decorated with `command`;
+its docstring is the ``--help`` text, each field is a flag (``--field-name``) or, with
+``arg(..., positional=True)``, a positional argument, and its ``main()`` calls one
+library function and prints where the outputs went. `unibtf.cli` discovers the modules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import typing
+from pathlib import Path
+
+__all__ = ["command", "arg", "add_to_parser", "COMMANDS"]
+
+COMMANDS: dict[str, type] = {}
+
+
+def arg(default=dataclasses.MISSING, *, help: str = "", positional: bool = False,
+        choices=None, short: str | None = None, metavar: str | None = None):
+    """A dataclass field that is a CLI argument (``help`` shows in ``--help``)."""
+    md = {"help": help, "positional": positional, "choices": choices, "short": short,
+          "metavar": metavar}
+    if isinstance(default, (list, dict, set)):
+        val = default
+        return dataclasses.field(default_factory=lambda: type(val)(val), metadata=md)
+    return dataclasses.field(default=default, metadata=md)
+
+
+def command(name: str):
+    """Register a dataclass as the subcommand ``name``."""
+
+    def deco(cls):
+        cls = dataclasses.dataclass(cls)
+        cls.command_name = name
+        COMMANDS[name] = cls
+        return cls
+
+    return deco
+
+
+def _unwrap_optional(tp):
+    if typing.get_origin(tp) in (typing.Union, getattr(__import__("types"), "UnionType", ())):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], True
+    return tp, False
+
+
+def add_to_parser(cls, parser: argparse.ArgumentParser) -> None:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        md = f.metadata
+        tp, _ = _unwrap_optional(hints[f.name])
+        kwargs: dict = {"help": md.get("help", "")}
+        has_default = f.default is not dataclasses.MISSING or \
+            f.default_factory is not dataclasses.MISSING
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if md.get("choices"):
+            kwargs["choices"] = md["choices"]
+        if md.get("metavar"):
+            kwargs["metavar"] = md["metavar"]
+        origin = typing.get_origin(tp)
+        if tp is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+            kwargs["default"] = bool(default)
+        elif origin in (list, tuple):
+            (inner,) = typing.get_args(tp)[:1]
+            kwargs["type"] = inner
+            kwargs["nargs"] = "+" if not md.get("positional") else "*"
+            kwargs["default"] = default
+        else:
+            kwargs["type"] = Path if tp is Path else tp
+            kwargs["default"] = default
+        if has_default and not md.get("positional") and tp is not bool:
+            kwargs["help"] = (kwargs["help"] + f" (default: {default})").strip()
+        if md.get("positional"):
+            if has_default and "nargs" not in kwargs:
+                kwargs["nargs"] = "?"
+            kwargs.pop("action", None) if tp is not bool else None
+            parser.add_argument(f.name, **kwargs)
+        else:
+            flags = [f"--{f.name.replace('_', '-')}"]
+            if md.get("short"):
+                flags.insert(0, md["short"])
+            if not has_default:
+                kwargs["required"] = True
+            parser.add_argument(*flags, dest=f.name, **kwargs)
+
+
+def description(cls) -> tuple[str, str]:
+    doc = inspect.cleandoc(cls.__doc__ or "")
+    first = " ".join(doc.split("\n\n", 1)[0].split()) if doc else ""
+    if ". " in first:
+        first = first.split(". ", 1)[0] + "."
+    return first, doc

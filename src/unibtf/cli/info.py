@@ -1,0 +1,37 @@
+"""``unibtf info FILE``: what a BTF file, folder, model or latent map holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .command import arg, command
+
+
+@command("info")
+class Info:
+    """Describe a BTF file or folder (any supported format): format variant, texel grid,
+    sampling, value range and metadata.
+
+    Example: unibtf info data/db/fabric12.h5
+    """
+
+    path: Path = arg(help="BTF file or folder (container .h5, UBO2014 .btf, UBO2003 zip, "
+                          "UTIA folder)", positional=True)
+    json: bool = arg(False, help="print JSON instead of text")
+
+    def main(self) -> int:
+        from ..formats import describe
+
+        info = describe(self.path)
+        if self.json:
+            print(json.dumps(info, indent=2, default=str))
+        else:
+            for key, value in info.items():
+                if isinstance(value, dict):
+                    print(f"{key}:")
+                    for k, v in value.items():
+                        print(f"  {k}: {v}")
+                else:
+                    print(f"{key}: {value}")
+        return 0

@@ -1,0 +1,45 @@
+"""The error types of unibtf.
+
+`BtfFormatError` is the one error raised for bad input files (SPEC 7): it always names
+the file and, where it applies, the byte offset or the image, and says what was
+expected. `UnibtfError` is the base for every other error the library raises on
+purpose (bad arguments, incompatible models), so that the CLI can print any of them as
+one line instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["UnibtfError", "BtfFormatError", "SamplingError"]
+
+
+class UnibtfError(Exception):
+    """Base class of the errors unibtf raises deliberately."""
+
+
+class SamplingError(UnibtfError, ValueError):
+    """Directions that are not unit vectors of the upper hemisphere, or mismatched arrays."""
+
+
+class BtfFormatError(UnibtfError, ValueError):
+    """A file or folder that is not a valid BTF of the format it claims to be.
+
+    Parameters
+    ----------
+    path:
+        The file (or folder, or image inside a folder) at fault.
+    problem:
+        What is wrong and, where it helps, what was expected.
+    offset:
+        Byte offset in the file where the problem was found, if known.
+    """
+
+    def __init__(self, path: str | os.PathLike | None, problem: str, offset: int | None = None):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        self.offset = offset
+        where = self.path if self.path is not None else "<input>"
+        if offset is not None:
+            where = f"{where} (at byte {offset})"
+        super().__init__(f"{where}: {problem}")

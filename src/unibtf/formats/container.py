@@ -1,0 +1,186 @@
+"""The unibtf dataset container: one HDF5 file per material.
+
+Why HDF5 (h5py) and not zarr: a material is one self-describing file (easy to copy,
+checksum and ship), chunked random access to texels is native, wheels exist for every
+platform, and other tools (h5dump, HDFView, MATLAB) can read it. Zarr's folder of
+small files buys little for per-material data of tens of MB to a few GB.
+
+Layout (format version 1):
+
+- root attributes: ``format = "unibtf-container"``, ``version = 1``, ``height``,
+  ``width``, ``metadata`` (JSON of `BtfMetadata`);
+- ``/sampling/light``, ``/sampling/view``: ``(n, 3)`` float64 unit vectors, with
+  attributes ``name``, ``n_lights``, ``n_views`` (-1 when not a product sampling);
+- ``/values``: ``(H * W, n, 3)`` float32 or float16, texels in row-major order
+  (flat index ``y * W + x``), chunked along texels (about 1 MiB a chunk) so that a
+  random texel costs one chunk read and a row-major pass streams.
+
+Values round-trip bit-exactly in the stored dtype.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..atomic import atomic_output
+from ..btf import Btf, BtfMetadata
+from ..errors import BtfFormatError
+from ..sampling import Sampling
+
+__all__ = ["write_container", "ContainerBtf", "sniff", "open_btf", "describe", "FORMAT", "VERSION"]
+
+FORMAT = "unibtf-container"
+VERSION = 1
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+_CHUNK_BYTES = 1 << 20
+
+
+def _chunk_texels(n: int, itemsize: int, total: int) -> int:
+    return int(max(1, min(total, _CHUNK_BYTES // max(1, n * 3 * itemsize))))
+
+
+def write_container(path: str | os.PathLike, btf: Btf, dtype=np.float32,
+                    compression: str | None = None, progress: bool = False) -> Path:
+    """Write ``btf`` to ``path`` as a container, streaming texels; atomic.
+
+    ``dtype`` is float32 (exact) or float16 (half the size); ``compression`` is None,
+    ``"lzf"`` or ``"gzip"``.
+    """
+    dtype = np.dtype(dtype)
+    if dtype not in (np.dtype(np.float32), np.dtype(np.float16)):
+        raise ValueError(f"container dtype must be float32 or float16, got {dtype}")
+    path = Path(path)
+    n = len(btf.sampling)
+    total = btf.height * btf.width
+    chunk = _chunk_texels(n, dtype.itemsize, total)
+    with atomic_output(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["version"] = VERSION
+            f.attrs["height"] = btf.height
+            f.attrs["width"] = btf.width
+            f.attrs["metadata"] = json.dumps(btf.metadata.to_dict())
+            s = btf.sampling.to_arrays()
+            g = f.create_group("sampling")
+            g.create_dataset("light", data=s["light"])
+            g.create_dataset("view", data=s["view"])
+            g.attrs["name"] = s["name"]
+            g.attrs["n_lights"] = s["n_lights"]
+            g.attrs["n_views"] = s["n_views"]
+            ds = f.create_dataset("values", shape=(total, n, 3), dtype=dtype,
+                                  chunks=(chunk, n, 3), compression=compression)
+            step = max(chunk, (64 << 20) // max(1, n * 3 * 4) // chunk * chunk)
+            it = btf.iter_chunks(step)
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(it, total=(total + step - 1) // step, desc=f"write {path.name}",
+                          unit="chunk")
+            for c in it:
+                ds[c.flat[0]:c.flat[-1] + 1] = c.values.astype(dtype, copy=False)
+    return path
+
+
+def sniff(path: Path) -> bool:
+    if not path.is_file():
+        return False
+    with path.open("rb") as fh:
+        if fh.read(8) != _HDF5_MAGIC:
+            return False
+    return True
+
+
+class ContainerBtf(Btf):
+    """A lazy `Btf` over a container file (h5py, chunked reads)."""
+
+    def __init__(self, path: str | os.PathLike):
+        path = Path(path)
+        self.path = path
+        try:
+            self._file = h5py.File(path, "r")
+        except OSError as e:
+            raise BtfFormatError(path, f"not a readable HDF5 file ({e})") from None
+        f = self._file
+        try:
+            if f.attrs.get("format") != FORMAT:
+                raise BtfFormatError(path, f"HDF5 file without format={FORMAT!r}; "
+                                           "not a unibtf container")
+            version = int(f.attrs.get("version", -1))
+            if version != VERSION:
+                raise BtfFormatError(path, f"container version {version}; this unibtf reads "
+                                           f"version {VERSION}")
+            for key in ("sampling/light", "sampling/view", "values"):
+                if key not in f:
+                    raise BtfFormatError(path, f"missing dataset /{key}")
+            g = f["sampling"]
+            sampling = Sampling.from_arrays(g["light"][()], g["view"][()],
+                                            g.attrs.get("name", "custom"),
+                                            g.attrs.get("n_lights", -1), g.attrs.get("n_views", -1))
+            h, w = int(f.attrs["height"]), int(f.attrs["width"])
+            self._values = f["values"]
+            if self._values.shape != (h * w, len(sampling), 3):
+                raise BtfFormatError(
+                    path, f"/values has shape {self._values.shape}, expected "
+                          f"({h * w}, {len(sampling)}, 3) from height, width and sampling")
+            md = BtfMetadata.from_dict(json.loads(f.attrs.get("metadata", "{}")))
+        except BtfFormatError:
+            f.close()
+            raise
+        except (KeyError, ValueError, json.JSONDecodeError) as e:
+            f.close()
+            raise BtfFormatError(path, f"malformed container: {e}") from None
+        if not md.source:
+            md.source = os.fspath(path)
+        super().__init__(h, w, sampling, md)
+
+    @property
+    def stored_dtype(self) -> np.dtype:
+        return self._values.dtype
+
+    def _read_flat(self, flat):
+        flat = np.asarray(flat, dtype=np.int64)
+        if flat.size == 0:
+            return np.empty((0, len(self.sampling), 3), np.float32)
+        if flat.size > 1 and np.all(np.diff(flat) == 1):  # contiguous run: one slice
+            return self._values[int(flat[0]):int(flat[-1]) + 1].astype(np.float32)
+        uniq, inverse = np.unique(flat, return_inverse=True)
+        data = self._values[uniq]  # h5py needs increasing indices
+        return data[inverse].astype(np.float32, copy=False)
+
+    def _read_image(self, i):
+        return self._values[:, i, :].astype(np.float32).reshape(self.height, self.width, 3)
+
+    def close(self):
+        if self._file:
+            self._file.close()
+
+    def load(self) -> "Btf":
+        """The whole material in memory as an `ArrayBtf` (for training)."""
+        from ..btf import ArrayBtf
+
+        values = self._values[()]
+        return ArrayBtf(values.reshape(self.height, self.width, len(self.sampling), 3),
+                        self.sampling, self.metadata)
+
+
+def open_btf(path: Path) -> Btf:
+    return ContainerBtf(path)
+
+
+def describe(path: Path) -> dict:
+    with ContainerBtf(path) as b:
+        v = b._values
+        sample = b._read_flat(np.unique(np.linspace(0, b.height * b.width - 1, 64).astype(int)))
+        return {
+            "variant": f"unibtf container v{VERSION} ({v.dtype}, chunks {v.chunks}, "
+                       f"compression {v.compression})",
+            "texels": f"{b.height} x {b.width}",
+            "sampling": repr(b.sampling),
+            "value_range_sampled": [float(sample.min()), float(sample.max())],
+            "metadata": b.metadata.to_dict(),
+        }

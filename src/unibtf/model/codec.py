@@ -1,0 +1,260 @@
+"""UniversalCodec: the whole universal model plus its preprocessing, saved as one unit.
+
+Owns the public encode/decode calls of SPEC 8 (numpy or torch in, the same kind out,
+linear RGB on the outside, preprocessed values inside), the shared-angular-weights
+encode (the angular MLP runs once per distinct direction pair, not per texel), and the
+on-disk format: ``NAME.safetensors`` (weights) beside ``NAME.json`` (format, config,
+preprocessing, training record). Unknown JSON keys are an error naming the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..atomic import atomic_output, atomic_write_text
+from ..errors import UnibtfError
+from ..preprocess import LogStandardize, check_values
+from ..sampling import stereographic
+from .angular import AngularMLP
+from .decoder import Decoder
+from .encoder import EncoderHead, pool_features
+
+__all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "CODEC_FORMAT",
+           "default_weights_dir"]
+
+CODEC_FORMAT = "unibtf-codec"
+CODEC_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CodecConfig:
+    """Architecture of a universal codec (SPEC 3)."""
+
+    latent_size: int = 32
+    """k: floats per texel in the latent maps (8, 16, 32, 64, 128 all work)."""
+    angular_width: int = 800
+    """m: pooled features per channel; the angular MLP outputs 3m weights per pair."""
+    angular_hidden: int = 128
+    """Width of the angular MLP's hidden layers."""
+    angular_layers: int = 4
+    """Number of hidden layers of the angular MLP."""
+    encoder_hidden: int = 128
+    """Hidden width of the encoder head (PReLU -> Linear(3m, this) -> ReLU -> Linear(this, k))."""
+    decoder_hidden: int = 106
+    """Width of the decoder's hidden layers."""
+    decoder_layers: int = 4
+    """Number of hidden layers of the decoder."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<config>") -> "CodecConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise UnibtfError(f"{source}: unknown codec config keys {unknown}; known: {sorted(names)}")
+        return cls(**{k: int(v) for k, v in d.items()})
+
+
+def _as_tensor(x, device, dtype=torch.float32) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(device=device, dtype=dtype)
+    x = np.asarray(x)
+    if not x.flags.writeable:
+        x = x.copy()
+    return torch.as_tensor(x, dtype=dtype, device=device)
+
+
+class UniversalCodec(nn.Module):
+    """Angular MLP + encoder head + decoder + `LogStandardize`, shared by all materials."""
+
+    def __init__(self, config: CodecConfig | None = None,
+                 preprocessing: LogStandardize | None = None):
+        super().__init__()
+        self.config = config or CodecConfig()
+        c = self.config
+        self.angular = AngularMLP(c.angular_width, c.angular_hidden, c.angular_layers)
+        self.head = EncoderHead(c.angular_width, c.latent_size, c.encoder_hidden)
+        self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers)
+        self.preprocessing = preprocessing or LogStandardize()
+        self.training_record: dict = {}
+
+    # ------------------------------------------------------------------ basics
+    @property
+    def latent_size(self) -> int:
+        return self.config.latent_size
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def preprocess(self, values):
+        """Linear RGB -> the model's value space (SPEC 2 transform)."""
+        return self.preprocessing.forward(values)
+
+    def postprocess(self, y):
+        """The model's value space -> linear RGB."""
+        return self.preprocessing.inverse(y)
+
+    # ------------------------------------------------- tensor-level (training)
+    def angular_weights(self, inputs: torch.Tensor) -> torch.Tensor:
+        """[n, 4] stereographic (s(light), s(view)) -> [n, 3, m]."""
+        return self.angular(inputs)
+
+    def encode_preprocessed(self, y: torch.Tensor, weights: torch.Tensor,
+                            mask: torch.Tensor | None = None) -> torch.Tensor:
+        """y [B, n, 3] preprocessed, weights [n, 3, m], mask [B, n] -> latents [B, k]."""
+        return self.head(pool_features(y, weights, mask))
+
+    def decode_preprocessed(self, latents: torch.Tensor, light_s: torch.Tensor,
+                            view_s: torch.Tensor) -> torch.Tensor:
+        """latents [N, k], light_s/view_s [N, 2] -> preprocessed RGB [N, 3]."""
+        return self.decoder(latents, light_s, view_s)
+
+    @staticmethod
+    def direction_inputs(light, view, device=None) -> torch.Tensor:
+        """(n, 3) light and view unit vectors -> [n, 4] stereographic inputs."""
+        light = _as_tensor(light, device)
+        view = _as_tensor(view, device)
+        return torch.cat([stereographic(light), stereographic(view)], dim=-1)
+
+    # ------------------------------------------------------ public (SPEC 8)
+    @torch.inference_mode()
+    def encode(self, values, light, view, chunk_texels: int = 1024,
+               clamp_negative: bool = True):
+        """Texel measurements -> latent vectors.
+
+        values: (N, n, 3) linear RGB; light, view: (n, 3) unit vectors (the pairs of the
+        n samples, any order, any count). Returns (N, k), numpy or torch as ``values``.
+        The angular weights are computed once for the n pairs and shared by all texels.
+        """
+        is_np = not isinstance(values, torch.Tensor)
+        v = _as_tensor(values, self.device)
+        if v.ndim != 3 or v.shape[2] != 3:
+            raise UnibtfError(f"values must have shape (N, n, 3), got {tuple(v.shape)}")
+        if tuple(np.shape(light)) != (v.shape[1], 3) or tuple(np.shape(view)) != (v.shape[1], 3):
+            raise UnibtfError(
+                f"light and view must have shape ({v.shape[1]}, 3) to match values "
+                f"{tuple(v.shape)}, got {tuple(np.shape(light))} and {tuple(np.shape(view))}")
+        v = check_values(v, "values", clamp_negative=clamp_negative)
+        weights = self.angular_weights(self.direction_inputs(light, view, self.device))
+        out = torch.empty((v.shape[0], self.latent_size), dtype=torch.float32, device=self.device)
+        for s in range(0, v.shape[0], chunk_texels):
+            y = self.preprocess(v[s:s + chunk_texels])
+            out[s:s + chunk_texels] = self.encode_preprocessed(y, weights)
+        return out.cpu().numpy() if is_np else out
+
+    @torch.inference_mode()
+    def decode(self, latents, light, view, chunk: int = 65536):
+        """Latents + directions -> linear RGB.
+
+        latents: (N, k); light, view: (N, 3) unit vectors (one pair per latent). Returns
+        (N, 3), numpy or torch as ``latents``.
+        """
+        is_np = not isinstance(latents, torch.Tensor)
+        z = _as_tensor(latents, self.device)
+        if z.ndim != 2 or z.shape[1] != self.latent_size:
+            raise UnibtfError(f"latents must have shape (N, {self.latent_size}), got {tuple(z.shape)}")
+        lt = _as_tensor(light, self.device)
+        vw = _as_tensor(view, self.device)
+        if lt.shape != (z.shape[0], 3) or vw.shape != (z.shape[0], 3):
+            raise UnibtfError(f"light and view must have shape ({z.shape[0]}, 3), got "
+                              f"{tuple(lt.shape)} and {tuple(vw.shape)}")
+        ls, vs = stereographic(lt), stereographic(vw)
+        out = torch.empty((z.shape[0], 3), dtype=torch.float32, device=self.device)
+        for s in range(0, z.shape[0], chunk):
+            e = s + chunk
+            out[s:e] = self.postprocess(self.decode_preprocessed(z[s:e], ls[s:e], vs[s:e]))
+        return out.cpu().numpy() if is_np else out
+
+    # ------------------------------------------------------------ save / load
+    def save(self, path: str | os.PathLike, extra: dict | None = None) -> Path:
+        """Write ``path`` (.safetensors) and its ``.json`` beside it; atomic. Returns the .json."""
+        from safetensors.torch import save_file
+
+        weights_path, json_path = _model_paths(path)
+        record = {
+            "format": CODEC_FORMAT,
+            "version": CODEC_VERSION,
+            "config": self.config.to_dict(),
+            "preprocessing": self.preprocessing.to_dict(),
+            "training": {**self.training_record, **(extra or {})},
+        }
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        with atomic_output(weights_path) as tmp:
+            save_file(state, str(tmp))
+        atomic_write_text(json_path, json.dumps(record, indent=2, default=str) + "\n")
+        return json_path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "UniversalCodec":
+        """Load a codec from its .safetensors, its .json, or a folder holding model.*."""
+        from safetensors.torch import load_file
+
+        weights_path, json_path = _model_paths(path)
+        for p in (weights_path, json_path):
+            if not p.is_file():
+                raise UnibtfError(f"{p}: no such model file (a codec is NAME.safetensors + NAME.json)")
+        try:
+            record = json.loads(json_path.read_text())
+        except json.JSONDecodeError as e:
+            raise UnibtfError(f"{json_path}: not valid JSON ({e})") from None
+        known = {"format", "version", "config", "preprocessing", "training"}
+        unknown = sorted(set(record) - known)
+        if unknown:
+            raise UnibtfError(f"{json_path}: unknown keys {unknown}; known: {sorted(known)}")
+        if record.get("format") != CODEC_FORMAT or record.get("version") != CODEC_VERSION:
+            raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} v{CODEC_VERSION} record")
+        config = CodecConfig.from_dict(record["config"], source=str(json_path))
+        pre = LogStandardize.from_dict(record["preprocessing"])
+        codec = cls(config, pre)
+        try:
+            state = load_file(str(weights_path))
+        except Exception as e:  # safetensors raises its own error types
+            raise UnibtfError(f"{weights_path}: cannot read weights ({e})") from None
+        missing = set(codec.state_dict()) - set(state)
+        extra = set(state) - set(codec.state_dict())
+        if missing or extra:
+            raise UnibtfError(f"{weights_path}: weights do not match the config "
+                              f"(missing {sorted(missing)[:3]}, unexpected {sorted(extra)[:3]})")
+        try:
+            codec.load_state_dict(state)
+        except RuntimeError as e:
+            raise UnibtfError(f"{weights_path}: weights do not match the config: {e}") from None
+        codec.training_record = record.get("training", {})
+        codec.source_path = weights_path
+        return codec.to(device).eval()
+
+
+def _model_paths(path: str | os.PathLike) -> tuple[Path, Path]:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "model.safetensors"
+    if p.suffix in (".safetensors", ".json"):
+        p = p.with_suffix("")
+    return p.with_suffix(".safetensors"), p.with_suffix(".json")
+
+
+def default_weights_dir() -> Path:
+    """Folder of the weights shipped inside the package."""
+    return Path(__file__).resolve().parent.parent / "weights"
+
+
+def load_default_codec(latent_size: int = 32, device: str | torch.device = "cpu") -> UniversalCodec:
+    """The shipped universal model (``cpu`` configuration, trained on the procedural
+    database; see ``weights/MODEL_CARD.md``)."""
+    path = default_weights_dir() / f"cpu_k{latent_size}.safetensors"
+    if not path.is_file():
+        have = sorted(p.stem for p in default_weights_dir().glob("*.safetensors"))
+        raise UnibtfError(f"no shipped weights for latent size {latent_size} at {path}; "
+                          f"shipped: {have or 'none'}")
+    return UniversalCodec.load(path, device=device)

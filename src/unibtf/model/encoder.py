@@ -1,0 +1,61 @@
+"""Order- and count-invariant pooling and the encoder head.
+
+`pool_features` is the heart of the method: for sample i and channel c the weight
+vector ``A[i, c, :]`` is scaled by the measurement ``y[b, i, c]`` and averaged over the
+(masked) samples, giving a ``(B, 3, m)`` feature matrix whatever n and the sample
+order. With a mask, each ABRDF of a batch averages over its own subset while the
+angular weights are shared: one GEMM per channel, no per-texel MLP.
+
+`EncoderHead`: PReLU(features + bias) -> Linear(3m, hidden) -> ReLU -> Linear(hidden, k).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["pool_features", "_pool_features_reference", "EncoderHead"]
+
+
+def pool_features(y: torch.Tensor, weights: torch.Tensor,
+                  mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Masked mean of ``y[b, i, c] * weights[i, c, :]`` over samples i.
+
+    y: [B, n, 3] preprocessed values; weights: [n, 3, m]; mask: [B, n] (0/1) or None.
+    Returns [B, 3, m].
+    """
+    if mask is None:
+        count = torch.full((y.shape[0], 1, 1), float(y.shape[1]), dtype=y.dtype,
+                           device=y.device)
+    else:
+        mask = mask.to(y.dtype)
+        y = y * mask[:, :, None]
+        count = mask.sum(dim=1).clamp(min=1.0)[:, None, None]
+    # per channel c: [B, n] @ [n, m]
+    feats = torch.einsum("bnc,ncm->bcm", y, weights)
+    return feats / count
+
+
+def _pool_features_reference(y, weights, mask=None):
+    """Plain loop over texels (the slow reference `pool_features` is tested against)."""
+    out = []
+    for b in range(y.shape[0]):
+        keep = slice(None) if mask is None else mask[b].bool()
+        yb, wb = y[b][keep], weights[keep]  # [n', 3], [n', 3, m]
+        out.append((yb[:, :, None] * wb).mean(dim=0))
+    return torch.stack(out)
+
+
+class EncoderHead(nn.Module):
+    """Features [B, 3, m] -> latent [B, k]."""
+
+    def __init__(self, width: int, latent_size: int, hidden: int = 128):
+        super().__init__()
+        self.bias = nn.Parameter(torch.zeros(3 * width))
+        self.act = nn.PReLU(3 * width)
+        self.fc1 = nn.Linear(3 * width, hidden)
+        self.fc2 = nn.Linear(hidden, latent_size)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        h = self.act(features.flatten(1) + self.bias)
+        return self.fc2(torch.relu(self.fc1(h)))
