@@ -123,8 +123,11 @@ def _validate_directions(d: np.ndarray, what: str) -> np.ndarray:
             f"{what} direction {i} = {d[i].round(4).tolist()} is below the horizon (z < 0); "
             f"{below.size} of {len(d)} are; directions must lie in the upper hemisphere"
         )
-    d = d / norms[:, None]
-    d[:, 2] = np.maximum(d[:, 2], 0.0)
+    off = np.abs(norms - 1.0) > 1e-12  # renormalise only where it changes bits
+    if off.any() or (d[:, 2] < 0).any():
+        d = d.copy()
+        d[off] /= norms[off, None]
+        d[:, 2] = np.maximum(d[:, 2], 0.0)
     return d
 
 
@@ -150,8 +153,8 @@ class Sampling:
     n_views: int | None = None
 
     def __post_init__(self):
-        light = _validate_directions(self.light, "light")
-        view = _validate_directions(self.view, "view")
+        light = np.array(_validate_directions(self.light, "light"))  # own copy, then frozen
+        view = np.array(_validate_directions(self.view, "view"))
         if light.shape != view.shape:
             raise SamplingError(
                 f"light and view lists differ in length: {len(light)} vs {len(view)}"

@@ -18,7 +18,7 @@ from .command import COMMANDS, add_to_parser, description
 
 __all__ = ["main", "build_parser"]
 
-_NOT_COMMANDS = {"command"}
+_NOT_COMMANDS = {"command", "__main__"}
 
 
 def _discover() -> None:
