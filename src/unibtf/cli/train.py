@@ -1,0 +1,69 @@
+"""``unibtf train DATABASE``: train the universal codec on a database folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .command import arg, command
+
+
+@command("train")
+class Train:
+    """Train the universal codec on a database folder (database.json + one .h5 per
+    material): the train split trains, the validation split is validated every
+    --validation-interval steps. Writes RUN_DIR/checkpoint.pt (atomically, every few
+    minutes and at the end), RUN_DIR/tb (TensorBoard) and RUN_DIR/model.safetensors
+    (+ .json with the training record). Recipes: paper (SPEC 3 exactly: SGD 0.2, batch
+    10, loss on all pairs) and cpu (economies for 2 CPU cores). Under
+    'torchrun --nproc_per_node N' it trains with DistributedDataParallel.
+
+    Example: unibtf train data/db --run-dir runs/cpu_k32 --recipe cpu --model cpu
+    --latent-size 32 --minutes 30
+    """
+
+    database: Path = arg(help="database folder holding database.json", positional=True)
+    run_dir: Path = arg(Path("runs/train"), help="folder for checkpoint.pt, tb/ and model.safetensors")
+    recipe: str = arg("cpu", help="training recipe", choices=["paper", "cpu"])
+    model: str = arg("cpu", help="model configuration", choices=["paper", "cpu"])
+    latent_size: int = arg(32, help="latent size k (8, 16, 32, 64, 128)")
+    minutes: float | None = arg(None, help="stop cleanly after this many minutes of training")
+    epochs: int | None = arg(None, help="epochs to train (default: the recipe's)")
+    steps: int | None = arg(None, help="steps to train (overrides --epochs)")
+    resume: bool = arg(False, help="continue exactly from RUN_DIR/checkpoint.pt")
+    device: str = arg("cpu", help="torch device: cpu or cuda")
+    seed: int = arg(0, help="random seed (initialisation and data)")
+    out: Path | None = arg(None, help="also save the final model here (.safetensors + .json)")
+    batch_size: int | None = arg(None, help="override the recipe's batch size")
+    lr: float | None = arg(None, help="override the recipe's learning rate")
+    validation_interval: int | None = arg(None, help="override: validate every this many steps")
+    checkpoint_minutes: float | None = arg(None, help="override: checkpoint every this many minutes")
+    threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
+    progress: bool = arg(True, help="show a progress bar")
+
+    def main(self) -> int:
+        import torch
+
+        from ..train import train
+
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        overrides = {k: getattr(self, k) for k in
+                     ("batch_size", "lr", "validation_interval", "checkpoint_minutes")
+                     if getattr(self, k) is not None}
+        codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
+                      latent_size=self.latent_size, minutes=self.minutes, epochs=self.epochs,
+                      steps=self.steps, resume=self.resume, device=self.device, seed=self.seed,
+                      progress=self.progress, out=self.out, **overrides)
+        import os
+
+        if int(os.environ.get("RANK", "0")) == 0:
+            rec = codec.training_record
+            print(f"model: {self.run_dir / 'model.safetensors'} (+ .json)")
+            if self.out:
+                print(f"model: {self.out}")
+            print(f"checkpoint: {self.run_dir / 'checkpoint.pt'}")
+            print(f"tensorboard: {self.run_dir / 'tb'}")
+            if rec.get("final_validation_mse_x1e4") is not None:
+                print(f"validation MSE x1e4: {rec['final_validation_mse_x1e4']:.3f} "
+                      f"({rec['steps']} steps, {rec['train_seconds']:.0f} s)")
+        return 0

@@ -1,0 +1,351 @@
+"""The training set: a database's materials in memory, preprocessed once, and the
+deterministic draw of texels, pair pools and masks for every step.
+
+A database folder holds ``database.json`` (a list of entries ``{name, class, index,
+split, file, ...}``, or ``{"materials": [...]}``) and one container ``.h5`` per
+material (see `unibtf.formats.container`). `TrainingSet.from_database` loads every
+``train`` material into memory, fits the `LogStandardize` statistics once over all of
+their values (never per material), and stores the *preprocessed* values, grouped by
+sampling (materials with the same `Sampling.fingerprint` share one tensor, so that a
+batch computes the angular weights for its pairs once). Validation materials are loaded
+the same way, with the training statistics.
+
+Randomness is a pure function of ``(seed, epoch)`` for the epoch's texels and of
+``(seed, step)`` for the per-step pair pool, masks, loss pairs and RGB permutations:
+a resumed run (or every DDP rank) reproduces exactly the same batches from the step
+counter alone. Everything here is torch; no numpy in the step path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import UnibtfError
+from ..preprocess import LogStandardize
+from ..sampling import Sampling
+from .recipes import TrainRecipe
+
+__all__ = ["DatabaseEntry", "read_database", "MaterialSet", "SamplingGroup", "Batch",
+           "TrainingSet", "step_generator", "MEMORY_FLOAT32_LIMIT"]
+
+MEMORY_FLOAT32_LIMIT = 4 << 30
+"""Above this many bytes of float32 values a set is held as float16 in memory."""
+
+_SEED_STRIDE = 1_000_003
+
+
+def step_generator(seed: int, counter: int, stream: int) -> torch.Generator:
+    """A CPU generator that depends only on (seed, counter, stream)."""
+    g = torch.Generator()
+    g.manual_seed((int(seed) * _SEED_STRIDE + int(counter)) * 7 + int(stream))
+    return g
+
+
+@dataclass
+class DatabaseEntry:
+    """One material of ``database.json``."""
+
+    name: str
+    material_class: str
+    index: int
+    split: str
+    path: Path
+
+
+def read_database(folder: str | os.PathLike) -> list[DatabaseEntry]:
+    """Entries of ``folder/database.json`` (errors name the file)."""
+    folder = Path(folder)
+    index_path = folder / "database.json"
+    if not index_path.is_file():
+        raise UnibtfError(f"{index_path}: no database index (build one with "
+                          f"'unibtf synth' / unibtf.synth.build_database)")
+    try:
+        raw = json.loads(index_path.read_text())
+    except json.JSONDecodeError as e:
+        raise UnibtfError(f"{index_path}: not valid JSON ({e})") from None
+    items = raw.get("materials") if isinstance(raw, dict) else raw
+    if not isinstance(items, list):
+        raise UnibtfError(f"{index_path}: expected a list of materials (or "
+                          f"{{'materials': [...]}})")
+    entries = []
+    for i, it in enumerate(items):
+        try:
+            entries.append(DatabaseEntry(
+                name=str(it["name"]), material_class=str(it.get("class", "")),
+                index=int(it.get("index", i)), split=str(it["split"]),
+                path=folder / str(it["file"])))
+        except (KeyError, TypeError, ValueError) as e:
+            raise UnibtfError(f"{index_path}: material entry {i} lacks {e} "
+                              f"(needs name, split, file)") from None
+        if entries[-1].split not in ("train", "validation"):
+            raise UnibtfError(f"{index_path}: material {entries[-1].name!r} has split "
+                              f"{entries[-1].split!r}; expected 'train' or 'validation'")
+    return entries
+
+
+@dataclass
+class SamplingGroup:
+    """Materials that share one sampling: their texels stacked in one tensor."""
+
+    sampling: Sampling
+    values: torch.Tensor  # [T, n, 3] preprocessed (float32 or float16)
+    inputs: torch.Tensor  # [n, 4] stereographic (s(light), s(view)), float32
+    offsets: list[int] = field(default_factory=list)  # first row of each material
+    counts: list[int] = field(default_factory=list)  # texels of each material
+
+    @property
+    def n(self) -> int:
+        return self.values.shape[1]
+
+    def to(self, device) -> "SamplingGroup":
+        return SamplingGroup(self.sampling, self.values.to(device), self.inputs.to(device),
+                             list(self.offsets), list(self.counts))
+
+
+@dataclass
+class MaterialSet:
+    """Preprocessed materials in memory, grouped by sampling."""
+
+    names: list[str]
+    classes: list[str]
+    group_of: list[int]  # material -> group index
+    row_of: list[int]  # material -> index within its group's offsets
+    groups: list[SamplingGroup]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def material_rows(self, i: int) -> tuple[int, int, int]:
+        """(group, first row, texel count) of material ``i``."""
+        g = self.groups[self.group_of[i]]
+        j = self.row_of[i]
+        return self.group_of[i], g.offsets[j], g.counts[j]
+
+    def to(self, device) -> "MaterialSet":
+        return MaterialSet(self.names, self.classes, self.group_of, self.row_of,
+                           [g.to(device) for g in self.groups])
+
+    @classmethod
+    def from_btfs(cls, btfs, preprocessing: LogStandardize, names=None,
+                  classes=None) -> "MaterialSet":
+        """Stack in-memory BTFs (any `Btf`; read whole) into sampling groups."""
+        btfs = list(btfs)
+        total = sum(b.height * b.width * len(b.sampling) * 3 * 4 for b in btfs)
+        dtype = torch.float16 if total > MEMORY_FLOAT32_LIMIT else torch.float32
+        by_fp: dict[str, int] = {}
+        parts: list[list[torch.Tensor]] = []
+        groups: list[SamplingGroup] = []
+        group_of, row_of = [], []
+        for b in btfs:
+            fp = b.sampling.fingerprint()
+            if fp not in by_fp:
+                by_fp[fp] = len(groups)
+                inputs = torch.from_numpy(b.sampling.network_inputs())  # [n, 4]
+                groups.append(SamplingGroup(b.sampling, torch.empty(0), inputs))
+                parts.append([])
+            gi = by_fp[fp]
+            flat = b.to_array(max_bytes=1 << 40).reshape(-1, len(b.sampling), 3)
+            y = preprocessing.forward(torch.from_numpy(np.ascontiguousarray(flat)))
+            g = groups[gi]
+            g.offsets.append(sum(g.counts))
+            g.counts.append(flat.shape[0])
+            group_of.append(gi)
+            row_of.append(len(g.counts) - 1)
+            parts[gi].append(y.to(dtype))
+        for g, p in zip(groups, parts):
+            g.values = torch.cat(p, dim=0)
+        return cls(list(names or [b.name for b in btfs]),
+                   list(classes or [b.material_class for b in btfs]), group_of, row_of, groups)
+
+
+@dataclass
+class Batch:
+    """One step's global batch (every DDP rank builds the same one and takes its share).
+
+    ``group``: sampling group; ``rows``: [B] texel rows of the group's values;
+    ``encoder_pairs``: [P] pair indices the encoder sees (P = n when the recipe uses all
+    pairs); ``mask``: [B, P] 0/1 subset per ABRDF; ``loss_pairs``: [B, L] pair indices of
+    the loss per ABRDF, or None for all n pairs; ``channels``: [B, 3] RGB permutation.
+    """
+
+    group: int
+    rows: torch.Tensor
+    encoder_pairs: torch.Tensor
+    mask: torch.Tensor
+    loss_pairs: torch.Tensor | None
+    channels: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+    def share(self, rank: int, world: int) -> "Batch":
+        """The contiguous slice of ABRDFs of ``rank`` among ``world`` ranks."""
+        b = len(self)
+        lo, hi = b * rank // world, b * (rank + 1) // world
+        return Batch(self.group, self.rows[lo:hi], self.encoder_pairs, self.mask[lo:hi],
+                     None if self.loss_pairs is None else self.loss_pairs[lo:hi],
+                     self.channels[lo:hi])
+
+
+def _subset_mask(batch: int, pool: int, fmin: float, fmax: float,
+                 g: torch.Generator) -> torch.Tensor:
+    """[B, P] 0/1 masks keeping exactly round(f_b * P) (>= 1) random entries, f_b ~ U(fmin, fmax)."""
+    frac = fmin + (fmax - fmin) * torch.rand(batch, generator=g)
+    keep = (frac * pool).round().clamp(min=1, max=pool)  # [B]
+    order = torch.rand(batch, pool, generator=g).argsort(dim=1)  # random permutation per row
+    ranks = torch.empty_like(order)
+    ranks.scatter_(1, order, torch.arange(pool).expand(batch, pool).contiguous())
+    return (ranks < keep[:, None]).to(torch.float32)
+
+
+class TrainingSet:
+    """The training materials plus the recipe's deterministic sampling of batches."""
+
+    def __init__(self, train: MaterialSet, preprocessing: LogStandardize, recipe: TrainRecipe,
+                 seed: int = 0, validation: MaterialSet | None = None,
+                 database: str | None = None):
+        if len(train) == 0:
+            raise UnibtfError("no training materials")
+        self.train = train
+        self.validation = validation
+        self.preprocessing = preprocessing
+        self.recipe = recipe
+        self.seed = int(seed)
+        self.database = database
+        self._plans: dict[int, list[tuple[int, torch.Tensor]]] = {}
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def from_database(cls, folder: str | os.PathLike, recipe: TrainRecipe, seed: int = 0,
+                      progress: bool = False, preprocessing: LogStandardize | None = None
+                      ) -> "TrainingSet":
+        """Load ``folder``'s train (and validation) materials; fit the statistics on train
+        (unless ``preprocessing`` is given, e.g. from a checkpoint)."""
+        from ..formats.container import ContainerBtf
+
+        entries = read_database(folder)
+        train_e = [e for e in entries if e.split == "train"]
+        val_e = [e for e in entries if e.split == "validation"]
+        if not train_e:
+            raise UnibtfError(f"{Path(folder) / 'database.json'}: no 'train' materials")
+
+        def load(es, what):
+            out = []
+            it = es
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(es, desc=f"load {what}", unit="material", leave=False)
+            for e in it:
+                if not e.path.is_file():
+                    raise UnibtfError(f"{e.path}: material {e.name!r} listed in "
+                                      f"database.json is missing")
+                with ContainerBtf(e.path) as c:
+                    out.append(c.load())
+            return out
+
+        train_btfs = load(train_e, "train")
+        if preprocessing is None:
+            preprocessing = LogStandardize.fit(
+                b.values.reshape(-1, 3) for b in train_btfs)
+        train = MaterialSet.from_btfs(train_btfs, preprocessing, [e.name for e in train_e],
+                                      [e.material_class for e in train_e])
+        del train_btfs
+        validation = None
+        if val_e:
+            val_btfs = load(val_e, "validation")
+            validation = MaterialSet.from_btfs(val_btfs, preprocessing, [e.name for e in val_e],
+                                               [e.material_class for e in val_e])
+        return cls(train, preprocessing, recipe, seed, validation, str(Path(folder)))
+
+    def to(self, device) -> "TrainingSet":
+        out = TrainingSet(self.train.to(device), self.preprocessing, self.recipe, self.seed,
+                          None if self.validation is None else self.validation.to(device),
+                          self.database)
+        return out
+
+    # ------------------------------------------------------------------ epochs
+    def epoch_plan(self, epoch: int) -> list[tuple[int, torch.Tensor]]:
+        """The batches of ``epoch``: a list of (group, rows [B]) from ``texels_per_material``
+        fresh texels of every training material, shuffled within each sampling group,
+        batches of all groups interleaved at random. Depends only on (seed, epoch)."""
+        if epoch in self._plans:
+            return self._plans[epoch]
+        g = step_generator(self.seed, epoch, stream=1)
+        r = self.recipe
+        per_group: dict[int, list[torch.Tensor]] = {}
+        for i in range(len(self.train)):
+            gi, first, count = self.train.material_rows(i)
+            if count >= r.texels_per_material:
+                pick = torch.randperm(count, generator=g)[: r.texels_per_material]
+            else:
+                pick = torch.randint(count, (r.texels_per_material,), generator=g)
+            per_group.setdefault(gi, []).append(pick + first)
+        batches: list[tuple[int, torch.Tensor]] = []
+        for gi in sorted(per_group):
+            rows = torch.cat(per_group[gi])
+            rows = rows[torch.randperm(rows.shape[0], generator=g)]
+            batches += [(gi, rows[s:s + r.batch_size])
+                        for s in range(0, rows.shape[0], r.batch_size)]
+        order = torch.randperm(len(batches), generator=g).tolist()
+        plan = [batches[j] for j in order]
+        self._plans = {epoch: plan}  # keep only the current epoch
+        return plan
+
+    def steps_per_epoch(self) -> int:
+        return len(self.epoch_plan(0))
+
+    def batch(self, step: int, epoch: int, index: int) -> Batch:
+        """Batch ``index`` of ``epoch`` with the per-step randomness of global ``step``."""
+        gi, rows = self.epoch_plan(epoch)[index]
+        r = self.recipe
+        n = self.train.groups[gi].n
+        g = step_generator(self.seed, step, stream=2)
+        b = rows.shape[0]
+        if r.encoder_pairs is None or r.encoder_pairs >= n:
+            pool = torch.arange(n)
+        else:
+            pool = torch.randperm(n, generator=g)[: r.encoder_pairs].sort().values
+        mask = _subset_mask(b, pool.shape[0], r.encoder_fraction_min, r.encoder_fraction_max, g)
+        if r.loss_pairs is None or r.loss_pairs >= n:
+            loss_pairs = None
+        else:
+            loss_pairs = torch.rand(b, n, generator=g).topk(r.loss_pairs, dim=1).indices
+        if r.permute_channels:
+            channels = torch.rand(b, 3, generator=g).argsort(dim=1)
+        else:
+            channels = torch.arange(3).expand(b, 3).contiguous()
+        return Batch(gi, rows, pool, mask, loss_pairs, channels)
+
+    # -------------------------------------------------------------- validation
+    def validation_rows(self, texels: int, pairs: int | None, stream: int = 3
+                        ) -> list[tuple[int, torch.Tensor, torch.Tensor | None]]:
+        """Per validation material a fixed random subset: (group, rows [t], pairs [p] or None)."""
+        if self.validation is None:
+            return []
+        g = step_generator(self.seed, 0, stream=stream)
+        out = []
+        for i in range(len(self.validation)):
+            gi, first, count = self.validation.material_rows(i)
+            t = min(texels, count)
+            rows = torch.randperm(count, generator=g)[:t].sort().values + first
+            n = self.validation.groups[gi].n
+            p = None if pairs is None or pairs >= n else \
+                torch.randperm(n, generator=g)[:pairs].sort().values
+            out.append((gi, rows, p))
+        return out
+
+
+def plan_steps(epochs: int, steps_per_epoch: int) -> int:
+    return int(epochs) * int(steps_per_epoch)
+
+
+def epochs_for_steps(steps: int, steps_per_epoch: int) -> int:
+    return math.ceil(steps / steps_per_epoch)

@@ -1,0 +1,144 @@
+"""Training recipes: how the universal model is trained (optimiser, batch, sampling).
+
+A `TrainRecipe` is independent of the model's size (that is `unibtf.model.presets`).
+Two named recipes live in `RECIPES`, each with a one-line description:
+
+- ``paper``: SPEC 3 exactly (Rainer et al. 2020): plain SGD at lr 0.2, 10 ABRDFs a
+  batch, 100 fresh texels from every training material each epoch, 1000 epochs, L1 on
+  preprocessed values, per ABRDF a random 20..100 % subset of its samples for the
+  encoder with the loss on all of them, per ABRDF one random RGB permutation. The
+  angular MLP runs once per step over the sampling's pairs.
+- ``cpu``: the same objective with economies for 2 CPU cores:
+
+  1. the encoder sees a shared random *pool* of ``encoder_pairs`` pairs per step
+     (the angular MLP runs on those pairs only), and each ABRDF masks a random
+     20..100 % of the pool;
+  2. the loss is taken on ``loss_pairs`` random pairs per ABRDF (decoder only,
+     gathered), not on all n;
+  3. larger batches (``batch_size`` 64) share that one angular pass;
+  4. Adam with a linear warm-up and a cosine decay over the planned steps instead of
+     plain SGD at a constant rate;
+  5. fewer epochs, and a cheaper periodic validation (a fixed subset of texels and pairs).
+
+`TrainRecipe.from_dict` refuses unknown keys; `recipe(name, **overrides)` builds one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, replace
+
+from ..errors import UnibtfError
+
+__all__ = ["TrainRecipe", "RECIPES", "recipe"]
+
+
+@dataclass(frozen=True)
+class TrainRecipe:
+    """Everything about training except the architecture (see `CodecConfig`)."""
+
+    optimizer: str = "sgd"
+    """``"sgd"`` (plain, no momentum) or ``"adam"``."""
+    lr: float = 0.2
+    """Peak learning rate."""
+    schedule: str = "constant"
+    """``"constant"`` or ``"cosine"`` (linear warm-up, then cosine decay to
+    ``lr * lr_floor`` at the planned last step)."""
+    warmup_steps: int = 0
+    """Linear warm-up length of the ``cosine`` schedule, in steps."""
+    lr_floor: float = 0.05
+    """Final learning rate of the ``cosine`` schedule, as a fraction of ``lr``."""
+    grad_clip: float | None = None
+    """Clip the global gradient norm to this value; None: no clipping."""
+    batch_size: int = 10
+    """ABRDFs per optimisation step (the global batch; DDP ranks split it)."""
+    texels_per_material: int = 100
+    """Fresh random texels drawn from every training material each epoch."""
+    epochs: int = 1000
+    """Epochs to train when neither ``epochs``, ``steps`` nor ``minutes`` is given."""
+    encoder_fraction_min: float = 0.2
+    """Smallest fraction of the encoder's pairs an ABRDF keeps (its random subset)."""
+    encoder_fraction_max: float = 1.0
+    """Largest fraction of the encoder's pairs an ABRDF keeps."""
+    encoder_pairs: int | None = None
+    """None: the encoder's pairs are all n pairs of the sampling. An integer P: a shared
+    random pool of P pairs per step (the angular MLP runs on P pairs only)."""
+    loss_pairs: int | None = None
+    """None: the loss is on all n pairs of every ABRDF. An integer L: on L random pairs
+    per ABRDF (drawn independently per ABRDF, without replacement)."""
+    permute_channels: bool = True
+    """Per ABRDF, one random RGB permutation applied to input and target alike."""
+    validation_interval: int = 770
+    """Validate every this many steps (and at the end)."""
+    validation_texels: int = 256
+    """Fixed random texels per validation material for the periodic validation."""
+    validation_pairs: int | None = None
+    """None: periodic validation decodes all pairs; an integer: a fixed random subset
+    of that many pairs (the encoder always sees all pairs)."""
+    final_validation_texels: int = 4096
+    """Texels per validation material for the final, recorded per-material MSE x 1e4
+    (all pairs; capped at the material's texel count)."""
+    checkpoint_minutes: float = 5.0
+    """Write ``checkpoint.pt`` every this many minutes of training (0: every step)."""
+
+    def __post_init__(self):
+        if self.optimizer not in ("sgd", "adam"):
+            raise UnibtfError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
+        if self.schedule not in ("constant", "cosine"):
+            raise UnibtfError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
+        if not 0.0 < self.encoder_fraction_min <= self.encoder_fraction_max <= 1.0:
+            raise UnibtfError("need 0 < encoder_fraction_min <= encoder_fraction_max <= 1, got "
+                              f"{self.encoder_fraction_min}, {self.encoder_fraction_max}")
+        for name in ("batch_size", "texels_per_material", "epochs", "validation_interval",
+                     "validation_texels", "final_validation_texels"):
+            if int(getattr(self, name)) < 1:
+                raise UnibtfError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("encoder_pairs", "loss_pairs", "validation_pairs"):
+            v = getattr(self, name)
+            if v is not None and int(v) < 1:
+                raise UnibtfError(f"{name} must be >= 1 or None, got {v}")
+        if self.lr <= 0:
+            raise UnibtfError(f"lr must be positive, got {self.lr}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<recipe>") -> "TrainRecipe":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise UnibtfError(f"{source}: unknown recipe keys {unknown}; known: {sorted(names)}")
+        return cls(**d)
+
+
+RECIPES: dict[str, tuple[str, TrainRecipe]] = {
+    "paper": ("Rainer et al. 2020 / SPEC 3: SGD lr 0.2, batch 10, 100 texels/material/epoch, "
+              "1000 epochs, encoder on 20-100 % of all pairs, L1 on all pairs",
+              TrainRecipe()),
+    "cpu": ("2 CPU cores: Adam 2e-3 + cosine, batch 64 sharing one angular pass over a "
+            "1024-pair pool, loss on 256 random pairs per ABRDF, 300 epochs",
+            TrainRecipe(optimizer="adam", lr=2e-3, schedule="cosine", warmup_steps=200,
+                        lr_floor=0.05, grad_clip=1.0, batch_size=64, texels_per_material=100,
+                        epochs=300, encoder_pairs=1024, loss_pairs=256,
+                        validation_interval=500, validation_texels=64,
+                        validation_pairs=1024, final_validation_texels=1024,
+                        checkpoint_minutes=5.0)),
+}
+
+
+def recipe(name: str | TrainRecipe = "cpu", **overrides) -> TrainRecipe:
+    """The named recipe (or a given one) with ``overrides`` (field names) applied."""
+    if isinstance(name, TrainRecipe):
+        base = name
+    else:
+        try:
+            base = RECIPES[name][1]
+        except KeyError:
+            raise UnibtfError(f"unknown training recipe {name!r}; choose one of "
+                              f"{sorted(RECIPES)}") from None
+    names = {f.name for f in dataclasses.fields(TrainRecipe)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise UnibtfError(f"unknown recipe overrides {unknown}; known: {sorted(names)}")
+    return replace(base, **overrides) if overrides else base
