@@ -1,12 +1,35 @@
-"""encode_btf / decode_latents: whole materials to latent maps and back, streaming.
+"""Whole materials to latent maps and back, streaming: `encode_btf`, `decode_latents`.
 
-`encode_btf` computes the angular weights once per material (one angular-MLP pass over
-the sampling's pairs), then streams texels through pooling and the encoder head in
-chunks, so peak memory depends on the chunk size, not on H x W. `decode_latents`
-decodes an (H, W, k) latent map at one (light, view) pair, or per pixel directions.
+Encoding (SPEC 3, "efficiency is part of the method"): the angular MLP depends only on
+the directions, so `encode_btf` evaluates it once per material (one pass over the
+pairs the encoder sees), then streams texels through pooling and the encoder head in
+chunks: peak memory depends on the chunk size, never on H x W.
+
+Three paths, chosen by `encode_material` (the CLI's entry) and recorded in its report:
+
+- ``full``: every measured pair of every texel (`encode_btf`).
+- ``compressed``: the input is a factorisation whose factors live in the model's input
+  space, ``log(x + eps) = U @ SxV^T`` per channel with the model's eps. Pooling is
+  linear in the preprocessed values ``y = (log(x + eps) - mu) / sigma``, so with
+  ``A = angular weights [n, 3, m]`` the features of texel b, channel c are
+  ``(SxV_c[b] @ P_c - mu * mean_i A[i, c, :]) / sigma`` with ``P_c = U_c^T A[:, c, :] / n``
+  (``[nc, m]``) projected once per material: O(nc x m) per texel instead of O(n x m)
+  (`encode_log_factors`).
+- ``subset``: factors that do not fit (linear-RGB DFMF colour model 0; colour model 11,
+  whose log-RGB is not linear in the factors; a different eps) take the paper's fast
+  path (Fig. 7): the encoder sees a fixed random ~10% of the pairs.
+
+Decoding: `decode_latents` (an image at one (light, view) pair or per-pixel directions),
+`decode_abrdf` (one latent -> its ABRDF at every pair of a sampling) and
+`decode_at_pairs` (many latents x many pairs, preprocessed, with the decoder's first
+layer split into a latent part and a direction part, each computed once).
 """
 
 from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -14,16 +37,40 @@ import torch
 from .btf import Btf
 from .errors import UnibtfError
 from .preprocess import check_values
+from .sampling import Sampling, stereographic
 
-__all__ = ["encode_btf", "decode_latents"]
+__all__ = ["encode_btf", "decode_latents", "decode_abrdf", "decode_at_pairs", "LogFactors",
+           "encode_log_factors", "encode_material", "EncodeReport", "log_factors_of",
+           "default_chunk_texels", "SUBSET_FRACTION"]
+
+SUBSET_FRACTION = 0.10
+"""Fraction of pairs the fast path gives the encoder (paper, Fig. 7: converged by 10%)."""
 
 
-def _progress(iterable, total, desc, enabled):
+def _progress(iterable, total, desc, enabled, unit="chunk"):
     if not enabled:
         return iterable
     from tqdm import tqdm
 
-    return tqdm(iterable, total=total, desc=desc, unit="chunk")
+    return tqdm(iterable, total=total, desc=desc, unit=unit)
+
+
+def default_chunk_texels(n_pairs: int, budget_bytes: int = 64 << 20) -> int:
+    """Texels per chunk so that one chunk's float32 values stay near ``budget_bytes``."""
+    return int(max(16, min(16384, budget_bytes // max(1, n_pairs * 3 * 4))))
+
+
+def _read_chunk(btf: Btf, flat: np.ndarray, pairs: np.ndarray | None) -> np.ndarray:
+    """Values of texels ``flat`` at ``pairs`` (all when None): ``(N, n', 3)``.
+
+    A factorised UBO2014 file reads only those pairs from its factors; other readers
+    read whole ABRDFs, which are then indexed.
+    """
+    if pairs is None:
+        return np.asarray(btf._read_flat(flat), dtype=np.float32)
+    if _ubo2014_btf(btf) is not None:
+        return _read_factorised_pairs(btf, flat, pairs)
+    return np.asarray(btf._read_flat(flat), dtype=np.float32)[:, pairs]
 
 
 @torch.inference_mode()
@@ -33,30 +80,262 @@ def encode_btf(codec, btf: Btf, chunk_texels: int | None = None, pairs=None,
 
     ``pairs``: optional pair indices (a subset of the sampling) the encoder sees, e.g.
     a random 10% for the paper's fast path (Fig. 7). ``chunk_texels`` defaults to a
-    size that keeps one chunk's values near 64 MiB.
+    size that keeps one chunk's values near 64 MiB. The angular weights are computed
+    once, for the pairs used, and shared by every chunk.
     """
     sampling = btf.sampling
     idx = None if pairs is None else np.asarray(pairs, dtype=np.int64)
+    if idx is not None and (idx.ndim != 1 or idx.size == 0 or idx.min() < 0
+                            or idx.max() >= len(sampling)):
+        raise UnibtfError(f"pairs must be a non-empty 1-D list of indices into the "
+                          f"{len(sampling)} pairs of {btf.name or 'the BTF'}")
     light = sampling.light if idx is None else sampling.light[idx]
     view = sampling.view if idx is None else sampling.view[idx]
-    n = len(light)
-    if n == 0:
-        raise UnibtfError("cannot encode from zero pairs")
     if chunk_texels is None:
-        chunk_texels = int(max(64, min(16384, (64 << 20) // (len(sampling) * 3 * 4))))
+        chunk_texels = default_chunk_texels(len(sampling))
     device = codec.device
     weights = codec.angular_weights(codec.direction_inputs(light, view, device))  # [n, 3, m]
-    out = np.empty((btf.height * btf.width, codec.latent_size), dtype=np.float32)
-    total = (btf.height * btf.width + chunk_texels - 1) // chunk_texels
-    for chunk in _progress(btf.iter_chunks(chunk_texels), total, f"encode {btf.name or 'btf'}",
-                           progress):
-        vals = chunk.values if idx is None else chunk.values[:, idx]
+    total_texels = btf.height * btf.width
+    out = np.empty((total_texels, codec.latent_size), dtype=np.float32)  # [H*W, k]
+    starts = range(0, total_texels, chunk_texels)
+    for start in _progress(starts, len(starts), f"encode {btf.name or 'btf'}", progress):
+        flat = np.arange(start, min(total_texels, start + chunk_texels), dtype=np.int64)
+        vals = _read_chunk(btf, flat, idx)  # [B, n, 3]
         v = torch.from_numpy(np.ascontiguousarray(vals)).to(device)
-        v = check_values(v, f"texels {chunk.flat[0]}..{chunk.flat[-1]} of {btf.name or 'the BTF'}",
+        v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}",
                          clamp_negative=clamp_negative)
-        z = codec.encode_preprocessed(codec.preprocess(v), weights)
-        out[chunk.flat[0]:chunk.flat[-1] + 1] = z.cpu().numpy()
+        z = codec.encode_preprocessed(codec.preprocess(v), weights)  # [B, k]
+        out[flat[0]:flat[-1] + 1] = z.cpu().numpy()
     return out.reshape(btf.height, btf.width, codec.latent_size)
+
+
+# ----------------------------------------------------------- compressed domain
+@dataclass
+class LogFactors:
+    """A per-channel factorisation in the log domain: for channel c, texel b, pair i,
+    ``log(x[b, i, c] + eps) = sum_j U[c][i, j] * SxV[c][b, j]``.
+
+    ``U[c]``: ``(n, nc_c)``, rows in sampling order. ``SxV[c]``: ``(H * W, nc_c)``, rows in
+    our flat texel order ``y * W + x`` (row 0 at the top, SPEC 2), or with ``flip_rows``
+    in UBO2014 file order ``(H - 1 - y) * W + x``; any array-like that takes an index
+    array (a numpy memmap) works, so large files stream.
+    """
+
+    U: Sequence[np.ndarray]
+    SxV: Sequence
+    eps: float
+    height: int
+    width: int
+    sampling: Sampling
+    name: str = ""
+    flip_rows: bool = False
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if len(self.U) != 3 or len(self.SxV) != 3:
+            raise UnibtfError("log factors need one (U, SxV) pair per RGB channel")
+        n, hw = len(self.sampling), self.height * self.width
+        for c in range(3):
+            u, s = self.U[c], self.SxV[c]
+            if u.shape[0] != n or s.shape[0] != hw or u.shape[1] != s.shape[1]:
+                raise UnibtfError(
+                    f"{self.name or 'factors'}: channel {c} has U {tuple(u.shape)} and SxV "
+                    f"{tuple(s.shape)}; expected ({n}, nc) and ({hw}, nc)")
+
+    def rows(self, flat: np.ndarray) -> np.ndarray:
+        """SxV rows of texels at flat indices ``flat`` (``y * W + x``)."""
+        flat = np.asarray(flat, dtype=np.int64)
+        if not self.flip_rows:
+            return flat
+        return (self.height - 1 - flat // self.width) * self.width + flat % self.width
+
+    def log_values(self, flat: np.ndarray) -> np.ndarray:
+        """``log(x + eps)`` of texels ``flat``: ``(N, n, 3)`` float64 (the reference)."""
+        rows = self.rows(flat)
+        return np.stack([np.asarray(self.SxV[c][rows], dtype=np.float64)
+                         @ np.asarray(self.U[c], dtype=np.float64).T for c in range(3)], axis=-1)
+
+
+def _ubo2014_btf(btf):
+    from .formats.ubo2014 import Ubo2014Btf
+
+    return btf if isinstance(btf, Ubo2014Btf) else None
+
+
+def log_factors_of(btf) -> LogFactors | None:
+    """The log-domain factors of a factorised BTF, or None when it has none.
+
+    UBO2014 files (`unibtf.formats.ubo2014.Ubo2014Btf`) qualify when their stored
+    channels are ``log(x + eps)`` of linear RGB: a DFMF written with our log-domain
+    marker (colour model 0), DFMF colour model 12, or an FMF with its dynamic-range
+    flag, read with ``cosine="as_stored"``. Linear RGB (colour model 0) and colour
+    model 11 do not: ``log R = c0 + log(1 + 1.13983 c2)`` is not linear in the factors.
+    Any other BTF may offer a ``log_factors()`` method returning a `LogFactors`.
+    """
+    ubo = _ubo2014_btf(btf)
+    if ubo is None:
+        fn = getattr(btf, "log_factors", None)
+        return fn() if callable(fn) else None
+    f = ubo.factors()
+    rescaled = (ubo.cosine == "remove" and ubo.cosine_flag) or \
+        (ubo.cosine == "include" and not ubo.cosine_flag)  # x * cos: not log-linear
+    if not f.factor_log_domain or f.colour_model not in (0, 12) or rescaled:
+        return None
+    return LogFactors(U=[ch.U for ch in f.channels], SxV=[ch.SxV for ch in f.channels],
+                      eps=float(f.log_domain_eps), height=f.height, width=f.width,
+                      sampling=ubo.sampling, name=ubo.name, flip_rows=True)
+
+
+def _is_factorised(btf) -> bool:
+    return _ubo2014_btf(btf) is not None or log_factors_of(btf) is not None
+
+
+def _read_factorised_pairs(ubo, flat: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Values of a UBO2014 file's texels ``flat`` at ``pairs`` only, from its factors:
+    O(nc x len(pairs)) per texel instead of O(nc x n)."""
+    f = ubo.factors()
+    cols = f.texel_column(flat // ubo.width, flat % ubo.width)
+    stored = np.empty((flat.size, pairs.size, 3), np.float64)
+    for c, ch in enumerate(f.channels):
+        stored[:, :, c] = np.asarray(ch.SxV[cols], np.float64) @ np.asarray(ch.U[pairs],
+                                                                            np.float64).T
+    return np.asarray(f.decode_channels(stored, pairs), dtype=np.float32)
+
+
+@torch.inference_mode()
+def encode_log_factors(codec, factors: LogFactors, chunk_texels: int = 16384,
+                       progress: bool = False) -> np.ndarray:
+    """Encode straight from log-domain factors -> ``(H, W, k)`` latent maps.
+
+    Requires ``factors.eps`` to equal the model's eps (otherwise the factors are not in
+    the model's input space: use the subset path). Cost per texel: O(nc x m).
+    """
+    pre = codec.preprocessing
+    if not np.isclose(factors.eps, pre.eps, rtol=1e-6, atol=0.0):
+        raise UnibtfError(
+            f"{factors.name or 'factors'}: stored as log(x + {factors.eps:g}) but the model "
+            f"uses log(x + {pre.eps:g}); encode from a subset of pairs instead")
+    device = codec.device
+    s = factors.sampling
+    n = len(s)
+    weights = codec.angular_weights(codec.direction_inputs(s.light, s.view, device))  # [n,3,m]
+    w64 = weights.to(torch.float64)
+    proj = [torch.as_tensor(np.asarray(factors.U[c], dtype=np.float64), device=device).T
+            @ w64[:, c, :] / n for c in range(3)]  # 3 x [nc_c, m]
+    mean_w = w64.mean(dim=0)  # [3, m]
+    total = factors.height * factors.width
+    out = np.empty((total, codec.latent_size), dtype=np.float32)
+    m = weights.shape[2]
+    starts = range(0, total, chunk_texels)
+    for start in _progress(starts, len(starts), f"encode {factors.name or 'factors'} "
+                           "(compressed domain)", progress):
+        stop = min(total, start + chunk_texels)
+        feats = torch.empty((stop - start, 3, m), dtype=torch.float64, device=device)
+        for c in range(3):
+            rows = factors.rows(np.arange(start, stop))
+            sxv = torch.as_tensor(np.asarray(factors.SxV[c][rows], dtype=np.float64),
+                                  device=device)  # [B, nc_c]
+            feats[:, c, :] = (sxv @ proj[c] - pre.mu * mean_w[c]) / pre.sigma
+        out[start:stop] = codec.head(feats.to(torch.float32)).cpu().numpy()
+    return out.reshape(factors.height, factors.width, codec.latent_size)
+
+
+@dataclass
+class EncodeReport:
+    """How `encode_material` encoded a material."""
+
+    path: str
+    """``full``, ``compressed`` or ``subset``."""
+    pairs_used: int
+    """Pairs the encoder saw per texel (for ``compressed``: all, through the factors)."""
+    pairs_total: int
+    seconds: float
+    reason: str
+    subset_seed: int | None = None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def encode_material(codec, btf: Btf, mode: str = "auto", subset_fraction: float = SUBSET_FRACTION,
+                    seed: int = 0, chunk_texels: int | None = None, progress: bool = False
+                    ) -> tuple[np.ndarray, EncodeReport]:
+    """Encode a whole material, choosing the path (module docstring) -> (latents, report).
+
+    ``mode``: ``auto`` (compressed where the factors fit, subset for other factorised
+    files, full otherwise), or force ``full``, ``subset`` or ``compressed``.
+    """
+    if mode not in ("auto", "full", "subset", "compressed"):
+        raise UnibtfError(f"unknown encode mode {mode!r}; choose auto, full, subset or compressed")
+    n = len(btf.sampling)
+    factors = log_factors_of(btf)
+    fits = factors is not None and np.isclose(factors.eps, codec.preprocessing.eps, rtol=1e-6)
+    t0 = time.perf_counter()
+    if mode == "compressed" or (mode == "auto" and fits):
+        if factors is None:
+            raise UnibtfError(f"{btf.name or 'the BTF'} has no log-domain factors; "
+                              "use --mode full or subset")
+        lat = encode_log_factors(codec, factors, progress=progress)
+        reason = f"log-domain factors with the model's eps ({factors.eps:g})"
+        return lat, EncodeReport("compressed", n, n, time.perf_counter() - t0, reason)
+    if mode == "subset" or (mode == "auto" and _is_factorised(btf)):
+        if not 0.0 < subset_fraction <= 1.0:
+            raise UnibtfError(f"subset fraction must be in (0, 1], got {subset_fraction}")
+        idx = btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+        lat = encode_btf(codec, btf, chunk_texels=chunk_texels, pairs=idx, progress=progress)
+        reason = ("factors not in the model's input space: the paper's fast path"
+                  if mode == "auto" else "requested")
+        return lat, EncodeReport("subset", len(idx), n, time.perf_counter() - t0, reason, seed)
+    lat = encode_btf(codec, btf, chunk_texels=chunk_texels, progress=progress)
+    return lat, EncodeReport("full", n, n, time.perf_counter() - t0,
+                             "requested" if mode == "full" else "measured values")
+
+
+# -------------------------------------------------------------------- decoding
+@torch.inference_mode()
+def decode_at_pairs(decoder, latents, light_s, view_s, rows_per_step: int = 1 << 17):
+    """Every latent at every pair, preprocessed: ``[N, k] x [n, 2] x [n, 2] -> [N, n, 3]``.
+
+    Works for any `unibtf.model.decoder.Decoder`. The first layer's latent part
+    (``z W_z^T``, once per texel) and direction part (``d W_d^T + b``, once per pair) are
+    computed separately and summed, so no ``[N * n, k + 4]`` input is ever built.
+    Torch tensors in and out.
+    """
+    layers = decoder.linear_layers()
+    first = layers[0]
+    k = latents.shape[1]
+    wz, wd = first.weight[:, :k], first.weight[:, k:]  # [h, k], [h, 4]
+    dirs = torch.cat([light_s, view_s], dim=-1).to(wd.dtype)  # [n, 4]
+    dpart = dirs @ wd.T + first.bias  # [n, h]
+    n = dirs.shape[0]
+    out = torch.empty((latents.shape[0], n, 3), dtype=torch.float32, device=latents.device)
+    step = max(1, rows_per_step // max(1, n))
+    for s in range(0, latents.shape[0], step):
+        z = latents[s:s + step]
+        h = torch.relu((z @ wz.T)[:, None, :] + dpart[None])  # [b, n, h]
+        h = h.reshape(-1, h.shape[-1])
+        for layer in layers[1:-1]:
+            h = torch.relu(layer(h))
+        out[s:s + step] = layers[-1](h).reshape(z.shape[0], n, 3)
+    return out
+
+
+def _reference_decode_at_pairs(decoder, latents, light_s, view_s):
+    """Plain per-texel loop over the decoder's own forward (the test reference)."""
+    n = light_s.shape[0]
+    return torch.stack([decoder(z.expand(n, -1), light_s, view_s) for z in latents])
+
+
+@torch.inference_mode()
+def decode_abrdf(codec, latent, sampling: Sampling) -> np.ndarray:
+    """One latent vector ``(k,)`` -> its ABRDF ``(n, 3)`` linear RGB at every pair."""
+    z = torch.as_tensor(np.asarray(latent, dtype=np.float32)).reshape(1, -1).to(codec.device)
+    if z.shape[1] != codec.latent_size:
+        raise UnibtfError(f"latent has {z.shape[1]} values, the model expects {codec.latent_size}")
+    ls = torch.as_tensor(stereographic(sampling.light), dtype=torch.float32, device=codec.device)
+    vs = torch.as_tensor(stereographic(sampling.view), dtype=torch.float32, device=codec.device)
+    y = decode_at_pairs(codec.decoder, z, ls, vs)[0]  # [n, 3]
+    return codec.postprocess(y).cpu().numpy()
 
 
 @torch.inference_mode()

@@ -1,0 +1,147 @@
+"""Latent maps on disk: multi-channel OpenEXR, .npy and .safetensors, written atomically.
+
+A latent map is an ``(H, W, k)`` float32 array (one latent vector per texel, row 0 at
+the top, SPEC 2). Three file kinds, chosen by the suffix:
+
+- ``.exr``: one scanline OpenEXR image with k FLOAT channels named ``latent.000`` ..
+  ``latent.{k-1:03d}`` (zero-padded, so that the sorted channel order, the order
+  OpenEXR stores them in, is the latent order), ZIP compressed, lossless. The metadata
+  dict is a JSON string in the header attribute ``unibtf``.
+- ``.npy``: the array itself; the metadata goes to ``NAME.npy.json`` beside it.
+- ``.safetensors``: one tensor ``latents``; metadata as JSON under the key ``unibtf``.
+
+`write_latents(path, latents, meta)` / `read_latents(path) -> (latents, meta)`.
+Files appear whole or not at all (`unibtf.atomic`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_output, atomic_write_text
+from .errors import UnibtfError
+
+__all__ = ["write_latents", "read_latents", "LATENT_SUFFIXES", "channel_names"]
+
+LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
+_META_KEY = "unibtf"
+_CHANNEL_PREFIX = "latent."
+
+
+def channel_names(k: int) -> list[str]:
+    """EXR channel names of a k-channel latent map; sorted order == latent order."""
+    width = max(3, len(str(k - 1)))
+    return [f"{_CHANNEL_PREFIX}{i:0{width}d}" for i in range(k)]
+
+
+def _suffix(path: Path) -> str:
+    s = path.suffix.lower()
+    if s not in LATENT_SUFFIXES:
+        raise UnibtfError(f"{path}: unknown latent-map file kind {path.suffix!r}; use one of "
+                          f"{', '.join(LATENT_SUFFIXES)}")
+    return s
+
+
+def _check_latents(latents) -> np.ndarray:
+    lat = np.asarray(latents)
+    if lat.ndim != 3 or lat.shape[2] < 1 or lat.shape[0] < 1 or lat.shape[1] < 1:
+        raise UnibtfError(f"latent maps must have shape (H, W, k), got {lat.shape}")
+    lat = np.ascontiguousarray(lat, dtype=np.float32)
+    if not np.isfinite(lat).all():
+        raise UnibtfError("latent maps contain NaN or Inf; refusing to write them")
+    return lat
+
+
+def write_latents(path: str | os.PathLike, latents, meta: dict | None = None) -> Path:
+    """Write ``(H, W, k)`` latent maps to ``path`` (.exr, .npy or .safetensors); atomic."""
+    path = Path(path)
+    kind = _suffix(path)
+    lat = _check_latents(latents)
+    meta = dict(meta or {})
+    meta.setdefault("latent_size", int(lat.shape[2]))
+    meta_json = json.dumps(meta, default=str, sort_keys=True)
+    if kind == ".exr":
+        import OpenEXR
+
+        names = channel_names(lat.shape[2])
+        channels = {name: np.ascontiguousarray(lat[:, :, i]) for i, name in enumerate(names)}
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                  _META_KEY: meta_json}
+        with atomic_output(path) as tmp:
+            with OpenEXR.File(header, channels) as f:
+                f.write(str(tmp))
+    elif kind == ".npy":
+        with atomic_output(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.save(fh, lat)
+        atomic_write_text(_npy_meta_path(path), meta_json + "\n")
+    else:
+        from safetensors.numpy import save_file
+
+        with atomic_output(path) as tmp:
+            save_file({"latents": lat}, str(tmp), metadata={_META_KEY: meta_json})
+    return path
+
+
+def _npy_meta_path(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def read_latents(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
+    """Read latent maps -> ``((H, W, k) float32, meta dict)``."""
+    path = Path(path)
+    kind = _suffix(path)
+    if not path.is_file():
+        raise UnibtfError(f"{path}: no such latent-map file")
+    try:
+        if kind == ".exr":
+            lat, meta_json = _read_exr(path)
+        elif kind == ".npy":
+            lat = np.load(path, allow_pickle=False)
+            mp = _npy_meta_path(path)
+            meta_json = mp.read_text() if mp.is_file() else "{}"
+        else:
+            from safetensors import safe_open
+
+            with safe_open(str(path), framework="numpy") as f:
+                if "latents" not in f.keys():
+                    raise UnibtfError(f"{path}: no tensor named 'latents' (has {list(f.keys())})")
+                lat = f.get_tensor("latents")
+                meta_json = (f.metadata() or {}).get(_META_KEY, "{}")
+    except UnibtfError:
+        raise
+    except Exception as e:  # noqa: BLE001 - the readers raise many kinds
+        raise UnibtfError(f"{path}: cannot read latent maps ({type(e).__name__}: {e})") from None
+    try:
+        meta = json.loads(meta_json)
+    except json.JSONDecodeError as e:
+        raise UnibtfError(f"{path}: latent-map metadata is not valid JSON ({e})") from None
+    lat = np.asarray(lat, dtype=np.float32)
+    if lat.ndim != 3:
+        raise UnibtfError(f"{path}: latent maps must be (H, W, k), file holds {lat.shape}")
+    return lat, meta
+
+
+def _read_exr(path: Path) -> tuple[np.ndarray, str]:
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        header = f.header()
+        channels = f.channels()
+        names = sorted(n for n in channels if n.startswith(_CHANNEL_PREFIX))
+        if not names:
+            raise UnibtfError(f"{path}: no '{_CHANNEL_PREFIX}NNN' channels; not a latent map "
+                              f"(channels: {sorted(channels)[:6]})")
+        expected = channel_names(len(names))
+        if names != expected:
+            raise UnibtfError(f"{path}: latent channels are not {expected[0]}..{expected[-1]} "
+                              f"without gaps (found {names[:3]}...)")
+        lat = np.stack([np.asarray(channels[n].pixels, dtype=np.float32) for n in names], axis=-1)
+        meta = header.get(_META_KEY, "{}")
+    if isinstance(meta, bytes):
+        meta = meta.decode()
+    return lat, str(meta)
