@@ -14,7 +14,7 @@ from unibtf.formats.container import write_container
 from unibtf.sampling import Sampling, directions_from_degrees
 
 
-def small_sampling() -> Sampling:
+def tiny_sampling() -> Sampling:
     """7 lights x 7 views = 49 pairs."""
     theta = [0, 30, 30, 30, 60, 60, 60]
     phi = [0, 0, 120, 240, 60, 180, 300]
@@ -41,7 +41,7 @@ def analytic_material(seed: int, size: int, sampling: Sampling) -> np.ndarray:
 def write_tiny_database(folder: Path, classes=("wood", "felt"), per_class: int = 3,
                         size: int = 6, sampling: Sampling | None = None) -> Path:
     """``per_class`` materials per class; the last of each class is validation."""
-    sampling = sampling or small_sampling()
+    sampling = sampling or tiny_sampling()
     folder.mkdir(parents=True, exist_ok=True)
     entries = []
     for ci, cls in enumerate(classes):
@@ -59,4 +59,11 @@ def write_tiny_database(folder: Path, classes=("wood", "felt"), per_class: int =
 
 @pytest.fixture(scope="session")
 def tiny_database(tmp_path_factory) -> Path:
+    """2 classes x 3 materials (2 train + 1 validation each), 6 x 6 texels, 49 pairs."""
     return write_tiny_database(tmp_path_factory.mktemp("db") / "db")
+
+
+@pytest.fixture
+def make_database():
+    """The database writer itself, for tests that need other sizes or samplings."""
+    return write_tiny_database

@@ -265,8 +265,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         max_steps = int(epochs) * spe
     else:
         max_steps = rec.epochs * spe
-    horizon_pending = (minutes is not None and steps is None and epochs is None
-                       and rec.schedule == "cosine")
+    budget_horizon = minutes is not None and steps is None and epochs is None
+    horizon_pending = budget_horizon and rec.schedule == "cosine"
     schedule = LearningRateSchedule(rec.schedule, rec.warmup_steps, max_steps, rec.lr_floor)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
 
@@ -278,6 +278,10 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
         history, loss_ema = list(ckpt["history"]), ckpt["loss_ema"]
         horizon_pending = horizon_pending and not ckpt["horizon_fixed"]
+        if not budget_horizon:  # the horizon is this call's step target, not the old one
+            schedule.total = max_steps
+            for group, base in zip(opt.param_groups, sched.base_lrs):
+                group["lr"] = base * schedule(sched.last_epoch)
         restore_rng_states(ckpt["rng"])
     budget_s = None if minutes is None else float(minutes) * 60.0
 
