@@ -87,6 +87,25 @@ class UniversalCodec(nn.Module):
         self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers)
         self.preprocessing = preprocessing or LogStandardize()
         self.training_record: dict = {}
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """He-normal weights (std sqrt(2 / fan_in)) before every ReLU/PReLU, std
+        sqrt(1 / fan_in) on the three output layers, zero biases.
+
+        PyTorch's default Linear init shrinks the signal by about sqrt(3) per layer; over
+        the angular MLP, the pooling and the encoder head the latents start near zero
+        (std ~0.005), the decoder ignores them and plain SGD (the ``paper`` recipe) does
+        not get off the ground. This init keeps activations at unit scale."""
+        for seq in (self.angular.net, self.decoder.net):
+            linears = [m for m in seq if isinstance(m, nn.Linear)]
+            for i, layer in enumerate(linears):
+                gain = 2.0 if i < len(linears) - 1 else 1.0
+                nn.init.normal_(layer.weight, 0.0, (gain / layer.in_features) ** 0.5)
+                nn.init.zeros_(layer.bias)
+        for layer, gain in ((self.head.fc1, 2.0), (self.head.fc2, 1.0)):
+            nn.init.normal_(layer.weight, 0.0, (gain / layer.in_features) ** 0.5)
+            nn.init.zeros_(layer.bias)
 
     # ------------------------------------------------------------------ basics
     @property
