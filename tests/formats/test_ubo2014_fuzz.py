@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from unibtf import BtfFormatError
 from unibtf.formats.ubo2014 import Ubo2014Btf, parse_header
 
-from conftest import build_raw_dfmf
+from format_fixtures import build_raw_dfmf
 
 
 def _valid_file() -> bytes:
