@@ -33,7 +33,7 @@ from ..btf import ArrayBtf, Btf
 from ..sampling import Sampling
 from .ubo2014 import LOG_EPS, YUV_TO_RGB, unibtf_xml_marker
 
-__all__ = ["write_dfmf", "write_fmf", "truncated_svd"]
+__all__ = ["write_dfmf", "write_dfmf_factors", "write_fmf", "truncated_svd"]
 
 RGB_TO_YUV = np.linalg.inv(YUV_TO_RGB)
 _SCALAR_DTYPES = {2: np.dtype("<f2"), 4: np.dtype("<f4"), 8: np.dtype("<f8")}
@@ -236,21 +236,56 @@ def write_dfmf(path: str | os.PathLike, source: Btf | np.ndarray, ncomp: int = 3
         _stored_channels(v, colour_model, log_domain_eps), 2, 0)]
     svds = truncated_svd(_column_passes(btf, transform, chunk), n, n_cols, 3, ncomp, exact,
                          oversample, power_iters, seed, progress)
+    return write_dfmf_factors(path, btf.sampling, btf.height, btf.width, svds, scalar,
+                              colour_model, log_domain_eps, cosine_flag=cosine_flag,
+                              material=btf.name or "", setup=setup, sensor=sensor,
+                              light_source=light_source, ppmm=ppmm, rotations=rotations)
+
+
+class _Grid:
+    """The few facts `_header_bytes` needs from a Btf."""
+
+    def __init__(self, sampling, height, width):
+        self.sampling, self.height, self.width = sampling, int(height), int(width)
+
+
+def write_dfmf_factors(path: str | os.PathLike, sampling: Sampling, height: int, width: int,
+                       factors, scalar: int = 2, colour_model: int = 0,
+                       log_domain_eps: float | None = None, *, cosine_flag: bool = False,
+                       material: str = "", setup: str = "unibtf", sensor: str = "",
+                       light_source: str = "", ppmm: float = 0.0,
+                       rotations: np.ndarray | None = None) -> Path:
+    """Write given factors as a DFMF file: ``factors`` = 3 x (U (n, nc), S (nc,), SxV (W H, nc))
+    with rows in ``sampling`` order and columns in file order (``(H - 1 - y) W + x``)."""
+    if scalar not in _SCALAR_DTYPES:
+        raise ValueError(f"scalar must be 2 (half), 4 (float) or 8 (double), got {scalar}")
+    if colour_model not in (0, 11):
+        raise ValueError(f"colour_model must be 0 (RGB) or 11 (log-luminance YUV), got {colour_model}")
+    n, n_cols = len(sampling), int(height) * int(width)
+    if len(factors) != 3:
+        raise ValueError(f"need factors for 3 channels, got {len(factors)}")
+    for u, s, sxv in factors:
+        if u.ndim != 2 or u.shape[0] != n or sxv.shape != (n_cols, u.shape[1]) or \
+                np.shape(s) != (u.shape[1],):
+            raise ValueError(f"factor shapes U {u.shape}, S {np.shape(s)}, SxV {sxv.shape} do "
+                             f"not fit {n} pairs x {n_cols} texels")
+    ncomp = max(u.shape[1] for u, _, _ in factors)
     names = ["R", "G", "B"] if colour_model == 0 else ["Ylog", "U/Y", "V/Y"]
-    xml = unibtf_xml_marker(log_domain_eps, material=btf.name or "")
-    head = _header_bytes(b"!DFMF08FCR", btf, cosine_flag, xml, names, setup, sensor,
-                         light_source, ppmm, rotations)
-    body = [struct.pack("<Ii", ncomp, colour_model), np.zeros(3, "<f4").tobytes(),
-            np.eye(3, dtype="<f4").tobytes()]
-    for name, (u, s, sxv) in zip(names, svds):
-        body += [struct.pack("<BIII", scalar, ncomp, n, n_cols), _cast(s, scalar, f"{name} S"),
-                 _cast(u, scalar, f"{name} U"), _cast(sxv, scalar, f"{name} SxV")]
+    xml = unibtf_xml_marker(log_domain_eps, material=material)
+    head = _header_bytes(b"!DFMF08FCR", _Grid(sampling, height, width), cosine_flag, xml, names,
+                         setup, sensor, light_source, ppmm, rotations)
     path = Path(path)
     with atomic_output(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(head)
-            for b in body:
-                fh.write(b)
+            fh.write(struct.pack("<Ii", ncomp, colour_model))
+            fh.write(np.zeros(3, "<f4").tobytes() + np.eye(3, dtype="<f4").tobytes())
+            for name, (u, s, sxv) in zip(names, factors):
+                fh.write(struct.pack("<BIII", scalar, u.shape[1], n, n_cols))
+                fh.write(_cast(np.asarray(s), scalar, f"{name} S"))
+                fh.write(_cast(u, scalar, f"{name} U"))
+                for c0 in range(0, n_cols, 1 << 20):  # bounded temporaries
+                    fh.write(_cast(sxv[c0:c0 + (1 << 20)], scalar, f"{name} SxV"))
     return path
 
 

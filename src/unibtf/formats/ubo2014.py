@@ -82,7 +82,7 @@ _THETA_TOL = 1e-3
 _COSINE_MODES = ("as_stored", "remove", "include")
 _MARKER_RE = re.compile(r"<unibtf\b([^>]*)/?>")
 _ATTR_RE = re.compile(r'(\w+)="([^"]*)"')
-_CHUNK_FLOATS = 1 << 23  # bound on temporaries in texel reads (floats per channel block)
+_CHUNK_FLOATS = 1 << 20  # bound on temporaries in texel reads (floats per channel block)
 
 
 def unibtf_xml_marker(eps: float | None, **attrs) -> str:
@@ -614,9 +614,12 @@ class Ubo2014Btf(Btf):
         cols_all = (self.height - 1 - flat // self.width) * self.width + flat % self.width
         step = max(1, _CHUNK_FLOATS // n)
         chans = self.header.channels
+        # plain RGB in float32: write straight into the output, nothing to decode or check
+        direct = (self.header.colour_model == 0 and not self._final_exp
+                  and self._cos_scale is None and self._ct == np.float32)
         for s0 in range(0, flat.size, step):
             cols = cols_all[s0:s0 + step]
-            stored = np.empty((cols.size, n, 3), self._ct)
+            stored = out[s0:s0 + cols.size] if direct else np.empty((cols.size, n, 3), self._ct)
             cache: dict[int, np.ndarray] = {}
             for ci, (ch, ut) in enumerate(zip(chans, uts)):
                 key = id(ch.SxV) if ch.U_row_stride == 3 else ci  # FMF channels share SxV
@@ -627,6 +630,8 @@ class Ubo2014Btf(Btf):
                         self._bad_texel_factor(ch, cols, t)
                     cache[key] = t
                 stored[:, :, ci] = t @ ut  # (B, nc) @ (nc, n) -> (B, n)
+            if direct:
+                continue
             rgb = self.decode_channels(stored)
             if not np.isfinite(rgb).all():
                 b, p, _ = np.argwhere(~np.isfinite(rgb))[0]
