@@ -19,7 +19,6 @@ counter alone. Everything here is torch; no numpy in the step path.
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,34 +132,41 @@ class MaterialSet:
                            [g.to(device) for g in self.groups])
 
     @classmethod
-    def from_btfs(cls, btfs, preprocessing: LogStandardize, names=None,
-                  classes=None) -> "MaterialSet":
-        """Stack in-memory BTFs (any `Btf`; read whole) into sampling groups."""
+    def from_btfs(cls, btfs, preprocessing: LogStandardize, names=None, classes=None,
+                  progress: str | None = None) -> "MaterialSet":
+        """Stack BTFs (lazy ones are read one at a time) into sampling groups of
+        preprocessed values; memory holds the result plus one material."""
         btfs = list(btfs)
         total = sum(b.height * b.width * len(b.sampling) * 3 * 4 for b in btfs)
         dtype = torch.float16 if total > MEMORY_FLOAT32_LIMIT else torch.float32
         by_fp: dict[str, int] = {}
-        parts: list[list[torch.Tensor]] = []
         groups: list[SamplingGroup] = []
         group_of, row_of = [], []
-        for b in btfs:
+        for b in btfs:  # layout first, then one allocation per group
             fp = b.sampling.fingerprint()
             if fp not in by_fp:
                 by_fp[fp] = len(groups)
                 inputs = torch.from_numpy(b.sampling.network_inputs())  # [n, 4]
                 groups.append(SamplingGroup(b.sampling, torch.empty(0), inputs))
-                parts.append([])
-            gi = by_fp[fp]
-            flat = b.to_array(max_bytes=1 << 40).reshape(-1, len(b.sampling), 3)
-            y = preprocessing.forward(torch.from_numpy(np.ascontiguousarray(flat)))
-            g = groups[gi]
+            g = groups[by_fp[fp]]
             g.offsets.append(sum(g.counts))
-            g.counts.append(flat.shape[0])
-            group_of.append(gi)
+            g.counts.append(b.height * b.width)
+            group_of.append(by_fp[fp])
             row_of.append(len(g.counts) - 1)
-            parts[gi].append(y.to(dtype))
-        for g, p in zip(groups, parts):
-            g.values = torch.cat(p, dim=0)
+        for g in groups:
+            g.values = torch.empty((sum(g.counts), len(g.sampling), 3), dtype=dtype)
+        it = range(len(btfs))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc=progress, unit="material", leave=False)
+        for i in it:
+            b = btfs[i]
+            g = groups[group_of[i]]
+            first, count = g.offsets[row_of[i]], g.counts[row_of[i]]
+            flat = b.to_array(max_bytes=1 << 40).reshape(count, len(b.sampling), 3)
+            y = preprocessing.forward(torch.from_numpy(np.ascontiguousarray(flat)))
+            g.values[first:first + count] = y.to(dtype)
         return cls(list(names or [b.name for b in btfs]),
                    list(classes or [b.material_class for b in btfs]), group_of, row_of, groups)
 
@@ -236,33 +242,34 @@ class TrainingSet:
         if not train_e:
             raise UnibtfError(f"{Path(folder) / 'database.json'}: no 'train' materials")
 
-        def load(es, what):
+        def open_all(es):
             out = []
-            it = es
-            if progress:
-                from tqdm import tqdm
-
-                it = tqdm(es, desc=f"load {what}", unit="material", leave=False)
-            for e in it:
+            for e in es:
                 if not e.path.is_file():
                     raise UnibtfError(f"{e.path}: material {e.name!r} listed in "
                                       f"database.json is missing")
-                with ContainerBtf(e.path) as c:
-                    out.append(c.load())
+                out.append(ContainerBtf(e.path))  # lazy: nothing read yet
             return out
 
-        train_btfs = load(train_e, "train")
-        if preprocessing is None:
-            preprocessing = LogStandardize.fit(
-                b.values.reshape(-1, 3) for b in train_btfs)
-        train = MaterialSet.from_btfs(train_btfs, preprocessing, [e.name for e in train_e],
-                                      [e.material_class for e in train_e])
-        del train_btfs
-        validation = None
-        if val_e:
-            val_btfs = load(val_e, "validation")
-            validation = MaterialSet.from_btfs(val_btfs, preprocessing, [e.name for e in val_e],
-                                               [e.material_class for e in val_e])
+        train_btfs = open_all(train_e)
+        val_btfs = open_all(val_e)
+        try:
+            if preprocessing is None:  # one streaming pass over the train materials
+                preprocessing = LogStandardize.fit(
+                    b.to_array(max_bytes=1 << 40) for b in train_btfs)
+            train = MaterialSet.from_btfs(train_btfs, preprocessing,
+                                          [e.name for e in train_e],
+                                          [e.material_class for e in train_e],
+                                          progress="load train" if progress else None)
+            validation = None
+            if val_e:
+                validation = MaterialSet.from_btfs(
+                    val_btfs, preprocessing, [e.name for e in val_e],
+                    [e.material_class for e in val_e],
+                    progress="load validation" if progress else None)
+        finally:
+            for b in train_btfs + val_btfs:
+                b.close()
         return cls(train, preprocessing, recipe, seed, validation, str(Path(folder)))
 
     def to(self, device) -> "TrainingSet":
@@ -342,10 +349,3 @@ class TrainingSet:
             out.append((gi, rows, p))
         return out
 
-
-def plan_steps(epochs: int, steps_per_epoch: int) -> int:
-    return int(epochs) * int(steps_per_epoch)
-
-
-def epochs_for_steps(steps: int, steps_per_epoch: int) -> int:
-    return math.ceil(steps / steps_per_epoch)
