@@ -1,0 +1,269 @@
+"""The `unibtf` Mitsuba 3 BSDF: a neural material (latent maps + the universal decoder).
+
+Importing this module needs Mitsuba 3 with the ``llvm_ad_rgb`` variant set (import it
+through `unibtf.render.mitsuba`, which sets the variant and says why when it cannot).
+It defines `NeuralBtfBSDF` and registers it as the Mitsuba plugin ``unibtf``.
+
+This is the one place where Mitsuba's ``wi``/``wo`` become the BTF's view/light: in
+radiance mode (camera paths, Mitsuba's ``path`` integrator) ``si.wi`` is the view and
+``wo`` the light. BTFs are not reciprocal; in importance mode (light paths) the two
+are swapped for ``eval`` and the sampling falls back to cosine sampling.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import drjit as dr
+import drjit.nn as nn
+import mitsuba as mi
+import numpy as np
+
+from .mitsuba_sampling import LightTable, mixture_pdf, mixture_sample, table_directions
+
+__all__ = ["NeuralBtfBSDF", "decoder_properties", "load_latents"]
+
+
+def decoder_properties(codec) -> dict:
+    """Plugin properties that carry a codec's decoder: weights as tensors + preprocessing."""
+    layers = [(l.weight.detach().cpu().numpy(), l.bias.detach().cpu().numpy())
+              for l in codec.decoder.linear_layers()]
+    return _layer_properties(layers, codec.preprocessing)
+
+
+def _layer_properties(layers, pre) -> dict:
+    """[(weight [out, in], bias [out]), ...] + LogStandardize -> plugin properties."""
+    props = {"decoder_layers": len(layers)}
+    for i, (w, b) in enumerate(layers):
+        # one (in + 1, out) tensor per layer, [weight^T; bias]: a tensor whose first
+        # dimension is 3 makes Mitsuba's parser try (and loudly fail) to read a colour
+        wb = np.concatenate([np.asarray(w, np.float32).T, np.asarray(b, np.float32).reshape(1, -1)], axis=0)
+        props[f"decoder_layer_{i}"] = mi.TensorXf(np.ascontiguousarray(wb))
+    props.update(pre_eps=float(pre.eps), pre_mu=float(pre.mu), pre_sigma=float(pre.sigma))
+    return props
+
+
+def load_latents(path: str) -> np.ndarray:
+    """Latent maps (H, W, k) float32 from ``.npy`` or a multi-channel ``.exr`` (channels
+    in sorted-name order, the order `unibtf` writes them with zero-padded indices)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such latent file")
+    if p.suffix == ".npy":
+        lat = np.load(p)
+    elif p.suffix == ".exr":
+        bmp = mi.Bitmap(str(p))
+        lat = np.array(bmp, copy=True)
+        if lat.ndim == 2:
+            lat = lat[..., None]
+    else:
+        raise ValueError(f"{p}: latent maps must be .npy or .exr")
+    lat = np.asarray(lat, dtype=np.float32)
+    if lat.ndim != 3:
+        raise ValueError(f"{p}: latent maps must be (H, W, k), got shape {lat.shape}")
+    return lat
+
+
+class NeuralBtfBSDF(mi.BSDF):
+    """Neural BTF material (plugin ``unibtf``).
+
+    Parameters (plugin properties):
+
+    - ``latents``: the latent maps, a ``mi.TensorXf`` (H, W, k), or a path (``.npy``,
+      ``.exr``). Row 0 is the top of the map (largest v), as everywhere in unibtf.
+    - ``material``: path of a material package folder (`unibtf.export.package`): latents
+      and decoder together (an explicit ``latents`` overrides the package's).
+    - the decoder: either ``model`` (path of a codec ``.safetensors``/``.json``) or the
+      tensors of `decoder_properties` (``decoder_layers``, ``decoder_layer_{i}``
+      = [weight^T; bias] (in + 1, out), ``pre_eps``, ``pre_mu``, ``pre_sigma``).
+    - ``tiling_u``, ``tiling_v`` (float, 1): uv multipliers before the lookup.
+    - ``flip_v`` (bool, true): the shape's Mitsuba uv has v pointing down the image, as
+      Mitsuba's OBJ/PLY loaders store it (they write 1 - v of the file); set false for
+      shapes whose uv v points up (Mitsuba's built-in ``rectangle``).
+    - ``includes_cosine`` (bool, true): the decoded values already hold the light
+      cosine (BTF convention), so ``eval`` returns them as they are; otherwise ``eval``
+      returns value * cos(light).
+    - ``table_weight`` (float, 0.75): probability of sampling the light table (the rest
+      is cosine sampling; 0 = cosine only). ``table_views`` (8) x ``table_views`` view
+      nodes, ``table_lights`` (32) x ``table_lights`` light nodes.
+
+    Dict example::
+
+        {"type": "unibtf", "latents": mi.TensorXf(lat), **decoder_properties(codec),
+         "tiling_u": 2.0, "tiling_v": 2.0, "includes_cosine": True}
+
+    ``traverse`` exposes ``latents`` (the (H, W, k) tensor): assign a new tensor and call
+    ``params.update()`` to swap materials without reloading the scene; the sampling table
+    is rebuilt for the new mean latent.
+    """
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        self._load_decoder(props)
+        lat = props.get("latents")
+        if isinstance(lat, str):
+            lat = mi.TensorXf(load_latents(lat))
+        elif not isinstance(lat, mi.TensorXf):
+            raise ValueError("unibtf BSDF: property 'latents' (TensorXf (H, W, k) or a path) is required")
+        if lat.ndim != 3 or lat.shape[2] != self.latent_size:
+            raise ValueError(f"unibtf BSDF: latents must be (H, W, {self.latent_size}) for this "
+                             f"decoder, got {tuple(lat.shape)}")
+        self.latents = lat
+        self.tiling_u = float(props.get("tiling_u", 1.0))
+        self.tiling_v = float(props.get("tiling_v", 1.0))
+        self.flip_v = bool(props.get("flip_v", True))
+        self.includes_cosine = bool(props.get("includes_cosine", True))
+        self.table_weight = float(props.get("table_weight", 0.75))
+        if not 0.0 <= self.table_weight < 1.0:
+            raise ValueError(f"unibtf BSDF: table_weight must be in [0, 1), got {self.table_weight}")
+        self.table_views = int(props.get("table_views", 8))
+        self.table_lights = int(props.get("table_lights", 32))
+        self.texture = mi.Texture2f(self.latents, use_accel=False, filter_mode=dr.FilterMode.Linear,
+                                    wrap_mode=dr.WrapMode.Repeat)
+        self.table = None
+        self._rebuild_table()
+        flags = (mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
+                 | mi.BSDFFlags.SpatiallyVarying | mi.BSDFFlags.Anisotropic
+                 | mi.BSDFFlags.NonSymmetric)
+        self.m_components = [flags]
+        self.m_flags = flags
+
+    # ----------------------------------------------------------------- set-up
+    def _load_decoder(self, props):
+        if ("material" in props):
+            from ..export.package import load_material_package
+
+            package = load_material_package(props.get("material"))
+            for k, v in _layer_properties(package.layers, package.preprocessing).items():
+                props[k] = v
+            if not ("latents" in props):
+                props["latents"] = mi.TensorXf(package.latents)
+        if ("model" in props):
+            from ..model.codec import UniversalCodec
+
+            codec = UniversalCodec.load(props.get("model"))
+            for k, v in decoder_properties(codec).items():
+                props[k] = v
+        if not ("decoder_layers" in props):
+            raise ValueError("unibtf BSDF: give 'model' (a codec path) or the decoder tensors "
+                             "of unibtf.render.mitsuba_bsdf.decoder_properties(codec)")
+        n = int(props.get("decoder_layers"))
+        layers = [np.array(props.get(f"decoder_layer_{i}"), dtype=np.float32) for i in range(n)]
+        weights = [np.ascontiguousarray(wb[:-1].T) for wb in layers]  # [out, in]
+        biases = [np.ascontiguousarray(wb[-1]) for wb in layers]  # [out]
+        self.eps = float(props.get("pre_eps"))
+        self.mu = float(props.get("pre_mu"))
+        self.sigma = float(props.get("pre_sigma"))
+        mods = []
+        for i, w in enumerate(weights):
+            mods.append(nn.Linear(w.shape[1], w.shape[0]))
+            if i < n - 1:
+                mods.append(nn.ReLU())
+        net = nn.Sequential(*mods).alloc(mi.TensorXf, weights[0].shape[1])
+        for i, (w, b) in enumerate(zip(weights, biases)):
+            net[f"layers.{2 * i}.weights"] = mi.TensorXf(w)
+            net[f"layers.{2 * i}.bias"] = mi.TensorXf(b)
+        self.net = nn.pack(net, layout="inference")
+        self.latent_size = int(weights[0].shape[1]) - 4
+        if int(weights[-1].shape[0]) != 3:
+            raise ValueError(f"unibtf BSDF: the decoder must output 3 channels, got {weights[-1].shape[0]}")
+
+    def _rebuild_table(self):
+        if self.table_weight <= 0:
+            self.table = None
+            return
+        lat = np.array(self.latents, copy=False).reshape(-1, self.latent_size)
+        mean = lat.mean(axis=0)  # (k,) the material's mean latent
+        view, light = table_directions(self.table_views, self.table_lights)
+        nv, nl = self.table_views ** 2, self.table_lights ** 2
+        views = np.repeat(view.reshape(nv, 3), nl, axis=0)  # (nv * nl, 3), light fastest
+        lights = np.tile(light.reshape(nl, 3), (nv, 1))
+        z = [mi.Float(np.full(nv * nl, c, dtype=np.float32)) for c in mean]
+        v3 = mi.Vector3f(*[mi.Float(views[:, i].astype(np.float32)) for i in range(3)])
+        l3 = mi.Vector3f(*[mi.Float(lights[:, i].astype(np.float32)) for i in range(3)])
+        rgb = self._decode_latent(z, v3, l3)
+        if not self.includes_cosine:
+            rgb = rgb * dr.maximum(l3.z, 0.0)
+        lum = np.array(mi.luminance(rgb), dtype=np.float64)
+        self.table = LightTable(lum.reshape(self.table_views, self.table_views,
+                                            self.table_lights, self.table_lights))
+
+    # --------------------------------------------------------------- decoding
+    def texture_uv(self, si) -> mi.Point2f:
+        """The latent texture's coordinates for a hit (tiling, v convention, Dr.Jit rows)."""
+        v = (1.0 - si.uv.y) if self.flip_v else si.uv.y  # unibtf v: up the image
+        return mi.Point2f(self.tiling_u * si.uv.x, 1.0 - self.tiling_v * v)
+
+    def _decode_latent(self, z, view, light) -> mi.Color3f:
+        """Latent channels (k Floats) + local view/light -> linear RGB (clamped at 0)."""
+        ls = mi.Vector2f(light.x, light.y) / (1.0 + light.z)
+        vs = mi.Vector2f(view.x, view.y) / (1.0 + view.z)
+        out = list(self.net(nn.CoopVec(*z, ls.x, ls.y, vs.x, vs.y)))
+        rgb = mi.Color3f(out[0], out[1], out[2])
+        rgb = dr.exp(rgb * self.sigma + self.mu) - self.eps
+        return dr.maximum(rgb, 0.0)
+
+    def _view_light(self, ctx, si, wo):
+        if ctx.mode == mi.TransportMode.Radiance:
+            return si.wi, wo
+        return wo, si.wi
+
+    def _value(self, ctx, si, wo, active) -> mi.Color3f:
+        view, light = self._view_light(ctx, si, wo)
+        active = active & (view.z > 0) & (light.z > 0)
+        z = self.texture.eval(self.texture_uv(si), active)
+        rgb = self._decode_latent(z, view, light)
+        if not self.includes_cosine:
+            rgb = rgb * light.z
+        return dr.select(active, rgb, 0.0)
+
+    def _pdf(self, ctx, si, wo, active):
+        if ctx.mode == mi.TransportMode.Radiance:
+            return mixture_pdf(self.table, self.table_weight, si.wi, wo, active)
+        return mixture_pdf(None, 0.0, si.wi, wo, active)
+
+    # ------------------------------------------------------- Mitsuba BSDF API
+    def eval(self, ctx, si, wo, active=True):
+        return self._value(ctx, si, wo, active)
+
+    def pdf(self, ctx, si, wo, active=True):
+        return self._pdf(ctx, si, wo, active)
+
+    def eval_pdf(self, ctx, si, wo, active=True):
+        return self._value(ctx, si, wo, active), self._pdf(ctx, si, wo, active)
+
+    def sample(self, ctx, si, sample1, sample2, active=True):
+        active = active & (si.wi.z > 0)
+        radiance = ctx.mode == mi.TransportMode.Radiance
+        table = self.table if radiance else None
+        wo = mixture_sample(table, self.table_weight if radiance else 0.0, si.wi,
+                            sample1, sample2, active)
+        bs = mi.BSDFSample3f()
+        bs.wo = wo
+        bs.eta = 1.0
+        bs.sampled_type = mi.UInt32(+mi.BSDFFlags.GlossyReflection)
+        bs.sampled_component = mi.UInt32(0)
+        value, pdf = self.eval_pdf(ctx, si, wo, active)
+        bs.pdf = pdf
+        ok = active & (pdf > 0)
+        weight = dr.select(ok, value / dr.select(ok, pdf, 1.0), 0.0)
+        return bs, weight
+
+    def traverse(self, callback):
+        callback.put("latents", self.latents, mi.ParamFlags.NonDifferentiable)
+
+    def parameters_changed(self, keys):
+        if not keys or "latents" in keys:
+            if self.latents.ndim != 3 or self.latents.shape[2] != self.latent_size:
+                raise ValueError(f"unibtf BSDF: latents must be (H, W, {self.latent_size}), "
+                                 f"got {tuple(self.latents.shape)}")
+            self.texture.set_tensor(self.latents)
+            self._rebuild_table()
+
+    def to_string(self):
+        h, w, k = self.latents.shape
+        return (f"NeuralBtfBSDF[latents={h}x{w}x{k}, tiling=({self.tiling_u}, {self.tiling_v}), "
+                f"includes_cosine={self.includes_cosine}, table_weight={self.table_weight}]")
+
+
+mi.register_bsdf("unibtf", lambda props: NeuralBtfBSDF(props))
