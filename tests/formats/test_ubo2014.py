@@ -326,7 +326,6 @@ def test_unknown_colour_model_and_scalar_size(tmp_path, raw_dfmf):
     with pytest.raises(BtfFormatError, match="colour model 7 is not supported"):
         Ubo2014Btf(p)
     data = bytearray(raw_dfmf(views, lights, 2, 1, f))
-    h = parse_header(p.with_name("x.btf")) if False else None  # noqa: F841
     at = data.index(struct.pack("<BIII", 4, 1, 2, 2))
     data[at] = 3
     p.write_bytes(bytes(data))
