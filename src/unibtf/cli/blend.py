@@ -1,0 +1,45 @@
+"""``unibtf blend A B``: mix two materials in the shared latent space and render the mix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .command import arg, command
+
+
+@command("blend")
+class Blend:
+    """Blend two materials' latent maps, (1 - t) A + t B per texel, with a scalar t or a
+    mask image (white = B), and render the blend on a plane; --strip N renders N blends
+    with t from 0 to 1 side by side. Per-material codecs cannot do this: their latent
+    spaces are unrelated.
+
+    Example: unibtf blend synth:wood:12 synth:fabric:12 --mask mask.png -o blend.png
+    """
+
+    a: str = arg(help="first material: latent maps, a BTF, or synth:CLASS:INDEX",
+                 positional=True, metavar="A")
+    b: str = arg(help="second material", positional=True, metavar="B")
+    output: Path = arg(Path("blend.png"), help="output .png / .exr", short="-o")
+    model: str = arg("default", help="model .safetensors, or 'default' for the shipped one")
+    latent_size: int = arg(32, help="latent size of the shipped model to load")
+    t: float = arg(0.5, help="weight of B")
+    mask: Path | None = arg(None, help="mask image (grey, white = B) instead of --t")
+    strip: int = arg(0, help="render this many blends, t = 0..1, side by side")
+    tiling: list[float] = arg([2.0], help="uv scale of the plane")
+    latents_out: Path | None = arg(None, help="also write the blended latent maps here")
+
+    def main(self) -> int:
+        from ..latent.blend import write_blend
+        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..render.job import default_scene
+
+        k = read_latent_file(self.a)[0].shape[2] if is_latent_file(self.a) else self.latent_size
+        codec = load_codec(self.model, k)
+        a = load_material(self.a, codec).latents
+        b = load_material(self.b, codec).latents
+        scene = default_scene("plane", tiling=self.tiling)
+        for p in write_blend(self.output, codec, a, b, self.t, self.mask, scene,
+                             self.latents_out, self.strip):
+            print(f"wrote {p}")
+        return 0

@@ -1,0 +1,250 @@
+"""Latent mipmaps: a pyramid built by filtering in latent space, and the Fig. 9 check.
+
+Because all materials share one latent space and the decoder is smooth, a filtered
+latent map decodes to (approximately) the filtered appearance, so a latent material
+mipmaps like a colour texture (paper, Sec. 6 and Fig. 9).
+
+- `build_pyramid(latents, filter)`: level 0 is the map itself; level l + 1 halves each
+  side (``max(1, s // 2)``). ``box``: area averaging over an exact partition of the
+  finer level (2 x 2 boxes for even sides). ``gaussian``: a circular (repeat-wrapped)
+  Gaussian blur, sigma = 1 texel of the finer level, normalised, then the same area
+  averaging. Both are separable linear maps whose columns sum to the size ratio, so
+  the mean of every channel is preserved exactly.
+- `mip_level(footprint, n_levels)`: the continuous level ``log2(footprint)`` for a
+  pixel footprint measured in finest-level texels, clamped to the pyramid;
+  `lookup_trilinear` blends the bilinear lookups (`unibtf.render.texture`) of the two
+  nearest levels.
+- `compare_filtering(codec, latents, light, view)`: per level, decode(filter(latent))
+  against filter(decode(latent)), with errors (`MipLevelError`), and
+  `write_mip_figure` draws it (rows = levels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..errors import UnibtfError
+from ..render.texture import lookup_bilinear
+
+__all__ = ["FILTERS", "build_pyramid", "filter_matrix", "mip_level", "lookup_trilinear",
+           "MipLevelError", "compare_filtering", "write_mip_figure", "default_mip_pairs",
+           "write_mip_report"]
+
+FILTERS = ("box", "gaussian")
+
+
+def _area_matrix(size: int, out: int) -> np.ndarray:
+    """(out, size) row-averaging matrix over an exact partition of [0, size)."""
+    edges = np.arange(out + 1) * (size / out)
+    lo = np.maximum(edges[:-1, None], np.arange(size)[None, :])
+    hi = np.minimum(edges[1:, None], np.arange(size)[None, :] + 1)
+    overlap = np.clip(hi - lo, 0, None)  # (out, size)
+    return overlap / overlap.sum(axis=1, keepdims=True)
+
+
+def _gaussian_matrix(size: int, sigma: float = 1.0) -> np.ndarray:
+    """(size, size) circulant, normalised Gaussian blur with repeat wrap."""
+    d = np.arange(size)[:, None] - np.arange(size)[None, :]
+    d = np.minimum(np.mod(d, size), np.mod(-d, size)).astype(np.float64)
+    g = np.exp(-0.5 * (d / sigma) ** 2)
+    return g / g.sum(axis=1, keepdims=True)
+
+
+def filter_matrix(size: int, filter: str = "box") -> np.ndarray:
+    """The 1-D (next size, size) matrix taking one pyramid level to the next."""
+    if filter not in FILTERS:
+        raise UnibtfError(f"unknown mip filter {filter!r}; choose one of {FILTERS}")
+    out = max(1, size // 2)
+    a = _area_matrix(size, out)
+    return a if filter == "box" else a @ _gaussian_matrix(size)
+
+
+def _downsample(img: np.ndarray, filter: str) -> np.ndarray:
+    """(H, W, c) -> (H', W', c) with the separable level filter."""
+    my = filter_matrix(img.shape[0], filter)  # (H', H)
+    mx = filter_matrix(img.shape[1], filter)  # (W', W)
+    out = np.einsum("ah,hwc->awc", my, img.astype(np.float64))
+    return np.einsum("bw,awc->abc", mx, out)
+
+
+def build_pyramid(latents, filter: str = "box", levels: int | None = None) -> list[np.ndarray]:
+    """Latent maps (H, W, k) -> [level 0 (H, W, k), level 1 (H/2, W/2, k), ...] float32,
+    down to 1 x 1 (or ``levels`` levels)."""
+    lat = np.asarray(latents)
+    if lat.ndim != 3:
+        raise UnibtfError(f"latent maps must be (H, W, k), got {lat.shape}")
+    out = [lat.astype(np.float32)]
+    cur = lat.astype(np.float64)
+    while (levels is None or len(out) < levels) and max(cur.shape[:2]) > 1:
+        cur = _downsample(cur, filter)
+        out.append(cur.astype(np.float32))
+    return out
+
+
+def mip_level(footprint, n_levels: int) -> np.ndarray:
+    """Pixel footprint in finest-level texels (N,) -> continuous level in [0, n_levels - 1]."""
+    f = np.maximum(np.asarray(footprint, dtype=np.float64), 1.0)
+    return np.clip(np.log2(f), 0.0, n_levels - 1)
+
+
+def lookup_trilinear(pyramid: list[np.ndarray], u, v, level) -> np.ndarray:
+    """Bilinear lookups in the two levels around ``level`` (N,), blended -> (N, k)."""
+    u, v, level = (np.asarray(a, dtype=np.float64) for a in (u, v, level))
+    k = pyramid[0].shape[2]
+    out = np.zeros((u.shape[0], k), dtype=np.float32)
+    lo = np.floor(level).astype(np.int64)
+    frac = (level - lo).astype(np.float32)
+    for lv in np.unique(lo):  # a loop over levels, not pixels
+        sel = lo == lv
+        z = lookup_bilinear(pyramid[lv], u[sel], v[sel])
+        f = frac[sel][:, None]
+        if lv + 1 < len(pyramid):
+            z = z * (1 - f) + lookup_bilinear(pyramid[lv + 1], u[sel], v[sel]) * f
+        out[sel] = z
+    return out
+
+
+@dataclass
+class MipLevelError:
+    """decode(filter(latent)) vs filter(decode(latent)) at one pyramid level."""
+
+    level: int
+    size: tuple[int, int]
+    mse_preprocessed_e4: float
+    """MSE x 1e4 in the model's preprocessed space (SPEC 2 metric)."""
+    rel_rmse: float
+    """Linear-RGB RMSE divided by the mean of filter(decode(latent))."""
+    psnr_db: float
+    """Linear-RGB PSNR with the peak = max of filter(decode(latent))."""
+    rel_rmse_unfiltered: float
+    """The same error for the naive pyramid (every 2^l-th texel, no filter): what
+    filtering in latent space is supposed to beat."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def default_mip_pairs() -> tuple[np.ndarray, np.ndarray]:
+    """A few fixed (light, view) pairs for the Fig. 9 comparison: (P, 3) each."""
+    from ..sampling import directions_from_degrees
+
+    light = directions_from_degrees([30, 45, 60, 15], [0, 120, 240, 300])
+    view = directions_from_degrees([0, 30, 45, 60], [0, 200, 60, 90])
+    return light, view
+
+
+def _decode_map(codec, lat: np.ndarray, light, view) -> np.ndarray:
+    from ..encode import decode_latents
+
+    return decode_latents(codec, lat, light, view)
+
+
+def compare_filtering(codec, latents, light=None, view=None, filter: str = "box",
+                      levels: int | None = None):
+    """The Fig. 9 comparison for ``latents`` (H, W, k).
+
+    For each (light, view) pair ((P, 3) each; `default_mip_pairs` if None) and level:
+    A = decode(level of the latent pyramid), B = level of the pyramid of the decoded
+    full-resolution image, with the same filter. Errors are averaged over the pairs.
+    Returns ``(errors [MipLevelError per level], images)`` with ``images[l] =
+    (A, B)`` at the first pair, (H_l, W_l, 3) each.
+    """
+    if light is None or view is None:
+        light, view = default_mip_pairs()
+    light = np.atleast_2d(np.asarray(light, dtype=np.float64))
+    view = np.atleast_2d(np.asarray(view, dtype=np.float64))
+    pyr = build_pyramid(latents, filter=filter, levels=levels)
+    lat0 = np.asarray(latents, dtype=np.float32)
+    naive = [lat0[::2 ** lv, ::2 ** lv][:p.shape[0], :p.shape[1]] for lv, p in enumerate(pyr)]
+    stats = np.zeros((len(pyr), 4))  # per level: mse_pre, rel_rmse, psnr, rel_rmse_naive
+    images = []
+    for pi in range(light.shape[0]):
+        full = _decode_map(codec, pyr[0], light[pi], view[pi])  # (H, W, 3)
+        ref = build_pyramid(full, filter=filter, levels=len(pyr))
+        for lv, z in enumerate(pyr):
+            a = _decode_map(codec, z, light[pi], view[pi])  # decode(filter(latent))
+            b = ref[lv]  # filter(decode(latent))
+            c = _decode_map(codec, naive[lv], light[pi], view[pi])  # no filter
+            ya = np.asarray(codec.preprocess(np.maximum(a, 0)))
+            yb = np.asarray(codec.preprocess(np.maximum(b, 0)))
+            mean_b = max(float(b.mean()), 1e-12)
+            mse = float(np.mean((a - b) ** 2))
+            stats[lv] += [float(np.mean((ya - yb) ** 2)),
+                          np.sqrt(mse) / mean_b,
+                          10 * np.log10(max(float(b.max()) ** 2, 1e-30) / max(mse, 1e-30)),
+                          float(np.sqrt(np.mean((c - b) ** 2))) / mean_b]
+            if pi == 0:
+                images.append((a, b))
+    stats /= light.shape[0]
+    errors = [MipLevelError(level=lv, size=(int(p.shape[0]), int(p.shape[1])),
+                            mse_preprocessed_e4=float(stats[lv, 0] * 1e4),
+                            rel_rmse=float(stats[lv, 1]), psnr_db=float(stats[lv, 2]),
+                            rel_rmse_unfiltered=float(stats[lv, 3]))
+              for lv, p in enumerate(pyr)]
+    return errors, images
+
+
+def write_mip_figure(path, errors: list[MipLevelError], images,
+                     exposure: float | None = None) -> None:
+    """PNG (atomic): one row per level: decode(filter(z)) | filter(decode(z)) | |difference|
+    x 4, nearest-neighbour magnified, with the level's error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..atomic import atomic_output
+    from ..render.tonemap import auto_exposure, tonemap
+
+    if exposure is None:
+        exposure = auto_exposure(images[0][1])
+    rows = len(images)
+    fig, axes = plt.subplots(rows, 3, figsize=(3 * 1.3, rows * 1.3), squeeze=False)
+    titles = ("decode(filter(z))", "filter(decode(z))", "|diff| x4")
+    for lv, (a, b) in enumerate(images):
+        diff = np.abs(a - b) * 4
+        for col, img in enumerate((a, b, diff)):
+            ax = axes[lv, col]
+            ax.imshow(tonemap(img, exposure), interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if lv == 0:
+                ax.set_title(titles[col], fontsize=6)
+        e = errors[lv]
+        axes[lv, 0].set_ylabel(f"L{lv} {e.size[0]}x{e.size[1]}\nrel {e.rel_rmse:.3f}",
+                               fontsize=5.5)
+    fig.tight_layout(pad=0.3)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def write_mip_report(out_dir, codec, latents, filter: str = "box", name: str = "",
+                     write_levels: bool = False) -> list:
+    """Run `compare_filtering` and write ``fig9.png``, ``mip_errors.json`` (and with
+    ``write_levels`` the pyramid as ``level_{l}.exr``) into ``out_dir``. Returns the
+    paths and the errors."""
+    import json
+    from pathlib import Path
+
+    from ..atomic import atomic_write_text
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    errors, images = compare_filtering(codec, latents, filter=filter)
+    light, view = default_mip_pairs()
+    paths = [out_dir / "fig9.png", out_dir / "mip_errors.json"]
+    write_mip_figure(paths[0], errors, images)
+    record = {"material": name, "filter": filter, "latent_size": int(np.shape(latents)[2]),
+              "pairs": {"light": light.round(6).tolist(), "view": view.round(6).tolist()},
+              "levels": [e.to_dict() for e in errors]}
+    atomic_write_text(paths[1], json.dumps(record, indent=2) + "\n")
+    if write_levels:
+        from .source import write_latent_file
+
+        for lv, z in enumerate(build_pyramid(latents, filter=filter)):
+            paths.append(write_latent_file(out_dir / f"level_{lv}.exr", z,
+                                           {"name": name, "mip_level": lv, "filter": filter}))
+    return paths, errors
