@@ -170,3 +170,12 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tiny_database, tmp_path)
     b = UniversalCodec.load(tmp_path / "killed")
     for k, v in a.state_dict().items():
         assert torch.equal(b.state_dict()[k], v), k
+
+
+def test_trains_on_a_database_written_by_synth(synth_database, tmp_path):
+    codec = train(synth_database, tmp_path / "s", recipe="cpu", model=SMALL, steps=150,
+                  progress=False, lr=1e-2, **{**FAST, "validation_interval": 15})
+    rec = codec.training_record
+    assert set(rec["validation_mse_x1e4"]) == {"wood12", "felt12"}
+    hist = rec["validation_history"]
+    assert hist[-1]["mse_x1e4"] < 0.7 * hist[0]["mse_x1e4"], hist
