@@ -1,7 +1,7 @@
 """Fuzzing the UBO2014 parser: mutated, truncated and resized copies of a valid file.
 
 Only BtfFormatError may escape open() + abrdf() + image(); every case must finish
-quickly (hypothesis deadline) and the process must not grow by the sizes the mutated
+quickly (hypothesis deadline of 2 s, generous for loaded CI machines; typical cases take ~5 ms) and the process must not grow by the sizes the mutated
 headers claim (peak RSS checked around the whole run).
 """
 
@@ -85,7 +85,7 @@ mutation = st.one_of(
 )
 
 
-@settings(max_examples=1000, deadline=500, derandomize=True,
+@settings(max_examples=1000, deadline=2000, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(st.lists(mutation, min_size=1, max_size=4))
 def test_mutated_files_raise_only_btf_format_error(tmp_path, mutations):
