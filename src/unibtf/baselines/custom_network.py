@@ -1,0 +1,182 @@
+"""The custom network of Rainer et al. 2019 (SPEC 4 baseline): one autoencoder per material.
+
+Encoder: the texel's ABRDF in the material's *fixed* pair order, as a 1-D signal with
+3 channels (RGB, preprocessed), through 1-D convolutions with ReLU and max-pooling,
+then an adaptive max-pool to a fixed length and two linear layers -> latent (k = 8).
+It only works at the sampling it was trained on, which is the point of the comparison.
+Decoder: the same design as the universal model's (`unibtf.model.decoder.Decoder`,
+latent + s(light) + s(view) -> 4 x 106 ReLU -> RGB), so the decoding budget is equal.
+
+Training: on that material alone, L2 loss on preprocessed values (as Rainer et al.),
+Adam with a cosine learning-rate decay, a fixed number of steps; per step a batch of
+texels is encoded from all its pairs and the loss is taken on a fresh random subset of
+pairs (``loss_pairs``), the CPU economy that makes a per-material training take about
+a minute on 2 cores (the step count is the budget; `CustomNetworkConfig`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..btf import Btf
+from ..errors import UnibtfError
+from ..model.decoder import Decoder
+from ..sampling import stereographic
+
+__all__ = ["CustomNetworkConfig", "CustomNetwork", "train_custom_network",
+           "material_training_values"]
+
+
+@dataclass(frozen=True)
+class CustomNetworkConfig:
+    """Architecture and CPU training budget of the per-material baseline."""
+
+    latent_size: int = 8
+    """k, as in Rainer et al. 2019."""
+    conv_channels: tuple[int, ...] = (16, 32, 32)
+    """Output channels of the 1-D convolutions (kernel `kernel`, each + ReLU + max-pool)."""
+    kernel: int = 9
+    """Convolution kernel length (pairs)."""
+    first_stride: int = 2
+    """Stride of the first convolution (halves the cost of the widest layer)."""
+    pool: int = 4
+    """Max-pool window and stride after each convolution."""
+    pooled_length: int = 16
+    """Length of the final adaptive max-pool (fixes the linear layer's size)."""
+    encoder_hidden: int = 128
+    """Hidden width of the linear layers after the convolutions."""
+    decoder_hidden: int = 106
+    """Decoder hidden width (the universal model's)."""
+    decoder_layers: int = 4
+    """Decoder hidden layers (the universal model's)."""
+    steps: int = 500
+    """Training steps: the budget (about a minute on 2 cores at rings81)."""
+    batch: int = 16
+    """Texels per step."""
+    loss_pairs: int = 256
+    """Random pairs per step on which the loss is taken (all pairs feed the encoder)."""
+    lr: float = 2e-3
+    """Adam learning rate at step 0 (cosine decay to 5% of it)."""
+    max_texels: int = 4096
+    """Training texels: all of a small material, a seeded random subset of a large one."""
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["conv_channels"] = list(self.conv_channels)
+        return d
+
+
+class CustomNetwork(nn.Module):
+    """1-D conv + max-pool encoder over the fixed-order ABRDF, and the shared decoder design."""
+
+    def __init__(self, n_pairs: int, config: CustomNetworkConfig | None = None):
+        super().__init__()
+        self.config = c = config or CustomNetworkConfig()
+        self.n_pairs = int(n_pairs)
+        mods: list[nn.Module] = []
+        cin = 3
+        length = self.n_pairs
+        for i, cout in enumerate(c.conv_channels):
+            stride = c.first_stride if i == 0 else 1
+            mods += [nn.Conv1d(cin, cout, c.kernel, stride=stride, padding=c.kernel // 2),
+                     nn.ReLU()]
+            length = (length + stride - 1) // stride
+            if length // c.pool >= c.pooled_length:
+                mods.append(nn.MaxPool1d(c.pool))
+                length //= c.pool
+            cin = cout
+        mods.append(nn.AdaptiveMaxPool1d(c.pooled_length))
+        self.features = nn.Sequential(*mods)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cin * c.pooled_length, c.encoder_hidden),
+                                  nn.ReLU(), nn.Linear(c.encoder_hidden, c.latent_size))
+        self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers)
+
+    @property
+    def latent_size(self) -> int:
+        return self.config.latent_size
+
+    def encode_preprocessed(self, y: torch.Tensor) -> torch.Tensor:
+        """y [B, n, 3] preprocessed, in the training sampling's order -> latents [B, k]."""
+        if y.ndim != 3 or y.shape[1] != self.n_pairs or y.shape[2] != 3:
+            raise UnibtfError(f"the custom network was trained on {self.n_pairs} pairs and "
+                              f"takes (B, {self.n_pairs}, 3), got {tuple(y.shape)}")
+        return self.head(self.features(y.transpose(1, 2)))
+
+    def decode_preprocessed(self, latents, light_s, view_s) -> torch.Tensor:
+        """latents [N, k], light_s/view_s [N, 2] -> preprocessed RGB [N, 3]."""
+        return self.decoder(latents, light_s, view_s)
+
+
+def material_training_values(btf: Btf, preprocessing, max_texels: int | None = None,
+                             seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Preprocessed ABRDFs of a material's texels (all, or a seeded random subset of
+    ``max_texels``): (flat indices (T,), values (T, n, 3) float32)."""
+    total = btf.height * btf.width
+    if max_texels is None or total <= max_texels:
+        flat = np.arange(total)
+    else:
+        flat = np.sort(np.random.default_rng(seed).choice(total, max_texels, replace=False))
+    values = np.asarray(btf._read_flat(flat), dtype=np.float32)
+    return flat, preprocessing.forward(np.clip(values, 0.0, None)).astype(np.float32)
+
+
+def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | None = None,
+                         progress: bool = False, values: np.ndarray | None = None
+                         ) -> tuple[CustomNetwork, dict]:
+    """Train the baseline on ``btf`` alone -> (network in eval mode, training record).
+
+    ``values``: the material's preprocessed ABRDFs ``(T, n, 3)`` if already loaded.
+    """
+    c = config or CustomNetworkConfig()
+    torch.manual_seed(c.seed)
+    gen = torch.Generator().manual_seed(c.seed)
+    if values is None:
+        _, values = material_training_values(btf, preprocessing, c.max_texels, c.seed)
+    y_all = torch.from_numpy(np.ascontiguousarray(values))  # [T, n, 3]
+    t_count, n = y_all.shape[0], y_all.shape[1]
+    net = CustomNetwork(n, c)
+    dirs_l = torch.as_tensor(stereographic(btf.sampling.light), dtype=torch.float32)  # [n, 2]
+    dirs_v = torch.as_tensor(stereographic(btf.sampling.view), dtype=torch.float32)
+    opt = torch.optim.Adam(net.parameters(), lr=c.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, c.steps),
+                                                       eta_min=0.05 * c.lr)
+    loss_pairs = min(c.loss_pairs, n)
+    t0 = time.perf_counter()
+    losses = []
+    steps = range(c.steps)
+    if progress:
+        from tqdm import tqdm
+
+        steps = tqdm(steps, desc=f"custom network {btf.name or ''}".strip(), unit="step")
+    net.train()
+    for _ in steps:
+        tex = torch.randint(0, t_count, (c.batch,), generator=gen)
+        y = y_all[tex]  # [B, n, 3]
+        z = net.encode_preprocessed(y)  # [B, k]
+        pairs = torch.randint(0, n, (c.batch, loss_pairs), generator=gen)  # [B, P]
+        target = torch.gather(y, 1, pairs[:, :, None].expand(-1, -1, 3))  # [B, P, 3]
+        zz = z[:, None, :].expand(-1, loss_pairs, -1).reshape(-1, c.latent_size)
+        pred = net.decode_preprocessed(zz, dirs_l[pairs].reshape(-1, 2),
+                                       dirs_v[pairs].reshape(-1, 2))
+        loss = torch.mean((pred - target.reshape(-1, 3)) ** 2)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    net.eval()
+    record = {
+        "config": c.to_dict(),
+        "material": btf.name,
+        "texels": int(t_count),
+        "pairs": int(n),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
+    }
+    return net, record

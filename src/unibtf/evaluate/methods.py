@@ -1,0 +1,176 @@
+"""The rows of an evaluation: each method encodes a whole material once, then
+reconstructs any texels at any of its measured pairs in the table's preprocessed space.
+
+- `UniversalMethod`: a trained `UniversalCodec` (the material is unseen): `encode_btf`
+  from all pairs, `decode_at_pairs`.
+- `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material.
+- `PcaMethod`: per-material PCA at a budget (``per_texel`` or ``total``); the PCA rows
+  of one material share one fit (`MaterialPca`: q_max components; coefficient j does not
+  depend on how many are kept, so each row keeps the first q).
+
+All of them return ``y [B, n', 3]`` in the *reference* preprocessing of the table
+(`reference`), so every row is measured in the same space.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..baselines.custom_network import (CustomNetworkConfig, material_training_values,
+                                        train_custom_network)
+from ..baselines.pca import PcaModel, components_for_budget, fit_material_pca
+from ..btf import Btf
+from ..encode import decode_at_pairs, default_chunk_texels, encode_btf
+from ..sampling import stereographic
+
+__all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MaterialPca",
+           "same_preprocessing"]
+
+
+def same_preprocessing(a, b) -> bool:
+    return bool(np.isclose(a.eps, b.eps) and np.isclose(a.mu, b.mu) and np.isclose(a.sigma, b.sigma))
+
+
+def _stereo(sampling, pairs) -> tuple[torch.Tensor, torch.Tensor]:
+    light = sampling.light if pairs is None else sampling.light[pairs]
+    view = sampling.view if pairs is None else sampling.view[pairs]
+    return (torch.as_tensor(stereographic(light), dtype=torch.float32),
+            torch.as_tensor(stereographic(view), dtype=torch.float32))
+
+
+class UniversalMethod:
+    """The universal codec at its latent size; the material was never seen in training."""
+
+    family = "universal"
+
+    def __init__(self, codec, reference):
+        self.codec = codec
+        self.reference = reference
+        self.latent_size = codec.latent_size
+        self.label = f"Universal ({self.latent_size})"
+        self.floats_per_texel = float(self.latent_size)
+        self.latents: np.ndarray | None = None  # [H*W, k]
+        self.seconds: dict = {}
+        self._convert = not same_preprocessing(codec.preprocessing, reference)
+
+    def prepare(self, btf: Btf, **_) -> None:
+        t0 = time.perf_counter()
+        self.latents = encode_btf(self.codec, btf).reshape(-1, self.latent_size)
+        self.seconds = {"encode": time.perf_counter() - t0}
+        self._sampling = btf.sampling
+
+    @torch.inference_mode()
+    def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        ls, vs = _stereo(self._sampling, pairs)
+        z = torch.from_numpy(self.latents[flat])
+        y = decode_at_pairs(self.codec.decoder, z, ls, vs).numpy()  # [B, n', 3]
+        if self._convert:  # the codec's space -> the table's space
+            y = self.reference.forward(np.clip(self.codec.postprocess(y), 0.0, None))
+        return y
+
+
+class CustomNetworkMethod:
+    """Rainer et al. 2019's per-material autoencoder, trained on this material alone."""
+
+    family = "custom"
+
+    def __init__(self, reference, config: CustomNetworkConfig | None = None,
+                 progress: bool = False):
+        self.reference = reference
+        self.config = config or CustomNetworkConfig()
+        self.latent_size = self.config.latent_size
+        self.label = f"Custom network [RJGW19] ({self.latent_size})"
+        self.floats_per_texel = float(self.latent_size)
+        self.progress = progress
+        self.net = None
+        self.latents: np.ndarray | None = None
+        self.record: dict = {}
+        self.seconds: dict = {}
+
+    @torch.inference_mode()
+    def _encode_all(self, btf: Btf) -> np.ndarray:
+        total = btf.height * btf.width
+        out = np.empty((total, self.latent_size), np.float32)
+        step = min(1024, default_chunk_texels(len(btf.sampling)))
+        for s in range(0, total, step):
+            flat = np.arange(s, min(total, s + step))
+            v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)
+            y = torch.from_numpy(self.reference.forward(v).astype(np.float32))
+            out[flat] = self.net.encode_preprocessed(y).numpy()
+        return out
+
+    def prepare(self, btf: Btf, **_) -> None:
+        t0 = time.perf_counter()
+        self.net, self.record = train_custom_network(btf, self.reference, self.config,
+                                                     progress=self.progress)
+        t1 = time.perf_counter()
+        self.latents = self._encode_all(btf)
+        self.seconds = {"train": t1 - t0, "encode": time.perf_counter() - t1}
+        self._sampling = btf.sampling
+
+    @torch.inference_mode()
+    def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        ls, vs = _stereo(self._sampling, pairs)
+        z = torch.from_numpy(self.latents[flat])
+        return decode_at_pairs(self.net.decoder, z, ls, vs).numpy()
+
+
+class MaterialPca:
+    """One material's PCA fit (q_max components) and every texel's coefficients."""
+
+    def __init__(self, btf: Btf, reference, q_max: int, fit_texels: int = 4096, seed: int = 0):
+        t0 = time.perf_counter()
+        self.model: PcaModel = fit_material_pca(btf, reference, q_max, fit_texels, seed)
+        total = btf.height * btf.width
+        self.coeffs = np.empty((total, self.model.components), np.float64)  # [H*W, q_max]
+        step = min(1024, default_chunk_texels(len(btf.sampling)))
+        for s in range(0, total, step):
+            flat = np.arange(s, min(total, s + step))
+            v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)
+            self.coeffs[flat] = self.model.project(reference.forward(v).reshape(len(flat), -1))
+        self.seconds = time.perf_counter() - t0
+        self.dims = self.model.mean.size
+        self.texels = total
+
+
+class PcaMethod:
+    """Per-material PCA at latent size k under one storage budget (SPEC 4)."""
+
+    family = "pca"
+
+    def __init__(self, budget: str, latent_size: int):
+        self.budget = budget
+        self.latent_size = int(latent_size)
+        name = {"per_texel": "PCA per-texel storage", "total": "PCA total storage"}[budget]
+        self.label = f"{name} ({self.latent_size})"
+        self.family = f"pca_{budget}"
+        self.components: int | None = None
+        self.floats_per_texel = float(latent_size)
+        self.seconds: dict = {}
+
+    def components_needed(self, texels: int, dims: int) -> int | None:
+        return components_for_budget(self.budget, self.latent_size, texels, dims)
+
+    def prepare(self, btf: Btf, pca: MaterialPca | None = None, **_) -> None:
+        self.pca = pca
+        q = self.components_needed(pca.texels, pca.dims)
+        self.components = None if q is None else min(q, pca.model.components)
+        self.seconds = {"fit_shared": pca.seconds}
+
+    @property
+    def available(self) -> bool:
+        """False when the budget cannot hold even the mean ABRDF (total storage)."""
+        return self.components is not None
+
+    def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        m = self.pca.model
+        n = m.mean.size // 3
+        cols = np.arange(m.mean.size) if pairs is None else (
+            np.asarray(pairs)[:, None] * 3 + np.arange(3)[None]).reshape(-1)
+        q = self.components
+        y = m.mean[cols] + self.pca.coeffs[flat, :q] @ m.basis[:q][:, cols]
+        return y.reshape(len(flat), -1 if pairs is None else len(pairs), 3).astype(np.float32) \
+            if pairs is not None else y.reshape(len(flat), n, 3).astype(np.float32)

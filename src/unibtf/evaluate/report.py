@@ -1,0 +1,325 @@
+"""The whole evaluation job: Table 1, Fig. 7 and the comparison sheet on held-out materials.
+
+`evaluate_materials(materials, codecs, out_dir, config)` runs, per material:
+
+1. the evaluated texels (all of a material with <= `max_eval_texels`, else a seeded
+   random subset of that many, >= 4096 by default) and pairs (all measured pairs, or a
+   stated seeded random subset with ``eval_pairs``);
+2. every method (`evaluate.methods`): the universal codec at each latent size, the
+   custom network (trained on the material alone), PCA at both budgets and every latent
+   size; each encodes the whole material once, then is scored chunk by chunk against
+   the ground truth in one reference preprocessing (the codec of `fig7_latent_size`'s,
+   else the first codec's);
+3. Fig. 7 for the codec of `fig7_latent_size` on `fig7_texels` random texels;
+4. the comparison-sheet tiles at one (light, view) pair.
+
+Outputs in ``out_dir``: ``table1.md``, ``table1.csv``, ``fig7.png``, ``fig7.csv``,
+``comparison.png``, ``latents/{material}_k{k}.exr`` (universal, k = `fig7_latent_size`)
+and ``evaluation.json`` (configuration, timings, training records, every number).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..atomic import atomic_write_text
+from ..baselines.custom_network import CustomNetworkConfig
+from ..baselines.pca import BUDGETS
+from ..btf import Btf
+from ..encode import decode_at_pairs
+from ..errors import UnibtfError
+from ..latent_io import write_latents
+from ..sampling import directions_from_degrees, stereographic
+from .figures import write_comparison_sheet, write_fig7
+from .methods import CustomNetworkMethod, MaterialPca, PcaMethod, UniversalMethod, same_preprocessing
+from .metrics import ErrorAccumulator, per_texel_mse_x1e4, psnr_db, psnr_peak
+from .tables import write_tables
+
+__all__ = ["EvaluationConfig", "EvaluationResult", "evaluate_materials", "quick_config",
+           "held_out_materials", "open_material"]
+
+
+@dataclass
+class EvaluationConfig:
+    """What `evaluate_materials` measures and how much work it does."""
+
+    max_eval_texels: int = 4096
+    """Texels scored per material: all when the material has at most this many, else a
+    seeded random subset of this many."""
+    eval_pairs: int | None = None
+    """Pairs scored per texel: None = every measured pair; else a seeded random subset."""
+    pca_budgets: tuple[str, ...] = BUDGETS
+    """PCA rows: ``per_texel`` and/or ``total`` storage."""
+    include_custom: bool = True
+    """Train and score the custom network (the slowest part: one training per material)."""
+    custom: CustomNetworkConfig = field(default_factory=CustomNetworkConfig)
+    """Custom-network architecture and training budget."""
+    pca_fit_texels: int = 4096
+    """PCA basis fitted on at most this many texels of a material."""
+    fig7_percents: tuple[float, ...] = (1, 5, 10, 20, 50, 100)
+    """Percentages of the pairs given to the encoder in Fig. 7."""
+    fig7_texels: int = 256
+    """Random texels per material for Fig. 7 (the paper: 'a random selection of ABRDFs')."""
+    fig7_latent_size: int = 32
+    """Universal codec of Fig. 7, of the latent maps written and of the reference
+    preprocessing (the nearest available size when absent)."""
+    sheet_light_deg: tuple[float, float] = (60.0, 90.0)
+    """(theta, phi) of the comparison sheet's light: the paper's Fig. 4 'light azimuth
+    90, elevation 30', i.e. theta = 60 degrees (the nearest measured pair is shown)."""
+    sheet_view_deg: tuple[float, float] = (45.0, 0.0)
+    """(theta, phi) of its view: azimuth 0, elevation 45."""
+    write_latent_maps: bool = True
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["custom"] = self.custom.to_dict()
+        return d
+
+
+def quick_config() -> EvaluationConfig:
+    """A small, fast configuration for tests and smoke runs (numbers are indicative only)."""
+    return EvaluationConfig(max_eval_texels=64, eval_pairs=512,
+                            custom=replace(CustomNetworkConfig(), steps=30),
+                            pca_fit_texels=256, fig7_texels=16)
+
+
+@dataclass
+class EvaluationResult:
+    records: list[dict]
+    fig7: list[dict]
+    materials: list[str]
+    paths: dict[str, Path]
+    seconds: float
+
+
+def held_out_materials(db_dir: str | os.PathLike) -> list[str]:
+    """Files of the ``validation`` split of a database folder (`unibtf.synth.load_database`)."""
+    from ..synth import load_database
+
+    rows = [e for e in load_database(db_dir) if e.get("split") == "validation"]
+    if not rows:
+        raise UnibtfError(f"{db_dir}: the database lists no validation materials")
+    return [e["path"] for e in rows]
+
+
+def open_material(spec) -> Btf:
+    """A `Btf`, or a path opened with `unibtf.open` (small containers loaded to memory)."""
+    if isinstance(spec, Btf):
+        return spec
+    from ..formats import open as open_btf
+
+    btf = open_btf(spec)
+    load = getattr(btf, "load", None)
+    if callable(load) and btf.nbytes <= (512 << 20):
+        return load()
+    return btf
+
+
+def _pick_codec(codecs: dict, k: int):
+    if k in codecs:
+        return codecs[k]
+    best = min(codecs, key=lambda c: (abs(c - k), c))
+    return codecs[best]
+
+
+def _eval_subset(btf: Btf, config: EvaluationConfig, salt: int):
+    rng = np.random.default_rng([config.seed, salt])
+    total = btf.height * btf.width
+    flat = np.arange(total) if total <= config.max_eval_texels else np.sort(
+        rng.choice(total, config.max_eval_texels, replace=False))
+    n = len(btf.sampling)
+    pairs = None if config.eval_pairs is None or config.eval_pairs >= n else np.sort(
+        rng.choice(n, config.eval_pairs, replace=False))
+    return flat, pairs
+
+
+def _ground_truth(btf: Btf, flat, pairs, reference):
+    v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)  # [B, n, 3]
+    if pairs is not None:
+        v = v[:, pairs]
+    return v, reference.forward(v).astype(np.float32)
+
+
+def _fig7(codec, btf: Btf, reference, config: EvaluationConfig, salt: int, eval_flat,
+          eval_pairs) -> list[dict]:
+    rng = np.random.default_rng([config.seed, salt, 7])
+    flat = np.sort(rng.choice(eval_flat, min(config.fig7_texels, len(eval_flat)), replace=False))
+    v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)  # [T, n, 3]
+    s = btf.sampling
+    score_pairs = np.arange(len(s)) if eval_pairs is None else eval_pairs
+    y_true = reference.forward(v[:, score_pairs])
+    ls = torch.as_tensor(stereographic(s.light[score_pairs]), dtype=torch.float32)
+    vs = torch.as_tensor(stereographic(s.view[score_pairs]), dtype=torch.float32)
+    y_own = codec.preprocess(torch.from_numpy(v))  # [T, n, 3]
+    out = []
+    with torch.inference_mode():
+        for pct in config.fig7_percents:
+            idx = s.random_subset_indices(fraction=pct / 100.0, rng=[config.seed, salt, int(pct * 10)])
+            w = codec.angular_weights(codec.direction_inputs(s.light[idx], s.view[idx]))
+            z = codec.encode_preprocessed(y_own[:, idx], w)
+            y = decode_at_pairs(codec.decoder, z, ls, vs).numpy()
+            if not same_preprocessing(codec.preprocessing, reference):
+                y = reference.forward(np.clip(codec.postprocess(y), 0.0, None))
+            e = per_texel_mse_x1e4(y, y_true)
+            out.append({"material": btf.name, "percent": pct, "pairs": int(len(idx)),
+                        "mse_x1e4_mean": float(e.mean()), "mse_x1e4_std": float(e.std()),
+                        "texels": int(len(flat)), "latent_size": codec.latent_size})
+    return out
+
+
+def _sheet_pair(sampling, config: EvaluationConfig) -> int:
+    light = directions_from_degrees(*config.sheet_light_deg)
+    view = directions_from_degrees(*config.sheet_view_deg)
+    return sampling.nearest_pair(light, view)
+
+
+def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
+                       config: EvaluationConfig | None = None, progress: bool = False,
+                       log: Callable[[str], None] = print) -> EvaluationResult:
+    """Run the evaluation (module docstring) -> records, Fig. 7 data and output paths.
+
+    ``materials``: `Btf` objects or paths; ``codecs``: universal codecs (a list, or a dict
+    latent size -> codec); ``out_dir``: where the outputs go.
+    """
+    config = config or EvaluationConfig()
+    if isinstance(codecs, dict):
+        codecs = dict(sorted(codecs.items()))
+    else:
+        codecs = {c.latent_size: c for c in sorted(codecs, key=lambda c: c.latent_size)}
+    if not codecs:
+        raise UnibtfError("evaluation needs at least one universal codec")
+    if not materials:
+        raise UnibtfError("evaluation needs at least one material")
+    for c in codecs.values():
+        c.eval()
+    main_codec = _pick_codec(codecs, config.fig7_latent_size)
+    reference = main_codec.preprocessing
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    records: list[dict] = []
+    fig7: list[dict] = []
+    sheet_rows: list[dict] = []
+    names: list[str] = []
+    trainings: dict[str, dict] = {}
+    latent_paths: dict[str, str] = {}
+    sheet_pair_dirs = None
+    for mi, spec in enumerate(materials):
+        btf = open_material(spec)
+        name = btf.name or (Path(spec).stem if not isinstance(spec, Btf) else f"material{mi}")
+        if name in names:
+            name = f"{name}_{mi}"
+        names.append(name)
+        t_mat = time.perf_counter()
+        flat_eval, pairs_eval = _eval_subset(btf, config, mi)
+        n_pairs = len(btf.sampling) if pairs_eval is None else len(pairs_eval)
+        methods: list = []
+        if config.include_custom:
+            methods.append(CustomNetworkMethod(reference, config.custom, progress=progress))
+        methods += [UniversalMethod(c, reference) for c in codecs.values()]
+        pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
+        methods += pca_rows
+        pca = None
+        if pca_rows:
+            dims = len(btf.sampling) * 3
+            qs = [p.components_needed(btf.height * btf.width, dims) for p in pca_rows]
+            q_max = max([q for q in qs if q is not None] + [0])
+            pca = MaterialPca(btf, reference, q_max, config.pca_fit_texels, config.seed)
+        for m in methods:
+            m.prepare(btf, pca=pca)
+        if isinstance(methods[0], CustomNetworkMethod):
+            trainings[name] = methods[0].record
+        # score every method chunk by chunk against the ground truth
+        gt_sample = []
+        accs = [ErrorAccumulator() for _ in methods]
+        eval_s = [0.0] * len(methods)
+        step = max(1, (1 << 18) // n_pairs)
+        for s0 in range(0, len(flat_eval), step):
+            flat = flat_eval[s0:s0 + step]
+            v_true, y_true = _ground_truth(btf, flat, pairs_eval, reference)
+            gt_sample.append(v_true.reshape(-1)[:: max(1, v_true.size // 65536)])
+            for j, m in enumerate(methods):
+                if isinstance(m, PcaMethod) and not m.available:
+                    continue
+                t0 = time.perf_counter()
+                y = m.reconstruct(flat, pairs_eval)
+                accs[j].add(y, y_true, reference.inverse(y), v_true)
+                eval_s[j] += time.perf_counter() - t0
+        peak = psnr_peak(np.concatenate(gt_sample))
+        for j, m in enumerate(methods):
+            ok = not (isinstance(m, PcaMethod) and not m.available)
+            records.append({
+                "method": m.label, "family": m.family, "latent_size": m.latent_size,
+                "components": getattr(m, "components", None),
+                "floats_per_texel": m.floats_per_texel, "material": name,
+                "mse_x1e4": accs[j].mse_x1e4 if ok else None,
+                "psnr_db": accs[j].psnr_db(peak) if ok else None,
+                "psnr_peak": peak, "eval_texels": int(len(flat_eval)), "eval_pairs": int(n_pairs),
+                "seconds": round(sum(m.seconds.values()) + eval_s[j], 2),
+            })
+        # Fig. 7
+        fig7 += _fig7(main_codec, btf, reference, config, mi, flat_eval, pairs_eval)
+        # comparison sheet tiles at one pair
+        p = _sheet_pair(btf.sampling, config)
+        sheet_pair_dirs = btf.sampling.degrees()
+        sheet_pair_dirs = [float(a[p]) for a in sheet_pair_dirs]
+        all_flat = np.arange(btf.height * btf.width)
+        gt_img = np.clip(btf.image(p), 0.0, None)  # [H, W, 3]
+        gt_y = reference.forward(gt_img)
+        tiles = [{"title": "ground truth", "rgb": gt_img, "error": ""}]
+        chosen = [m for m in methods if isinstance(m, UniversalMethod)
+                  and m.latent_size in (min(codecs), main_codec.latent_size)]
+        chosen += [m for m in methods if isinstance(m, CustomNetworkMethod)]
+        chosen += [m for m in methods if isinstance(m, PcaMethod) and m.budget == "per_texel"
+                   and m.latent_size == min(codecs)]
+        for m in chosen:
+            y = m.reconstruct(all_flat, np.array([p]))[:, 0].reshape(btf.height, btf.width, 3)
+            rgb = reference.inverse(y)
+            mse = 1e4 * float(np.mean((y.astype(np.float64) - gt_y) ** 2))
+            lin = float(np.mean((rgb.astype(np.float64) - gt_img) ** 2))
+            tiles.append({"title": m.label, "rgb": rgb,
+                          "error": f"MSE x1e4 {mse:.3g}, PSNR {psnr_db(lin, peak):.1f} dB"})
+        sheet_rows.append({"material": name, "tiles": tiles})
+        # latent maps of the main codec
+        if config.write_latent_maps:
+            um = next(m for m in methods if isinstance(m, UniversalMethod)
+                      and m.codec is main_codec)
+            lp = out / "latents" / f"{name}_k{main_codec.latent_size}.exr"
+            write_latents(lp, um.latents.reshape(btf.height, btf.width, -1),
+                          {"material": name, "latent_size": main_codec.latent_size,
+                           "sampling": btf.sampling.name, "encode_path": "full"})
+            latent_paths[name] = str(lp)
+        log(f"[{mi + 1}/{len(materials)}] {name}: {btf.height} x {btf.width} texels, "
+            f"{n_pairs} pairs scored, {len(methods)} methods, "
+            f"{time.perf_counter() - t_mat:.0f} s")
+    caption = (f"Held-out materials: {', '.join(names)}. Scored on "
+               f"{records[0]['eval_texels']} texels x {records[0]['eval_pairs']} pairs per "
+               f"material (first material). Reference preprocessing: "
+               f"eps={reference.eps:g}, mu={reference.mu:.4f}, sigma={reference.sigma:.4f}.")
+    md, csv_path = write_tables(out, records, names, caption)
+    fig7_png, fig7_csv = write_fig7(out, fig7)
+    pair_txt = "" if sheet_pair_dirs is None else (
+        "light (theta, phi) = ({:.0f}, {:.0f}) deg, view = ({:.0f}, {:.0f}) deg".format(*sheet_pair_dirs))
+    sheet = write_comparison_sheet(out / "comparison.png", sheet_rows,
+                                   caption=f"Reconstructions at the measured pair nearest "
+                                           f"to the paper's Fig. 4 directions: {pair_txt}")
+    seconds = time.perf_counter() - t_start
+    paths = {"table_md": md, "table_csv": csv_path, "fig7_png": fig7_png, "fig7_csv": fig7_csv,
+             "comparison_png": sheet}
+    summary = {"config": config.to_dict(), "materials": names, "seconds": round(seconds, 1),
+               "codecs": {k: str(getattr(c, "source_path", "in-memory")) for k, c in codecs.items()},
+               "reference_preprocessing": reference.to_dict(), "records": records,
+               "fig7": fig7, "custom_network_training": trainings, "latent_maps": latent_paths,
+               "threads": torch.get_num_threads()}
+    paths["json"] = out / "evaluation.json"
+    atomic_write_text(paths["json"], json.dumps(summary, indent=1, default=str) + "\n")
+    return EvaluationResult(records, fig7, names, paths, seconds)
