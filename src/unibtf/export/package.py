@@ -37,7 +37,8 @@ from ..sampling import directions_from_degrees
 from .glsl import (WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture,
                    generate_glsl)
 
-__all__ = ["export_material", "load_material_package", "MaterialPackage", "ReferenceImage",
+__all__ = ["export_material", "export_material_from", "load_material_package", "MaterialPackage",
+           "ReferenceImage",
            "PACKAGE_FORMAT", "PACKAGE_VERSION", "DEFAULT_REFERENCE_TARGETS_DEG",
            "pack_latent_layers", "unpack_latent_layers"]
 
@@ -332,3 +333,42 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
                                    int(r.get("pair_index", -1))))
     return MaterialPackage(path, m, unpack_latent_layers(f32, k),
                            unpack_latent_layers(f16, k), layers, pre, refs)
+
+
+# ----------------------------------------------------------------------------- inputs
+def export_material_from(material, out_dir, model=None, latent_size: int | None = None,
+                         name: str | None = None, onnx: bool = True,
+                         progress: bool = True) -> Path:
+    """`export_material` for what the CLI accepts: a latent-map file (.npy / .exr /
+    .safetensors, `unibtf.latent_io`) or a BTF (anything `unibtf.open` reads; encoded with
+    the model, and its images at a few measured pairs kept as references).
+
+    ``model``: a saved codec path, or None / ``"default"`` for the shipped codec
+    (`load_default_codec`) with ``latent_size`` (default: the latent file's k, else 32).
+    """
+    from ..latent_io import LATENT_SUFFIXES, read_latents
+    from ..model.codec import UniversalCodec, load_default_codec
+
+    material = Path(material)
+
+    def codec_for(k: int):
+        if model is None or str(model) == "default":
+            return load_default_codec(k)
+        return UniversalCodec.load(model)
+
+    if material.suffix.lower() in LATENT_SUFFIXES and material.is_file():
+        latents, meta = read_latents(material)
+        codec = codec_for(latent_size or latents.shape[2])
+        if latents.shape[2] != codec.latent_size:
+            raise UnibtfError(f"{material}: latent size {latents.shape[2]} does not match the "
+                              f"model's {codec.latent_size}")
+        return export_material(codec, latents, out_dir, None,
+                               name or meta.get("name") or material.stem, onnx=onnx)
+    from ..encode import encode_btf
+    from ..formats import open as open_btf
+
+    btf = open_btf(material)
+    codec = codec_for(latent_size or 32)
+    latents = encode_btf(codec, btf, progress=progress)
+    return export_material(codec, latents, out_dir, btf, name or btf.name or material.stem,
+                           onnx=onnx)

@@ -1,0 +1,40 @@
+"""``unibtf export MATERIAL -o DIR``: a material package for real-time engines and the viewer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .command import arg, command
+
+
+@command("export")
+class Export:
+    """Write a material package: latent maps (float16 and float32, k/4 RGBA layers),
+    decoder weights (decoder.bin + package.json), the decoder as ONNX and as GLSL, a
+    preview PNG and, for a BTF input, reference images for the viewer's A/B split.
+
+    MATERIAL is a latent-map file (.npy, .exr, .safetensors) or a BTF (any format
+    `unibtf info` reads), which is encoded with the model first.
+
+    Example: unibtf export data/db/fabric12.h5 -o out/fabric12_pkg
+    Example: unibtf export fabric12_latents.exr --model runs/cpu/model.safetensors -o pkg/
+    """
+
+    material: Path = arg(help="latent-map file (.npy/.exr/.safetensors) or BTF file/folder",
+                         positional=True)
+    output: Path = arg(help="package folder to write (replaced atomically)", short="-o")
+    model: str = arg("default", help="codec .safetensors/.json, or 'default' for the shipped one")
+    latent_size: int | None = arg(None, help="latent size of the shipped model (default: the "
+                                             "latent file's k, else 32)")
+    name: str | None = arg(None, help="material name in the package (default: from the input)")
+    onnx: bool = arg(True, help="also write decoder.onnx (checked with onnxruntime)")
+    progress: bool = arg(True, help="show a progress bar while encoding")
+
+    def main(self) -> int:
+        from ..export.package import export_material_from
+
+        out = export_material_from(self.material, self.output, model=self.model,
+                                   latent_size=self.latent_size, name=self.name,
+                                   onnx=self.onnx, progress=self.progress)
+        print(f"wrote material package {out}")
+        return 0

@@ -1,0 +1,84 @@
+"""Serving the web viewer and one material package from 127.0.0.1 (``unibtf view``).
+
+The viewer's static files come from the repository's ``viewer/`` folder when unibtf is
+an editable install (found relative to this package), else from the copy shipped in the
+wheel as ``unibtf/viewer_static``. URLs: ``/viewer/...`` the page, ``/pkg/...`` the
+package; the page opens ``/viewer/index.html?pkg=/pkg/``.
+"""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import os
+import threading
+from pathlib import Path
+from urllib.parse import unquote, urlsplit
+
+from ..errors import UnibtfError
+
+__all__ = ["viewer_static_dir", "start_viewer_server", "ViewerServer"]
+
+
+def viewer_static_dir() -> Path:
+    """The folder holding the viewer's index.html (repository first, then the wheel's copy)."""
+    here = Path(__file__).resolve().parent.parent  # src/unibtf
+    for candidate in (here.parent.parent / "viewer", here / "viewer_static"):
+        if (candidate / "index.html").is_file():
+            return candidate
+    raise UnibtfError(f"the viewer's files are missing: neither {here.parent.parent / 'viewer'} "
+                      f"nor {here / 'viewer_static'} holds index.html")
+
+
+class _Handler(http.server.SimpleHTTPRequestHandler):
+    """Maps /viewer/* to the static folder and /pkg/* to the package folder, nothing else."""
+
+    def __init__(self, *args, viewer: Path, package: Path, **kwargs):
+        self._roots = {"viewer": viewer, "pkg": package}
+        super().__init__(*args, directory=str(viewer), **kwargs)
+
+    def translate_path(self, path: str) -> str:
+        parts = [p for p in unquote(urlsplit(path).path).split("/") if p]
+        if not parts or parts[0] not in self._roots or any(p in ("..", ".") for p in parts):
+            return str(Path(self._roots["viewer"]) / "__not_found__")
+        return str(self._roots[parts[0]].joinpath(*parts[1:]))
+
+    def end_headers(self):
+        self.send_header("Cache-Control", "no-store")  # a re-export shows at once
+        super().end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+class ViewerServer:
+    """A running server: ``.url`` opens the viewer on the package; ``.close()`` stops it."""
+
+    def __init__(self, httpd: http.server.ThreadingHTTPServer, thread: threading.Thread):
+        self.httpd = httpd
+        self.thread = thread
+        host, port = httpd.server_address[:2]
+        self.base = f"http://{host}:{port}/"
+        self.url = f"{self.base}viewer/index.html?pkg=/pkg/"
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        self.thread.join(timeout=5)
+
+
+def start_viewer_server(package_dir: str | os.PathLike, port: int = 0) -> ViewerServer:
+    """Serve the viewer and ``package_dir`` on 127.0.0.1:``port`` (0: a free port) in a
+    background thread."""
+    package_dir = Path(package_dir).resolve()
+    if not (package_dir / "package.json").is_file():
+        raise UnibtfError(f"{package_dir}: not a material package (no package.json)")
+    handler = functools.partial(_Handler, viewer=viewer_static_dir(), package=package_dir)
+    try:
+        httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    except OSError as e:
+        raise UnibtfError(f"cannot listen on 127.0.0.1:{port} ({e.strerror}); pick another "
+                          "--port") from None
+    thread = threading.Thread(target=httpd.serve_forever, name="unibtf-view", daemon=True)
+    thread.start()
+    return ViewerServer(httpd, thread)
