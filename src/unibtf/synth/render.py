@@ -161,9 +161,15 @@ def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uniq, inverse.reshape(-1)
 
 
-def _dot(d: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """Directions ``(L, 3)`` . per-pixel vectors ``(P, 3)`` -> ``(L, P)`` (elementwise, exact)."""
-    return d[:, 0:1] * n[None, :, 0] + d[:, 1:2] * n[None, :, 1] + d[:, 2:3] * n[None, :, 2]
+def _dot(d: torch.Tensor, n: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Directions ``(L, 3)`` . per-pixel vectors given as contiguous components
+    ``(nx, ny, nz)``, each ``(1, P)`` -> ``(L, P)`` (plain elementwise, fixed order)."""
+    return d[:, 0:1] * n[0] + d[:, 1:2] * n[1] + d[:, 2:3] * n[2]
+
+
+def _components(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(P, 3)`` -> three contiguous ``(1, P)`` rows (fast broadcasting in `_dot`)."""
+    return tuple(n[None, :, i].contiguous() for i in range(3))
 
 
 def _ggx(ndh: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
@@ -179,11 +185,26 @@ def _smith(ndl: torch.Tensor, ndv: torch.Tensor, alpha: torch.Tensor) -> torch.T
 
 def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int = 1,
                    noise_level: float = 0.01, noise_seed: int = 0,
-                   progress: bool = False) -> np.ndarray:
+                   progress: bool = False, threads: int | None = 1) -> np.ndarray:
     """Render ``surface`` at every pair of ``sampling``.
 
     Returns ``(T, T, n, 3)`` float32 with ``T = R / supersample``, texel rows top-down.
+    ``threads`` is the torch thread count while rendering (None: leave it). One is the
+    default because on a shared, loaded CPU torch's intra-op threads slow elementwise
+    work down by 10-50x (measured); parallelism comes from `build_database` workers.
+    The values do not depend on it (all hot-path ops are elementwise or gathers).
     """
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        return _render_surface(surface, sampling, supersample, noise_level, noise_seed, progress)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
+                    noise_level: float, noise_seed: int, progress: bool) -> np.ndarray:
     r = surface.resolution
     ss = int(supersample)
     if r % ss:
@@ -200,7 +221,7 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
     views_u, view_of_pair = _unique_rows(sampling.view)
     shadow = shadow_maps(height, lights_u)  # (Lu, P)
     lights_t = torch.as_tensor(lights_u, dtype=torch.float32)
-    cos_l = _dot(lights_t, normals).clamp_min(0.0)  # (Lu, P)
+    cos_l = _dot(lights_t, _components(normals)).clamp_min(0.0)  # (Lu, P)
     irr = (cos_l * shadow).reshape(-1, r, r).numpy().astype(np.float64)  # (Lu, R, R)
     if surface.sss_weight > 0 and surface.sss_radius_px > 0:
         irr = ((1.0 - surface.sss_weight) * irr
@@ -268,7 +289,14 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
         if sheen_c is not None:
             shc = sample_wrapped(sheen_c, c, rw)
         idx = near[g]  # (P,)
+        nh_c = _components(nh)
+        tdir_c = bdir_c = nc_c = None
+        if tdir is not None:
+            tdir_c, bdir_c = _components(tdir), _components(bdir)
+        if coat_w is not None:
+            nc_c = _components(nc)
         light_ids = light_of_pair[pairs]
+        all_lights = np.array_equal(light_ids, np.arange(len(lights_u)))
         rng = np.random.default_rng([noise_seed, g])
         noise = rng.standard_normal((len(pairs), t_res * t_res, 3), dtype=np.float32)
         block = max(1, _PAIR_BLOCK // p)
@@ -278,12 +306,13 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
             hv = l + v
             hv = hv / hv.norm(dim=-1, keepdim=True)
             w5 = (1.0 - (l * hv).sum(-1).clamp(0.0, 1.0)) ** 5  # (L,) Schlick weight
-            ndl = _dot(l, nh).clamp_min(0.0)  # (L, P)
-            ndh = _dot(hv, nh)
-            sh = shadow[lid][:, idx]  # (L, P)
+            ndl = _dot(l, nh_c).clamp_min(0.0)  # (L, P)
+            ndh = _dot(hv, nh_c)
+            whole = all_lights and len(lid) == len(lights_u)
+            sh = (shadow if whole else shadow[lid]).index_select(1, idx)  # (L, P)
             if tdir is not None:
-                th = _dot(hv, tdir)
-                bh = _dot(hv, bdir)
+                th = _dot(hv, tdir_c)
+                bh = _dot(hv, bdir_c)
                 den = th * th / (at * at) + bh * bh / (ab * ab) + ndh * ndh
                 d = 1.0 / (math.pi * at * ab * den * den)
                 alpha = torch.sqrt(at * ab)
@@ -295,8 +324,8 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
             value = spec[..., None] * fres
             base_att = None
             if coat_w is not None:
-                ndl_c = _dot(l, nc).clamp_min(0.0)
-                ndh_c = _dot(hv, nc)
+                ndl_c = _dot(l, nc_c).clamp_min(0.0)
+                ndh_c = _dot(hv, nc_c)
                 a_c = torch.tensor(surface.coat_alpha)
                 coat = _ggx(ndh_c, a_c) * _smith(ndl_c, ndv_c, a_c) / (4.0 * ndv_c)
                 f_coat = 0.04 + 0.96 * w5[:, None]  # (L, 1)
@@ -309,11 +338,12 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
                 d_s = (2.0 + inv_r) / (2.0 * math.pi) * sin2 ** (0.5 * inv_r)
                 vis_s = 1.0 / (4.0 * (ndl + ndv - ndl * ndv)).clamp_min(1e-3)
                 value = value + (d_s * vis_s * ndl)[..., None] * shc[None]
-            value = value * sh[..., None]
-            diff = diffuse_irr[lid][:, idx] * (alb / math.pi)[None]  # (L, P, 3)
+            value *= sh[..., None]
+            diff = (diffuse_irr if whole else diffuse_irr[lid]).index_select(1, idx)
+            diff *= (alb / math.pi)[None]  # (L, P, 3)
             if base_att is not None:
-                diff = diff * base_att[..., None]
-            value = value + diff  # (L, P, 3) on the fine grid
+                diff *= base_att[..., None]
+            value += diff  # (L, P, 3) on the fine grid
             value = _box_filter(value.reshape(-1, r, r, 3), ss)  # (L, T, T, 3)
             value = value.reshape(len(lid), t_res * t_res, 3).numpy()
             value = value * (1.0 + noise_level * noise[s0:s0 + block])
