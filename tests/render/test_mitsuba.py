@@ -379,3 +379,29 @@ def test_fig5_sheet_writes_png(codec, tmp_path):
     assert sheet.size[0] > 3 * 48 and np.isfinite(out["decoded"]).all()
     assert (tmp_path / "fig5_btf.exr").is_file() and (tmp_path / "fig5_decoded.exr").is_file()
     assert out["btf"].max() > 0
+
+
+@pytest.mark.parametrize("shape", ["plane", "cylinder"])
+def test_direct_light_agrees_with_point_light_renderer(codec, shape):
+    """Side by side with our own renderer (`render_point_light`, no mipmapping), direct
+    light only: Mitsuba's box-filtered pixel averages vs 4 x 4 supersampled pixel centres,
+    on the pixels that lie fully on the object."""
+    import dataclasses
+
+    from unibtf.render.point_light import intersect_scene, render_point_light
+
+    lat = asymmetric_latents()
+    scene = small_scene(shape)
+    s = 4
+    big = dataclasses.replace(scene, width=scene.width * s, height=scene.height * s)
+    ref = render_point_light(codec, lat, big, mip=False).reshape(32, s, 32, s, 3).mean((1, 3))
+    inside = np.asarray(intersect_scene(big).mask).reshape(32, s, 32, s).all((1, 3))
+    assert inside.sum() > 200
+    img = um.render_scene(codec, lat, scene, spp=32, max_depth=2, reconstruction_filter="box")
+    assert relative_error(img, ref, inside) < 0.015
+
+
+def test_module_imports_the_real_mitsuba(mi):
+    """`unibtf.render.mitsuba` must not shadow the mitsuba package inside itself."""
+    assert mi.__name__ == "mitsuba" and mi.variant() == um.VARIANT
+    assert hasattr(mi, "register_bsdf")
