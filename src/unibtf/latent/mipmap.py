@@ -188,8 +188,8 @@ def compare_filtering(codec, latents, light=None, view=None, filter: str = "box"
 
 def write_mip_figure(path, errors: list[MipLevelError], images,
                      exposure: float | None = None) -> None:
-    """PNG (atomic): one row per level: decode(filter(z)) | filter(decode(z)) | |difference|
-    x 4, nearest-neighbour magnified, with the level's error."""
+    """PNG (atomic): one column per level; rows decode(filter(z)), filter(decode(z)),
+    |difference| x 4, nearest-neighbour magnified, titled with the level's error."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -200,21 +200,19 @@ def write_mip_figure(path, errors: list[MipLevelError], images,
 
     if exposure is None:
         exposure = auto_exposure(images[0][1])
-    rows = len(images)
-    fig, axes = plt.subplots(rows, 3, figsize=(3 * 1.3, rows * 1.3), squeeze=False)
+    cols = len(images)
+    fig, axes = plt.subplots(3, cols, figsize=(cols * 1.05 + 0.5, 3 * 1.05 + 0.3), squeeze=False)
     titles = ("decode(filter(z))", "filter(decode(z))", "|diff| x4")
     for lv, (a, b) in enumerate(images):
-        diff = np.abs(a - b) * 4
-        for col, img in enumerate((a, b, diff)):
-            ax = axes[lv, col]
+        for row, img in enumerate((a, b, np.abs(a - b) * 4)):
+            ax = axes[row, lv]
             ax.imshow(tonemap(img, exposure), interpolation="nearest")
             ax.set_xticks([])
             ax.set_yticks([])
             if lv == 0:
-                ax.set_title(titles[col], fontsize=6)
+                ax.set_ylabel(titles[row], fontsize=5.5)
         e = errors[lv]
-        axes[lv, 0].set_ylabel(f"L{lv} {e.size[0]}x{e.size[1]}\nrel {e.rel_rmse:.3f}",
-                               fontsize=5.5)
+        axes[0, lv].set_title(f"L{lv} {e.size[0]}x{e.size[1]}\nrel {e.rel_rmse:.3f}", fontsize=5.5)
     fig.tight_layout(pad=0.3)
     with atomic_output(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
