@@ -27,6 +27,8 @@ class Blend:
     mask: Path | None = arg(None, help="mask image (grey, white = B) instead of --t")
     strip: int = arg(0, help="render this many blends, t = 0..1, side by side")
     tiling: list[float] = arg([2.0], help="uv scale of the plane")
+    width: int = arg(256, help="image width (per blend)")
+    height: int = arg(256, help="image height")
     latents_out: Path | None = arg(None, help="also write the blended latent maps here")
 
     def main(self) -> int:
@@ -38,7 +40,7 @@ class Blend:
         codec = load_codec(self.model, k)
         a = load_material(self.a, codec).latents
         b = load_material(self.b, codec).latents
-        scene = default_scene("plane", tiling=self.tiling)
+        scene = default_scene("plane", width=self.width, height=self.height, tiling=self.tiling)
         for p in write_blend(self.output, codec, a, b, self.t, self.mask, scene,
                              self.latents_out, self.strip):
             print(f"wrote {p}")
