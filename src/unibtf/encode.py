@@ -41,7 +41,8 @@ from .sampling import Sampling, stereographic
 
 __all__ = ["encode_btf", "decode_latents", "decode_abrdf", "decode_at_pairs", "LogFactors",
            "encode_log_factors", "encode_material", "EncodeReport", "log_factors_of",
-           "default_chunk_texels", "SUBSET_FRACTION"]
+           "default_chunk_texels", "SUBSET_FRACTION", "encode_file", "decode_file",
+           "load_codec"]
 
 SUBSET_FRACTION = 0.10
 """Fraction of pairs the fast path gives the encoder (paper, Fig. 7: converged by 10%)."""
@@ -354,3 +355,104 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
     rgb = codec.decode(latents.reshape(-1, k), np.ascontiguousarray(light),
                        np.ascontiguousarray(view), chunk=chunk)
     return rgb.reshape(h, w, 3)
+
+
+# ------------------------------------------------------------- file level (CLI)
+def load_codec(model=None, latent_size: int = 32):
+    """A codec from a model file, or the shipped weights of ``latent_size``."""
+    from .model.codec import UniversalCodec, load_default_codec
+
+    return UniversalCodec.load(model) if model is not None else load_default_codec(latent_size)
+
+
+def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",
+                subset_fraction: float = SUBSET_FRACTION, seed: int = 0,
+                chunk_texels: int | None = None, progress: bool = False):
+    """Open ``btf_path``, encode it (`encode_material`), write the latent maps to ``output``
+    with their metadata; atomic. Returns (output path, `EncodeReport`)."""
+    from .formats import open as open_btf
+    from .latent_io import LATENT_SUFFIXES, write_latents
+    from pathlib import Path
+
+    output = Path(output)
+    if output.suffix.lower() not in LATENT_SUFFIXES:
+        raise UnibtfError(f"{output}: latent maps are written as {', '.join(LATENT_SUFFIXES)}")
+    codec = load_codec(model, latent_size)
+    with open_btf(btf_path) as btf:
+        latents, report = encode_material(codec, btf, mode=mode, subset_fraction=subset_fraction,
+                                          seed=seed, chunk_texels=chunk_texels, progress=progress)
+        meta = {"source": str(btf_path), "material": btf.name,
+                "model": str(getattr(codec, "source_path", model)), "latent_size": codec.latent_size,
+                "height": btf.height, "width": btf.width, "sampling": btf.sampling.name,
+                "sampling_fingerprint": btf.sampling.fingerprint(), "encode": report.to_dict()}
+    return write_latents(output, latents, meta), report
+
+
+def _sampling_from(spec) -> Sampling:
+    from pathlib import Path
+
+    from .formats import open as open_btf
+
+    if spec in ("rings81", "ubo2014"):
+        return Sampling.by_name(spec)
+    if Path(spec).exists():
+        with open_btf(spec) as b:
+            return b.sampling
+    raise UnibtfError(f"unknown sampling {spec!r}: give rings81, ubo2014 or a BTF file")
+
+
+def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_deg=(0.0, 0.0),
+                texel=None, sampling=None, exposure: float = 1.0):
+    """Decode a latent-map file: an image at one (light, view) (``texel`` None) or the
+    ABRDF of ``texel = (y, x)`` at every pair of ``sampling``. Returns (path, description)."""
+    from pathlib import Path
+
+    from .atomic import atomic_write_text
+    from .latent_io import read_latents, write_rgb_image
+    from .sampling import degrees_from_directions, directions_from_degrees
+
+    lat, meta = read_latents(latents_path)
+    if model is None and meta.get("model") and Path(meta["model"]).is_file():
+        model = meta["model"]
+    codec = load_codec(model, lat.shape[2])
+    if codec.latent_size != lat.shape[2]:
+        raise UnibtfError(f"{latents_path}: latent maps have k = {lat.shape[2]} but the model "
+                          f"has k = {codec.latent_size}")
+    output = Path(output)
+    if texel is None:
+        for name, d in (("light", light_deg), ("view", view_deg)):
+            if len(d) != 2 or not 0.0 <= float(d[0]) <= 90.0:
+                raise UnibtfError(f"--{name} takes THETA PHI in degrees with 0 <= theta <= 90, "
+                                  f"got {list(d)}")
+        light = directions_from_degrees(*map(float, light_deg))
+        view = directions_from_degrees(*map(float, view_deg))
+        rgb = decode_latents(codec, lat, light, view)
+        write_rgb_image(output, rgb, exposure)
+        return output, (f"a {lat.shape[0]} x {lat.shape[1]} image at light {list(light_deg)}, "
+                        f"view {list(view_deg)} (degrees)")
+    if len(texel) != 2:
+        raise UnibtfError(f"--texel takes Y X, got {list(texel)}")
+    y, x = int(texel[0]), int(texel[1])
+    if not (0 <= y < lat.shape[0] and 0 <= x < lat.shape[1]):
+        raise UnibtfError(f"texel ({y}, {x}) outside the {lat.shape[0]} x {lat.shape[1]} maps")
+    spec = sampling or meta.get("sampling")
+    if not spec:
+        raise UnibtfError(f"{latents_path} records no sampling; pass --sampling")
+    s = _sampling_from(spec)
+    abrdf = decode_abrdf(codec, lat[y, x], s)  # [n, 3]
+    if output.suffix.lower() == ".npy":
+        from .atomic import atomic_output
+
+        with atomic_output(output) as tmp:
+            with open(tmp, "wb") as fh:
+                np.save(fh, abrdf.astype(np.float32))
+    elif output.suffix.lower() == ".csv":
+        tl, pl = degrees_from_directions(s.light)
+        tv, pv = degrees_from_directions(s.view)
+        rows = ["theta_light_deg,phi_light_deg,theta_view_deg,phi_view_deg,r,g,b"]
+        rows += [f"{a:.4f},{b:.4f},{c:.4f},{d:.4f},{e[0]:.6g},{e[1]:.6g},{e[2]:.6g}"
+                 for a, b, c, d, e in zip(tl, pl, tv, pv, abrdf)]
+        atomic_write_text(output, "\n".join(rows) + "\n")
+    else:
+        raise UnibtfError(f"{output}: an ABRDF is written as .npy or .csv")
+    return output, f"the ABRDF of texel ({y}, {x}) at {len(s)} pairs of {s.name}"

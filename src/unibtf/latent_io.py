@@ -11,7 +11,9 @@ the top, SPEC 2). Three file kinds, chosen by the suffix:
 - ``.safetensors``: one tensor ``latents``; metadata as JSON under the key ``unibtf``.
 
 `write_latents(path, latents, meta)` / `read_latents(path) -> (latents, meta)`.
-Files appear whole or not at all (`unibtf.atomic`).
+`write_rgb_image` writes what the decoder makes of them: ``.exr`` (linear float RGB),
+``.png`` (8-bit sRGB after an exposure) or ``.npy``. Files appear whole or not at all
+(`unibtf.atomic`).
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ import numpy as np
 from .atomic import atomic_output, atomic_write_text
 from .errors import UnibtfError
 
-__all__ = ["write_latents", "read_latents", "LATENT_SUFFIXES", "channel_names"]
+__all__ = ["write_latents", "read_latents", "write_rgb_image", "LATENT_SUFFIXES",
+           "IMAGE_SUFFIXES", "channel_names"]
 
 LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
+IMAGE_SUFFIXES = (".exr", ".png", ".npy")
 _META_KEY = "unibtf"
 _CHANNEL_PREFIX = "latent."
 
@@ -145,3 +149,33 @@ def _read_exr(path: Path) -> tuple[np.ndarray, str]:
     if isinstance(meta, bytes):
         meta = meta.decode()
     return lat, str(meta)
+
+
+def write_rgb_image(path: str | os.PathLike, rgb, exposure: float = 1.0) -> Path:
+    """Write an ``(H, W, 3)`` linear-RGB image: ``.exr`` float (exposure ignored), ``.png``
+    8-bit sRGB of ``rgb * exposure`` clipped to [0, 1], or ``.npy``; atomic."""
+    path = Path(path)
+    img = np.asarray(rgb, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise UnibtfError(f"an RGB image must be (H, W, 3), got {img.shape}")
+    kind = path.suffix.lower()
+    if kind not in IMAGE_SUFFIXES:
+        raise UnibtfError(f"{path}: unknown image kind {path.suffix!r}; use one of "
+                          f"{', '.join(IMAGE_SUFFIXES)}")
+    with atomic_output(path) as tmp:
+        if kind == ".exr":
+            import OpenEXR
+
+            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+            with OpenEXR.File(header, {"RGB": np.ascontiguousarray(img)}) as f:
+                f.write(str(tmp))
+        elif kind == ".png":
+            from PIL import Image
+
+            x = np.clip(img.astype(np.float64) * exposure, 0.0, 1.0)
+            srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+            Image.fromarray(np.round(srgb * 255).astype(np.uint8), "RGB").save(tmp, format="PNG")
+        else:
+            with open(tmp, "wb") as fh:
+                np.save(fh, img)
+    return path

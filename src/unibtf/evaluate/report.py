@@ -44,7 +44,7 @@ from .metrics import ErrorAccumulator, per_texel_mse_x1e4, psnr_db, psnr_peak
 from .tables import write_tables
 
 __all__ = ["EvaluationConfig", "EvaluationResult", "evaluate_materials", "quick_config",
-           "held_out_materials", "open_material"]
+           "held_out_materials", "open_material", "run_evaluation_command"]
 
 
 @dataclass
@@ -65,7 +65,7 @@ class EvaluationConfig:
     pca_fit_texels: int = 4096
     """PCA basis fitted on at most this many texels of a material."""
     fig7_percents: tuple[float, ...] = (1, 5, 10, 20, 50, 100)
-    """Percentages of the pairs given to the encoder in Fig. 7."""
+    """Percentages of the pairs given to the encoder in Fig. 7 (empty: no Fig. 7)."""
     fig7_texels: int = 256
     """Random texels per material for Fig. 7 (the paper: 'a random selection of ABRDFs')."""
     fig7_latent_size: int = 32
@@ -267,7 +267,8 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
                 "seconds": round(sum(m.seconds.values()) + eval_s[j], 2),
             })
         # Fig. 7
-        fig7 += _fig7(main_codec, btf, reference, config, mi, flat_eval, pairs_eval)
+        if config.fig7_percents:
+            fig7 += _fig7(main_codec, btf, reference, config, mi, flat_eval, pairs_eval)
         # comparison sheet tiles at one pair
         p = _sheet_pair(btf.sampling, config)
         sheet_pair_dirs = btf.sampling.degrees()
@@ -306,15 +307,16 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
                f"material (first material). Reference preprocessing: "
                f"eps={reference.eps:g}, mu={reference.mu:.4f}, sigma={reference.sigma:.4f}.")
     md, csv_path = write_tables(out, records, names, caption)
-    fig7_png, fig7_csv = write_fig7(out, fig7)
+    paths = {"table_md": md, "table_csv": csv_path}
+    if fig7:
+        paths["fig7_png"], paths["fig7_csv"] = write_fig7(out, fig7)
     pair_txt = "" if sheet_pair_dirs is None else (
         "light (theta, phi) = ({:.0f}, {:.0f}) deg, view = ({:.0f}, {:.0f}) deg".format(*sheet_pair_dirs))
     sheet = write_comparison_sheet(out / "comparison.png", sheet_rows,
                                    caption=f"Reconstructions at the measured pair nearest "
                                            f"to the paper's Fig. 4 directions: {pair_txt}")
     seconds = time.perf_counter() - t_start
-    paths = {"table_md": md, "table_csv": csv_path, "fig7_png": fig7_png, "fig7_csv": fig7_csv,
-             "comparison_png": sheet}
+    paths["comparison_png"] = sheet
     summary = {"config": config.to_dict(), "materials": names, "seconds": round(seconds, 1),
                "codecs": {k: str(getattr(c, "source_path", "in-memory")) for k, c in codecs.items()},
                "reference_preprocessing": reference.to_dict(), "records": records,
@@ -323,3 +325,56 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
     paths["json"] = out / "evaluation.json"
     atomic_write_text(paths["json"], json.dumps(summary, indent=1, default=str) + "\n")
     return EvaluationResult(records, fig7, names, paths, seconds)
+
+
+HELD_OUT_CLASSES = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "fabric")
+
+
+def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: int = 32,
+                           models=(), latent_sizes=(8, 16, 32, 64, 128), out_dir="eval_out",
+                           quick: bool = False, custom: bool = True, custom_steps=None,
+                           eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
+                           progress: bool = False, log: Callable[[str], None] = print
+                           ) -> EvaluationResult:
+    """``unibtf evaluate``: resolve materials and codecs from the flags, then
+    `evaluate_materials`."""
+    from ..model.codec import UniversalCodec, load_default_codec
+
+    if threads:
+        torch.set_num_threads(int(threads))
+    sources = sum(bool(x) for x in (list(btfs), db, synth))
+    if sources != 1:
+        raise UnibtfError("name the materials one way: BTF files, --db DIR (its validation "
+                          "split) or --synth (the 7 held-out procedural materials)")
+    if btfs:
+        materials = list(btfs)
+    elif db:
+        materials = held_out_materials(db)
+    else:
+        from .. import synth as synth_mod
+        from ..sampling import Sampling
+
+        log(f"generating the 7 held-out procedural materials at {synth_texels} x {synth_texels} ...")
+        materials = [synth_mod.make_material(c, 12, texels=synth_texels, sampling=Sampling.rings81())
+                     for c in HELD_OUT_CLASSES]
+    if models:
+        codecs = [UniversalCodec.load(m) for m in models]
+    else:
+        codecs = []
+        for k in latent_sizes:
+            try:
+                codecs.append(load_default_codec(int(k)))
+            except UnibtfError as e:
+                log(f"note: skipping k = {k}: {e}")
+    config = quick_config() if quick else EvaluationConfig()
+    if not custom:
+        config = replace(config, include_custom=False)
+    if custom_steps is not None:
+        config = replace(config, custom=replace(config.custom, steps=int(custom_steps)))
+    if eval_pairs is not None:
+        config = replace(config, eval_pairs=int(eval_pairs))
+    if max_texels is not None:
+        config = replace(config, max_eval_texels=int(max_texels))
+    if fig7_texels is not None:
+        config = replace(config, fig7_texels=int(fig7_texels))
+    return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)

@@ -1,0 +1,58 @@
+"""``unibtf evaluate``: the paper's Table 1, Fig. 7 and a Fig. 4-style sheet on our data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .command import arg, command
+
+
+@command("evaluate")
+class Evaluate:
+    """Score the universal model on held-out materials beside two baselines at equal
+    storage: the per-material custom network of [RJGW19] (Rainer et al. 2019, an
+    autoencoder with latent 8) and per-material PCA (per-texel and total budgets). Writes table1.md / table1.csv
+    (MSE x 1e4 on preprocessed values at the measured pairs, and linear-RGB PSNR with
+    peak = the material's 99.9th percentile), fig7.png / fig7.csv (error vs. the
+    percentage of angular samples), comparison.png, latent maps and evaluation.json.
+
+    Materials: BTF files, or --db DIR (its validation split), or --synth (the 7 held-out
+    procedural materials generated on the fly).
+
+    Example: unibtf evaluate --db /work/data/db -o eval_out
+    """
+
+    btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",
+                           positional=True)
+    db: Path | None = arg(None, help="database folder: evaluate its validation split")
+    synth: bool = arg(False, help="generate the 7 held-out procedural materials on the fly")
+    synth_texels: int = arg(32, help="texel grid side of --synth materials")
+    model: list[Path] = arg([], help="universal model file(s); default: the shipped weights "
+                                     "of --latent-sizes")
+    latent_sizes: list[int] = arg([8, 16, 32, 64, 128], help="shipped latent sizes to score")
+    output: Path = arg(Path("eval_out"), help="output folder", short="-o")
+    quick: bool = arg(False, help="small, fast run (64 texels x 512 pairs, 30 custom steps)")
+    custom: bool = arg(True, help="train and score the custom network")
+    custom_steps: int | None = arg(None, help="custom-network training steps (default 500)")
+    eval_pairs: int | None = arg(None, help="score a seeded random subset of this many pairs "
+                                            "(default: all measured pairs)")
+    max_texels: int | None = arg(None, help="score at most this many texels per material "
+                                            "(default 4096; all of a smaller material)")
+    fig7_texels: int | None = arg(None, help="texels per material for Fig. 7 (default 256)")
+    threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
+    progress: bool = arg(False, help="show per-training progress bars")
+
+    def main(self) -> int:
+        from ..evaluate.report import run_evaluation_command
+
+        result = run_evaluation_command(
+            btfs=self.btfs, db=self.db, synth=self.synth, synth_texels=self.synth_texels,
+            models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,
+            quick=self.quick, custom=self.custom, custom_steps=self.custom_steps,
+            eval_pairs=self.eval_pairs, max_texels=self.max_texels,
+            fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress)
+        print(Path(result.paths["table_md"]).read_text())
+        print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
+        for key, path in result.paths.items():
+            print(f"  {key}: {path}")
+        return 0
