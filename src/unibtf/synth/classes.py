@@ -165,8 +165,8 @@ def _wallpaper(rng: np.random.Generator, r: int) -> MicroSurface:
 
 def _stone(rng: np.random.Generator, r: int) -> MicroSurface:
     p = {
-        "relief": float(rng.uniform(0.015, 0.04)),
-        "base_freq": int(rng.integers(2, 6)),
+        "relief": float(rng.uniform(0.04, 0.07)),
+        "base_freq": int(rng.integers(3, 7)),
         "ridged": bool(rng.random() < 0.4),
         "speckle": float(rng.uniform(0.0, 0.6)),
         "alpha": float(rng.uniform(0.45, 0.8)),
@@ -176,7 +176,7 @@ def _stone(rng: np.random.Generator, r: int) -> MicroSurface:
     dark = base * rng.uniform(0.25, 0.6)
     p["base_rgb"] = base.round(4).tolist()
     u, v = tile_coords(r)
-    n = fbm(u, v, p["base_freq"], 5, rng, gain=0.55)
+    n = fbm(u, v, p["base_freq"], 5, rng, gain=0.7)
     if p["ridged"]:
         n = 1 - 2 * np.abs(n)
     height = p["relief"] * n
@@ -198,7 +198,7 @@ def _leather(rng: np.random.Generator, r: int) -> MicroSurface:
     p = {
         "cells": int(rng.integers(4, 9)),
         "crease_width": float(rng.uniform(0.12, 0.3)),
-        "depth": float(rng.uniform(0.006, 0.016)),
+        "depth": float(rng.uniform(0.015, 0.03)),
         "coat_alpha": float(rng.uniform(0.08, 0.2)),
         "coat_weight": float(rng.uniform(0.35, 0.9)),
         "alpha": float(rng.uniform(0.35, 0.6)),
@@ -314,7 +314,7 @@ def _fabric(rng: np.random.Generator, r: int) -> MicroSurface:
     p = {
         "weave": str(rng.choice(sorted(_WEAVES))),
         "threads": int(rng.choice([6, 8, 10, 12])),
-        "thread_height": float(rng.uniform(0.008, 0.018)),
+        "thread_height": float(rng.uniform(0.025, 0.045)),
         "alpha_along": float(rng.uniform(0.08, 0.2)),
         "alpha_across": float(rng.uniform(0.45, 0.8)),
         "f0": float(rng.uniform(0.03, 0.07)),
@@ -332,8 +332,8 @@ def _fabric(rng: np.random.Generator, r: int) -> MicroSurface:
     fx, fy = np.mod(x, 1.0), np.mod(y, 1.0)
     warp_top = _WEAVES[p["weave"]](i, j)
     # thread cross-sections (rounded) and the rise where a thread passes over
-    prof_warp = np.sqrt(np.clip(1 - (2 * fx - 1) ** 2 / 0.85, 0, 1))
-    prof_weft = np.sqrt(np.clip(1 - (2 * fy - 1) ** 2 / 0.85, 0, 1))
+    prof_warp = np.sqrt(np.clip(1 - (2 * fx - 1) ** 2 / 0.7, 0, 1))
+    prof_weft = np.sqrt(np.clip(1 - (2 * fy - 1) ** 2 / 0.7, 0, 1))
     lift_warp = np.where(warp_top, 1.0, 0.35) * (0.75 + 0.25 * np.sin(math.pi * fy))
     lift_weft = np.where(warp_top, 0.35, 1.0) * (0.75 + 0.25 * np.sin(math.pi * fx))
     hw = prof_warp * lift_warp

@@ -20,7 +20,7 @@ from .render import render_surface
 __all__ = ["make_material", "material_seed", "material_name", "default_supersample",
            "GENERATOR_VERSION", "VALIDATION_INDEX", "INDICES"]
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 """Bumped whenever a (class, index, texels, sampling) draw changes its values."""
 VALIDATION_INDEX = 12
 INDICES = range(1, 13)

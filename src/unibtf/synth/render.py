@@ -92,12 +92,14 @@ def march_views(height: torch.Tensor, views: np.ndarray, step_px: float = 0.5,
 
 
 def shadow_maps(height: torch.Tensor, lights: np.ndarray, step_px: float = 0.75,
-                softness_px: float = 0.75) -> torch.Tensor:
+                light_radius_deg: float = 2.0) -> torch.Tensor:
     """Soft self-shadowing ``(L, R * R)`` in [0, 1] of every grid point for each light.
 
     From each surface point the ray towards the light is marched until it clears the
-    highest point; the largest amount by which the height field rises above the ray,
-    in units of ``softness_px`` pixel-heights, darkens the point (a penumbra).
+    highest point. The steepest occluder, as the tangent of its elevation above the
+    ray seen from the point, against a light source of angular radius
+    ``light_radius_deg``, gives the visible fraction of the source (a penumbra that
+    widens with the occluder's distance, as a real one does).
     """
     r = height.shape[0]
     lights = torch.as_tensor(lights, dtype=torch.float32)
@@ -121,12 +123,13 @@ def shadow_maps(height: torch.Tensor, lights: np.ndarray, step_px: float = 0.75,
     col0 = (idx % r).to(torch.float32)[None, :]
     row0 = (idx // r).to(torch.float32)[None, :]
     bias = 0.05 / r
-    occl = torch.full((len(la), r * r), -1.0)
+    occl = torch.full((len(la), r * r), -1e3)  # steepest tan(elevation above the ray)
     for k in range(1, steps + 1):
         s = k * ds
         h = sample_wrapped(height, col0 + s * ucol, row0 + s * urow)
-        occl = torch.maximum(occl, h - (hflat + s * rise + bias))
-    out[active] = (1.0 - occl / (softness_px / r)).clamp(0.0, 1.0)
+        occl = torch.maximum(occl, (h - (hflat + s * rise + bias)) / (s / r))
+    tan_radius = math.tan(math.radians(light_radius_deg))
+    out[active] = (0.5 - occl / (2.0 * tan_radius)).clamp(0.0, 1.0)
     return out
 
 
@@ -185,7 +188,8 @@ def _smith(ndl: torch.Tensor, ndv: torch.Tensor, alpha: torch.Tensor) -> torch.T
 
 def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int = 1,
                    noise_level: float = 0.01, noise_seed: int = 0,
-                   progress: bool = False, threads: int | None = 1) -> np.ndarray:
+                   progress: bool = False, threads: int | None = 1,
+                   shadows: bool = True) -> np.ndarray:
     """Render ``surface`` at every pair of ``sampling``.
 
     Returns ``(T, T, n, 3)`` float32 with ``T = R / supersample``, texel rows top-down.
@@ -193,18 +197,21 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
     default because on a shared, loaded CPU torch's intra-op threads slow elementwise
     work down by 10-50x (measured); parallelism comes from `build_database` workers.
     The values do not depend on it (all hot-path ops are elementwise or gathers).
+    ``shadows=False`` turns self-shadowing off (for ablations and tests).
     """
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(int(threads))
     try:
-        return _render_surface(surface, sampling, supersample, noise_level, noise_seed, progress)
+        return _render_surface(surface, sampling, supersample, noise_level, noise_seed, progress,
+                               shadows)
     finally:
         torch.set_num_threads(previous)
 
 
 def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
-                    noise_level: float, noise_seed: int, progress: bool) -> np.ndarray:
+                    noise_level: float, noise_seed: int, progress: bool,
+                    shadows: bool = True) -> np.ndarray:
     r = surface.resolution
     ss = int(supersample)
     if r % ss:
@@ -219,7 +226,8 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
     # ---- per light: shadows, irradiance, subsurface, one bounce -------------------
     lights_u, light_of_pair = _unique_rows(sampling.light)  # (Lu, 3), (n,)
     views_u, view_of_pair = _unique_rows(sampling.view)
-    shadow = shadow_maps(height, lights_u)  # (Lu, P)
+    shadow = (shadow_maps(height, lights_u) if shadows
+              else torch.ones(len(lights_u), p))  # (Lu, P)
     lights_t = torch.as_tensor(lights_u, dtype=torch.float32)
     cos_l = _dot(lights_t, _components(normals)).clamp_min(0.0)  # (Lu, P)
     irr = (cos_l * shadow).reshape(-1, r, r).numpy().astype(np.float64)  # (Lu, R, R)
