@@ -69,10 +69,13 @@ def _build_one(out_dir: str, material_class: str, index: int, texels: int,
     out = Path(out_dir)
     name = btf.metadata.name
     write_container(out / f"{name}.h5", btf, dtype=dtype)
+    sheet = out / "previews" / f"{name}.png"
     if preview:
         from .preview import write_preview
 
-        write_preview(btf, out / "previews" / f"{name}.png")
+        write_preview(btf, sheet)
+    elif sheet.is_file():  # a contact sheet of an older draw: stale now
+        sheet.unlink()
     return name
 
 
@@ -85,8 +88,9 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | None = None,
     ``sampling`` defaults to `Sampling.rings81`; ``dtype`` is the stored value type,
     float16 by default (half the disk; HDR values up to 65504 fit, relative error
     < 1e-3), or float32. ``workers`` processes render in parallel (default: the
-    number of CPU cores, at most 2 per material batch... see docs/synth.md), each with
-    one torch thread. Returns the container paths in (class, index) order.
+    number of CPU cores), each rendering with one torch thread. Shows a tqdm progress
+    bar over materials when ``progress``. Returns the container paths in (class, index)
+    order.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
