@@ -33,7 +33,7 @@ def test_tsne_map_separates_clusters_and_writes_png(tmp_path):
     s = json.loads((tmp_path / "tsne.json").read_text())
     assert s["texels"] == 120 and s["nn_same_material_latent"] == 1.0
     assert s["nn_same_class_tsne"] > 0.95
-    assert emb.material_class.tolist().count(0) == 40  # felt sorts first: one material
+    assert emb.class_names == ["wood", "felt"] and emb.material_class.tolist().count(1) == 40
     assert (tmp_path / "tsne.png").stat().st_size > 5000
     with pytest.raises(UnibtfError, match="no class"):
         embed_latents(maps, {"wood01": "wood"})

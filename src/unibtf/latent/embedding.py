@@ -36,9 +36,15 @@ class LatentEmbedding:
     """Nearest-neighbour agreement (see module docstring)."""
 
     @property
+    def class_names(self) -> list[str]:
+        """Distinct classes in order of first appearance (so that with one material per
+        class both panels share colours)."""
+        return list(dict.fromkeys(self.classes))
+
+    @property
     def material_class(self) -> np.ndarray:
-        """(N,) int: index into ``sorted(set(classes))``."""
-        names = sorted(set(self.classes))
+        """(N,) int: index into ``class_names``."""
+        names = self.class_names
         return np.array([names.index(self.classes[m]) for m in self.material])
 
 
@@ -112,7 +118,7 @@ def write_embedding_figure(path, emb: LatentEmbedding, title: str = "") -> None:
         sel = emb.material == i
         axes[0].scatter(emb.points[sel, 0], emb.points[sel, 1], s=3, color=cmap_m(i % cmap_m.N),
                         label=name, linewidths=0)
-    class_names = sorted(set(emb.classes))
+    class_names = emb.class_names
     cls = emb.material_class
     cmap_c = plt.get_cmap("tab10")
     for i, name in enumerate(class_names):

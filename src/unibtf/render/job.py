@@ -31,7 +31,7 @@ def default_scene(shape: str = "plane", light: str = "point", camera: str = "per
     ortho = camera == "orthographic"
     if shape == "cylinder":
         cam = CameraSpec(origin=(0.0, 1.2, 5.4), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
-                         fov_deg=36.0, orthographic=ortho, ortho_size=2.6)
+                         fov_deg=31.0, orthographic=ortho, ortho_size=2.6)
         pos, dirn = (2.0, 1.5, 3.0), (0.5, 0.4, 1.0)
     else:
         cam = CameraSpec(orthographic=ortho, ortho_size=2.6)
