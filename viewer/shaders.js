@@ -135,6 +135,7 @@ void main() {
     ivec2 px = ivec2(t * vec2(hs));
     vec4 dec = float(px.y) < u_highRows ? texelFetch(u_high, px, 0)
              : (u_haveLow == 1 ? texture(u_low, t) : vec4(0.0));
+    if (u_ab != 0 && abs(t.x - u_split) * u_rect.z < 1.0) { fragColor = vec4(1.0); return; }
     if (u_ab != 0 && t.x >= u_split) {
       ivec2 rs = textureSize(u_ref, 0);
       ivec2 rp = ivec2(int(t.x * float(rs.x)), rs.y - 1 - int(t.y * float(rs.y)));
@@ -143,7 +144,6 @@ void main() {
       float err = length(dec.rgb - ref) / max(length(ref), 1e-3);
       fragColor = vec4(heat(err / u_heatScale), 1.0); return;
     }
-    if (u_ab != 0 && abs(t.x - u_split) * u_rect.z < 1.0) { fragColor = vec4(1.0); return; }
     fragColor = vec4(tonemap(dec.rgb), 1.0);
     return;
   }

@@ -7,7 +7,8 @@
 // and exposure / tone mapping / A/B changes only re-run the cheap display pass.
 //
 // URL parameters: pkg (package folder URL), shape (0 plane, 1 sphere, 2 cylinder),
-// tiling, ab (1 = A/B on), light (theta,phi in degrees), res (WxH: fixed render size).
+// tiling, ab (1 = A/B on), abmode (1 reference, 2 heat map), light (theta,phi in degrees), exposure (EV; default: the
+// package's display.exposure_ev), res (WxH: fixed render size).
 // window.viewerState = {loaded, error, refined, frames, decodeMs} is for tests.
 
 import { PackageError, fileMapSource, loadPackage, rootAtManifest, urlSource } from "./package.js";
@@ -39,7 +40,7 @@ const view = {
   light: directionFromDegrees(...(query.get("light") ?? "35,40").split(",").map(Number)),
   azimuth: -1.9, elevation: 0.55, distance: 3.6,
   ab: query.get("ab") === "1",
-  abMode: 1, refIndex: 0, split: 0.5, heatScale: 0.25,
+  abMode: query.get("abmode") === "2" ? 2 : 1, refIndex: 0, split: 0.5, heatScale: 0.25,
 };
 
 let gl = null;
@@ -127,7 +128,14 @@ function installMaterial(pkg) {
   $("ab").disabled = pkg.references.length === 0;
   if (pkg.references.length === 0) view.ab = false;
   $("ab").checked = view.ab;
+  $("ab-mode").value = String(view.abMode);
   view.refIndex = 0;
+  const ev = query.has("exposure") ? parseFloat(query.get("exposure"))
+    : (pkg.manifest.display && Number.isFinite(pkg.manifest.display.exposure_ev)
+      ? pkg.manifest.display.exposure_ev : 0);
+  view.exposure = ev;
+  $("exposure").value = String(ev);
+  $("exposure-out").textContent = ev.toFixed(1);
   sceneChanged();
 }
 

@@ -211,8 +211,11 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             export_onnx(codec, tmp / "decoder.onnx")
 
         pl = directions_from_degrees(*PREVIEW_LIGHT_DEG)
-        _tone_map_png(decode_latents(codec, latents, pl, np.array([0.0, 0.0, 1.0])),
-                      tmp / "preview.png")
+        preview = decode_latents(codec, latents, pl, np.array([0.0, 0.0, 1.0]))  # (H, W, 3)
+        _tone_map_png(preview, tmp / "preview.png")
+        # an exposure that maps the preview's 99th percentile to 0.8 (the viewer's start)
+        p99 = float(np.percentile(preview, 99))
+        exposure_ev = float(np.clip(np.log2(0.8 / p99), -12, 12)) if p99 > 0 else 0.0
 
         references = []
         if reference_btf is not None:
@@ -260,12 +263,16 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
                               "to_linear_rgb": "exp(y * sigma + mu) - eps"},
             "preview": {"file": "preview.png", "light_deg": list(PREVIEW_LIGHT_DEG),
                         "view_deg": [0.0, 0.0]},
+            "display": {"exposure_ev": round(exposure_ev, 2)},
             "references": references,
             "codec": {"source": str(getattr(codec, "source_path", "")) or None,
                       "config": codec.config.to_dict()},
             "files": files,
         }
         (tmp / "package.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        for p in tmp.rglob("*"):  # temp files are created private; a package is for sharing
+            os.chmod(p, 0o755 if p.is_dir() else 0o644)
+        os.chmod(tmp, 0o755)
     return out_dir
 
 
