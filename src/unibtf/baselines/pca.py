@@ -54,8 +54,13 @@ class PcaModel:
         return texels * self.components + self.basis.size + self.mean.size
 
 
-def fit_pca(y: np.ndarray, components: int) -> PcaModel:
-    """PCA of ``y`` ``(T, D)`` keeping ``components`` directions (fewer if rank allows)."""
+def fit_pca(y: np.ndarray, components: int, gram_dtype=None) -> PcaModel:
+    """PCA of ``y`` ``(T, D)`` keeping ``components`` directions (fewer if rank allows).
+
+    ``gram_dtype``: precision of the Gram product (the one O(T^2 D) step); default float64
+    for small matrices, float32 above 2^22 entries (a 32 x 32 rings81 material: 2e10
+    multiply-adds, 5x faster); the eigen-decomposition is always float64.
+    """
     y = np.asarray(y, dtype=np.float64)
     if y.ndim != 2 or y.shape[0] < 1:
         raise UnibtfError(f"PCA needs a (texels, dims) matrix, got {y.shape}")
@@ -67,14 +72,17 @@ def fit_pca(y: np.ndarray, components: int) -> PcaModel:
     q = min(components, t, d)
     if q == 0:
         return PcaModel(mean, np.zeros((0, d)))
+    if gram_dtype is None:
+        gram_dtype = np.float32 if x.size > (1 << 22) else np.float64
+    xg = x.astype(gram_dtype, copy=False)
     if t <= d:  # eigenvectors of the T x T Gram matrix give the right singular vectors
-        evals, evecs = np.linalg.eigh(x @ x.T)  # ascending
+        evals, evecs = np.linalg.eigh((xg @ xg.T).astype(np.float64))  # ascending
         order = np.argsort(evals)[::-1][:q]
         sv = np.sqrt(np.clip(evals[order], 0.0, None))
         keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(q, bool)
         basis = (evecs[:, order[keep]].T @ x) / sv[keep, None]  # [q', D]
     else:
-        evals, evecs = np.linalg.eigh(x.T @ x)
+        evals, evecs = np.linalg.eigh((xg.T @ xg).astype(np.float64))
         order = np.argsort(evals)[::-1][:q]
         basis = evecs[:, order].T
     return PcaModel(mean, basis)

@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+import torch
+
+import unibtf
+from unibtf.baselines.custom_network import (CustomNetwork, CustomNetworkConfig,
+                                             material_training_values, train_custom_network)
+from unibtf.preprocess import LogStandardize
+
+
+def test_architecture_is_conv_maxpool_encoder_and_the_shared_decoder_design():
+    net = CustomNetwork(6561)
+    kinds = [type(m).__name__ for m in net.features]
+    assert kinds.count("Conv1d") == 3 and kinds.count("MaxPool1d") == 3
+    assert kinds[-1] == "AdaptiveMaxPool1d"
+    assert net.latent_size == 8
+    hidden = [l.out_features for l in net.decoder.linear_layers()]
+    assert hidden == [106, 106, 106, 106, 3]
+    z = net.encode_preprocessed(torch.randn(2, 6561, 3))
+    assert z.shape == (2, 8)
+    with pytest.raises(unibtf.UnibtfError, match="6561 pairs"):
+        net.encode_preprocessed(torch.randn(2, 169, 3))
+
+
+def test_training_on_one_material_reduces_its_error(random_btf):
+    # a structured material: albedo x a lobe, so an 8-float code can explain it
+    s = random_btf.sampling
+    rng = np.random.default_rng(0)
+    albedo = rng.uniform(0.05, 0.8, size=(6, 5, 1, 3))
+    lobe = 0.2 + s.light[:, 2] * s.view[:, 2]
+    btf = unibtf.ArrayBtf((albedo * lobe[None, None, :, None]).astype(np.float32), s)
+    pre = LogStandardize.fit([btf.values])
+    _, y = material_training_values(btf, pre)
+    cfg = CustomNetworkConfig(steps=150, batch=8, loss_pairs=64, lr=3e-3)
+    untrained = CustomNetwork(len(s), cfg)
+    net, record = train_custom_network(btf, pre, cfg)
+    yt = torch.from_numpy(y)
+    ls = torch.as_tensor(s.light_stereo, dtype=torch.float32)
+    vs = torch.as_tensor(s.view_stereo, dtype=torch.float32)
+
+    def mse(model):
+        with torch.inference_mode():
+            z = model.encode_preprocessed(yt)
+            zz = z[:, None].expand(-1, len(s), -1).reshape(-1, 8)
+            pred = model.decode_preprocessed(zz, ls.repeat(30, 1), vs.repeat(30, 1))
+            return float(torch.mean((pred - yt.reshape(-1, 3)) ** 2))
+
+    before, after = mse(untrained), mse(net)
+    assert after < 0.25 * before, (before, after)
+    assert record["texels"] == 30 and record["pairs"] == 169 and record["seconds"] > 0
