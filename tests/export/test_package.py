@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-import unibtf
 from unibtf.errors import UnibtfError
 from unibtf.export.glsl import decoder_layer_arrays, decoder_weight_texture, generate_glsl
 from unibtf.export.package import export_material, load_material_package
