@@ -26,6 +26,10 @@ _LAZY = {
     "encode_btf": ("unibtf.encode", "encode_btf"),
     "decode_latents": ("unibtf.encode", "decode_latents"),
     "write_container": ("unibtf.formats.container", "write_container"),
+    "write_dfmf": ("unibtf.formats.dfmf_writer", "write_dfmf"),
+    "convert_btf": ("unibtf.formats.convert", "convert_btf"),
+    "read_latents": ("unibtf.latent_io", "read_latents"),
+    "write_latents": ("unibtf.latent_io", "write_latents"),
 }
 _SUBMODULES = ("synth", "model", "train", "encode", "latent", "render", "export",
                "evaluate", "baselines", "formats")

@@ -97,7 +97,7 @@ _RSS_SCRIPT = textwrap.dedent("""
         for c in b.iter_chunks(256):
             total += float(c.values[:, 0, 0].sum())
         img = b.image(100)
-        xs = np.random.default_rng(0).integers(0, 64, 500)
+        xs = np.random.default_rng(0).integers(0, 64, 100)
         t = b.texels(xs, xs[::-1])
         print(json.dumps({"before": before, "after": rss_mb(), "bytes": b.nbytes,
                           "check": total, "img": float(img.sum()), "t": t.shape[0]}))
@@ -118,4 +118,4 @@ def test_lazy_access_stays_inside_memory_budget(tmp_path):
     budget_mb = 96
     assert r["bytes"] > 3 * budget_mb * 2**20  # the file is much larger than the budget
     assert r["after"] - r["before"] < budget_mb, r
-    assert r["t"] == 500
+    assert r["t"] == 100

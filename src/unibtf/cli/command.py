@@ -76,7 +76,7 @@ def add_to_parser(cls, parser: argparse.ArgumentParser) -> None:
         else:
             kwargs["type"] = Path if tp is Path else tp
             kwargs["default"] = default
-        if has_default and not md.get("positional") and tp is not bool:
+        if has_default and default is not None and not md.get("positional") and tp is not bool:
             kwargs["help"] = (kwargs["help"] + f" (default: {default})").strip()
         if md.get("positional"):
             if has_default and "nargs" not in kwargs:

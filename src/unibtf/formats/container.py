@@ -149,8 +149,8 @@ class ContainerBtf(Btf):
         if flat.size > 1 and np.all(np.diff(flat) == 1):  # contiguous run: one slice
             return self._values[int(flat[0]):int(flat[-1]) + 1].astype(np.float32)
         uniq, inverse = np.unique(flat, return_inverse=True)
-        data = self._values[uniq]  # h5py needs increasing indices
-        return data[inverse].astype(np.float32, copy=False)
+        data = self._values[uniq].astype(np.float32, copy=False)  # h5py needs increasing indices
+        return data if len(uniq) == len(flat) and np.array_equal(uniq, flat) else data[inverse]
 
     def _read_image(self, i):
         return self._values[:, i, :].astype(np.float32).reshape(self.height, self.width, 3)

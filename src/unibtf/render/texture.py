@@ -21,9 +21,9 @@ def lookup_bilinear(latents, u, v):
     numpy or torch in, the same kind out.
     """
     is_np = not isinstance(latents, torch.Tensor)
-    lat = torch.as_tensor(np.asarray(latents) if is_np else latents, dtype=torch.float32)
-    u = torch.as_tensor(np.asarray(u) if is_np else u, dtype=torch.float64)
-    v = torch.as_tensor(np.asarray(v) if is_np else v, dtype=torch.float64)
+    lat = torch.as_tensor(np.ascontiguousarray(latents) if is_np else latents, dtype=torch.float32)
+    u = torch.as_tensor(np.ascontiguousarray(u) if is_np else u, dtype=torch.float64)
+    v = torch.as_tensor(np.ascontiguousarray(v) if is_np else v, dtype=torch.float64)
     h, w, _ = lat.shape
     x = u * w - 0.5  # continuous column
     y = (1.0 - v) * h - 0.5  # continuous row, row 0 at the top
