@@ -26,7 +26,7 @@ class Tsne:
 
     def main(self) -> int:
         from ..latent.embedding import write_latent_map
-        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..latent.source import is_latent_file, load_codec, load_material
 
         codec = None
         if not all(is_latent_file(s) for s in self.inputs):

@@ -9,7 +9,6 @@ moving on a circle (`animation`), and writes PNG (tone-mapped) or EXR (linear).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
