@@ -122,7 +122,7 @@ RECIPES: dict[str, tuple[str, TrainRecipe]] = {
                         lr_floor=0.05, grad_clip=1.0, batch_size=64, texels_per_material=100,
                         epochs=300, encoder_pairs=1024, loss_pairs=256,
                         validation_interval=500, validation_texels=64,
-                        validation_pairs=1024, final_validation_texels=1024,
+                        validation_pairs=1024, final_validation_texels=128,
                         checkpoint_minutes=5.0)),
 }
 
