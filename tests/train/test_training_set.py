@@ -23,8 +23,8 @@ def test_statistics_are_fitted_once_on_the_train_split(tiny_database):
     entries = read_database(tiny_database)
     train_vals = [ContainerBtf(e.path).load().values for e in entries if e.split == "train"]
     ref = LogStandardize.fit(train_vals)
-    assert tset.preprocessing.mu == pytest.approx(ref.mu, rel=1e-9)
-    assert tset.preprocessing.sigma == pytest.approx(ref.sigma, rel=1e-9)
+    assert tset.preprocessing.mu == pytest.approx(ref.mu, rel=1e-6)
+    assert tset.preprocessing.sigma == pytest.approx(ref.sigma, rel=1e-6)
     everything = LogStandardize.fit([ContainerBtf(e.path).load().values for e in entries])
     assert abs(everything.mu - ref.mu) > 1e-4  # validation materials are not in the stats
     assert len(tset.train) == 4 and len(tset.validation) == 2

@@ -19,6 +19,7 @@ counter alone. Everything here is torch; no numpy in the step path.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import UnibtfError
-from ..preprocess import LogStandardize
+from ..preprocess import DEFAULT_EPS, LogStandardize
 from ..sampling import Sampling
 from .recipes import TrainRecipe
 
@@ -132,10 +133,14 @@ class MaterialSet:
                            [g.to(device) for g in self.groups])
 
     @classmethod
-    def from_btfs(cls, btfs, preprocessing: LogStandardize, names=None, classes=None,
-                  progress: str | None = None) -> "MaterialSet":
-        """Stack BTFs (lazy ones are read one at a time) into sampling groups of
-        preprocessed values; memory holds the result plus one material."""
+    def from_btfs(cls, btfs, preprocessing: LogStandardize | None, names=None, classes=None,
+                  progress: str | None = None) -> tuple["MaterialSet", LogStandardize]:
+        """Stack BTFs (lazy ones are read once, one at a time) into sampling groups of
+        preprocessed values; memory holds the result plus one material.
+
+        With ``preprocessing=None`` the `LogStandardize` statistics are fitted on the
+        way (the same sums as `LogStandardize.fit`, per material in float32) and the stored values
+        are transformed in place afterwards. Returns (set, preprocessing)."""
         btfs = list(btfs)
         total = sum(b.height * b.width * len(b.sampling) * 3 * 4 for b in btfs)
         dtype = torch.float16 if total > MEMORY_FLOAT32_LIMIT else torch.float32
@@ -160,15 +165,46 @@ class MaterialSet:
             from tqdm import tqdm
 
             it = tqdm(it, desc=progress, unit="material", leave=False)
+        eps = DEFAULT_EPS
+        count, s1, s2 = 0, 0.0, 0.0
         for i in it:
             b = btfs[i]
             g = groups[group_of[i]]
-            first, count = g.offsets[row_of[i]], g.counts[row_of[i]]
-            flat = b.to_array(max_bytes=1 << 40).reshape(count, len(b.sampling), 3)
-            y = preprocessing.forward(torch.from_numpy(np.ascontiguousarray(flat)))
-            g.values[first:first + count] = y.to(dtype)
-        return cls(list(names or [b.name for b in btfs]),
-                   list(classes or [b.material_class for b in btfs]), group_of, row_of, groups)
+            first, texels = g.offsets[row_of[i]], g.counts[row_of[i]]
+            x = torch.from_numpy(np.ascontiguousarray(_stored_values(b))).reshape(
+                texels, len(b.sampling), 3).float()  # stored dtype -> float32 in torch
+            if preprocessing is None:  # log(x + eps) now, statistics on the way
+                lx = torch.log(x + eps)
+                count += lx.numel()
+                s1 += float(lx.sum())  # torch's cascade sum: ~1e-7 relative in float32
+                s2 += float(lx.square().sum())
+                g.values[first:first + texels] = lx.to(dtype)
+            else:
+                g.values[first:first + texels] = preprocessing.forward(x).to(dtype)
+        if preprocessing is None:
+            if count == 0:
+                raise UnibtfError("cannot fit preprocessing statistics on no values")
+            mu = s1 / count
+            preprocessing = LogStandardize(eps=eps, mu=mu,
+                                           sigma=math.sqrt(max(s2 / count - mu * mu, 1e-12)))
+            for g in groups:  # standardise in place, in chunks of about 64 MB
+                step = max(1, (16 << 20) // (g.n * 3))
+                for s in range(0, g.values.shape[0], step):
+                    chunk = g.values[s:s + step]
+                    chunk.copy_(((chunk.float() - mu) / preprocessing.sigma).to(dtype))
+        names = list(names or [b.name for b in btfs])
+        classes = list(classes or [b.material_class for b in btfs])
+        return cls(names, classes, group_of, row_of, groups), preprocessing
+
+
+def _stored_values(btf) -> np.ndarray:
+    """All values of ``btf`` as (H*W, n, 3) in the file's own dtype (a container's float16
+    stays float16: torch converts it faster than numpy)."""
+    from ..formats.container import ContainerBtf
+
+    if isinstance(btf, ContainerBtf):
+        return btf.load().values.reshape(-1, len(btf.sampling), 3)
+    return btf.to_array(max_bytes=1 << 40).reshape(-1, len(btf.sampling), 3)
 
 
 @dataclass
@@ -233,7 +269,7 @@ class TrainingSet:
                       progress: bool = False, preprocessing: LogStandardize | None = None
                       ) -> "TrainingSet":
         """Load ``folder``'s train (and validation) materials; fit the statistics on train
-        (unless ``preprocessing`` is given, e.g. from a checkpoint)."""
+        (unless ``preprocessing`` is given, e.g. from a checkpoint). Each file is read once."""
         from ..formats.container import ContainerBtf
 
         entries = read_database(folder)
@@ -254,16 +290,13 @@ class TrainingSet:
         train_btfs = open_all(train_e)
         val_btfs = open_all(val_e)
         try:
-            if preprocessing is None:  # one streaming pass over the train materials
-                preprocessing = LogStandardize.fit(
-                    b.to_array(max_bytes=1 << 40) for b in train_btfs)
-            train = MaterialSet.from_btfs(train_btfs, preprocessing,
-                                          [e.name for e in train_e],
-                                          [e.material_class for e in train_e],
-                                          progress="load train" if progress else None)
+            train, preprocessing = MaterialSet.from_btfs(
+                train_btfs, preprocessing, [e.name for e in train_e],
+                [e.material_class for e in train_e],
+                progress="load train" if progress else None)
             validation = None
             if val_e:
-                validation = MaterialSet.from_btfs(
+                validation, _ = MaterialSet.from_btfs(
                     val_btfs, preprocessing, [e.name for e in val_e],
                     [e.material_class for e in val_e],
                     progress="load validation" if progress else None)
