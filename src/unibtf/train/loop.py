@@ -35,7 +35,7 @@ from ..model.presets import model_preset
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_rng_states, save_checkpoint
 from .data import Batch, MaterialSet, SamplingGroup, TrainingSet
 from .distributed import DistributedContext
-from .recipes import RECIPES, TrainRecipe, recipe as make_recipe
+from .recipes import TrainRecipe, recipe as make_recipe
 
 __all__ = ["train", "TrainingObjective", "step_inputs", "validate", "LearningRateSchedule"]
 
@@ -430,7 +430,3 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     del wrapped
     return codec.eval()
 
-
-def describe_recipes() -> str:
-    """One line per named recipe."""
-    return "\n".join(f"{name}: {desc}" for name, (desc, _) in RECIPES.items())
