@@ -4,14 +4,43 @@ The shared, per-material-free "BRDF model" of the method (Rainer et al. 2019 des
 4 hidden layers of 106). Works in the preprocessed value space; `UniversalCodec.decode`
 adds the inverse transform. Exported to ONNX, GLSL and Mitsuba from this module's
 layers (`linear_layers`).
+
+Two implementations of one function:
+
+- `Decoder._forward_reference`: ``nn.Sequential`` on the concatenated input (used
+  whenever autograd records, under tracing / scripting / compiling, and for dtypes
+  other than float32);
+- `Decoder._forward_fast` (inference): rows in cache-sized chunks through
+  ``torch.addmm(..., out=)`` + in-place ``relu_`` into preallocated buffers, with the
+  hidden widths zero-padded to a multiple of `PAD_TO` (106 -> 112: MKL's fp32 GEMM runs
+  about 1.5x faster on 16-aligned widths, and zero columns add exact zeros, so the
+  results equal the reference to float rounding); the 3-wide output layer runs as
+  ``W @ h^T``. The padded weight copies are cached and rebuilt whenever a parameter
+  changes (its storage or version counter). With several torch threads the rows are
+  split over Python threads running single-threaded GEMMs (see `_forward_fast`).
+
+The chunk size (`FAST_CHUNK` rows) was chosen by measurement: see
+``benchmarks/bench_decoder.py --sweep``.
 """
 
 from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 from torch import nn
 
 __all__ = ["Decoder"]
+
+PAD_TO = 16
+"""Hidden widths are padded to a multiple of this in the fast path."""
+
+FAST_CHUNK = 1024
+"""Rows per chunk of the fast path (activations 1024 x 112 x 4 B = 448 KiB stay in L2)."""
+
+
+def _padded(n: int) -> int:
+    return -(-n // PAD_TO) * PAD_TO
 
 
 class Decoder(nn.Module):
@@ -24,11 +53,123 @@ class Decoder(nn.Module):
             mods += [nn.Linear(a, b), nn.ReLU()]
         mods.append(nn.Linear(dims[-1], 3))
         self.net = nn.Sequential(*mods)
+        self._fast_cache: tuple | None = None  # (key, [(W^T padded [in, out], bias [out])])
 
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
         # latents: [N, k], light_s, view_s: [N, 2] stereographic -> [N, 3] preprocessed
+        if self._fast_path_applies(latents, light_s, view_s):
+            return self._forward_fast(latents, light_s, view_s)
+        return self._forward_reference(latents, light_s, view_s)
+
+    def _forward_reference(self, latents: torch.Tensor, light_s: torch.Tensor,
+                           view_s: torch.Tensor) -> torch.Tensor:
+        """The plain definition (what the fast path is tested against)."""
         return self.net(torch.cat([latents, light_s, view_s], dim=-1))
+
+    # ------------------------------------------------------------- fast path
+    def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
+        if torch.is_grad_enabled() and (any(t.requires_grad for t in inputs)
+                                        or any(p.requires_grad for p in self.parameters())):
+            return False
+        if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+            return False
+        w = self.net[0].weight
+        return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
+                   for t in inputs) and w.dtype == torch.float32
+
+    def _fast_weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per hidden layer (W^T zero-padded to [in', out'], bias padded to [out']); for
+        the output layer (W [3, in'], bias [3, 1]): it runs as W @ h^T, since a GEMM with
+        3 output columns is 4x slower than one with 3 output rows. Cached."""
+        layers = self.linear_layers()
+        key = tuple((p.data_ptr(), p._version, p.device) for l in layers
+                    for p in (l.weight, l.bias))
+        if self._fast_cache is not None and self._fast_cache[0] == key:
+            return self._fast_cache[1]
+        out = []
+        with torch.no_grad():
+            for i, layer in enumerate(layers):
+                o, k = layer.weight.shape
+                kp = k if i == 0 else _padded(k)  # the first input is [z, s(l), s(v)]
+                if i == len(layers) - 1:  # RGB out: [3, in'] and a bias column [3, 1]
+                    w = layer.weight.new_zeros((o, kp))
+                    w[:, :k] = layer.weight.detach()
+                    out.append((w, layer.bias.detach().clone()[:, None]))
+                    continue
+                wt = layer.weight.new_zeros((kp, _padded(o)))
+                wt[:k, :o] = layer.weight.detach().T
+                b = layer.bias.new_zeros(_padded(o))
+                b[:o] = layer.bias.detach()
+                out.append((wt, b))
+        self._fast_cache = (key, out)
+        return out
+
+    def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
+                      view_s: torch.Tensor, chunk: int | None = None,
+                      workers: int | None = None) -> torch.Tensor:
+        """Inference only; same values as `_forward_reference` to float rounding.
+
+        On the CPU with ``workers`` > 1 (default: ``torch.get_num_threads()``) and enough
+        rows, the rows are split into ``workers`` contiguous parts run by as many Python
+        threads, each with single-threaded GEMMs (torch's intra-op threads are set to 1
+        for the duration of the call and restored after): small GEMMs parallelised by
+        OpenMP wait at a barrier after every call, which on a loaded machine costs more
+        than the GEMM itself (measured: 0.1 of the roofline vs 0.65 split by rows)."""
+        chunk = int(chunk or FAST_CHUNK)
+        n = latents.shape[0]
+        out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)  # [N, 3]
+        workers = torch.get_num_threads() if workers is None else int(workers)
+        if latents.device.type != "cpu" or workers <= 1 or n < 2 * workers * chunk:
+            self._fast_rows(latents, light_s, view_s, out, chunk)
+            return out
+        weights = self._fast_weights()  # built once, before the threads share it
+        bounds = [n * i // workers for i in range(workers + 1)]
+        inference = torch.is_inference_mode_enabled()
+
+        def part(i: int) -> None:
+            a, b = bounds[i], bounds[i + 1]
+            with (torch.inference_mode() if inference else torch.no_grad()):
+                self._fast_rows(latents[a:b], light_s[a:b], view_s[a:b], out[a:b], chunk,
+                                weights)
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with ThreadPoolExecutor(workers) as pool:
+                for f in [pool.submit(part, i) for i in range(workers)]:
+                    f.result()
+        finally:
+            torch.set_num_threads(threads)
+        return out
+
+    def _fast_rows(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
+                   out: torch.Tensor, chunk: int, weights=None) -> None:
+        """Decode rows into ``out`` [N, 3], ``chunk`` rows at a time, in this thread."""
+        weights = weights or self._fast_weights()
+        n, k = latents.shape
+        dev = latents.device
+        rows = min(chunk, max(1, n))
+        x = torch.empty((rows, k + 4), dtype=torch.float32, device=dev)  # [c, k + 4]
+        bufs = [torch.empty((rows, wt.shape[1]), dtype=torch.float32, device=dev)
+                for wt, _ in weights[:-1]]  # [c, hidden']
+        rgb_t = torch.empty((3, rows), dtype=torch.float32, device=dev)  # [3, c]
+        for s in range(0, n, rows):
+            e = min(n, s + rows)
+            xi = x[:e - s]
+            xi[:, :k].copy_(latents[s:e])
+            xi[:, k:k + 2].copy_(light_s[s:e])
+            xi[:, k + 2:].copy_(view_s[s:e])
+            h = xi
+            for buf, (wt, b) in zip(bufs, weights[:-1]):
+                hb = buf[:e - s]
+                torch.addmm(b, h, wt, out=hb)
+                hb.relu_()
+                h = hb
+            w, b = weights[-1]
+            ot = rgb_t[:, :e - s]
+            torch.addmm(b, w, h.T, out=ot)
+            out[s:e].copy_(ot.T)
 
     def linear_layers(self) -> list[nn.Linear]:
         """The Linear layers in order (ReLU after every one but the last)."""

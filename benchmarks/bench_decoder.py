@@ -1,0 +1,97 @@
+"""Decoder throughput: evaluations/s at batch 65,536 and the ratio to the GEMM roofline.
+
+The cpu preset decoder (k = 32: 36 -> 106 x 4 -> 3) through
+``codec.decode_preprocessed`` under ``torch.inference_mode`` (the fast path of
+`unibtf.model.decoder`), beside the plain reference (``Decoder._forward_reference``,
+nn.Sequential on the concatenated input), interleaved with the 2048^2 fp32 GEMM
+roofline. Ratio = 2 x macs_per_eval x evals/s / roofline FLOP/s. ``--sweep`` also times
+the fast path at several chunk sizes (how `FAST_CHUNK` was chosen); ``--compile``
+times ``torch.compile`` of the reference (compile time and steady rate).
+
+    .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
+    stats, write_json
+from unibtf.model import UniversalCodec, model_preset
+from unibtf.model.decoder import FAST_CHUNK
+
+BATCH = 65536
+SWEEP = (256, 512, 1024, 2048, 4096, 8192, 16384)
+
+
+def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    codec = UniversalCodec(model_preset("cpu", 32)).eval()
+    dec = codec.decoder
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(BATCH, 32, generator=g)
+    ls = torch.rand(BATCH, 2, generator=g) * 2 - 1
+    vs = torch.rand(BATCH, 2, generator=g) * 2 - 1
+    flops_per_eval = 2.0 * dec.macs_per_eval()
+    with torch.inference_mode():
+        kernels = {"fast (decode_preprocessed)": lambda: codec.decode_preprocessed(z, ls, vs),
+                   "reference (nn.Sequential)": lambda: dec._forward_reference(z, ls, vs)}
+        if sweep:
+            for c in SWEEP:
+                kernels[f"fast, chunk {c}"] = lambda c=c: dec._forward_fast(z, ls, vs, chunk=c)
+        compiled = None
+        if compile_:
+            t0 = time.perf_counter()
+            try:
+                compiled = torch.compile(dec._forward_reference, dynamic=False)
+                compiled(z, ls, vs)
+                compile_s = time.perf_counter() - t0
+                kernels["torch.compile (reference)"] = lambda: compiled(z, ls, vs)
+            except Exception as e:  # the compiler needs a C++ toolchain; report why not
+                compile_s = f"failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}"
+        times = interleaved(kernels, repeats, Roofline())
+        err = float((codec.decode_preprocessed(z, ls, vs)
+                     - dec._forward_reference(z, ls, vs)).abs().max())
+    roof = stats(times.pop("roofline_flops"))
+    res = {"machine": machine(threads), "batch": BATCH, "macs_per_eval": dec.macs_per_eval(),
+           "fast_chunk": FAST_CHUNK, "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
+           "kernels": {}}
+    for name, t in times.items():
+        evals = rate_stats(t, BATCH)
+        fl = rate_stats(t, BATCH * flops_per_eval)
+        res["kernels"][name] = {"evals_per_s": evals, "flops": fl,
+                                "ratio_to_roofline": fl["median"] / roof["median"]}
+    if compile_:
+        res["compile_seconds"] = compile_s
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common_arguments(ap, repeats=11)
+    ap.add_argument("--sweep", action="store_true", help="also time several chunk sizes")
+    ap.add_argument("--compile", action="store_true", help="also time torch.compile")
+    args = ap.parse_args()
+    repeats = args.repeats or (3 if args.quick else 11)
+    runs = [measure(t, repeats, args.sweep, args.compile) for t in args.threads]
+    for r in runs:
+        m = r["machine"]
+        print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
+              f"{m['threads']} threads, load {m['load_average_1_5_15']}")
+        print(f"roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; batch {BATCH}, "
+              f"{r['macs_per_eval']} MACs/eval; fast vs reference max |diff| "
+              f"{r['max_abs_diff_fast_vs_reference']:.2e}")
+        for name, k in r["kernels"].items():
+            print(f"  {name:28s} {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 2)}  "
+                  f"{k['flops']['median'] / 1e9:6.1f} GFLOP/s  ratio {k['ratio_to_roofline']:.2f}")
+        if "compile_seconds" in r:
+            print(f"  torch.compile: {r['compile_seconds']}")
+    write_json(args.json, {"runs": runs})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The decoder's fast inference path equals its plain reference (values), training still
+runs the reference (gradients), and the padded-weight cache follows weight changes."""
+
+import pytest
+import torch
+
+from unibtf.model import UniversalCodec, model_preset
+from unibtf.model.decoder import Decoder
+
+
+def _inputs(n, k=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(n, k, generator=g), torch.rand(n, 2, generator=g) * 2 - 1,
+            torch.rand(n, 2, generator=g) * 2 - 1)
+
+
+@pytest.fixture
+def codec():
+    torch.manual_seed(3)
+    return UniversalCodec(model_preset("cpu", 32)).eval()
+
+
+@pytest.mark.parametrize("n,chunk,workers", [(1, None, 1), (1000, 256, 1), (5000, 1024, 2),
+                                             (4099, 1000, 2), (9000, 512, 3)])
+def test_fast_path_values_equal_the_reference(codec, n, chunk, workers):
+    z, ls, vs = _inputs(n)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    with torch.inference_mode():
+        fast = codec.decoder._forward_fast(z, ls, vs, chunk=chunk, workers=workers)
+    assert fast.shape == (n, 3) and fast.is_contiguous()
+    assert (fast - ref).abs().max() <= 1e-6 * max(1.0, float(ref.abs().max()))
+    assert ref.abs().max() > 0.1  # a real signal, not zeros
+
+
+def test_public_calls_take_the_fast_path_and_match(codec, monkeypatch):
+    z, ls, vs = _inputs(3000)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    calls = []
+    orig = Decoder._forward_fast
+    monkeypatch.setattr(Decoder, "_forward_fast",
+                        lambda self, *a, **kw: calls.append(1) or orig(self, *a, **kw))
+    threads = torch.get_num_threads()
+    with torch.no_grad():
+        a = codec.decode_preprocessed(z, ls, vs)
+    with torch.inference_mode():
+        b = codec.decode_preprocessed(z, ls, vs)
+    assert len(calls) == 2 and torch.get_num_threads() == threads
+    torch.testing.assert_close(a, ref, rtol=0, atol=1e-6)
+    torch.testing.assert_close(b, ref, rtol=0, atol=1e-6)
+
+
+def test_gradients_go_through_the_reference_and_are_unchanged(codec):
+    z, ls, vs = _inputs(700)
+    z.requires_grad_(True)
+    out = codec.decode_preprocessed(z, ls, vs)
+    assert out.grad_fn is not None
+    (out * torch.linspace(-1, 1, 3)).sum().backward()
+    grads = [p.grad.clone() for p in codec.decoder.parameters()] + [z.grad.clone()]
+    codec.zero_grad()
+    z2 = z.detach().clone().requires_grad_(True)
+    ref = codec.decoder.net(torch.cat([z2, ls, vs], dim=-1))
+    (ref * torch.linspace(-1, 1, 3)).sum().backward()
+    for g, p in zip(grads, list(codec.decoder.parameters()) + [z2]):
+        torch.testing.assert_close(g, p.grad, rtol=0, atol=0)
+    torch.testing.assert_close(out.detach(), ref.detach(), rtol=0, atol=0)
+
+
+def test_cache_follows_weight_updates_and_state_dict_is_unchanged(codec):
+    keys = {k: tuple(v.shape) for k, v in codec.state_dict().items()}
+    z, ls, vs = _inputs(2500)
+    with torch.no_grad():
+        before = codec.decode_preprocessed(z, ls, vs)
+        opt = torch.optim.SGD(codec.parameters(), lr=0.1)
+        for p in codec.decoder.parameters():
+            p.grad = torch.ones_like(p)
+        with torch.enable_grad():
+            opt.step()
+        after = codec.decode_preprocessed(z, ls, vs)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    assert (after - before).abs().max() > 1e-2
+    torch.testing.assert_close(after, ref, rtol=0, atol=1e-5)
+    other = UniversalCodec(model_preset("cpu", 32)).eval()
+    other.load_state_dict(codec.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(other.decode_preprocessed(z, ls, vs), ref, rtol=0, atol=1e-5)
+    assert {k: tuple(v.shape) for k, v in codec.state_dict().items()} == keys
+
+
+def test_other_dtypes_and_tracing_use_the_reference(codec):
+    z, ls, vs = _inputs(64)
+    d = codec.decoder.double()
+    with torch.no_grad():
+        y = d(z.double(), ls.double(), vs.double())
+    assert y.dtype == torch.float64
+    torch.testing.assert_close(y, d.net(torch.cat([z, ls, vs], -1).double()))
