@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -49,18 +49,24 @@ def _default_material(texels: int, progress: bool):
 def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLike = "demo_out",
              texels: int = 32, latent_sizes=DEMO_LATENT_SIZES, with_custom: bool = False,
              eval_pairs: int | None = None, progress: bool = True,
-             log: Callable[[str], None] = print) -> DemoResult:
-    """Run the demo (module docstring); ``material`` None = the embedded default."""
+             log: Callable[[str], None] = print, codecs=None) -> DemoResult:
+    """Run the demo (module docstring); ``material`` None = the embedded default.
+
+    ``codecs``: universal codecs to use instead of the shipped weights (a list).
+    """
     from .evaluate.report import EvaluationConfig, evaluate_materials, open_material
     from .model.codec import load_default_codec
 
     t0 = time.perf_counter()
-    codecs = {}
-    for k in latent_sizes:
-        try:
-            codecs[k] = load_default_codec(k)
-        except UnibtfError as e:
-            log(f"note: {e}")
+    if codecs is not None:
+        codecs = {c.latent_size: c for c in codecs}
+    else:
+        codecs = {}
+        for k in latent_sizes:
+            try:
+                codecs[k] = load_default_codec(k)
+            except UnibtfError as e:
+                log(f"note: {e}")
     if not codecs:
         raise UnibtfError("the demo needs the shipped weights (src/unibtf/weights/cpu_k*.safetensors); "
                           "none of latent sizes " + ", ".join(map(str, latent_sizes)) + " is there")
@@ -75,8 +81,8 @@ def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLi
         + ", ".join(map(str, codecs)))
     main_k = 32 if 32 in codecs else max(codecs)
     config = EvaluationConfig(include_custom=with_custom, eval_pairs=eval_pairs,
-                              fig7_percents=(), fig7_latent_size=main_k)
-    config = replace(config, pca_budgets=("per_texel", "total"))
+                              fig7_percents=(), fig7_latent_size=main_k,
+                              pca_budgets=("per_texel", "total"))
     result = evaluate_materials([btf], codecs, out_dir, config, progress=progress, log=log)
     table_text = Path(result.paths["table_md"]).read_text()
     out = Path(out_dir).resolve()

@@ -56,14 +56,17 @@ class CustomNetworkConfig:
     """Decoder hidden layers (the universal model's)."""
     steps: int = 500
     """Training steps: the budget (about a minute on 2 cores at rings81)."""
-    batch: int = 16
+    batch: int = 32
     """Texels per step."""
-    loss_pairs: int = 256
+    loss_pairs: int = 128
     """Random pairs per step on which the loss is taken (all pairs feed the encoder)."""
-    lr: float = 2e-3
+    lr: float = 5e-3
     """Adam learning rate at step 0 (cosine decay to 5% of it)."""
     max_texels: int = 4096
     """Training texels: all of a small material, a seeded random subset of a large one."""
+    train_threads: int | None = 1
+    """torch CPU threads while training (None: leave torch's setting). Its ops are small:
+    on a shared 2-core machine 1 thread measured 5x faster per step than 2."""
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -155,6 +158,28 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
 
         steps = tqdm(steps, desc=f"custom network {btf.name or ''}".strip(), unit="step")
     net.train()
+    threads_before = torch.get_num_threads()
+    if c.train_threads:
+        torch.set_num_threads(int(c.train_threads))
+    try:
+        _train_steps(net, opt, sched, steps, y_all, dirs_l, dirs_v, c, gen, loss_pairs, losses)
+    finally:
+        torch.set_num_threads(threads_before)
+    net.eval()
+    record = {
+        "config": c.to_dict(),
+        "material": btf.name,
+        "texels": int(t_count),
+        "pairs": int(n),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
+    }
+    return net, record
+
+
+def _train_steps(net, opt, sched, steps, y_all, dirs_l, dirs_v, c, gen, loss_pairs, losses):
+    """The optimisation loop: encoder on all pairs, loss on ``loss_pairs`` random pairs."""
+    t_count, n = y_all.shape[0], y_all.shape[1]
     for _ in steps:
         tex = torch.randint(0, t_count, (c.batch,), generator=gen)
         y = y_all[tex]  # [B, n, 3]
@@ -170,13 +195,3 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
-    net.eval()
-    record = {
-        "config": c.to_dict(),
-        "material": btf.name,
-        "texels": int(t_count),
-        "pairs": int(n),
-        "seconds": round(time.perf_counter() - t0, 2),
-        "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
-    }
-    return net, record

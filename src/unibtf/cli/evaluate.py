@@ -34,8 +34,8 @@ class Evaluate:
     quick: bool = arg(False, help="small, fast run (64 texels x 512 pairs, 30 custom steps)")
     custom: bool = arg(True, help="train and score the custom network")
     custom_steps: int | None = arg(None, help="custom-network training steps (default 500)")
-    eval_pairs: int | None = arg(None, help="score a seeded random subset of this many pairs "
-                                            "(default: all measured pairs)")
+    eval_pairs: int | None = arg(None, help="score a seeded random subset of this many measured "
+                                            "pairs per texel (default 2048; 0 = all pairs)")
     max_texels: int | None = arg(None, help="score at most this many texels per material "
                                             "(default 4096; all of a smaller material)")
     fig7_texels: int | None = arg(None, help="texels per material for Fig. 7 (default 256)")

@@ -54,8 +54,10 @@ class EvaluationConfig:
     max_eval_texels: int = 4096
     """Texels scored per material: all when the material has at most this many, else a
     seeded random subset of this many."""
-    eval_pairs: int | None = None
-    """Pairs scored per texel: None = every measured pair; else a seeded random subset."""
+    eval_pairs: int | None = 2048
+    """Pairs scored per texel: a seeded random subset of this many measured pairs, the same
+    for every row (2048 of rings81's 6561: decoding every pair of 1024 texels costs ~17 s
+    per row on 2 cores); None or 0 = every measured pair."""
     pca_budgets: tuple[str, ...] = BUDGETS
     """PCA rows: ``per_texel`` and/or ``total`` storage."""
     include_custom: bool = True
@@ -137,7 +139,7 @@ def _eval_subset(btf: Btf, config: EvaluationConfig, salt: int):
     flat = np.arange(total) if total <= config.max_eval_texels else np.sort(
         rng.choice(total, config.max_eval_texels, replace=False))
     n = len(btf.sampling)
-    pairs = None if config.eval_pairs is None or config.eval_pairs >= n else np.sort(
+    pairs = None if not config.eval_pairs or config.eval_pairs >= n else np.sort(
         rng.choice(n, config.eval_pairs, replace=False))
     return flat, pairs
 
