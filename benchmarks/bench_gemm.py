@@ -42,7 +42,7 @@ def measure(threads: int, repeats: int, quick: bool) -> dict:
     torch.set_num_threads(threads)
     roof = Roofline()
     kernels = {}
-    for rows in (FAST_CHUNK, 65536):
+    for rows in ((FAST_CHUNK,) if quick else (FAST_CHUNK, 65536)):
         kernels.update(shape_kernels(rows))
     times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
     res = {"machine": machine(threads),

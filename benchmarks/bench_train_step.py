@@ -1,0 +1,148 @@
+"""Training-step throughput in the ``cpu`` configuration, its ratio to the GEMM roofline,
+and the speed-up over a naive step that runs the angular MLP once per texel.
+
+Data: two procedural materials (`unibtf.synth.make_material`, 16 x 16 texels) at
+rings81 (6,561 pairs) or UBO2014 (22,801 pairs), in an in-memory `MaterialSet`; model
+preset ``cpu`` + recipe ``cpu`` (batch 64, a 1024-pair encoder pool, 256 loss pairs
+per ABRDF, Adam, gradient clipping). One step = `TrainingSet.batch` + `step_inputs` +
+`TrainingObjective` forward + backward + clip + Adam step, exactly as `unibtf.train.loop`.
+
+FLOPs of a step: 3 x (forward FLOPs) for forward + backward, forward = 2 x MACs of the
+angular MLP on the P pool pairs, the pooling GEMMs (B x P x 3 x m), the encoder head
+(B x (3m x hidden + hidden x k)) and the decoder on B x L evaluations.
+
+Naive step (written here, for the speed-up factor): per ABRDF its own angular pass over
+the pool, its own pooling and head, then the same decoder and loss.
+
+    .venv/bin/python benchmarks/bench_train_step.py [--quick] [--threads 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import unibtf
+from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
+    stats, write_json
+from unibtf.model import UniversalCodec, model_preset
+from unibtf.synth import make_material
+from unibtf.train.data import MaterialSet, TrainingSet
+from unibtf.train.loop import TrainingObjective, step_inputs
+from unibtf.train.recipes import recipe
+
+SAMPLINGS = {6561: unibtf.Sampling.rings81, 22801: unibtf.Sampling.ubo2014}
+
+
+def training_set(n: int, rec) -> TrainingSet:
+    s = SAMPLINGS[n]()
+    btfs = [make_material(c, 1, texels=16, sampling=s) for c in ("fabric", "leather")]
+    materials, pre = MaterialSet.from_btfs(btfs, None)  # returns (set, fitted statistics)
+    return TrainingSet(materials, pre, rec, seed=0)
+
+
+def step_flops(codec: UniversalCodec, b: int, p: int, l: int) -> float:
+    c = codec.config
+    ang = sum(m.in_features * m.out_features for m in codec.angular.net
+              if isinstance(m, torch.nn.Linear))
+    head = 3 * c.angular_width * c.encoder_hidden + c.encoder_hidden * c.latent_size
+    macs = p * ang + b * p * 3 * c.angular_width + b * head + b * l * codec.decoder.macs_per_eval()
+    return 3 * 2.0 * macs
+
+
+class NaiveObjective(torch.nn.Module):
+    """The same loss, with the angular MLP run once per ABRDF (per texel)."""
+
+    def __init__(self, codec):
+        super().__init__()
+        self.codec = codec
+
+    def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
+        latents = []
+        for i in range(encoder_values.shape[0]):  # the naive way: a loop over texels
+            w = self.codec.angular_weights(encoder_inputs)  # [P, 3, m] for this texel alone
+            latents.append(self.codec.encode_preprocessed(encoder_values[i:i + 1], w,
+                                                          mask[i:i + 1]))
+        z = torch.cat(latents)  # [B, k]
+        b, l = targets.shape[:2]
+        pred = self.codec.decode_preprocessed(
+            z[:, None, :].expand(b, l, z.shape[1]).reshape(b * l, -1),
+            light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+        return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
+
+
+def make_step(objective, tset, rec, counter):
+    params = list(objective.parameters())
+    opt = torch.optim.Adam(params, lr=rec.lr)
+    spe = tset.steps_per_epoch()
+
+    def step():
+        s = counter[0]
+        counter[0] += 1
+        epoch, index = divmod(s, spe)
+        batch = tset.batch(s, epoch, index)
+        group = tset.train.groups[batch.group]
+        inputs = step_inputs(group, batch, torch.device("cpu"))
+        lp = group.n if batch.loss_pairs is None else batch.loss_pairs.shape[1]
+        loss = objective(*inputs, len(batch) * lp * 3)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, rec.grad_clip)
+        opt.step()
+    return step
+
+
+def measure(threads: int, n: int, repeats: int, naive_repeats: int) -> dict:
+    torch.set_num_threads(threads)
+    rec = recipe("cpu", texels_per_material=128)  # 2 x 128 texels = 4 full batches of 64
+    tset = training_set(n, rec)
+    torch.manual_seed(0)
+    codec = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).train()
+    naive_codec = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).train()
+    naive_codec.load_state_dict(codec.state_dict())
+    fast = make_step(TrainingObjective(codec), tset, rec, [0])
+    naive = make_step(NaiveObjective(naive_codec), tset, rec, [0])
+    b, p, l = rec.batch_size, rec.encoder_pairs, rec.loss_pairs
+    flops = step_flops(codec, b, p, l)
+    roof = Roofline()
+    times = interleaved({"step": fast}, repeats, roof, warmup=2)
+    naive_times = interleaved({"naive": naive}, naive_repeats, roof, warmup=0)
+    roof_all = stats(times.pop("roofline_flops") + naive_times.pop("roofline_flops"))
+    res = {"machine": machine(threads), "samples": n, "batch": b, "pool_pairs": p,
+           "loss_pairs": l, "flops_per_step": flops, "roofline_flops": roof_all}
+    for name, t in (("step", times["step"]), ("naive", naive_times["naive"])):
+        res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
+                     "samples_per_s": rate_stats(t, b * (p + l)),
+                     "flops": rate_stats(t, flops)}
+    res["step"]["ratio_to_roofline"] = res["step"]["flops"]["median"] / roof_all["median"]
+    res["speedup_over_naive"] = (res["naive"]["seconds"]["median"]
+                                 / res["step"]["seconds"]["median"])
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    common_arguments(ap, repeats=15)
+    ap.add_argument("--samples", type=int, nargs="+", default=[6561, 22801],
+                    choices=sorted(SAMPLINGS))
+    args = ap.parse_args()
+    repeats = args.repeats or (4 if args.quick else 15)
+    naive_repeats = 1 if args.quick else 2
+    runs = [measure(t, n, repeats, naive_repeats) for t in args.threads for n in args.samples]
+    for r in runs:
+        m = r["machine"]
+        print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
+              f"{m['threads']} threads, load {m['load_average_1_5_15']}")
+        s = r["step"]
+        print(f"n = {r['samples']}: roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
+              f"{r['flops_per_step'] / 1e9:.2f} GFLOP/step")
+        print(f"  step  {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
+              f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f}")
+        print(f"  naive {fmt_rate(r['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}  "
+              f"speed-up {r['speedup_over_naive']:.1f}x")
+    write_json(args.json, {"runs": runs})
+
+
+if __name__ == "__main__":
+    main()
