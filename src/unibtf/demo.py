@@ -48,9 +48,12 @@ def _default_material(texels: int, progress: bool):
 
 def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLike = "demo_out",
              texels: int = 32, latent_sizes=DEMO_LATENT_SIZES, with_custom: bool = False,
-             eval_pairs: int | None = None, progress: bool = True,
+             eval_pairs: int | None = 2048, progress: bool = True,
              log: Callable[[str], None] = print, codecs=None) -> DemoResult:
     """Run the demo (module docstring); ``material`` None = the embedded default.
+
+    ``eval_pairs``: pairs scored per texel (a seeded random subset, as `unibtf evaluate`
+    does by default; None or 0 = every measured pair).
 
     ``codecs``: universal codecs to use instead of the shipped weights (a list).
     """

@@ -290,7 +290,9 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
             mse = 1e4 * float(np.mean((y.astype(np.float64) - gt_y) ** 2))
             lin = float(np.mean((rgb.astype(np.float64) - gt_img) ** 2))
             tiles.append({"title": m.label, "rgb": rgb,
-                          "error": f"MSE x1e4 {mse:.3g}, PSNR {psnr_db(lin, peak):.1f} dB"})
+                          "error": f"MSE x1e4 {mse:.0f}, PSNR {psnr_db(lin, peak):.1f} dB"
+                          if mse >= 100 else
+                          f"MSE x1e4 {mse:.3g}, PSNR {psnr_db(lin, peak):.1f} dB"})
         sheet_rows.append({"material": name, "tiles": tiles})
         # latent maps of the main codec
         if config.write_latent_maps:
