@@ -1,0 +1,83 @@
+"""MODEL_CARD.md: the record that ships beside trained weights.
+
+`write_model_card` reads the training records that `UniversalCodec.save` stored in each
+model's JSON (command, data, recipe, steps, time, hardware, per-material validation
+MSE x 1e4) and writes them as one markdown page, so that shipped weights never travel
+without their measured validation figures and the command that produced them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from ..atomic import atomic_write_text
+from ..errors import UnibtfError
+
+__all__ = ["write_model_card", "model_card_markdown"]
+
+
+def _record(path: Path) -> dict:
+    p = Path(path)
+    p = (p / "model.json") if p.is_dir() else p.with_suffix(".json")
+    if not p.is_file():
+        raise UnibtfError(f"{p}: no model record (a codec is NAME.safetensors + NAME.json)")
+    record = json.loads(p.read_text())
+    record["_path"] = p
+    return record
+
+
+def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf shipped weights",
+                        preamble: str = "") -> str:
+    records = [_record(Path(m)) for m in models]
+    out = [f"# {title}", ""]
+    if preamble:
+        out += [preamble.strip(), ""]
+    names = []
+    for r in records:
+        t = r.get("training", {})
+        names.append(sorted(t.get("validation_mse_x1e4", {})))
+    materials = sorted(set().union(*names)) if names else []
+    # summary table
+    out += ["## Validation (held-out materials, never seen in training)", "",
+            "MSE x 10^4 on preprocessed values at all measured pairs (SPEC 2), "
+            "on the fixed random validation texels given per model.", ""]
+    header = ["model", "k", "steps", "epochs", "train min", *materials, "mean"]
+    out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in records:
+        t = r.get("training", {})
+        per = t.get("validation_mse_x1e4", {})
+        row = [r["_path"].stem, str(r["config"]["latent_size"]), str(t.get("steps", "")),
+               f"{t.get('epochs', 0):.1f}", f"{t.get('train_seconds', 0) / 60:.1f}"]
+        row += [f"{per[m]:.0f}" if m in per else "" for m in materials]
+        row.append(f"{t.get('final_validation_mse_x1e4', float('nan')):.0f}")
+        out.append("| " + " | ".join(row) + " |")
+    out.append("")
+    for r in records:
+        t = r.get("training", {})
+        out += [f"## {r['_path'].stem}", ""]
+        out += [f"- config: `{json.dumps(r['config'])}`",
+                f"- preprocessing: `{json.dumps(r['preprocessing'])}`",
+                f"- recipe: `{t.get('recipe', '')}` "
+                f"(`{json.dumps(t.get('recipe_fields', {}))}`)",
+                f"- data: `{t.get('database', '')}` (train split; validation = index 12 of "
+                f"each class)",
+                f"- steps {t.get('steps')}, epochs {t.get('epochs', 0):.2f}, training time "
+                f"{t.get('train_seconds', 0) / 60:.1f} min, stopped by time budget: "
+                f"{t.get('stopped_by_time_budget')}",
+                f"- final train L1 {t.get('final_train_loss_l1', float('nan')):.4f}, "
+                f"validation L1 {t.get('final_validation_l1', float('nan')):.4f}, "
+                f"validation MSE x 1e4 {t.get('final_validation_mse_x1e4', float('nan')):.1f} "
+                f"({t.get('validation_texels_per_material')} texels per material)",
+                f"- date {t.get('date', '')}, hardware: {t.get('hardware', '')}",
+                f"- command: `{t.get('command', '')}`", ""]
+    return "\n".join(out)
+
+
+def write_model_card(models: list[str | os.PathLike], out_path: str | os.PathLike,
+                     title: str = "unibtf shipped weights", preamble: str = "") -> Path:
+    """Write the model card for ``models`` (paths of saved codecs) to ``out_path``; atomic."""
+    out_path = Path(out_path)
+    atomic_write_text(out_path, model_card_markdown(models, title, preamble) + "\n")
+    return out_path

@@ -1,0 +1,20 @@
+from unibtf import UniversalCodec
+from unibtf.model import model_preset
+from unibtf.train.model_card import write_model_card
+
+
+def test_model_card_lists_every_model_and_material(tmp_path):
+    paths = []
+    for k, mse in ((8, {"fabric12": 1234.5, "wood12": 99.0}), (16, {"fabric12": 800.0})):
+        codec = UniversalCodec(model_preset("cpu", latent_size=k))
+        codec.save(tmp_path / f"cpu_k{k}.safetensors", extra={
+            "steps": 10 * k, "epochs": 1.5, "train_seconds": 120.0,
+            "validation_mse_x1e4": mse, "final_validation_mse_x1e4": sum(mse.values()) / len(mse),
+            "command": f"unibtf train db --latent-size {k}"})
+        paths.append(tmp_path / f"cpu_k{k}.safetensors")
+    card = write_model_card(paths, tmp_path / "MODEL_CARD.md").read_text()
+    rows = [l for l in card.splitlines() if l.startswith("| cpu_k")]
+    assert len(rows) == 2
+    assert "| cpu_k8 | 8 | 80 | 1.5 | 2.0 | 1234 | 99 | 667 |" in rows[0]
+    assert "| cpu_k16 | 16 | 160 |" in rows[1] and "| 800 |" in rows[1]
+    assert "unibtf train db --latent-size 16" in card
