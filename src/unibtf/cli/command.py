@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import inspect
+import re
 import typing
 from pathlib import Path
 
@@ -95,6 +96,7 @@ def add_to_parser(cls, parser: argparse.ArgumentParser) -> None:
 def description(cls) -> tuple[str, str]:
     doc = inspect.cleandoc(cls.__doc__ or "")
     first = " ".join(doc.split("\n\n", 1)[0].split()) if doc else ""
-    if ". " in first:
-        first = first.split(". ", 1)[0] + "."
+    parts = re.split(r"(?<!\bal)(?<!e\.g)\. (?=[A-Z])", first, maxsplit=1)
+    if len(parts) > 1:
+        first = parts[0] + "."
     return first, doc
