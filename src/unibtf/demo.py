@@ -48,7 +48,7 @@ def _default_material(texels: int, progress: bool):
 
 def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLike = "demo_out",
              texels: int = 32, latent_sizes=DEMO_LATENT_SIZES, with_custom: bool = False,
-             eval_pairs: int | None = 2048, progress: bool = True,
+             eval_pairs: int | None = 1024, progress: bool = True,
              log: Callable[[str], None] = print, codecs=None) -> DemoResult:
     """Run the demo (module docstring); ``material`` None = the embedded default.
 

@@ -25,7 +25,7 @@ class Demo:
     output: Path = arg(Path("demo_out"), help="output folder", short="-o")
     texels: int = arg(32, help="texel grid side of the generated default material")
     custom: bool = arg(False, help="also train and score the custom network (~1 min more)")
-    eval_pairs: int = arg(2048, help="score a seeded random subset of this many measured pairs "
+    eval_pairs: int = arg(1024, help="score a seeded random subset of this many measured pairs "
                                      "per texel (0 = all pairs)")
     progress: bool = arg(True, help="show progress bars")
 

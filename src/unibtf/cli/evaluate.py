@@ -35,7 +35,7 @@ class Evaluate:
     custom: bool = arg(True, help="train and score the custom network")
     custom_steps: int | None = arg(None, help="custom-network training steps (default 500)")
     eval_pairs: int | None = arg(None, help="score a seeded random subset of this many measured "
-                                            "pairs per texel (default 2048; 0 = all pairs)")
+                                            "pairs per texel (default 1024; 0 = all pairs)")
     max_texels: int | None = arg(None, help="score at most this many texels per material "
                                             "(default 4096; all of a smaller material)")
     fig7_texels: int | None = arg(None, help="texels per material for Fig. 7 (default 256)")

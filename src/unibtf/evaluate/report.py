@@ -54,10 +54,11 @@ class EvaluationConfig:
     max_eval_texels: int = 4096
     """Texels scored per material: all when the material has at most this many, else a
     seeded random subset of this many."""
-    eval_pairs: int | None = 2048
+    eval_pairs: int | None = 1024
     """Pairs scored per texel: a seeded random subset of this many measured pairs, the same
-    for every row (2048 of rings81's 6561: decoding every pair of 1024 texels costs ~17 s
-    per row on 2 cores); None or 0 = every measured pair."""
+    for every row (1024 of rings81's 6561: 3 million scored values per material; decoding
+    every pair of 1024 texels costs 17-60 s per row on 2 shared cores); None or 0 = every
+    measured pair."""
     pca_budgets: tuple[str, ...] = BUDGETS
     """PCA rows: ``per_texel`` and/or ``total`` storage."""
     include_custom: bool = True
