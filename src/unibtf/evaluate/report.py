@@ -351,6 +351,18 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
     if sources != 1:
         raise UnibtfError("name the materials one way: BTF files, --db DIR (its validation "
                           "split) or --synth (the 7 held-out procedural materials)")
+    if models:
+        codecs = [UniversalCodec.load(m) for m in models]
+    else:
+        codecs = []
+        for k in latent_sizes:
+            try:
+                codecs.append(load_default_codec(int(k)))
+            except UnibtfError as e:
+                log(f"note: skipping k = {k}: {e}")
+    if not codecs:
+        raise UnibtfError("no universal codec to evaluate: the shipped weights of k = "
+                          + ", ".join(map(str, latent_sizes)) + " are missing; pass --model FILE")
     if btfs:
         materials = list(btfs)
     elif db:
@@ -362,15 +374,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
         log(f"generating the 7 held-out procedural materials at {synth_texels} x {synth_texels} ...")
         materials = [synth_mod.make_material(c, 12, texels=synth_texels, sampling=Sampling.rings81())
                      for c in HELD_OUT_CLASSES]
-    if models:
-        codecs = [UniversalCodec.load(m) for m in models]
-    else:
-        codecs = []
-        for k in latent_sizes:
-            try:
-                codecs.append(load_default_codec(int(k)))
-            except UnibtfError as e:
-                log(f"note: skipping k = {k}: {e}")
     config = quick_config() if quick else EvaluationConfig()
     if not custom:
         config = replace(config, include_custom=False)
