@@ -19,8 +19,7 @@ import time
 import numpy as np
 import torch
 
-from ..baselines.custom_network import (CustomNetworkConfig, material_training_values,
-                                        train_custom_network)
+from ..baselines.custom_network import CustomNetworkConfig, train_custom_network
 from ..baselines.pca import PcaModel, components_for_budget, fit_material_pca
 from ..btf import Btf
 from ..encode import decode_at_pairs, default_chunk_texels, encode_btf
