@@ -102,10 +102,10 @@ def encode_btf(codec, btf: Btf, chunk_texels: int | None = None, pairs=None,
     for start in _progress(starts, len(starts), f"encode {btf.name or 'btf'}", progress):
         flat = np.arange(start, min(total_texels, start + chunk_texels), dtype=np.int64)
         vals = _read_chunk(btf, flat, idx)  # [B, n, 3]
-        v = torch.from_numpy(np.ascontiguousarray(vals)).to(device)
+        v = torch.tensor(vals, dtype=torch.float32, device=device)  # own copy: log in place
         v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}",
                          clamp_negative=clamp_negative)
-        z = codec.encode_preprocessed(codec.preprocess(v), weights)  # [B, k]
+        z = codec.encode_linear(v, weights)  # [B, k]
         out[flat[0]:flat[-1] + 1] = z.cpu().numpy()
     return out.reshape(btf.height, btf.width, codec.latent_size)
 

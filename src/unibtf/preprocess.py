@@ -35,14 +35,19 @@ def check_values(values, what: str = "values", clamp_negative: bool = False):
     Returns the (possibly clamped) values, numpy or torch as given.
     """
     is_np = isinstance(values, np.ndarray)
+    if values.size == 0 if is_np else values.numel() == 0:
+        return values
+    # one pass in the common case: min and max carry NaN (it propagates), Inf and negatives
     if is_np:
-        finite = np.isfinite(values).all()
-        neg = int((values < 0).sum()) if finite else 0
+        lo, hi = float(np.min(values)), float(np.max(values))
     else:
         import torch
 
-        finite = bool(torch.isfinite(values).all())
-        neg = int((values < 0).sum()) if finite else 0
+        lo, hi = (float(t) for t in torch.aminmax(values))
+    finite = np.isfinite(lo) and np.isfinite(hi)
+    neg = 0
+    if finite and lo < 0:
+        neg = int((values < 0).sum())
     if not finite:
         raise UnibtfError(f"{what} contain NaN or Inf; fix or mask the measurements first")
     if neg:

@@ -134,6 +134,18 @@ class UniversalCodec(nn.Module):
         """y [B, n, 3] preprocessed, weights [n, 3, m], mask [B, n] -> latents [B, k]."""
         return self.head(pool_features(y, weights, mask))
 
+    def encode_linear(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """Linear-RGB values [B, n, 3] (a tensor this call may overwrite) -> latents [B, k].
+
+        The pooling is linear in ``y = (log(x + eps) - mu) / sigma``, so the log is taken
+        and centred in place (centred values keep the float32 pooling sum accurate) and
+        1 / sigma is applied to the small [B, 3, m] features instead of every value:
+        ``mean(y A) = mean((log(x + eps) - mu) A) / sigma``.
+        """
+        pre = self.preprocessing
+        centred = values.add_(pre.eps).log_().sub_(pre.mu)  # [B, n, 3]
+        return self.head(pool_features(centred, weights) / pre.sigma)
+
     def decode_preprocessed(self, latents: torch.Tensor, light_s: torch.Tensor,
                             view_s: torch.Tensor) -> torch.Tensor:
         """latents [N, k], light_s/view_s [N, 2] -> preprocessed RGB [N, 3]."""
@@ -168,8 +180,8 @@ class UniversalCodec(nn.Module):
         weights = self.angular_weights(self.direction_inputs(light, view, self.device))
         out = torch.empty((v.shape[0], self.latent_size), dtype=torch.float32, device=self.device)
         for s in range(0, v.shape[0], chunk_texels):
-            y = self.preprocess(v[s:s + chunk_texels])
-            out[s:s + chunk_texels] = self.encode_preprocessed(y, weights)
+            chunk = v[s:s + chunk_texels].clone()  # encode_linear works in place
+            out[s:s + chunk_texels] = self.encode_linear(chunk, weights)
         return out.cpu().numpy() if is_np else out
 
     @torch.inference_mode()
