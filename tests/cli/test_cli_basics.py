@@ -32,3 +32,20 @@ def test_bad_input_is_one_line_naming_the_file(tmp_path, make):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and path.name in lines[0] and "Traceback" not in r.stderr
+
+
+def test_info_describes_codecs_and_latent_maps(tmp_path, capsys):
+    import numpy as np
+
+    from unibtf import UniversalCodec
+    from unibtf.latent_io import write_latents
+    from unibtf.model import model_preset
+
+    UniversalCodec(model_preset("cpu", latent_size=8)).save(tmp_path / "m.safetensors")
+    assert main(["info", str(tmp_path / "m.safetensors")]) == 0
+    out = capsys.readouterr().out
+    assert "unibtf codec" in out and "latent_size: 8" in out
+    write_latents(tmp_path / "lat.npy", np.full((3, 4, 8), 0.25, np.float32))
+    assert main(["info", str(tmp_path / "lat.npy")]) == 0
+    out = capsys.readouterr().out
+    assert "3 x 4 texels x k = 8" in out and "[0.25, 0.25]" in out

@@ -11,19 +11,20 @@ from .command import arg, command
 @command("info")
 class Info:
     """Describe a BTF file or folder (any supported format): format variant, texel grid,
-    sampling, value range and metadata.
+    sampling, value range and metadata; also saved codecs and latent-map files.
 
     Example: unibtf info data/db/fabric12.h5
     """
 
     path: Path = arg(help="BTF file or folder (container .h5, UBO2014 .btf, UBO2003 zip, "
-                          "UTIA folder)", positional=True)
+                          "UTIA folder), a codec (.safetensors/.json) or latent maps "
+                          "(.exr/.npy/.safetensors)", positional=True)
     json: bool = arg(False, help="print JSON instead of text")
 
     def main(self) -> int:
-        from ..formats import describe
+        from ..describe import describe_file
 
-        info = describe(self.path)
+        info = describe_file(self.path)
         if self.json:
             print(json.dumps(info, indent=2, default=str))
         else:
