@@ -19,7 +19,7 @@ class Evaluate:
     Materials: BTF files, or --db DIR (its validation split), or --synth (the 7 held-out
     procedural materials generated on the fly).
 
-    Example: unibtf evaluate --db /work/data/db -o eval_out
+    Example: unibtf evaluate --db data/db -o eval_out
     """
 
     btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",
