@@ -22,7 +22,7 @@ class Info:
     json: bool = arg(False, help="print JSON instead of text")
 
     def main(self) -> int:
-        from ..describe import describe_file
+        from ..file_info import describe_file
 
         info = describe_file(self.path)
         if self.json:
