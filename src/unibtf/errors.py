@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["UnibtfError", "BtfFormatError", "SamplingError"]
+__all__ = ["UnibtfError", "BtfFormatError", "SamplingError", "check_known_keys"]
 
 
 class UnibtfError(Exception):
@@ -43,3 +43,12 @@ class BtfFormatError(UnibtfError, ValueError):
         if offset is not None:
             where = f"{where} (at byte {offset})"
         super().__init__(f"{where}: {problem}")
+
+
+def check_known_keys(given, known, where: str | None, what: str) -> None:
+    """Raise `UnibtfError` naming ``where`` (a file) when ``given`` has keys outside
+    ``known``: configuration records never silently ignore a misspelt key."""
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        prefix = f"{where}: " if where else ""
+        raise UnibtfError(f"{prefix}unknown {what} {unknown}; known: {sorted(known)}")

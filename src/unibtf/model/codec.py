@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ..atomic import atomic_output, atomic_write_text
-from ..errors import UnibtfError
+from ..errors import UnibtfError, check_known_keys
 from ..preprocess import LogStandardize, check_values
 from ..sampling import stereographic
 from .angular import AngularMLP
@@ -58,10 +58,7 @@ class CodecConfig:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<config>") -> "CodecConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise UnibtfError(f"{source}: unknown codec config keys {unknown}; known: {sorted(names)}")
+        check_known_keys(d, {f.name for f in dataclasses.fields(cls)}, source, "codec config keys")
         return cls(**{k: int(v) for k, v in d.items()})
 
 
@@ -239,10 +236,8 @@ class UniversalCodec(nn.Module):
             record = json.loads(json_path.read_text())
         except json.JSONDecodeError as e:
             raise UnibtfError(f"{json_path}: not valid JSON ({e})") from None
-        known = {"format", "version", "config", "preprocessing", "training"}
-        unknown = sorted(set(record) - known)
-        if unknown:
-            raise UnibtfError(f"{json_path}: unknown keys {unknown}; known: {sorted(known)}")
+        check_known_keys(record, {"format", "version", "config", "preprocessing", "training"},
+                         json_path, "keys")
         if record.get("format") != CODEC_FORMAT or record.get("version") != CODEC_VERSION:
             raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} v{CODEC_VERSION} record")
         config = CodecConfig.from_dict(record["config"], source=str(json_path))

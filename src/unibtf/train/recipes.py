@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, replace
 
-from ..errors import UnibtfError
+from ..errors import UnibtfError, check_known_keys
 
 __all__ = ["TrainRecipe", "RECIPES", "recipe"]
 
@@ -105,10 +105,7 @@ class TrainRecipe:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<recipe>") -> "TrainRecipe":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise UnibtfError(f"{source}: unknown recipe keys {unknown}; known: {sorted(names)}")
+        check_known_keys(d, {f.name for f in dataclasses.fields(cls)}, source, "recipe keys")
         return cls(**d)
 
 
@@ -137,8 +134,6 @@ def recipe(name: str | TrainRecipe = "cpu", **overrides) -> TrainRecipe:
         except KeyError:
             raise UnibtfError(f"unknown training recipe {name!r}; choose one of "
                               f"{sorted(RECIPES)}") from None
-    names = {f.name for f in dataclasses.fields(TrainRecipe)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise UnibtfError(f"unknown recipe overrides {unknown}; known: {sorted(names)}")
+    check_known_keys(overrides, {f.name for f in dataclasses.fields(TrainRecipe)}, None,
+                     "recipe overrides")
     return replace(base, **overrides) if overrides else base
