@@ -12,9 +12,12 @@ angular MLP on the P pool pairs, the pooling GEMMs (B x P x 3 x m), the encoder 
 (B x (3m x hidden + hidden x k)) and the decoder on B x L evaluations.
 
 Naive step (written here, for the speed-up factor): per ABRDF its own angular pass over
-the pool, its own pooling and head, then the same decoder and loss.
+the pool, its own pooling and head, then the same decoder and loss. Autograd step: the
+shipped step with the decoder's loss through plain autograd
+(`reference_decoder_l1_loss`) instead of the fused chunked pass (the fused pass's
+speed-up). ``--sweep`` also times the fused pass's chunk sizes (rows per chunk).
 
-    .venv/bin/python benchmarks/bench_train_step.py [--quick] [--threads 1 2]
+    .venv/bin/python benchmarks/bench_train_step.py [--quick] [--threads 1 2] [--sweep]
 """
 
 from __future__ import annotations
@@ -27,9 +30,11 @@ import unibtf
 from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
     stats, write_json
 from unibtf.model import UniversalCodec, model_preset
+from unibtf.model.decoder_training import TRAIN_CHUNK, decoder_l1_loss, \
+    reference_decoder_l1_loss
 from unibtf.synth import make_material
 from unibtf.train.data import MaterialSet, TrainingSet
-from unibtf.train.loop import TrainingObjective, step_inputs
+from unibtf.train.loop import TrainingObjective, make_optimizer, step_inputs
 from unibtf.train.recipes import recipe
 
 SAMPLINGS = {6561: unibtf.Sampling.rings81, 22801: unibtf.Sampling.ubo2014}
@@ -65,16 +70,36 @@ class NaiveObjective(torch.nn.Module):
             latents.append(self.codec.encode_preprocessed(encoder_values[i:i + 1], w,
                                                           mask[i:i + 1]))
         z = torch.cat(latents)  # [B, k]
-        b, l = targets.shape[:2]
-        pred = self.codec.decode_preprocessed(
-            z[:, None, :].expand(b, l, z.shape[1]).reshape(b * l, -1),
-            light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
-        return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
+        return decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets, normaliser)
+
+
+class AutogradDecoderObjective(TrainingObjective):
+    """The shipped objective with the decoder's loss through plain autograd."""
+
+    def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
+        w = self.codec.angular_weights(encoder_inputs)
+        z = self.codec.encode_preprocessed(encoder_values, w, mask)
+        return reference_decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets,
+                                         normaliser)
+
+
+class ChunkedObjective(TrainingObjective):
+    """The shipped objective with another chunk size of the fused decoder pass."""
+
+    def __init__(self, codec, chunk):
+        super().__init__(codec)
+        self.chunk = chunk
+
+    def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
+        w = self.codec.angular_weights(encoder_inputs)
+        z = self.codec.encode_preprocessed(encoder_values, w, mask)
+        return decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets, normaliser,
+                               chunk=self.chunk)
 
 
 def make_step(objective, tset, rec, counter):
     params = list(objective.parameters())
-    opt = torch.optim.Adam(params, lr=rec.lr)
+    opt = make_optimizer(params, rec)
     spe = tset.steps_per_epoch()
 
     def step():
@@ -93,31 +118,41 @@ def make_step(objective, tset, rec, counter):
     return step
 
 
-def measure(threads: int, n: int, repeats: int, naive_repeats: int) -> dict:
+def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool) -> dict:
     torch.set_num_threads(threads)
     rec = recipe("cpu", texels_per_material=128)  # 2 x 128 texels = 4 full batches of 64
     tset = training_set(n, rec)
     torch.manual_seed(0)
-    codec = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).train()
-    naive_codec = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).train()
-    naive_codec.load_state_dict(codec.state_dict())
-    fast = make_step(TrainingObjective(codec), tset, rec, [0])
-    naive = make_step(NaiveObjective(naive_codec), tset, rec, [0])
+    state = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).state_dict()
+
+    def codec():
+        c = UniversalCodec(model_preset("cpu", 32), tset.preprocessing).train()
+        c.load_state_dict(state)
+        return c
+
+    steps = {"step": make_step(TrainingObjective(codec()), tset, rec, [0]),
+             "autograd": make_step(AutogradDecoderObjective(codec()), tset, rec, [0])}
+    if sweep:
+        for chunk in (512, 1024, 2048, 4096, 8192):
+            steps[f"chunk {chunk}"] = make_step(ChunkedObjective(codec(), chunk), tset, rec, [0])
+    naive = make_step(NaiveObjective(codec()), tset, rec, [0])
     b, p, l = rec.batch_size, rec.encoder_pairs, rec.loss_pairs
-    flops = step_flops(codec, b, p, l)
+    flops = step_flops(codec(), b, p, l)
     roof = Roofline()
-    times = interleaved({"step": fast}, repeats, roof, warmup=2)
+    times = interleaved(steps, repeats, roof, warmup=2)
     naive_times = interleaved({"naive": naive}, naive_repeats, roof, warmup=0)
     roof_all = stats(times.pop("roofline_flops") + naive_times.pop("roofline_flops"))
     res = {"machine": machine(threads), "samples": n, "batch": b, "pool_pairs": p,
-           "loss_pairs": l, "flops_per_step": flops, "roofline_flops": roof_all}
-    for name, t in (("step", times["step"]), ("naive", naive_times["naive"])):
+           "loss_pairs": l, "flops_per_step": flops, "roofline_flops": roof_all,
+           "train_chunk": TRAIN_CHUNK}
+    for name, t in list(times.items()) + [("naive", naive_times["naive"])]:
         res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
                      "samples_per_s": rate_stats(t, b * (p + l)),
                      "flops": rate_stats(t, flops)}
-    res["step"]["ratio_to_roofline"] = res["step"]["flops"]["median"] / roof_all["median"]
-    res["speedup_over_naive"] = (res["naive"]["seconds"]["median"]
-                                 / res["step"]["seconds"]["median"])
+        res[name]["ratio_to_roofline"] = res[name]["flops"]["median"] / roof_all["median"]
+    step_s = res["step"]["seconds"]["median"]
+    res["speedup_over_naive"] = res["naive"]["seconds"]["median"] / step_s
+    res["speedup_over_autograd_decoder"] = res["autograd"]["seconds"]["median"] / step_s
     return res
 
 
@@ -126,21 +161,26 @@ def main():
     common_arguments(ap, repeats=15)
     ap.add_argument("--samples", type=int, nargs="+", default=[6561, 22801],
                     choices=sorted(SAMPLINGS))
+    ap.add_argument("--sweep", action="store_true",
+                    help="also time the fused decoder pass at other chunk sizes")
     args = ap.parse_args()
     repeats = args.repeats or (4 if args.quick else 15)
     naive_repeats = 1 if args.quick else 2
-    runs = [measure(t, n, repeats, naive_repeats) for t in args.threads for n in args.samples]
+    runs = [measure(t, n, repeats, naive_repeats, args.sweep)
+            for t in args.threads for n in args.samples]
     for r in runs:
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        s = r["step"]
         print(f"n = {r['samples']}: roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
               f"{r['flops_per_step'] / 1e9:.2f} GFLOP/step")
-        print(f"  step  {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
-              f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f}")
+        for name in [k for k in r if k == "step" or k == "autograd" or k.startswith("chunk ")]:
+            s = r[name]
+            print(f"  {name:10s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
+                  f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f}")
         print(f"  naive {fmt_rate(r['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}  "
-              f"speed-up {r['speedup_over_naive']:.1f}x")
+              f"speed-up {r['speedup_over_naive']:.1f}x; fused decoder pass speed-up "
+              f"{r['speedup_over_autograd_decoder']:.2f}x")
     write_json(args.json, {"runs": runs})
 
 

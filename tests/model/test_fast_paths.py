@@ -86,6 +86,29 @@ def test_cache_follows_weight_updates_and_state_dict_is_unchanged(codec):
     assert {k: tuple(v.shape) for k, v in codec.state_dict().items()} == keys
 
 
+@pytest.mark.parametrize("update", ["fused_adam", "data_write"])
+def test_cache_follows_updates_that_leave_version_counters_alone(codec, update):
+    z, ls, vs = _inputs(2500)
+    with torch.no_grad():
+        before = codec.decode_preprocessed(z, ls, vs)
+    params = list(codec.decoder.parameters())
+    versions = [p._version for p in params]
+    if update == "fused_adam":
+        opt = torch.optim.Adam(params, lr=0.05, fused=True)
+        for p in params:
+            p.grad = torch.ones_like(p)
+        opt.step()
+    else:
+        for p in params:
+            p.data.mul_(1.1)
+    assert [p._version for p in params] == versions  # the case a version key would miss
+    with torch.no_grad():
+        after = codec.decode_preprocessed(z, ls, vs)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    assert (after - before).abs().max() > 1e-2
+    torch.testing.assert_close(after, ref, rtol=0, atol=1e-5)
+
+
 def test_other_dtypes_and_tracing_use_the_reference(codec):
     z, ls, vs = _inputs(64)
     d = codec.decoder.double()

@@ -69,6 +69,28 @@ def test_batches_are_a_function_of_seed_and_step(tiny_database):
         not torch.equal(x.encoder_pairs, z.encoder_pairs)
 
 
+def test_loss_pairs_and_masks_are_uniform_over_pairs_and_rows():
+    """Windows of one permutation per step: every pair (every pool entry) is drawn equally
+    often, each row's subset is distinct, and rows differ from one another."""
+    from unibtf.train.data import _subset_mask, _window_pairs
+
+    g = torch.Generator().manual_seed(0)
+    n, count, b, steps = 49, 16, 16, 400
+    hits = torch.zeros(n)
+    for _ in range(steps):
+        lp = _window_pairs(b, n, count, g)
+        assert lp.shape == (b, count) and all(r.unique().numel() == count for r in lp)
+        hits += torch.bincount(lp.flatten(), minlength=n)
+    expected = steps * b * count / n
+    assert (hits - expected).abs().max() < 0.1 * expected  # ~6 sigma for a binomial
+    masks = torch.stack([_subset_mask(b, 20, 0.2, 1.0, g) for _ in range(steps)])  # [S, B, P]
+    kept = masks.sum(dim=2)
+    assert kept.min() >= 4 and kept.max() <= 20
+    per_entry = masks.mean(dim=(0, 1))  # each pool entry kept equally often (~0.6)
+    assert (per_entry - per_entry.mean()).abs().max() < 0.03
+    assert not all(torch.equal(masks[0, 0], masks[0, i]) for i in range(1, b))
+
+
 def test_paper_masks_cover_20_to_100_percent_of_all_pairs(tiny_database):
     tset = TrainingSet.from_database(tiny_database, recipe("paper"))
     fractions = torch.cat([tset.batch(s, 0, s).mask.mean(dim=1) for s in range(8)])

@@ -16,8 +16,11 @@ Two implementations of one function:
   about 1.5x faster on 16-aligned widths, and zero columns add exact zeros, so the
   results equal the reference to float rounding); the 3-wide output layer runs as
   ``W @ h^T``. The padded weight copies are cached and rebuilt whenever a parameter
-  changes (its storage or version counter). With several torch threads the rows are
-  split over Python threads running single-threaded GEMMs (see `_forward_fast`).
+  changes value. With several torch threads the rows are split over Python threads
+  running single-threaded GEMMs (`row_threads`).
+
+Training does not differentiate through either: the step's loss runs the decoder's
+forward and backward fused, on the same padded weights (`decoder_training`).
 
 The chunk size (`FAST_CHUNK` rows) was chosen by measurement: see
 ``benchmarks/bench_decoder.py --sweep``.
@@ -25,10 +28,10 @@ The chunk size (`FAST_CHUNK` rows) was chosen by measurement: see
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import torch
 from torch import nn
+
+from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["Decoder"]
 
@@ -53,7 +56,7 @@ class Decoder(nn.Module):
             mods += [nn.Linear(a, b), nn.ReLU()]
         mods.append(nn.Linear(dims[-1], 3))
         self.net = nn.Sequential(*mods)
-        self._fast_cache: tuple | None = None  # (key, [(W^T padded [in, out], bias [out])])
+        self._fast_cache: tuple | None = None  # (parameter snapshot, padded weights)
 
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
@@ -78,15 +81,22 @@ class Decoder(nn.Module):
         return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
                    for t in inputs) and w.dtype == torch.float32
 
-    def _fast_weights(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def _fast_weights(self, cached: bool = True) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per hidden layer (W^T zero-padded to [in', out'], bias padded to [out']); for
         the output layer (W [3, in'], bias [3, 1]): it runs as W @ h^T, since a GEMM with
-        3 output columns is 4x slower than one with 3 output rows. Cached."""
+        3 output columns is 4x slower than one with 3 output rows.
+
+        Cached (``cached=True``) against a snapshot of the parameters' *values*: version
+        counters miss updates (the fused Adam kernel and ``p.data`` writes leave them
+        unchanged), a comparison of ~50k floats does not (~20 us per call)."""
         layers = self.linear_layers()
-        key = tuple((p.data_ptr(), p._version, p.device) for l in layers
-                    for p in (l.weight, l.bias))
-        if self._fast_cache is not None and self._fast_cache[0] == key:
-            return self._fast_cache[1]
+        params = [p for l in layers for p in (l.weight, l.bias)]
+        if cached and self._fast_cache is not None:
+            snapshot, weights = self._fast_cache
+            if len(snapshot) == len(params) and all(
+                    s.shape == p.shape and s.device == p.device and s.dtype == p.dtype
+                    and torch.equal(s, p.detach()) for s, p in zip(snapshot, params)):
+                return weights
         out = []
         with torch.no_grad():
             for i, layer in enumerate(layers):
@@ -102,7 +112,8 @@ class Decoder(nn.Module):
                 b = layer.bias.new_zeros(_padded(o))
                 b[:o] = layer.bias.detach()
                 out.append((wt, b))
-        self._fast_cache = (key, out)
+        if cached:
+            self._fast_cache = ([p.detach().clone() for p in params], out)
         return out
 
     def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
@@ -124,23 +135,9 @@ class Decoder(nn.Module):
             self._fast_rows(latents, light_s, view_s, out, chunk)
             return out
         weights = self._fast_weights()  # built once, before the threads share it
-        bounds = [n * i // workers for i in range(workers + 1)]
-        inference = torch.is_inference_mode_enabled()
-
-        def part(i: int) -> None:
-            a, b = bounds[i], bounds[i + 1]
-            with (torch.inference_mode() if inference else torch.no_grad()):
-                self._fast_rows(latents[a:b], light_s[a:b], view_s[a:b], out[a:b], chunk,
-                                weights)
-
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with ThreadPoolExecutor(workers) as pool:
-                for f in [pool.submit(part, i) for i in range(workers)]:
-                    f.result()
-        finally:
-            torch.set_num_threads(threads)
+        run_row_parts(lambda a, b: self._fast_rows(latents[a:b], light_s[a:b], view_s[a:b],
+                                                   out[a:b], chunk, weights),
+                      split_bounds(n, workers))
         return out
 
     def _fast_rows(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,

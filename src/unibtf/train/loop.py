@@ -31,13 +31,15 @@ from torch import nn
 
 from ..errors import UnibtfError
 from ..model.codec import CodecConfig, UniversalCodec
+from ..model.decoder_training import decoder_l1_loss
 from ..model.presets import model_preset
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_rng_states, save_checkpoint
 from .data import Batch, MaterialSet, SamplingGroup, TrainingSet
 from .distributed import DistributedContext
 from .recipes import TrainRecipe, recipe as make_recipe
 
-__all__ = ["train", "TrainingObjective", "step_inputs", "validate", "LearningRateSchedule"]
+__all__ = ["train", "TrainingObjective", "step_inputs", "make_optimizer", "validate",
+           "LearningRateSchedule"]
 
 _PROBE_STEPS = 30
 """Steps timed before fixing the cosine horizon of a time-budgeted run."""
@@ -74,12 +76,19 @@ class TrainingObjective(nn.Module):
         light_s, view_s [B, L, 2]; targets [B, L, 3] -> sum |pred - target| / normaliser."""
         weights = self.codec.angular_weights(encoder_inputs)  # [P, 3, m], once per step
         latents = self.codec.encode_preprocessed(encoder_values, weights, mask)  # [B, k]
-        b, l = targets.shape[:2]
-        k = latents.shape[1]
-        pred = self.codec.decode_preprocessed(
-            latents[:, None, :].expand(b, l, k).reshape(b * l, k),
-            light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))  # [B*L, 3]
-        return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
+        # the decoder's forward + backward run fused, chunk by chunk (float32 CPU)
+        return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
+                               normaliser)
+
+
+def make_optimizer(params, rec: TrainRecipe) -> torch.optim.Optimizer:
+    """The recipe's optimiser over ``params``: SGD, or Adam with its fused kernel (one
+    pass over all parameters; measured 0.5 ms vs 1.3-1.6 ms per ``cpu`` step)."""
+    params = list(params)
+    if rec.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=rec.lr)
+    fused = all(p.dtype.is_floating_point and p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=rec.lr, fused=fused or None)
 
 
 def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
@@ -255,10 +264,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     objective = TrainingObjective(codec).to(dev)
     wrapped = ctx.wrap(objective, dev)
     params = list(objective.parameters())
-    if rec.optimizer == "sgd":
-        opt = torch.optim.SGD(params, lr=rec.lr)
-    else:
-        opt = torch.optim.Adam(params, lr=rec.lr)
+    opt = make_optimizer(params, rec)
     if steps is not None:
         max_steps = int(steps)
     elif epochs is not None:

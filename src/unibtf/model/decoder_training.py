@@ -1,0 +1,196 @@
+"""The decoder's training loss and its gradient in one chunked pass (float32 CPU).
+
+`decoder_l1_loss(decoder, latents, light_s, view_s, targets, normaliser)` is
+``sum |decoder(latent_b, l, v) - target| / normaliser`` over B ABRDFs x L pairs, the
+loss of every training step; it is where a CPU step spends ~80 % of its FLOPs. Plain
+autograd runs the 5-layer MLP forward over all B x L rows, stores every activation
+(B x L x 106 x 4 layers, far beyond the caches), then runs the backward over them with
+106-wide (unaligned) GEMMs. Here the forward *and* the backward of the decoder run
+together, a few ABRDFs at a time, on activations that stay in cache:
+
+- per chunk: forward through the zero-padded weights of `Decoder._fast_weights`
+  (106 -> 112, exact zeros), the L1 loss and its sign gradient, then the backward
+  through the same buffers (``threshold_backward`` for ReLU), the weight gradients
+  accumulated with ``addmm`` into padded accumulators;
+- the latent gradient is the per-ABRDF sum of the first layer's input gradient, taken
+  as (row sums of dH1 per ABRDF) @ W1[:, :k] instead of a GEMM per row;
+- with several torch threads the ABRDFs are split over Python threads, each with its
+  own accumulators (`row_threads`), summed in a fixed order: deterministic for a given
+  thread count.
+
+The gradients are computed in the forward and handed to autograd by a custom
+``Function`` whose backward scales them by the incoming gradient, so the encoder, the
+angular MLP, DDP's hooks and the optimiser see ordinary ``.grad`` values. Same loss and
+gradients as autograd through `Decoder._forward_reference` to float rounding (tested).
+Other devices, dtypes, tracing and double backward use the reference.
+
+Chunk size: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .decoder import Decoder
+from .row_threads import run_row_parts, split_bounds
+
+__all__ = ["decoder_l1_loss", "TRAIN_CHUNK"]
+
+TRAIN_CHUNK = 2048
+"""Target rows (ABRDFs x pairs) per chunk of the fused pass."""
+
+_threshold_backward = torch.ops.aten.threshold_backward.grad_input
+
+
+def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tensor,
+                    view_s: torch.Tensor, targets: torch.Tensor, normaliser: float,
+                    chunk: int | None = None, workers: int | None = None) -> torch.Tensor:
+    """latents [B, k]; light_s, view_s [B, L, 2]; targets [B, L, 3] (preprocessed) ->
+    scalar ``sum |pred - target| / normaliser``, differentiable in latents and the
+    decoder's parameters."""
+    if not _fused_applies(decoder, latents, light_s, view_s, targets):
+        return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
+                                         normaliser)
+    params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
+    return _FusedDecoderL1.apply(decoder, latents, light_s, view_s, targets,
+                                 float(normaliser), chunk, workers, *params)
+
+
+def reference_decoder_l1_loss(decoder: Decoder, latents, light_s, view_s, targets,
+                              normaliser: float) -> torch.Tensor:
+    """The same loss through plain autograd (what the fused pass is tested against)."""
+    b, l = targets.shape[:2]
+    k = latents.shape[1]
+    pred = decoder._forward_reference(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
+                                      light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+    return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
+
+
+def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+        return False
+    w = decoder.net[0].weight
+    if w.device.type != "cpu" or w.dtype != torch.float32:
+        return False
+    return all(t.device == w.device and t.dtype == torch.float32 for t in inputs)
+
+
+class _FusedDecoderL1(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, decoder, latents, light_s, view_s, targets, normaliser, chunk, workers,
+                *params):
+        loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
+                                          targets, chunk, workers)
+        scale = 1.0 / normaliser
+        for g in grads:
+            g.mul_(scale)
+        ctx.save_for_backward(*grads)
+        return latents.new_tensor(loss * scale)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_loss):
+        g_latents, *g_params = ctx.saved_tensors
+        return (None, g_latents * grad_loss, None, None, None, None, None, None,
+                *[g * grad_loss for g in g_params])
+
+
+def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chunk, workers):
+    """(sum |pred - target|, [d latents, dW1, db1, ..., dW5, db5]) unscaled."""
+    b, l = targets.shape[:2]
+    weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
+    chunk = int(chunk or TRAIN_CHUNK)
+    workers = torch.get_num_threads() if workers is None else int(workers)
+    per = max(1, chunk // l)  # ABRDFs per chunk (L > chunk: one ABRDF, rows split)
+    parts = max(1, min(workers, b // per))
+    results = run_row_parts(
+        lambda a, e: _rows_pass(weights, latents[a:e], light_s[a:e], view_s[a:e],
+                                targets[a:e], chunk),
+        split_bounds(b, parts))
+    loss = sum(r[0] for r in results)
+    g_latents = torch.cat([r[1] for r in results])  # [B, k]
+    acc = results[0][2]
+    for r in results[1:]:
+        for a, g in zip(acc, r[2]):
+            a.add_(g)
+    grads = [g_latents]
+    layers = decoder.linear_layers()
+    for i, layer in enumerate(layers):
+        o, k = layer.weight.shape
+        dw, db = acc[2 * i], acc[2 * i + 1]
+        if i == len(layers) - 1:  # accumulated as [3, in'] and [3, 1]
+            grads += [dw[:, :k].contiguous(), db[:, 0].contiguous()]
+        else:  # accumulated as W^T [in', out'] and [out']
+            grads += [dw[:k, :o].T.contiguous(), db[:o].contiguous()]
+    return loss, grads
+
+
+def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
+    """Forward + backward for ABRDFs latents [b, k] x L pairs, in this thread."""
+    b, l = targets.shape[:2]
+    k = latents.shape[1]
+    dev = latents.device
+    hidden = weights[:-1]
+    w_out, b_out = weights[-1]  # [3, in'], [3, 1]
+    acc = []
+    for wt, bias in hidden:
+        acc += [torch.zeros_like(wt), torch.zeros_like(bias)]
+    acc += [torch.zeros_like(w_out), torch.zeros_like(b_out)]
+    g_latents = latents.new_zeros((b, k))
+    per = max(1, chunk // l)
+    rows = per * l if per > 1 or l <= chunk else chunk
+    f32 = dict(dtype=torch.float32, device=dev)
+    x = torch.empty((rows, k + 4), **f32)  # [c, k + 4]
+    acts = [torch.empty((rows, wt.shape[1]), **f32) for wt, _ in hidden]  # [c, h']
+    grad_a = torch.empty((rows, hidden[0][0].shape[1]), **f32)
+    grad_b = torch.empty_like(grad_a)
+    pred_t = torch.empty((3, rows), **f32)
+    sign_t = torch.empty((3, rows), **f32)
+    w1z_t = hidden[0][0][:k]  # [k, h'] (first layer, latent inputs)
+    loss = 0.0
+    for a in range(0, b, per):
+        e = min(b, a + per)
+        if per > 1 or l <= chunk:
+            spans = [(a, e, 0, l)]
+        else:
+            spans = [(a, e, s, min(l, s + rows)) for s in range(0, l, rows)]
+        for a0, e0, s0, s1 in spans:
+            nb, nl = e0 - a0, s1 - s0
+            c = nb * nl
+            xi = x[:c]
+            xi[:, :k].view(nb, nl, k).copy_(latents[a0:e0, None, :].expand(nb, nl, k))
+            xi[:, k:k + 2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
+            xi[:, k + 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
+            h = xi
+            for buf, (wt, bias) in zip(acts, hidden):
+                hb = buf[:c]
+                torch.addmm(bias, h, wt, out=hb)
+                hb.relu_()
+                h = hb
+            pt = pred_t[:, :c]
+            torch.addmm(b_out, w_out, h.T, out=pt)  # [3, c]
+            tgt = targets[a0:e0, s0:s1].reshape(c, 3).T  # [3, c]
+            pt.sub_(tgt)
+            loss += float(pt.abs().sum())
+            st = sign_t[:, :c]
+            torch.sign(pt, out=st)
+            # output layer: dW [3, in'] += sign @ h; db += row sums; dh = sign^T @ W
+            acc[-2].addmm_(st, h)
+            acc[-1].add_(st.sum(dim=1, keepdim=True))
+            g = grad_a[:c]
+            torch.mm(st.T, w_out, out=g)
+            spare = grad_b
+            for i in range(len(hidden) - 1, -1, -1):
+                h_i = acts[i][:c]
+                _threshold_backward(g, h_i, 0.0, grad_input=g)  # ReLU'
+                h_prev = acts[i - 1][:c] if i > 0 else xi
+                acc[2 * i].addmm_(h_prev.T, g)  # dW^T [in', out'] += h_prev^T @ g
+                acc[2 * i + 1].add_(g.sum(dim=0))
+                if i > 0:
+                    g_prev = spare[:c]
+                    torch.mm(g, hidden[i][0].T, out=g_prev)  # [c, in']
+                    spare, g = g, g_prev
+            # d latent_b = sum over its rows of g @ W1z^T = (row sums of g) @ W1z^T
+            rows_sum = g.view(nb, nl, -1).sum(dim=1)  # [nb, h']
+            g_latents[a0:e0].addmm_(rows_sum, w1z_t.T)
+    return loss, g_latents, acc

@@ -1,0 +1,55 @@
+"""Running independent row ranges of one batched job in Python threads.
+
+The one place that splits rows over threads with single-threaded torch kernels: small
+GEMMs parallelised by torch's OpenMP pool wait at a barrier after every call, which on
+a 2-core (and often shared) machine costs as much as the GEMM; contiguous row ranges
+run by as many Python threads (torch releases the GIL inside kernels) do not wait.
+Used by the decoder's inference path and its fused training loss.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, TypeVar
+
+import torch
+
+__all__ = ["split_bounds", "run_row_parts"]
+
+T = TypeVar("T")
+
+
+def split_bounds(n: int, parts: int, align: int = 1) -> list[int]:
+    """``parts + 1`` boundaries splitting ``range(n)`` into near-equal contiguous ranges
+    whose inner boundaries are multiples of ``align``."""
+    units = -(-n // align)
+    cuts = [min(n, (units * i // parts) * align) for i in range(parts + 1)]
+    cuts[-1] = n
+    return cuts
+
+
+def run_row_parts(part: Callable[[int, int], T], bounds: list[int]) -> list[T]:
+    """``part(a, b)`` for every consecutive pair of ``bounds``, each in its own thread with
+    torch's intra-op threads set to 1 (restored after); results in order. The caller's
+    grad mode (no_grad / inference_mode / enabled) is carried into the threads."""
+    ranges = list(zip(bounds[:-1], bounds[1:]))
+    if len(ranges) == 1:
+        return [part(*ranges[0])]
+    inference = torch.is_inference_mode_enabled()
+    grad = torch.is_grad_enabled()
+
+    def run(a: int, b: int) -> T:
+        if inference:
+            with torch.inference_mode():
+                return part(a, b)
+        with torch.set_grad_enabled(grad):
+            return part(a, b)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(len(ranges)) as pool:
+            futures = [pool.submit(run, a, b) for a, b in ranges]
+            return [f.result() for f in futures]
+    finally:
+        torch.set_num_threads(threads)
