@@ -38,12 +38,38 @@ __all__ = ["Decoder"]
 PAD_TO = 16
 """Hidden widths are padded to a multiple of this in the fast path."""
 
-FAST_CHUNK = 1024
-"""Rows per chunk of the fast path (activations 1024 x 112 x 4 B = 448 KiB stay in L2)."""
+FAST_CHUNK = 2048
+"""Rows per chunk of the fast path (an activation 2048 x 112 x 4 B = 896 KiB fits the
+1 MiB L2 of this machine's cores; `benchmarks/bench_decoder.py --sweep`)."""
 
 
 def _padded(n: int) -> int:
     return -(-n // PAD_TO) * PAD_TO
+
+
+_linear_relu = getattr(torch.ops.mkldnn, "_linear_pointwise", None) \
+    if torch.backends.mkldnn.is_available() else None
+
+
+def relu_linear_allocates(device: torch.device) -> bool:
+    """Whether `relu_linear` returns new tensors on ``device`` (ignores ``out``)."""
+    return _linear_relu is not None and device.type == "cpu"
+
+
+def relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
+                out: torch.Tensor | None = None) -> torch.Tensor:
+    """ReLU(h @ W^T + b) for a padded hidden layer (W^T, b, W) of `_fast_weights`.
+
+    On the CPU through oneDNN's linear with the bias and ReLU fused in its epilogue
+    (measured 8-10 % faster than ``addmm`` + ``relu_`` on [1024, 112] @ [112, 112]: one
+    pass over the output instead of two); it returns a new tensor. Elsewhere, or
+    without oneDNN, ``addmm`` into ``out`` + in-place ReLU."""
+    wt, b, w = layer
+    if relu_linear_allocates(h.device):
+        return _linear_relu(h, w, b, "relu", [], "")
+    if out is None:
+        return torch.addmm(b, h, wt).relu_()
+    return torch.addmm(b, h, wt, out=out).relu_()
 
 
 class Decoder(nn.Module):
@@ -81,10 +107,11 @@ class Decoder(nn.Module):
         return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
                    for t in inputs) and w.dtype == torch.float32
 
-    def _fast_weights(self, cached: bool = True) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per hidden layer (W^T zero-padded to [in', out'], bias padded to [out']); for
-        the output layer (W [3, in'], bias [3, 1]): it runs as W @ h^T, since a GEMM with
-        3 output columns is 4x slower than one with 3 output rows.
+    def _fast_weights(self, cached: bool = True) -> list[tuple[torch.Tensor, ...]]:
+        """Per hidden layer (W^T zero-padded to [in', out'], bias padded to [out'], the
+        same W as [out', in']); for the output layer (W [3, in'], bias [3, 1]): it runs as
+        W @ h^T, since a GEMM with 3 output columns is 4x slower than one with 3 output
+        rows.
 
         Cached (``cached=True``) against a snapshot of the parameters' *values*: version
         counters miss updates (the fused Adam kernel and ``p.data`` writes leave them
@@ -111,7 +138,7 @@ class Decoder(nn.Module):
                 wt[:k, :o] = layer.weight.detach().T
                 b = layer.bias.new_zeros(_padded(o))
                 b[:o] = layer.bias.detach()
-                out.append((wt, b))
+                out.append((wt, b, wt.T.contiguous()))
         if cached:
             self._fast_cache = ([p.detach().clone() for p in params], out)
         return out
@@ -148,8 +175,10 @@ class Decoder(nn.Module):
         dev = latents.device
         rows = min(chunk, max(1, n))
         x = torch.empty((rows, k + 4), dtype=torch.float32, device=dev)  # [c, k + 4]
-        bufs = [torch.empty((rows, wt.shape[1]), dtype=torch.float32, device=dev)
-                for wt, _ in weights[:-1]]  # [c, hidden']
+        fused = relu_linear_allocates(dev)  # oneDNN returns new tensors
+        bufs = [None if fused else
+                torch.empty((rows, layer[0].shape[1]), dtype=torch.float32, device=dev)
+                for layer in weights[:-1]]  # [c, hidden']
         rgb_t = torch.empty((3, rows), dtype=torch.float32, device=dev)  # [3, c]
         for s in range(0, n, rows):
             e = min(n, s + rows)
@@ -158,11 +187,8 @@ class Decoder(nn.Module):
             xi[:, k:k + 2].copy_(light_s[s:e])
             xi[:, k + 2:].copy_(view_s[s:e])
             h = xi
-            for buf, (wt, b) in zip(bufs, weights[:-1]):
-                hb = buf[:e - s]
-                torch.addmm(b, h, wt, out=hb)
-                hb.relu_()
-                h = hb
+            for buf, layer in zip(bufs, weights[:-1]):
+                h = relu_linear(h, layer, None if buf is None else buf[:e - s])
             w, b = weights[-1]
             ot = rgb_t[:, :e - s]
             torch.addmm(b, w, h.T, out=ot)

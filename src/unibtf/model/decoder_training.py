@@ -9,7 +9,8 @@ autograd runs the 5-layer MLP forward over all B x L rows, stores every activati
 together, a few ABRDFs at a time, on activations that stay in cache:
 
 - per chunk: forward through the zero-padded weights of `Decoder._fast_weights`
-  (106 -> 112, exact zeros), the L1 loss and its sign gradient, then the backward
+  (106 -> 112, exact zeros; `relu_linear`, oneDNN's linear with the ReLU fused), the
+  L1 loss and its sign gradient, then the backward
   through the same buffers (``threshold_backward`` for ReLU), the weight gradients
   accumulated with ``addmm`` into padded accumulators;
 - the latent gradient is the per-ABRDF sum of the first layer's input gradient, taken
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 import torch
 
-from .decoder import Decoder
+from .decoder import Decoder, relu_linear, relu_linear_allocates
 from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["decoder_l1_loss", "TRAIN_CHUNK"]
@@ -133,7 +134,7 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     hidden = weights[:-1]
     w_out, b_out = weights[-1]  # [3, in'], [3, 1]
     acc = []
-    for wt, bias in hidden:
+    for wt, bias, _ in hidden:
         acc += [torch.zeros_like(wt), torch.zeros_like(bias)]
     acc += [torch.zeros_like(w_out), torch.zeros_like(b_out)]
     g_latents = latents.new_zeros((b, k))
@@ -141,7 +142,10 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     rows = per * l if per > 1 or l <= chunk else chunk
     f32 = dict(dtype=torch.float32, device=dev)
     x = torch.empty((rows, k + 4), **f32)  # [c, k + 4]
-    acts = [torch.empty((rows, wt.shape[1]), **f32) for wt, _ in hidden]  # [c, h']
+    fused = relu_linear_allocates(dev)
+    acts = [None if fused else torch.empty((rows, layer[0].shape[1]), **f32)
+            for layer in hidden]  # [c, h'] (oneDNN returns new tensors instead)
+    layer_out: list[torch.Tensor | None] = [None] * len(hidden)
     grad_a = torch.empty((rows, hidden[0][0].shape[1]), **f32)
     grad_b = torch.empty_like(grad_a)
     pred_t = torch.empty((3, rows), **f32)
@@ -162,11 +166,9 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             xi[:, k:k + 2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
             xi[:, k + 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
             h = xi
-            for buf, (wt, bias) in zip(acts, hidden):
-                hb = buf[:c]
-                torch.addmm(bias, h, wt, out=hb)
-                hb.relu_()
-                h = hb
+            for i, layer in enumerate(hidden):
+                h = relu_linear(h, layer, None if acts[i] is None else acts[i][:c])
+                layer_out[i] = h
             pt = pred_t[:, :c]
             torch.addmm(b_out, w_out, h.T, out=pt)  # [3, c]
             tgt = targets[a0:e0, s0:s1].reshape(c, 3).T  # [3, c]
@@ -181,14 +183,13 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             torch.mm(st.T, w_out, out=g)
             spare = grad_b
             for i in range(len(hidden) - 1, -1, -1):
-                h_i = acts[i][:c]
-                _threshold_backward(g, h_i, 0.0, grad_input=g)  # ReLU'
-                h_prev = acts[i - 1][:c] if i > 0 else xi
+                _threshold_backward(g, layer_out[i], 0.0, grad_input=g)  # ReLU'
+                h_prev = layer_out[i - 1] if i > 0 else xi
                 acc[2 * i].addmm_(h_prev.T, g)  # dW^T [in', out'] += h_prev^T @ g
                 acc[2 * i + 1].add_(g.sum(dim=0))
                 if i > 0:
                     g_prev = spare[:c]
-                    torch.mm(g, hidden[i][0].T, out=g_prev)  # [c, in']
+                    torch.mm(g, hidden[i][2], out=g_prev)  # [c, in'] = g @ W
                     spare, g = g, g_prev
             # d latent_b = sum over its rows of g @ W1z^T = (row sums of g) @ W1z^T
             rows_sum = g.view(nb, nl, -1).sum(dim=1)  # [nb, h']
