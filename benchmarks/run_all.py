@@ -39,7 +39,7 @@ PLAN = {
     "gemm": ("bench_gemm.py", ["--threads", "1", "2"], ["--quick", "--threads", "1", "2"], True),
     "decoder": ("bench_decoder.py", ["--threads", "1", "2", "--sweep", "--compile"],
                 ["--quick", "--threads", "1", "2"], True),
-    "train": ("bench_train_step.py", ["--threads", "1", "2"],
+    "train": ("bench_train_step.py", ["--threads", "1", "2", "--sweep"],
               ["--quick", "--threads", "2", "--samples", "6561"], True),
     "encode": ("bench_encode.py", ["--threads", "2"], ["--quick", "--repeats", "1", "--threads", "2"],
                True),
@@ -127,10 +127,13 @@ def section_decoder(r):
 def section_train(r):
     out = ["## Training step (`cpu` model preset + `cpu` recipe)", "",
            f"Command: `{r['command']}`", "",
-           "Batch 64 ABRDFs, 1,024-pair encoder pool, 256 loss pairs per ABRDF, Adam + clipping; "
-           "samples/s counts pool + loss samples per ABRDF (1,280). FLOPs = 3 x forward "
-           "(angular MLP on the pool, pooling GEMMs, head, decoder on B x L). Naive = the "
-           f"angular MLP once per ABRDF. Target >= {TRAIN_TARGET} of the roofline.", ""]
+           "Batch 64 ABRDFs, 1,024-pair encoder pool, 256 loss pairs per ABRDF, fused Adam + "
+           "clipping; samples/s counts pool + loss samples per ABRDF (1,280). FLOPs = 3 x "
+           "forward (angular MLP on the pool, pooling GEMMs, head, decoder on B x L). Step = "
+           "the shipped step (decoder loss fused, `unibtf.model.decoder_training`); autograd "
+           "= the same step with the decoder loss through plain autograd; chunk N = the fused "
+           "pass at N rows per chunk; naive = the angular MLP once per ABRDF. Target >= "
+           f"{TRAIN_TARGET} of the roofline.", ""]
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -138,13 +141,22 @@ def section_train(r):
         out += [f"- n = {run['samples']:,}: {_machine_line(run['machine'])}; roofline "
                 f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
                 f"{run['flops_per_step'] / 1e9:.2f} GFLOP per step",
-                f"  - step: {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
+                f"  - step (fused decoder pass, chunk {run.get('train_chunk', '?')}): "
+                f"{fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
                 f"{fmt_rate(s['samples_per_s'], 'samples/s')}, ratio "
                 f"{s['ratio_to_roofline']:.2f} -> target "
-                f"{_status(s['ratio_to_roofline'] >= TRAIN_TARGET)}",
-                f"  - naive (angular MLP per texel): "
-                f"{fmt_rate(run['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}; "
-                f"speed-up of the shared angular pass: {run['speedup_over_naive']:.1f}x"]
+                f"{_status(s['ratio_to_roofline'] >= TRAIN_TARGET)}"]
+        variants = [k for k in run if k == "autograd" or k.startswith("chunk ")]
+        for name in variants:
+            v = run[name]
+            out.append(f"  - {name}: {fmt_rate(v['abrdfs_per_s'], 'ABRDFs/s')}, ratio "
+                       f"{v['ratio_to_roofline']:.2f}")
+        if "speedup_over_autograd_decoder" in run:
+            out.append(f"  - speed-up of the fused decoder pass over autograd: "
+                       f"{run['speedup_over_autograd_decoder']:.2f}x")
+        out.append(f"  - naive (angular MLP per texel): "
+                   f"{fmt_rate(run['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}; "
+                   f"speed-up of the shared angular pass: {run['speedup_over_naive']:.1f}x")
     return out + [""]
 
 

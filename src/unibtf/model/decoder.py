@@ -16,8 +16,8 @@ Two implementations of one function:
   about 1.5x faster on 16-aligned widths, and zero columns add exact zeros, so the
   results equal the reference to float rounding); the 3-wide output layer runs as
   ``W @ h^T``. The padded weight copies are cached and rebuilt whenever a parameter
-  changes value. With several torch threads the rows are split over Python threads
-  running single-threaded GEMMs (`row_threads`).
+  changes value. Optionally the rows are split over Python threads running
+  single-threaded kernels (`row_threads`).
 
 Training does not differentiate through either: the step's loss runs the decoder's
 forward and backward fused, on the same padded weights (`decoder_training`).
@@ -38,9 +38,9 @@ __all__ = ["Decoder"]
 PAD_TO = 16
 """Hidden widths are padded to a multiple of this in the fast path."""
 
-FAST_CHUNK = 2048
-"""Rows per chunk of the fast path (an activation 2048 x 112 x 4 B = 896 KiB fits the
-1 MiB L2 of this machine's cores; `benchmarks/bench_decoder.py --sweep`)."""
+FAST_CHUNK = 4096
+"""Rows per chunk of the fast path (measured best at 1 and 2 threads among 256..16,384:
+`benchmarks/bench_decoder.py --sweep`)."""
 
 
 def _padded(n: int) -> int:
@@ -148,16 +148,17 @@ class Decoder(nn.Module):
                       workers: int | None = None) -> torch.Tensor:
         """Inference only; same values as `_forward_reference` to float rounding.
 
-        On the CPU with ``workers`` > 1 (default: ``torch.get_num_threads()``) and enough
-        rows, the rows are split into ``workers`` contiguous parts run by as many Python
-        threads, each with single-threaded GEMMs (torch's intra-op threads are set to 1
-        for the duration of the call and restored after): small GEMMs parallelised by
-        OpenMP wait at a barrier after every call, which on a loaded machine costs more
-        than the GEMM itself (measured: 0.1 of the roofline vs 0.65 split by rows)."""
+        ``workers`` > 1 (CPU) splits the rows into that many contiguous parts run by as many
+        Python threads with single-threaded kernels (`row_threads`). The default, 1, lets
+        torch's intra-op threads parallelise each chunk's kernels instead: with oneDNN's
+        fused linear + ReLU and 4,096-row chunks that measured 0.80 of the 2-thread
+        roofline against 0.71-0.72 split over Python threads (whose single-threaded
+        kernels compete with the OpenMP workers still spinning after the caller's last
+        parallel region); ``benchmarks/bench_decoder.py --sweep``."""
         chunk = int(chunk or FAST_CHUNK)
         n = latents.shape[0]
         out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)  # [N, 3]
-        workers = torch.get_num_threads() if workers is None else int(workers)
+        workers = 1 if workers is None else int(workers)
         if latents.device.type != "cpu" or workers <= 1 or n < 2 * workers * chunk:
             self._fast_rows(latents, light_s, view_s, out, chunk)
             return out

@@ -15,9 +15,12 @@ together, a few ABRDFs at a time, on activations that stay in cache:
   accumulated with ``addmm`` into padded accumulators;
 - the latent gradient is the per-ABRDF sum of the first layer's input gradient, taken
   as (row sums of dH1 per ABRDF) @ W1[:, :k] instead of a GEMM per row;
-- with several torch threads the ABRDFs are split over Python threads, each with its
-  own accumulators (`row_threads`), summed in a fixed order: deterministic for a given
-  thread count.
+- torch's intra-op threads parallelise each chunk's kernels; optionally (``workers`` >
+  1) the ABRDFs are split over Python threads with single-threaded kernels and their own
+  accumulators (`row_threads`), summed in a fixed order. Inside a training step the
+  intra-op default measured faster at 2 threads (0.58 vs 0.54 of the roofline, n =
+  6,561): the encoder's OpenMP workers, still spinning after its last parallel region,
+  compete with the Python threads.
 
 The gradients are computed in the forward and handed to autograd by a custom
 ``Function`` whose backward scales them by the incoming gradient, so the encoder, the
@@ -37,8 +40,9 @@ from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["decoder_l1_loss", "TRAIN_CHUNK"]
 
-TRAIN_CHUNK = 2048
-"""Target rows (ABRDFs x pairs) per chunk of the fused pass."""
+TRAIN_CHUNK = 4096
+"""Target rows (ABRDFs x pairs) per chunk of the fused pass (16 ABRDFs of the `cpu`
+recipe; measured: `benchmarks/bench_train_step.py --sweep`)."""
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input
 
@@ -101,7 +105,7 @@ def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chu
     b, l = targets.shape[:2]
     weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
     chunk = int(chunk or TRAIN_CHUNK)
-    workers = torch.get_num_threads() if workers is None else int(workers)
+    workers = 1 if workers is None else int(workers)
     per = max(1, chunk // l)  # ABRDFs per chunk (L > chunk: one ABRDF, rows split)
     parts = max(1, min(workers, b // per))
     results = run_row_parts(
