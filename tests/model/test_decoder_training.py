@@ -79,3 +79,14 @@ def test_a_training_step_on_the_fused_loss_reduces_it():
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_without_gradients_it_is_the_plain_loss():
+    torch.manual_seed(7)
+    decoder = UniversalCodec(model_preset("cpu", 32)).eval().decoder
+    z, ls, vs, t = _batch(6, 40, 32, seed=8)
+    ref = reference_decoder_l1_loss(decoder, z, ls, vs, t, 720.0).detach()
+    with torch.no_grad():
+        loss = decoder_l1_loss(decoder, z, ls, vs, t, 720.0)
+    assert loss.grad_fn is None
+    torch.testing.assert_close(loss, ref, rtol=1e-6, atol=0)

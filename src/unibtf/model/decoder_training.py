@@ -53,10 +53,13 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     """latents [B, k]; light_s, view_s [B, L, 2]; targets [B, L, 3] (preprocessed) ->
     scalar ``sum |pred - target| / normaliser``, differentiable in latents and the
     decoder's parameters."""
+    params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
+    if not (torch.is_grad_enabled()
+            and (latents.requires_grad or any(p.requires_grad for p in params))):
+        return _l1(decoder, latents, light_s, view_s, targets, normaliser)  # no gradients
     if not _fused_applies(decoder, latents, light_s, view_s, targets):
         return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
                                          normaliser)
-    params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
     return _FusedDecoderL1.apply(decoder, latents, light_s, view_s, targets,
                                  float(normaliser), chunk, workers, *params)
 
@@ -64,10 +67,14 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
 def reference_decoder_l1_loss(decoder: Decoder, latents, light_s, view_s, targets,
                               normaliser: float) -> torch.Tensor:
     """The same loss through plain autograd (what the fused pass is tested against)."""
+    return _l1(decoder._forward_reference, latents, light_s, view_s, targets, normaliser)
+
+
+def _l1(decode, latents, light_s, view_s, targets, normaliser: float) -> torch.Tensor:
     b, l = targets.shape[:2]
     k = latents.shape[1]
-    pred = decoder._forward_reference(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
-                                      light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+    pred = decode(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
+                  light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
     return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
 
 

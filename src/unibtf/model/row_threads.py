@@ -1,10 +1,11 @@
 """Running independent row ranges of one batched job in Python threads.
 
-The one place that splits rows over threads with single-threaded torch kernels: small
-GEMMs parallelised by torch's OpenMP pool wait at a barrier after every call, which on
-a 2-core (and often shared) machine costs as much as the GEMM; contiguous row ranges
-run by as many Python threads (torch releases the GIL inside kernels) do not wait.
-Used by the decoder's inference path and its fused training loss.
+The one place that splits rows over threads with single-threaded torch kernels (torch
+releases the GIL inside kernels), as an alternative to torch's OpenMP intra-op threads:
+the decoder's inference path and its fused training loss take it with ``workers`` > 1.
+It is not their default: with oneDNN's fused linear + ReLU on 4,096-row chunks, the
+intra-op threads measured faster on this 2-core machine (`benchmarks/README.md`), while
+on older addmm-only kernels, heavily loaded, the row split had been the faster one.
 """
 
 from __future__ import annotations
