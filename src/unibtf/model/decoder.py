@@ -115,7 +115,7 @@ class Decoder(nn.Module):
 
         Cached (``cached=True``) against a snapshot of the parameters' *values*: version
         counters miss updates (the fused Adam kernel and ``p.data`` writes leave them
-        unchanged), a comparison of ~50k floats does not (~20 us per call)."""
+        unchanged), a comparison of ~50k floats does not (measured 0.08 ms per call)."""
         layers = self.linear_layers()
         params = [p for l in layers for p in (l.weight, l.bias)]
         if cached and self._fast_cache is not None:
