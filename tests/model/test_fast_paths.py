@@ -116,3 +116,27 @@ def test_other_dtypes_and_tracing_use_the_reference(codec):
         y = d(z.double(), ls.double(), vs.double())
     assert y.dtype == torch.float64
     torch.testing.assert_close(y, d.net(torch.cat([z, ls, vs], -1).double()))
+
+
+def test_addmm_fallback_without_onednn_matches_the_reference(codec, monkeypatch):
+    import unibtf.model.decoder as decoder_module
+    from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss
+
+    monkeypatch.setattr(decoder_module, "_linear_relu", None)
+    z, ls, vs = _inputs(3000)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    with torch.inference_mode():
+        fast = codec.decoder._forward_fast(z, ls, vs, chunk=700)
+    assert (fast - ref).abs().max() <= 1e-6 * max(1.0, float(ref.abs().max()))
+    dec = codec.decoder.train()
+    t = torch.randn(10, 300, 3)
+    zl = z[:10].clone().requires_grad_(True)
+    args = (zl, ls[:3000].view(10, 300, 2), vs[:3000].view(10, 300, 2), t, 9000.0)
+    grads = []
+    for fn in (decoder_l1_loss, reference_decoder_l1_loss):
+        dec.zero_grad()
+        zl.grad = None
+        fn(dec, *args).backward()
+        grads.append([zl.grad.clone()] + [p.grad.clone() for p in dec.parameters()])
+    for g, r in zip(*grads):
+        assert float((g - r).abs().max()) <= 1e-5 * float(r.abs().max())

@@ -51,13 +51,13 @@ _linear_relu = getattr(torch.ops.mkldnn, "_linear_pointwise", None) \
     if torch.backends.mkldnn.is_available() else None
 
 
-def relu_linear_allocates(device: torch.device) -> bool:
-    """Whether `relu_linear` returns new tensors on ``device`` (ignores ``out``)."""
+def _relu_linear_allocates(device: torch.device) -> bool:
+    """Whether `_relu_linear` returns new tensors on ``device`` (oneDNN; ``out`` unused)."""
     return _linear_relu is not None and device.type == "cpu"
 
 
-def relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
-                out: torch.Tensor | None = None) -> torch.Tensor:
+def _relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
+                 out: torch.Tensor | None) -> torch.Tensor:
     """ReLU(h @ W^T + b) for a padded hidden layer (W^T, b, W) of `_fast_weights`.
 
     On the CPU through oneDNN's linear with the bias and ReLU fused in its epilogue
@@ -65,11 +65,31 @@ def relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
     pass over the output instead of two); it returns a new tensor. Elsewhere, or
     without oneDNN, ``addmm`` into ``out`` + in-place ReLU."""
     wt, b, w = layer
-    if relu_linear_allocates(h.device):
+    if _relu_linear_allocates(h.device):
         return _linear_relu(h, w, b, "relu", [], "")
-    if out is None:
-        return torch.addmm(b, h, wt).relu_()
     return torch.addmm(b, h, wt, out=out).relu_()
+
+
+def hidden_buffers(hidden: list[tuple[torch.Tensor, ...]], rows: int,
+                   device: torch.device) -> list[torch.Tensor | None]:
+    """Per padded hidden layer a preallocated [rows, h'] output for `relu_layers`, or None
+    where oneDNN returns new tensors instead."""
+    if _relu_linear_allocates(device):
+        return [None] * len(hidden)
+    return [torch.empty((rows, layer[0].shape[1]), dtype=torch.float32, device=device)
+            for layer in hidden]
+
+
+def relu_layers(x: torch.Tensor, hidden: list[tuple[torch.Tensor, ...]],
+                buffers: list[torch.Tensor | None]) -> list[torch.Tensor]:
+    """The outputs of the padded hidden layers (ReLU after each) on ``x`` [c, in]; the
+    buffers (`hidden_buffers`) are used for their first c rows."""
+    c = x.shape[0]
+    outs = []
+    for layer, buf in zip(hidden, buffers):
+        x = _relu_linear(x, layer, None if buf is None else buf[:c])
+        outs.append(x)
+    return outs
 
 
 class Decoder(nn.Module):
@@ -176,10 +196,7 @@ class Decoder(nn.Module):
         dev = latents.device
         rows = min(chunk, max(1, n))
         x = torch.empty((rows, k + 4), dtype=torch.float32, device=dev)  # [c, k + 4]
-        fused = relu_linear_allocates(dev)  # oneDNN returns new tensors
-        bufs = [None if fused else
-                torch.empty((rows, layer[0].shape[1]), dtype=torch.float32, device=dev)
-                for layer in weights[:-1]]  # [c, hidden']
+        bufs = hidden_buffers(weights[:-1], rows, dev)  # [c, hidden'] or None
         rgb_t = torch.empty((3, rows), dtype=torch.float32, device=dev)  # [3, c]
         for s in range(0, n, rows):
             e = min(n, s + rows)
@@ -187,9 +204,7 @@ class Decoder(nn.Module):
             xi[:, :k].copy_(latents[s:e])
             xi[:, k:k + 2].copy_(light_s[s:e])
             xi[:, k + 2:].copy_(view_s[s:e])
-            h = xi
-            for buf, layer in zip(bufs, weights[:-1]):
-                h = relu_linear(h, layer, None if buf is None else buf[:e - s])
+            h = relu_layers(xi, weights[:-1], bufs)[-1]
             w, b = weights[-1]
             ot = rgb_t[:, :e - s]
             torch.addmm(b, w, h.T, out=ot)

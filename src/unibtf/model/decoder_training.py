@@ -9,7 +9,7 @@ autograd runs the 5-layer MLP forward over all B x L rows, stores every activati
 together, a few ABRDFs at a time, on activations that stay in cache:
 
 - per chunk: forward through the zero-padded weights of `Decoder._fast_weights`
-  (106 -> 112, exact zeros; `relu_linear`, oneDNN's linear with the ReLU fused), the
+  (106 -> 112, exact zeros; `relu_layers`, oneDNN's linear with the ReLU fused), the
   L1 loss and its sign gradient, then the backward
   through the same buffers (``threshold_backward`` for ReLU), the weight gradients
   accumulated with ``addmm`` into padded accumulators;
@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import torch
 
-from .decoder import Decoder, relu_linear, relu_linear_allocates
+from .decoder import Decoder, hidden_buffers, relu_layers
 from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["decoder_l1_loss", "TRAIN_CHUNK"]
@@ -149,14 +149,12 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
         acc += [torch.zeros_like(wt), torch.zeros_like(bias)]
     acc += [torch.zeros_like(w_out), torch.zeros_like(b_out)]
     g_latents = latents.new_zeros((b, k))
-    per = max(1, chunk // l)
-    rows = per * l if per > 1 or l <= chunk else chunk
+    whole = l <= chunk  # chunks of whole ABRDFs; else one ABRDF's rows in chunks
+    per = max(1, chunk // l)  # ABRDFs per chunk
+    rows = per * l if whole else chunk
     f32 = dict(dtype=torch.float32, device=dev)
     x = torch.empty((rows, k + 4), **f32)  # [c, k + 4]
-    fused = relu_linear_allocates(dev)
-    acts = [None if fused else torch.empty((rows, layer[0].shape[1]), **f32)
-            for layer in hidden]  # [c, h'] (oneDNN returns new tensors instead)
-    layer_out: list[torch.Tensor | None] = [None] * len(hidden)
+    acts = hidden_buffers(hidden, rows, dev)  # [c, h'] or None (oneDNN allocates)
     grad_a = torch.empty((rows, hidden[0][0].shape[1]), **f32)
     grad_b = torch.empty_like(grad_a)
     pred_t = torch.empty((3, rows), **f32)
@@ -165,7 +163,7 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     loss = 0.0
     for a in range(0, b, per):
         e = min(b, a + per)
-        if per > 1 or l <= chunk:
+        if whole:
             spans = [(a, e, 0, l)]
         else:
             spans = [(a, e, s, min(l, s + rows)) for s in range(0, l, rows)]
@@ -176,10 +174,8 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             xi[:, :k].view(nb, nl, k).copy_(latents[a0:e0, None, :].expand(nb, nl, k))
             xi[:, k:k + 2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
             xi[:, k + 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
-            h = xi
-            for i, layer in enumerate(hidden):
-                h = relu_linear(h, layer, None if acts[i] is None else acts[i][:c])
-                layer_out[i] = h
+            layer_out = relu_layers(xi, hidden, acts)
+            h = layer_out[-1]
             pt = pred_t[:, :c]
             torch.addmm(b_out, w_out, h.T, out=pt)  # [3, c]
             tgt = targets[a0:e0, s0:s1].reshape(c, 3).T  # [3, c]
