@@ -56,12 +56,8 @@ def step_flops(codec: UniversalCodec, b: int, p: int, l: int) -> float:
     return 3 * 2.0 * macs
 
 
-class NaiveObjective(torch.nn.Module):
+class NaiveObjective(TrainingObjective):
     """The same loss, with the angular MLP run once per ABRDF (per texel)."""
-
-    def __init__(self, codec):
-        super().__init__()
-        self.codec = codec
 
     def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
         latents = []
@@ -70,16 +66,14 @@ class NaiveObjective(torch.nn.Module):
             latents.append(self.codec.encode_preprocessed(encoder_values[i:i + 1], w,
                                                           mask[i:i + 1]))
         z = torch.cat(latents)  # [B, k]
-        return decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets, normaliser)
+        return self.decoder_loss(z, light_s, view_s, targets, normaliser)
 
 
 class AutogradDecoderObjective(TrainingObjective):
     """The shipped objective with the decoder's loss through plain autograd."""
 
-    def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
-        w = self.codec.angular_weights(encoder_inputs)
-        z = self.codec.encode_preprocessed(encoder_values, w, mask)
-        return reference_decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets,
+    def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
+        return reference_decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
                                          normaliser)
 
 
@@ -90,10 +84,8 @@ class ChunkedObjective(TrainingObjective):
         super().__init__(codec)
         self.chunk = chunk
 
-    def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
-        w = self.codec.angular_weights(encoder_inputs)
-        z = self.codec.encode_preprocessed(encoder_values, w, mask)
-        return decoder_l1_loss(self.codec.decoder, z, light_s, view_s, targets, normaliser,
+    def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
+        return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets, normaliser,
                                chunk=self.chunk)
 
 

@@ -76,7 +76,12 @@ class TrainingObjective(nn.Module):
         light_s, view_s [B, L, 2]; targets [B, L, 3] -> sum |pred - target| / normaliser."""
         weights = self.codec.angular_weights(encoder_inputs)  # [P, 3, m], once per step
         latents = self.codec.encode_preprocessed(encoder_values, weights, mask)  # [B, k]
-        # the decoder's forward + backward run fused, chunk by chunk (float32 CPU)
+        return self.decoder_loss(latents, light_s, view_s, targets, normaliser)
+
+    def decoder_loss(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
+                     targets: torch.Tensor, normaliser: float) -> torch.Tensor:
+        """The L1 loss of the decoder on the loss pairs; its forward + backward run fused,
+        chunk by chunk (float32 CPU; `decoder_l1_loss`)."""
         return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
                                normaliser)
 
