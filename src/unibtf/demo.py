@@ -58,18 +58,12 @@ def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLi
     ``codecs``: universal codecs to use instead of the shipped weights (a list).
     """
     from .evaluate.report import EvaluationConfig, evaluate_materials, open_material
-    from .model.codec import load_default_codec
+    from .model.codec import load_default_codecs
 
     t0 = time.perf_counter()
-    if codecs is not None:
-        codecs = {c.latent_size: c for c in codecs}
-    else:
-        codecs = {}
-        for k in latent_sizes:
-            try:
-                codecs[k] = load_default_codec(k)
-            except UnibtfError as e:
-                log(f"note: {e}")
+    if codecs is None:
+        codecs = load_default_codecs(latent_sizes, log)
+    codecs = {c.latent_size: c for c in codecs}
     if not codecs:
         raise UnibtfError("the demo needs the shipped weights (src/unibtf/weights/cpu_k*.safetensors); "
                           "none of latent sizes " + ", ".join(map(str, latent_sizes)) + " is there")

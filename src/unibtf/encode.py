@@ -359,10 +359,11 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
 
 # ------------------------------------------------------------- file level (CLI)
 def load_codec(model=None, latent_size: int = 32):
-    """A codec from a model file, or the shipped weights of ``latent_size``."""
-    from .model.codec import UniversalCodec, load_default_codec
+    """A codec from a model file, or the shipped weights of ``latent_size``
+    (`unibtf.model.codec.load_codec`)."""
+    from .model.codec import load_codec as load
 
-    return UniversalCodec.load(model) if model is not None else load_default_codec(latent_size)
+    return load(model, latent_size)
 
 
 def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",

@@ -290,10 +290,9 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
             rgb = reference.inverse(y)
             mse = 1e4 * float(np.mean((y.astype(np.float64) - gt_y) ** 2))
             lin = float(np.mean((rgb.astype(np.float64) - gt_img) ** 2))
+            mse_text = f"{mse:.0f}" if mse >= 100 else f"{mse:.3g}"
             tiles.append({"title": m.label, "rgb": rgb,
-                          "error": f"MSE x1e4 {mse:.0f}, PSNR {psnr_db(lin, peak):.1f} dB"
-                          if mse >= 100 else
-                          f"MSE x1e4 {mse:.3g}, PSNR {psnr_db(lin, peak):.1f} dB"})
+                          "error": f"MSE x1e4 {mse_text}, PSNR {psnr_db(lin, peak):.1f} dB"})
         sheet_rows.append({"material": name, "tiles": tiles})
         # latent maps of the main codec
         if config.write_latent_maps:
@@ -343,7 +342,7 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
                            ) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
-    from ..model.codec import UniversalCodec, load_default_codec
+    from ..model.codec import UniversalCodec, load_default_codecs
 
     if threads:
         torch.set_num_threads(int(threads))
@@ -354,12 +353,7 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
     if models:
         codecs = [UniversalCodec.load(m) for m in models]
     else:
-        codecs = []
-        for k in latent_sizes:
-            try:
-                codecs.append(load_default_codec(int(k)))
-            except UnibtfError as e:
-                log(f"note: skipping k = {k}: {e}")
+        codecs = load_default_codecs(latent_sizes, log)
     if not codecs:
         raise UnibtfError("no universal codec to evaluate: the shipped weights of k = "
                           + ", ".join(map(str, latent_sizes)) + " are missing; pass --model FILE")

@@ -351,21 +351,16 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     the model, and its images at a few measured pairs kept as references).
 
     ``model``: a saved codec path, or None / ``"default"`` for the shipped codec
-    (`load_default_codec`) with ``latent_size`` (default: the latent file's k, else 32).
+    (`load_codec`) with ``latent_size`` (default: the latent file's k, else 32).
     """
     from ..latent_io import LATENT_SUFFIXES, read_latents
-    from ..model.codec import UniversalCodec, load_default_codec
+    from ..model.codec import load_codec
 
     material = Path(material)
 
-    def codec_for(k: int):
-        if model is None or str(model) == "default":
-            return load_default_codec(k)
-        return UniversalCodec.load(model)
-
     if material.suffix.lower() in LATENT_SUFFIXES and material.is_file():
         latents, meta = read_latents(material)
-        codec = codec_for(latent_size or latents.shape[2])
+        codec = load_codec(model, latent_size or latents.shape[2])
         if latents.shape[2] != codec.latent_size:
             raise UnibtfError(f"{material}: latent size {latents.shape[2]} does not match the "
                               f"model's {codec.latent_size}")
@@ -375,7 +370,7 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     from ..formats import open as open_btf
 
     btf = open_btf(material)
-    codec = codec_for(latent_size or 32)
+    codec = load_codec(model, latent_size or 32)
     latents = encode_btf(codec, btf, progress=progress)
     return export_material(codec, latents, out_dir, btf, name or btf.name or material.stem,
                            onnx=onnx)

@@ -65,12 +65,11 @@ def write_latent_file(path, latents, meta: dict | None = None) -> Path:
 
 
 def load_codec(model=None, latent_size: int = 32):
-    """A codec from ``model`` (a .safetensors/.json path or a folder), or the shipped one."""
-    from ..model.codec import UniversalCodec, load_default_codec
+    """A codec from ``model`` (a .safetensors/.json path or a folder), or the shipped one
+    (`unibtf.model.codec.load_codec`)."""
+    from ..model.codec import load_codec as load
 
-    if model is None or str(model) == "default":
-        return load_default_codec(latent_size)
-    return UniversalCodec.load(model)
+    return load(model, latent_size)
 
 
 def _synth_material(spec: str):

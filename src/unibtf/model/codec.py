@@ -27,8 +27,8 @@ from .angular import AngularMLP
 from .decoder import Decoder
 from .encoder import EncoderHead, pool_features
 
-__all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "CODEC_FORMAT",
-           "default_weights_dir"]
+__all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "load_default_codecs",
+           "load_codec", "CODEC_FORMAT", "default_weights_dir"]
 
 CODEC_FORMAT = "unibtf-codec"
 CODEC_VERSION = 1
@@ -284,3 +284,25 @@ def load_default_codec(latent_size: int = 32, device: str | torch.device = "cpu"
         raise UnibtfError(f"no shipped weights for latent size {latent_size} at {path}; "
                           f"shipped: {have or 'none'}")
     return UniversalCodec.load(path, device=device)
+
+
+def load_default_codecs(latent_sizes, log=None) -> list[UniversalCodec]:
+    """The shipped codecs of ``latent_sizes`` that are present, in order; each missing one
+    is reported through ``log`` (a callable taking a line) and skipped."""
+    codecs = []
+    for k in latent_sizes:
+        try:
+            codecs.append(load_default_codec(int(k)))
+        except UnibtfError as e:
+            if log is not None:
+                log(f"note: skipping k = {k}: {e}")
+    return codecs
+
+
+def load_codec(model=None, latent_size: int = 32,
+               device: str | torch.device = "cpu") -> UniversalCodec:
+    """A codec from ``model`` (a .safetensors/.json path or a folder), or the shipped one of
+    ``latent_size`` when ``model`` is None or ``"default"``."""
+    if model is None or str(model) == "default":
+        return load_default_codec(latent_size, device=device)
+    return UniversalCodec.load(model, device=device)
