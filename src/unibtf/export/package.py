@@ -270,9 +270,6 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             "files": files,
         }
         (tmp / "package.json").write_text(json.dumps(manifest, indent=2) + "\n")
-        for p in tmp.rglob("*"):  # temp files are created private; a package is for sharing
-            os.chmod(p, 0o755 if p.is_dir() else 0o644)
-        os.chmod(tmp, 0o755)
     return out_dir
 
 
