@@ -86,8 +86,22 @@ def _failed(r: dict) -> list[str]:
     return [f"Failed (exit {r['rc']}): `{r['command']}`", "", "```", r["stderr"][-1500:], "```", ""]
 
 
+def _head(title: str, r: dict, *intro: str) -> list[str]:
+    """A section's title, the command it ran, and its intro paragraphs."""
+    out = [f"## {title}", "", f"Command: `{r['command']}`", ""]
+    for paragraph in intro:
+        out += [paragraph, ""]
+    return out
+
+
+def _run_line(run: dict) -> str:
+    """One measured run: its machine line and the roofline of the same run."""
+    return (f"{_machine_line(run['machine'])}; roofline "
+            f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}")
+
+
 def section_gemm(r):
-    out = ["## fp32 GEMM rate (the roofline)", "", f"Command: `{r['command']}`", ""]
+    out = _head("fp32 GEMM rate (the roofline)", r)
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -101,15 +115,13 @@ def section_gemm(r):
 
 
 def section_decoder(r):
-    out = ["## Decoder throughput (batch 65,536, cpu preset, k = 32)", "",
-           f"Command: `{r['command']}`", "",
-           "Ratio = 2 x macs_per_eval (37,842) x evals/s / roofline of the same run "
-           f"(interleaved). Target >= {DECODER_TARGET}.", ""]
+    out = _head("Decoder throughput (batch 65,536, cpu preset, k = 32)", r,
+                "Ratio = 2 x macs_per_eval (37,842) x evals/s / roofline of the same run "
+                f"(interleaved). Target >= {DECODER_TARGET}.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
-        out.append(f"- {_machine_line(run['machine'])}; roofline "
-                   f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}; fast vs reference "
+        out.append(f"- {_run_line(run)}; fast vs reference "
                    f"max |diff| {run['max_abs_diff_fast_vs_reference']:.1e}")
         for name, k in run["kernels"].items():
             mark = ""
@@ -125,21 +137,20 @@ def section_decoder(r):
 
 
 def section_train(r):
-    out = ["## Training step (`cpu` model preset + `cpu` recipe)", "",
-           f"Command: `{r['command']}`", "",
-           "Batch 64 ABRDFs, 1,024-pair encoder pool, 256 loss pairs per ABRDF, fused Adam + "
-           "clipping; samples/s counts pool + loss samples per ABRDF (1,280). FLOPs = 3 x "
-           "forward (angular MLP on the pool, pooling GEMMs, head, decoder on B x L). Step = "
-           "the shipped step (decoder loss fused, `unibtf.model.decoder_training`); autograd "
-           "= the same step with the decoder loss through plain autograd; chunk N = the fused "
-           "pass at N rows per chunk; naive = the angular MLP once per ABRDF. Target >= "
-           f"{TRAIN_TARGET} of the roofline.", ""]
+    out = _head("Training step (`cpu` model preset + `cpu` recipe)", r,
+                "Batch 64 ABRDFs, 1,024-pair encoder pool, 256 loss pairs per ABRDF, fused "
+                "Adam + clipping; samples/s counts pool + loss samples per ABRDF (1,280). "
+                "FLOPs = 3 x forward (angular MLP on the pool, pooling GEMMs, head, decoder on "
+                "B x L). Step = the shipped step (decoder loss fused, "
+                "`unibtf.model.decoder_training`); autograd = the same step with the decoder "
+                "loss through plain autograd; chunk N = the fused pass at N rows per chunk; "
+                "naive = the angular MLP once per ABRDF. Target >= "
+                f"{TRAIN_TARGET} of the roofline.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
         s = run["step"]
-        out += [f"- n = {run['samples']:,}: {_machine_line(run['machine'])}; roofline "
-                f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
+        out += [f"- n = {run['samples']:,}: {_run_line(run)}; "
                 f"{run['flops_per_step'] / 1e9:.2f} GFLOP per step",
                 f"  - step (fused decoder pass, chunk {run.get('train_chunk', '?')}): "
                 f"{fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
@@ -161,9 +172,9 @@ def section_train(r):
 
 
 def section_encode(r):
-    out = ["## Encode throughput (22,801 samples)", "", f"Command: `{r['command']}`", "",
-           "Peak memory = peak RSS of the subprocess that encodes (before encoding: the data "
-           "and the interpreter).", ""]
+    out = _head("Encode throughput (22,801 samples)", r,
+                "Peak memory = peak RSS of the subprocess that encodes (before encoding: the "
+                "data and the interpreter).")
     if "data" not in r:
         return out + _failed(r)
     names = {"direct": "direct path (`encode_btf`, ArrayBtf 32 x 32)",
@@ -182,7 +193,7 @@ def section_encode(r):
 
 
 def section_gpu(r):
-    out = ["## `paper` configuration on a GPU", "", f"Command: `{r['command']}`", ""]
+    out = _head("`paper` configuration on a GPU", r)
     d = r.get("data")
     if d is None:
         return out + _failed(r)
