@@ -24,16 +24,14 @@ import torch
 
 from ..btf import Btf
 from ..encode import decode_at_pairs, encode_btf, encode_material
-from ..sampling import stereographic
+from .methods import stereo_pairs
 
 __all__ = ["measure_encode_paths", "main"]
 
 
 @torch.inference_mode()
 def _score(codec, latents: np.ndarray, btf: Btf) -> float:
-    s = btf.sampling
-    ls = torch.as_tensor(stereographic(s.light), dtype=torch.float32)
-    vs = torch.as_tensor(stereographic(s.view), dtype=torch.float32)
+    ls, vs = stereo_pairs(btf.sampling)
     z = torch.from_numpy(latents.reshape(-1, latents.shape[-1]))
     total, sq = 0, 0.0
     for s0 in range(0, z.shape[0], 64):

@@ -33,7 +33,8 @@ def same_preprocessing(a, b) -> bool:
     return bool(np.isclose(a.eps, b.eps) and np.isclose(a.mu, b.mu) and np.isclose(a.sigma, b.sigma))
 
 
-def _stereo(sampling, pairs) -> tuple[torch.Tensor, torch.Tensor]:
+def stereo_pairs(sampling, pairs=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stereographic light and view inputs [n', 2] of ``sampling`` at ``pairs`` (None: all)."""
     light = sampling.light if pairs is None else sampling.light[pairs]
     view = sampling.view if pairs is None else sampling.view[pairs]
     return (torch.as_tensor(stereographic(light), dtype=torch.float32),
@@ -63,7 +64,7 @@ class UniversalMethod:
 
     @torch.inference_mode()
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
-        ls, vs = _stereo(self._sampling, pairs)
+        ls, vs = stereo_pairs(self._sampling, pairs)
         z = torch.from_numpy(self.latents[flat])
         y = decode_at_pairs(self.codec.decoder, z, ls, vs).numpy()  # [B, n', 3]
         if self._convert:  # the codec's space -> the table's space
@@ -112,7 +113,7 @@ class CustomNetworkMethod:
 
     @torch.inference_mode()
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
-        ls, vs = _stereo(self._sampling, pairs)
+        ls, vs = stereo_pairs(self._sampling, pairs)
         z = torch.from_numpy(self.latents[flat])
         return decode_at_pairs(self.net.decoder, z, ls, vs).numpy()
 
