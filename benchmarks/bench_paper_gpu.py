@@ -39,7 +39,7 @@ def _timed_cuda(fn, repeats: int) -> list[float]:
 
 def measure(repeats: int) -> dict:
     from unibtf.model import UniversalCodec, model_preset
-    from unibtf.train.loop import TrainingObjective
+    from unibtf.train.loop import TrainingObjective, make_optimizer
     from unibtf.train.recipes import recipe
 
     dev = torch.device("cuda")
@@ -47,7 +47,7 @@ def measure(repeats: int) -> dict:
     rec = recipe("paper")
     codec = UniversalCodec(model_preset("paper", 32)).to(dev)
     objective = TrainingObjective(codec).train()
-    opt = torch.optim.SGD(objective.parameters(), lr=rec.lr)
+    opt = make_optimizer(objective.parameters(), rec)  # as the trainer builds it
     b, n = rec.batch_size, N_PAIRS
     inputs = torch.rand(n, 4, device=dev) * 2 - 1
     values = torch.randn(b, n, 3, device=dev)
