@@ -28,7 +28,8 @@ from .decoder import Decoder
 from .encoder import EncoderHead, pool_features
 
 __all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "load_default_codecs",
-           "load_codec", "CODEC_FORMAT", "default_weights_dir"]
+           "load_codec", "read_codec_record", "model_paths",
+           "CODEC_FORMAT", "default_weights_dir"]
 
 CODEC_FORMAT = "unibtf-codec"
 CODEC_VERSION = 1
@@ -209,7 +210,7 @@ class UniversalCodec(nn.Module):
         """Write ``path`` (.safetensors) and its ``.json`` beside it; atomic. Returns the .json."""
         from safetensors.torch import save_file
 
-        weights_path, json_path = _model_paths(path)
+        weights_path, json_path = model_paths(path)
         record = {
             "format": CODEC_FORMAT,
             "version": CODEC_VERSION,
@@ -228,18 +229,11 @@ class UniversalCodec(nn.Module):
         """Load a codec from its .safetensors, its .json, or a folder holding model.*."""
         from safetensors.torch import load_file
 
-        weights_path, json_path = _model_paths(path)
+        weights_path, json_path = model_paths(path)
         for p in (weights_path, json_path):
             if not p.is_file():
                 raise UnibtfError(f"{p}: no such model file (a codec is NAME.safetensors + NAME.json)")
-        try:
-            record = json.loads(json_path.read_text())
-        except json.JSONDecodeError as e:
-            raise UnibtfError(f"{json_path}: not valid JSON ({e})") from None
-        check_known_keys(record, {"format", "version", "config", "preprocessing", "training"},
-                         json_path, "keys")
-        if record.get("format") != CODEC_FORMAT or record.get("version") != CODEC_VERSION:
-            raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} v{CODEC_VERSION} record")
+        record = read_codec_record(json_path)
         config = CodecConfig.from_dict(record["config"], source=str(json_path))
         pre = LogStandardize.from_dict(record["preprocessing"])
         codec = cls(config, pre)
@@ -261,7 +255,26 @@ class UniversalCodec(nn.Module):
         return codec.to(device).eval()
 
 
-def _model_paths(path: str | os.PathLike) -> tuple[Path, Path]:
+def read_codec_record(path: str | os.PathLike) -> dict:
+    """The checked JSON record of a saved codec (``path``: its .safetensors, its .json or a
+    folder holding model.*): format, version and known keys, or an error naming the file."""
+    json_path = model_paths(path)[1]
+    if not json_path.is_file():
+        raise UnibtfError(f"{json_path}: no model record (a codec is NAME.safetensors + NAME.json)")
+    try:
+        record = json.loads(json_path.read_text())
+    except json.JSONDecodeError as e:
+        raise UnibtfError(f"{json_path}: not valid JSON ({e})") from None
+    check_known_keys(record, {"format", "version", "config", "preprocessing", "training"},
+                     json_path, "keys")
+    if record.get("format") != CODEC_FORMAT or record.get("version") != CODEC_VERSION:
+        raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} v{CODEC_VERSION} record")
+    return record
+
+
+def model_paths(path: str | os.PathLike) -> tuple[Path, Path]:
+    """(NAME.safetensors, NAME.json) of a saved codec given either file or a folder
+    (``model.*`` inside)."""
     p = Path(path)
     if p.is_dir():
         p = p / "model.safetensors"

@@ -13,18 +13,15 @@ import os
 from pathlib import Path
 
 from ..atomic import atomic_write_text
-from ..errors import UnibtfError
 
 __all__ = ["write_model_card", "model_card_markdown"]
 
 
 def _record(path: Path) -> dict:
-    p = Path(path)
-    p = (p / "model.json") if p.is_dir() else p.with_suffix(".json")
-    if not p.is_file():
-        raise UnibtfError(f"{p}: no model record (a codec is NAME.safetensors + NAME.json)")
-    record = json.loads(p.read_text())
-    record["_path"] = p
+    from ..model.codec import model_paths, read_codec_record
+
+    record = read_codec_record(path)
+    record["_path"] = model_paths(path)[1]
     return record
 
 
