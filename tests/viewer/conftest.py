@@ -15,11 +15,10 @@ from pathlib import Path
 
 import pytest
 
+from unibtf.export.screenshot import CHROMIUM_ARGS
+
 CHROMIUM = Path("/usr/bin/chromium")
 VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                  "--no-first-run", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync"]
 
 
 class _QuietHandler(http.server.SimpleHTTPRequestHandler):
@@ -53,7 +52,7 @@ def browser(tmp_path_factory):
     with sync_api.sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
             str(profile), executable_path=str(CHROMIUM), headless=True,
-            args=CHROMIUM_FLAGS, viewport={"width": 900, "height": 600})
+            args=list(CHROMIUM_ARGS), viewport={"width": 900, "height": 600})
         yield ctx
         ctx.close()
 
