@@ -43,7 +43,7 @@ def _rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _codec(eps_source=None):
+def _codec():
     import torch
 
     from unibtf.model import UniversalCodec, model_preset

@@ -32,7 +32,7 @@ from timing import cpu_model, fmt_rate  # noqa: E402
 
 from unibtf.atomic import atomic_write_text  # noqa: E402
 
-DECODER_TARGET, TRAIN_TARGET, ENCODE_TARGET_S = 0.8, 0.5, 30.0
+DECODER_TARGET, TRAIN_TARGET = 0.8, 0.5
 
 # name -> (script, full-run args, quick args, writes JSON)
 PLAN = {
@@ -180,14 +180,15 @@ def section_encode(r):
     names = {"direct": "direct path (`encode_btf`, ArrayBtf 32 x 32)",
              "compressed": "compressed-domain path (log-domain DFMF, `encode_material`, 32 x 32)",
              "target": "400 x 400 x 22,801 factorised UBO2014 (DFMF, rank 32), end to end"}
+    target_s = r["data"]["target_seconds"]  # bench_encode.TARGET_SECONDS
     for run in r["data"]["runs"]:
         line = (f"- {names[run['kind']]}: {fmt_rate(run['texels_per_s'], 'texels/s')}, "
                 f"{fmt_rate(run['seconds'], 's', digits=2)} per material, peak RSS "
                 f"{run['peak_rss_mib']:.0f} MiB (before {run['rss_before_mib']:.0f}), path "
                 f"{', '.join(run['paths'])}; {_machine_line(run['machine'])}")
         if run["kind"] == "target":
-            line += (f" -> target < {ENCODE_TARGET_S:.0f} s "
-                     f"{_status(run['seconds']['median'] < ENCODE_TARGET_S)}")
+            line += (f" -> target < {target_s:.0f} s "
+                     f"{_status(run['seconds']['median'] < target_s)}")
         out.append(line)
     return out + [""]
 
