@@ -56,15 +56,15 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         times = interleaved(kernels, repeats, Roofline())
         err = float((codec.decode_preprocessed(z, ls, vs)
                      - dec._forward_reference(z, ls, vs)).abs().max())
-    roof = stats(times.pop("roofline_flops"))
+    roof = stats(times.all_roofline())
     res = {"machine": machine(threads), "batch": BATCH, "macs_per_eval": dec.macs_per_eval(),
            "fast_chunk": FAST_CHUNK, "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
            "kernels": {}}
-    for name, t in times.items():
+    for name, t in times.seconds.items():
         evals = rate_stats(t, BATCH)
         fl = rate_stats(t, BATCH * flops_per_eval)
         res["kernels"][name] = {"evals_per_s": evals, "flops": fl,
-                                "ratio_to_roofline": fl["median"] / roof["median"]}
+                                "ratio_to_roofline": times.ratio(name, BATCH * flops_per_eval)}
     if compile_:
         res["compile_seconds"] = compile_s
     return res

@@ -46,10 +46,10 @@ def measure(threads: int, repeats: int, quick: bool) -> dict:
         kernels.update(shape_kernels(rows))
     times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
     res = {"machine": machine(threads),
-           "roofline_flops": stats(times.pop("roofline_flops")),
-           "shapes": {name: rate_stats(t, kernels[name][1]) for name, t in times.items()}}
+           "roofline_flops": stats(times.all_roofline()),
+           "shapes": {name: rate_stats(t, kernels[name][1]) for name, t in times.seconds.items()}}
     for name, s in res["shapes"].items():
-        s["ratio_to_roofline"] = s["median"] / res["roofline_flops"]["median"]
+        s["ratio_to_roofline"] = times.ratio(name, kernels[name][1])
     return res
 
 

@@ -9,7 +9,11 @@ per ABRDF, Adam, gradient clipping). One step = `TrainingSet.batch` + `step_inpu
 
 FLOPs of a step: 3 x (forward FLOPs) for forward + backward, forward = 2 x MACs of the
 angular MLP on the P pool pairs, the pooling GEMMs (B x P x 3 x m), the encoder head
-(B x (3m x hidden + hidden x k)) and the decoder on B x L evaluations.
+(B x (3m x hidden + hidden x k)) and the decoder on B x L evaluations, whose first
+layer's latent part (k x hidden) is counted once per ABRDF, not per evaluation: the step
+computes it so (`unibtf.model.decoder_training`). That is what the step computes, at
+the unpadded widths; `--json` also records the nominal count (the decoder's full
+`macs_per_eval` on every evaluation) as ``nominal_flops_per_step``.
 
 Naive step (written here, for the speed-up factor): per ABRDF its own angular pass over
 the pool, its own pooling and head, then the same decoder and loss. Autograd step: the
@@ -47,12 +51,17 @@ def training_set(n: int, rec) -> TrainingSet:
     return TrainingSet(materials, pre, rec, seed=0)
 
 
-def step_flops(codec: UniversalCodec, b: int, p: int, l: int) -> float:
+def step_flops(codec: UniversalCodec, b: int, p: int, l: int, nominal: bool = False) -> float:
+    """FLOPs of one step as computed (``nominal``: with the decoder's latent inputs
+    multiplied on every one of the B x L rows)."""
     c = codec.config
     ang = sum(m.in_features * m.out_features for m in codec.angular.net
               if isinstance(m, torch.nn.Linear))
     head = 3 * c.angular_width * c.encoder_hidden + c.encoder_hidden * c.latent_size
-    macs = p * ang + b * p * 3 * c.angular_width + b * head + b * l * codec.decoder.macs_per_eval()
+    dec = codec.decoder.macs_per_eval()
+    latent_part = c.latent_size * codec.decoder.linear_layers()[0].out_features
+    decoder = b * l * dec if nominal else b * l * (dec - latent_part) + b * latent_part
+    macs = p * ang + b * p * 3 * c.angular_width + b * head + decoder
     return 3 * 2.0 * macs
 
 
@@ -132,16 +141,19 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
     flops = step_flops(codec(), b, p, l)
     roof = Roofline()
     times = interleaved(steps, repeats, roof, warmup=2)
-    naive_times = interleaved({"naive": naive}, naive_repeats, roof, warmup=0)
-    roof_all = stats(times.pop("roofline_flops") + naive_times.pop("roofline_flops"))
+    # ~0.6 s a step: the cold start after a GEMM sample is ~1 %, not worth a re-warm call
+    naive_times = interleaved({"naive": naive}, naive_repeats, roof, warmup=0, rewarm=0)
+    roof_all = stats(times.all_roofline() + naive_times.all_roofline())
     res = {"machine": machine(threads), "samples": n, "batch": b, "pool_pairs": p,
-           "loss_pairs": l, "flops_per_step": flops, "roofline_flops": roof_all,
+           "loss_pairs": l, "flops_per_step": flops,
+           "nominal_flops_per_step": step_flops(codec(), b, p, l, nominal=True),
+           "roofline_flops": roof_all,
            "train_chunk": TRAIN_CHUNK}
-    for name, t in list(times.items()) + [("naive", naive_times["naive"])]:
-        res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
-                     "samples_per_s": rate_stats(t, b * (p + l)),
-                     "flops": rate_stats(t, flops)}
-        res[name]["ratio_to_roofline"] = res[name]["flops"]["median"] / roof_all["median"]
+    for run in (times, naive_times):
+        for name, t in run.seconds.items():
+            res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
+                         "samples_per_s": rate_stats(t, b * (p + l)),
+                         "flops": rate_stats(t, flops), "ratio_to_roofline": run.ratio(name, flops)}
     step_s = res["step"]["seconds"]["median"]
     res["speedup_over_naive"] = res["naive"]["seconds"]["median"] / step_s
     res["speedup_over_autograd_decoder"] = res["autograd"]["seconds"]["median"] / step_s

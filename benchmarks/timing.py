@@ -2,8 +2,10 @@
 fp32 GEMM roofline, interleaved timing, min/median/max statistics and JSON results.
 
 Every ratio in RESULTS.md divides a kernel's FLOP rate by the GEMM rate measured *in
-the same run, interleaved with it* (roofline, kernel, roofline, kernel, ...), so that
-the load of a shared machine depresses both alike.
+the same run, interleaved with it* (roofline, kernel, roofline, kernel, ...), each call
+paired with the GEMM sample just before it, so that the load of a shared machine
+depresses both alike; the kernel's timed call follows an
+untimed one, so that it runs with warm caches, as it does in use.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -86,34 +89,54 @@ class Roofline:
         return self.flops / (time.perf_counter() - t)
 
 
+@dataclass
+class Interleaved:
+    """What `interleaved` measured: per kernel its seconds per timed call and, paired with
+    each, the roofline FLOP/s sampled just before it."""
+
+    seconds: dict[str, list[float]]
+    roofline: dict[str, list[float]] = field(default_factory=dict)
+
+    def all_roofline(self) -> list[float]:
+        """Every roofline sample of the run."""
+        return [r for samples in self.roofline.values() for r in samples]
+
+    def ratio(self, name: str, flops_per_call: float) -> float:
+        """Median over rounds of (kernel FLOP/s / the GEMM rate sampled just before it):
+        pairing each call with its own GEMM sample follows the machine's drift."""
+        return statistics.median(flops_per_call / s / r for s, r in
+                                 zip(self.seconds[name], self.roofline[name]))
+
+
 def interleaved(kernels: dict[str, Callable[[], object]], repeats: int,
-                roofline: Roofline | None = None, warmup: int = 1) -> dict[str, list[float]]:
+                roofline: Roofline | None = None, warmup: int = 1,
+                rewarm: int = 1) -> Interleaved:
     """Seconds per call of every kernel, ``repeats`` rounds in turn; with ``roofline``,
-    a GEMM sample before each kernel call (key ``"roofline_flops"``: FLOP/s)."""
+    a GEMM sample before each kernel call (paired with that call).
+
+    The GEMM's working set (3 x 16 MiB) evicts the caches, while a kernel in use runs
+    back to back (training steps, decode chunks): so after each GEMM sample every kernel
+    first runs ``rewarm`` untimed calls, and the timed call is a warm one."""
     for fn in kernels.values():
         for _ in range(warmup):
             fn()
     if roofline is not None:
         roofline.sample()
-    out: dict[str, list[float]] = {name: [] for name in kernels}
-    if roofline is not None:
-        out["roofline_flops"] = []
+    out = Interleaved({name: [] for name in kernels},
+                      {name: [] for name in kernels} if roofline is not None else {})
     for _ in range(repeats):
         for name, fn in kernels.items():
             if roofline is not None:
-                out["roofline_flops"].append(roofline.sample())
-            out[name].append(timed(fn))
+                out.roofline[name].append(roofline.sample())
+                for _ in range(rewarm):
+                    fn()
+            out.seconds[name].append(timed(fn))
     return out
 
 
 def rate_stats(seconds: list[float], work: float) -> dict:
     """min / median / max of ``work / seconds`` (min rate from the max time)."""
     return stats([work / s for s in seconds])
-
-
-def ratio(kernel_flops: dict, roofline_flops: dict) -> float:
-    """Median kernel FLOP/s over median roofline FLOP/s of the same run."""
-    return kernel_flops["median"] / roofline_flops["median"]
 
 
 def write_json(path: str | None, result: dict) -> None:

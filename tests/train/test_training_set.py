@@ -127,6 +127,33 @@ def test_step_loss_equals_per_abrdf_reference(tiny_database, name, overrides):
     torch.testing.assert_close(loss, total / (b * lpairs * 3), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_step_inputs_gather_each_abrdfs_permuted_values(tiny_database, dtype, contiguous):
+    """The flat one-pass gather (and its fallback for non-contiguous values) returns each
+    ABRDF's pool and loss-pair values with its own channel permutation, as float32."""
+    tset = TrainingSet.from_database(tiny_database, recipe("cpu", batch_size=5,
+                                                           encoder_pairs=20, loss_pairs=9))
+    group = tset.train.groups[0]
+    values = group.values.to(dtype)
+    if not contiguous:  # same values, another memory layout
+        values = values.transpose(0, 1).contiguous().transpose(0, 1)
+    group = type(group)(group.sampling, values, group.inputs, group.offsets, group.counts)
+    batch = tset.batch(1, 0, 1)
+    pool_in, enc, mask, light_s, view_s, targets = step_inputs(group, batch,
+                                                               torch.device("cpu"))
+    assert enc.dtype == targets.dtype == torch.float32
+    assert enc.shape == (5, 20, 3) and targets.shape == (5, 9, 3)
+    for i in range(5):
+        y = values[batch.rows[i]].float()[:, batch.channels[i]]  # [n, 3] permuted
+        torch.testing.assert_close(enc[i], y[batch.encoder_pairs], rtol=0, atol=0)
+        torch.testing.assert_close(targets[i], y[batch.loss_pairs[i]], rtol=0, atol=0)
+        torch.testing.assert_close(light_s[i], group.inputs[batch.loss_pairs[i], :2])
+        torch.testing.assert_close(view_s[i], group.inputs[batch.loss_pairs[i], 2:])
+    torch.testing.assert_close(pool_in, group.inputs[batch.encoder_pairs])
+    assert not torch.equal(batch.channels, torch.arange(3).expand(5, 3))  # permutations vary
+
+
 def test_angular_mlp_runs_once_per_step_on_the_pool(tiny_database):
     tset = TrainingSet.from_database(tiny_database, recipe("cpu", encoder_pairs=30,
                                                            batch_size=8))

@@ -13,8 +13,12 @@ together, a few ABRDFs at a time, on activations that stay in cache:
   L1 loss and its sign gradient, then the backward
   through the same buffers (``threshold_backward`` for ReLU), the weight gradients
   accumulated with ``addmm`` into padded accumulators;
-- the latent gradient is the per-ABRDF sum of the first layer's input gradient, taken
-  as (row sums of dH1 per ABRDF) @ W1[:, :k] instead of a GEMM per row;
+- the first layer is split as z W1z^T + [s(l), s(v)] W1lv^T: the latent part is the same
+  for every row of an ABRDF, so it is computed once per ABRDF ([nb, k] @ [k, h']) and
+  broadcast onto the rows' 4-input part; no [rows, k + 4] input is assembled (measured
+  0.14 vs 0.63 ms per 4,096-row chunk at 2 threads, input assembly included). Its
+  gradients follow: the latent gradient is (row sums of dH1 per ABRDF) @ W1z, dW1z is
+  z^T @ (those row sums), dW1lv is [s(l), s(v)]^T @ dH1;
 - torch's intra-op threads parallelise each chunk's kernels; optionally (``workers`` >
   1) the ABRDFs are split over Python threads with single-threaded kernels and their own
   accumulators (`row_threads`), summed in a fixed order. Inside a training step the
@@ -144,6 +148,8 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     dev = latents.device
     hidden = weights[:-1]
     w_out, b_out = weights[-1]  # [3, in'], [3, 1]
+    w1_t, b1 = hidden[0][:2]  # [k + 4, h'], [h']
+    w1z_t, w1lv_t = w1_t[:k], w1_t[k:]  # latent rows [k, h'], direction rows [4, h']
     acc = []
     for wt, bias, _ in hidden:
         acc += [torch.zeros_like(wt), torch.zeros_like(bias)]
@@ -153,13 +159,13 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     per = max(1, chunk // l)  # ABRDFs per chunk
     rows = per * l if whole else chunk
     f32 = dict(dtype=torch.float32, device=dev)
-    x = torch.empty((rows, k + 4), **f32)  # [c, k + 4]
-    acts = hidden_buffers(hidden, rows, dev)  # [c, h'] or None (oneDNN allocates)
-    grad_a = torch.empty((rows, hidden[0][0].shape[1]), **f32)
-    grad_b = torch.empty_like(grad_a)
+    lv = torch.empty((rows, 4), **f32)  # [c, 4]: s(light), s(view)
+    h1 = torch.empty((rows, w1_t.shape[1]), **f32)  # [c, h'] first hidden layer
+    acts = hidden_buffers(hidden[1:], rows, dev)  # [c, h'] or None (oneDNN allocates)
+    grad_a = torch.empty_like(h1)
+    grad_b = torch.empty_like(h1)
     pred_t = torch.empty((3, rows), **f32)
     sign_t = torch.empty((3, rows), **f32)
-    w1z_t = hidden[0][0][:k]  # [k, h'] (first layer, latent inputs)
     loss = 0.0
     for a in range(0, b, per):
         e = min(b, a + per)
@@ -170,11 +176,17 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
         for a0, e0, s0, s1 in spans:
             nb, nl = e0 - a0, s1 - s0
             c = nb * nl
-            xi = x[:c]
-            xi[:, :k].view(nb, nl, k).copy_(latents[a0:e0, None, :].expand(nb, nl, k))
-            xi[:, k:k + 2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
-            xi[:, k + 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
-            layer_out = relu_layers(xi, hidden, acts)
+            lvi = lv[:c]
+            lvi[:, :2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
+            lvi[:, 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
+            # layer 1 = ReLU(z W1z^T + b1 + [s(l), s(v)] W1lv^T): the latent part is the
+            # same for all rows of an ABRDF, computed once per ABRDF, not per row
+            z_part = torch.addmm(b1, latents[a0:e0], w1z_t)  # [nb, h']
+            h = h1[:c]
+            torch.mm(lvi, w1lv_t, out=h)
+            h.view(nb, nl, -1).add_(z_part[:, None, :])
+            h.relu_()
+            layer_out = [h] + relu_layers(h, hidden[1:], acts)
             h = layer_out[-1]
             pt = pred_t[:, :c]
             torch.addmm(b_out, w_out, h.T, out=pt)  # [3, c]
@@ -189,16 +201,18 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             g = grad_a[:c]
             torch.mm(st.T, w_out, out=g)
             spare = grad_b
-            for i in range(len(hidden) - 1, -1, -1):
+            for i in range(len(hidden) - 1, 0, -1):
                 _threshold_backward(g, layer_out[i], 0.0, grad_input=g)  # ReLU'
-                h_prev = layer_out[i - 1] if i > 0 else xi
-                acc[2 * i].addmm_(h_prev.T, g)  # dW^T [in', out'] += h_prev^T @ g
+                acc[2 * i].addmm_(layer_out[i - 1].T, g)  # dW^T [in', out'] += h_prev^T @ g
                 acc[2 * i + 1].add_(g.sum(dim=0))
-                if i > 0:
-                    g_prev = spare[:c]
-                    torch.mm(g, hidden[i][2], out=g_prev)  # [c, in'] = g @ W
-                    spare, g = g, g_prev
-            # d latent_b = sum over its rows of g @ W1z^T = (row sums of g) @ W1z^T
+                g_prev = spare[:c]
+                torch.mm(g, hidden[i][2], out=g_prev)  # [c, in'] = g @ W
+                spare, g = g, g_prev
+            _threshold_backward(g, layer_out[0], 0.0, grad_input=g)  # layer 1's ReLU'
+            # the latent part's gradients are per-ABRDF sums over its rows of g
             rows_sum = g.view(nb, nl, -1).sum(dim=1)  # [nb, h']
-            g_latents[a0:e0].addmm_(rows_sum, w1z_t.T)
+            acc[0][:k].addmm_(latents[a0:e0].T, rows_sum)  # dW1z^T
+            acc[0][k:].addmm_(lvi.T, g)  # dW1lv^T [4, h'] += [s(l), s(v)]^T @ g
+            acc[1].add_(rows_sum.sum(dim=0))
+            g_latents[a0:e0].addmm_(rows_sum, w1z_t.T)  # d latent_b = rows_sum_b @ W1z
     return loss, g_latents, acc

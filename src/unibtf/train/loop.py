@@ -98,7 +98,12 @@ def make_optimizer(params, rec: TrainRecipe) -> torch.optim.Optimizer:
 
 def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
     """Gather a batch's tensors on ``device``: (encoder_inputs [P, 4], encoder_values
-    [B, P, 3], mask [B, P], light_s [B, L, 2], view_s [B, L, 2], targets [B, L, 3])."""
+    [B, P, 3], mask [B, P], light_s [B, L, 2], view_s [B, L, 2], targets [B, L, 3]).
+
+    Every value carries its ABRDF's channel permutation. Subsets of pairs (the ``cpu``
+    recipe's pool and loss pairs) are gathered in one pass each, straight from the flat
+    value tensor with the permutation folded into the indices (measured 2-3x faster than
+    2-D advanced indexing followed by a permuting gather)."""
     rows = batch.rows.to(device)
     pool = batch.encoder_pairs.to(device)
     ch = batch.channels.to(device)  # [B, 3]
@@ -109,6 +114,11 @@ def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
     def permuted(v):  # [B, X, 3] -> channels reordered per ABRDF
         return v.gather(2, ch[:, None, :].expand(b, v.shape[1], 3))
 
+    def gathered(pairs):  # pairs [B, X] or [X] -> values [B, X, 3] float32, permuted
+        index = ((rows[:, None] * n + pairs) * 3)[:, :, None] + ch[:, None, :]  # [B, X, 3]
+        flat = values.view(-1).index_select(0, index.view(-1))
+        return flat.view(index.shape).float()
+
     full_pool = pool.shape[0] == n
     if batch.loss_pairs is None:
         targets = permuted(values[rows].float())  # [B, n, 3]
@@ -117,11 +127,15 @@ def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
         enc = targets if full_pool else targets[:, pool]
     else:
         lp = batch.loss_pairs.to(device)  # [B, L]
-        targets = permuted(values[rows[:, None], lp].float())  # [B, L, 3]
-        light_s = group.inputs[lp, :2]  # [B, L, 2]
-        view_s = group.inputs[lp, 2:]
-        enc = permuted(values[rows].float() if full_pool else
-                       values[rows[:, None], pool[None, :]].float())  # [B, P, 3]
+        if values.is_contiguous():
+            targets = gathered(lp)  # [B, L, 3]
+            enc = permuted(values[rows].float()) if full_pool else gathered(pool[None, :])
+        else:
+            targets = permuted(values[rows[:, None], lp].float())
+            enc = permuted(values[rows].float() if full_pool else
+                           values[rows[:, None], pool[None, :]].float())  # [B, P, 3]
+        pair_inputs = group.inputs[lp]  # [B, L, 4]
+        light_s, view_s = pair_inputs[..., :2], pair_inputs[..., 2:]
     return group.inputs[pool], enc, batch.mask.to(device), light_s, view_s, targets
 
 
