@@ -6,11 +6,13 @@ scripts of other modules, called as they are: bench_synth.py (procedural databas
 time), bench_mitsuba.py (Mitsuba plugin render time) and ubo2014_read.py (UBO2014
 reader speed). Our scripts hand back JSON; the others' printed output is quoted.
 RESULTS.md states every figure as median (min .. max), its ratio to the roofline of
-the same run, and where it stands against the targets of issue 8.
+the same run, and where it stands against the targets of issue 8; RESULTS.json beside it
+keeps every raw result (commands, outputs, all figures) it was rendered from.
 
     .venv/bin/python benchmarks/run_all.py            # full run (~10 min on 2 cores)
     .venv/bin/python benchmarks/run_all.py --quick    # short run (~2 min)
     .venv/bin/python benchmarks/run_all.py --out /tmp/R.md --only gemm decoder
+    .venv/bin/python benchmarks/run_all.py --render-only   # RESULTS.md from RESULTS.json
 """
 
 from __future__ import annotations
@@ -116,8 +118,8 @@ def section_gemm(r):
 
 def section_decoder(r):
     out = _head("Decoder throughput (batch 65,536, cpu preset, k = 32)", r,
-                "Ratio = 2 x macs_per_eval (37,842) x evals/s / roofline of the same run "
-                f"(interleaved). Target >= {DECODER_TARGET}.")
+                "Ratio = 2 x macs_per_eval (37,842) x evals/s / the roofline sampled just before "
+                f"each timed call (median over rounds). Target >= {DECODER_TARGET}.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -141,7 +143,8 @@ def section_train(r):
                 "Batch 64 ABRDFs, 1,024-pair encoder pool, 256 loss pairs per ABRDF, fused "
                 "Adam + clipping; samples/s counts pool + loss samples per ABRDF (1,280). "
                 "FLOPs = 3 x forward (angular MLP on the pool, pooling GEMMs, head, decoder on "
-                "B x L). Step = the shipped step (decoder loss fused, "
+                "B x L with its first layer's latent part once per ABRDF, as computed; the "
+                "nominal count, latent part on every row, in brackets). Step = the shipped step (decoder loss fused, "
                 "`unibtf.model.decoder_training`); autograd = the same step with the decoder "
                 "loss through plain autograd; chunk N = the fused pass at N rows per chunk; "
                 "naive = the angular MLP once per ABRDF. Target >= "
@@ -150,8 +153,10 @@ def section_train(r):
         return out + _failed(r)
     for run in r["data"]["runs"]:
         s = run["step"]
+        nominal = run.get("nominal_flops_per_step")
         out += [f"- n = {run['samples']:,}: {_run_line(run)}; "
-                f"{run['flops_per_step'] / 1e9:.2f} GFLOP per step",
+                f"{run['flops_per_step'] / 1e9:.2f} GFLOP per step"
+                + (f" ({nominal / 1e9:.2f} nominal)" if nominal else ""),
                 f"  - step (fused decoder pass, chunk {run.get('train_chunk', '?')}): "
                 f"{fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
                 f"{fmt_rate(s['samples_per_s'], 'samples/s')}, ratio "
@@ -222,9 +227,11 @@ def render(results: dict, quick: bool, started: str, load0) -> str:
              f"(`make bench`), started {started}, on {cpu_model()} with "
              f"{len(os.sched_getaffinity(0))} cores; load average at start "
              f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f}. Figures are median (min .. max) "
-             "over repeats. The machine may be shared: every ratio divides by the GEMM "
-             "roofline measured in the same run, interleaved with the kernel, so that load "
-             "depresses both. See benchmarks/README.md for what each script measures.", ""]
+             "over repeats. The machine may be shared: every ratio divides each timed call's "
+             "rate by the GEMM roofline sampled just before it (interleaved; the timed call "
+             "follows an untimed warm-up call), median over rounds, so that load depresses "
+             "both. See benchmarks/README.md for what each script measures and for this "
+             "VM's interference.", ""]
     makers = {"gemm": section_gemm, "decoder": section_decoder, "train": section_train,
               "encode": section_encode, "paper_gpu": section_gpu,
               "synth": lambda r: section_quoted("Procedural database build (bench_synth.py)", r),
@@ -240,16 +247,29 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short run of every script")
     ap.add_argument("--only", nargs="+", choices=list(PLAN), default=None)
-    ap.add_argument("--out", default=str(HERE / "RESULTS.md"))
+    ap.add_argument("--out", default=str(HERE / "RESULTS.md"),
+                    help="the Markdown report; the raw results go beside it as .json")
+    ap.add_argument("--render-only", action="store_true",
+                    help="measure nothing: rewrite the report from the .json of an earlier run")
     args = ap.parse_args()
+    raw = Path(args.out).with_suffix(".json")
+    if args.render_only:
+        saved = json.loads(raw.read_text())
+        atomic_write_text(args.out, render(saved["results"], saved["quick"], saved["started"],
+                                           saved["load_average_at_start"]))
+        print(f"wrote {args.out} from {raw}", file=sys.stderr)
+        return
     started = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     load0 = os.getloadavg()
     results = {}
     with tempfile.TemporaryDirectory(prefix="unibtf_bench_") as d:
         for name in args.only or PLAN:
             results[name] = run(name, args.quick, Path(d))
+    atomic_write_text(raw, json.dumps({"started": started, "quick": args.quick,
+                                       "load_average_at_start": load0, "results": results},
+                                      indent=1, default=float) + "\n")
     atomic_write_text(args.out, render(results, args.quick, started, load0))
-    print(f"wrote {args.out}", file=sys.stderr)
+    print(f"wrote {args.out} and {raw}", file=sys.stderr)
     failed = [n for n, r in results.items() if r["rc"] != 0]
     if failed:
         raise SystemExit(f"benchmarks failed: {', '.join(failed)} (see {args.out})")
