@@ -64,7 +64,9 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         evals = rate_stats(t, BATCH)
         fl = rate_stats(t, BATCH * flops_per_eval)
         res["kernels"][name] = {"evals_per_s": evals, "flops": fl,
-                                "ratio_to_roofline": times.ratio(name, BATCH * flops_per_eval)}
+                                "ratio_to_roofline": times.ratio(name, BATCH * flops_per_eval),
+                                "ratio_upper_quartile": times.ratio_upper_quartile(
+                                    name, BATCH * flops_per_eval)}
     if compile_:
         res["compile_seconds"] = compile_s
     return res
@@ -87,7 +89,8 @@ def main():
               f"{r['max_abs_diff_fast_vs_reference']:.2e}")
         for name, k in r["kernels"].items():
             print(f"  {name:28s} {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 2)}  "
-                  f"{k['flops']['median'] / 1e9:6.1f} GFLOP/s  ratio {k['ratio_to_roofline']:.2f}")
+                  f"{k['flops']['median'] / 1e9:6.1f} GFLOP/s  ratio {k['ratio_to_roofline']:.2f} "
+                  f"(upper quartile {k['ratio_upper_quartile']:.2f})")
         if "compile_seconds" in r:
             print(f"  torch.compile: {r['compile_seconds']}")
     write_json(args.json, {"runs": runs})

@@ -153,7 +153,8 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
         for name, t in run.seconds.items():
             res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
                          "samples_per_s": rate_stats(t, b * (p + l)),
-                         "flops": rate_stats(t, flops), "ratio_to_roofline": run.ratio(name, flops)}
+                         "flops": rate_stats(t, flops), "ratio_to_roofline": run.ratio(name, flops),
+                         "ratio_upper_quartile": run.ratio_upper_quartile(name, flops)}
     step_s = res["step"]["seconds"]["median"]
     res["speedup_over_naive"] = res["naive"]["seconds"]["median"] / step_s
     res["speedup_over_autograd_decoder"] = res["autograd"]["seconds"]["median"] / step_s
@@ -181,7 +182,8 @@ def main():
         for name in [k for k in r if k == "step" or k == "autograd" or k.startswith("chunk ")]:
             s = r[name]
             print(f"  {name:10s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
-                  f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f}")
+                  f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f} "
+                  f"(upper quartile {s['ratio_upper_quartile']:.2f})")
         print(f"  naive {fmt_rate(r['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}  "
               f"speed-up {r['speedup_over_naive']:.1f}x; fused decoder pass speed-up "
               f"{r['speedup_over_autograd_decoder']:.2f}x")

@@ -88,6 +88,12 @@ def _failed(r: dict) -> list[str]:
     return [f"Failed (exit {r['rc']}): `{r['command']}`", "", "```", r["stderr"][-1500:], "```", ""]
 
 
+def _upper(k: dict) -> str:
+    """' (upper quartile x)' where the run recorded it."""
+    q = k.get("ratio_upper_quartile")
+    return "" if q is None else f" (upper quartile {q:.2f})"
+
+
 def _head(title: str, r: dict, *intro: str) -> list[str]:
     """A section's title, the command it ran, and its intro paragraphs."""
     out = [f"## {title}", "", f"Command: `{r['command']}`", ""]
@@ -119,7 +125,9 @@ def section_gemm(r):
 def section_decoder(r):
     out = _head("Decoder throughput (batch 65,536, cpu preset, k = 32)", r,
                 "Ratio = 2 x macs_per_eval (37,842) x evals/s / the roofline sampled just before "
-                f"each timed call (median over rounds). Target >= {DECODER_TARGET}.")
+                f"each timed call, median over rounds (upper quartile in brackets: a quarter "
+                f"of the rounds reached at least that). Target >= {DECODER_TARGET}, judged on "
+                "the median.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -130,7 +138,7 @@ def section_decoder(r):
             if name.startswith("fast (decode"):
                 mark = f" -> target {_status(k['ratio_to_roofline'] >= DECODER_TARGET)}"
             out.append(f"  - {name}: {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 3)}, "
-                       f"ratio {k['ratio_to_roofline']:.3f}{mark}")
+                       f"ratio {k['ratio_to_roofline']:.3f}{_upper(k)}{mark}")
         if "compile_seconds" in run:
             c = run["compile_seconds"]
             out.append(f"  - torch.compile of the reference: compile time "
@@ -147,8 +155,9 @@ def section_train(r):
                 "nominal count, latent part on every row, in brackets). Step = the shipped step (decoder loss fused, "
                 "`unibtf.model.decoder_training`); autograd = the same step with the decoder "
                 "loss through plain autograd; chunk N = the fused pass at N rows per chunk; "
-                "naive = the angular MLP once per ABRDF. Target >= "
-                f"{TRAIN_TARGET} of the roofline.")
+                "naive = the angular MLP once per ABRDF. Ratios: median over rounds (upper "
+                f"quartile in brackets). Target >= {TRAIN_TARGET} of the roofline, judged on "
+                "the median.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -160,7 +169,7 @@ def section_train(r):
                 f"  - step (fused decoder pass, chunk {run.get('train_chunk', '?')}): "
                 f"{fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
                 f"{fmt_rate(s['samples_per_s'], 'samples/s')}, ratio "
-                f"{s['ratio_to_roofline']:.2f} -> target "
+                f"{s['ratio_to_roofline']:.2f}{_upper(s)} -> target "
                 f"{_status(s['ratio_to_roofline'] >= TRAIN_TARGET)}"]
         variants = [k for k in run if k == "autograd" or k.startswith("chunk ")]
         for name in variants:

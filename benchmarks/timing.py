@@ -101,11 +101,20 @@ class Interleaved:
         """Every roofline sample of the run."""
         return [r for samples in self.roofline.values() for r in samples]
 
+    def ratios(self, name: str, flops_per_call: float) -> list[float]:
+        """Per round: kernel FLOP/s / the GEMM rate sampled just before it (pairing each
+        call with its own GEMM sample follows the machine's drift)."""
+        return [flops_per_call / s / r for s, r in zip(self.seconds[name], self.roofline[name])]
+
     def ratio(self, name: str, flops_per_call: float) -> float:
-        """Median over rounds of (kernel FLOP/s / the GEMM rate sampled just before it):
-        pairing each call with its own GEMM sample follows the machine's drift."""
-        return statistics.median(flops_per_call / s / r for s, r in
-                                 zip(self.seconds[name], self.roofline[name]))
+        """Median of `ratios`: the figure every target is judged on."""
+        return statistics.median(self.ratios(name, flops_per_call))
+
+    def ratio_upper_quartile(self, name: str, flops_per_call: float) -> float:
+        """Upper quartile of `ratios` (a quarter of the rounds reached at least this): the
+        kernel when the shared machine's neighbours are quiet (benchmarks/README.md)."""
+        r = self.ratios(name, flops_per_call)
+        return statistics.quantiles(r, n=4, method="inclusive")[2] if len(r) > 1 else r[0]
 
 
 def interleaved(kernels: dict[str, Callable[[], object]], repeats: int,

@@ -40,6 +40,8 @@ def test_ratio_pairs_each_call_with_its_own_gemm_sample():
                              roofline={"k": [10.0, 2.5, 2.5]})
     # paired: 1 / 10, 0.25 / 2.5, 0.5 / 2.5 -> median 0.1 (median over median: 0.2)
     assert out.ratio("k", 1.0) == pytest.approx(0.1)
+    assert out.ratios("k", 1.0) == pytest.approx([0.1, 0.1, 0.2])
+    assert out.ratio_upper_quartile("k", 1.0) == pytest.approx(0.15)  # between 0.1 and 0.2
 
 
 def test_without_a_roofline_only_seconds_are_recorded():
