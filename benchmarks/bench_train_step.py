@@ -153,7 +153,8 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
         for name, t in run.seconds.items():
             res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
                          "samples_per_s": rate_stats(t, b * (p + l)),
-                         "flops": rate_stats(t, flops), "ratio_to_roofline": run.ratio(name, flops),
+                         "flops": rate_stats(t, flops),
+                         "ratio_to_roofline": run.ratio(name, flops),
                          "ratio_upper_quartile": run.ratio_upper_quartile(name, flops)}
     step_s = res["step"]["seconds"]["median"]
     res["speedup_over_naive"] = res["naive"]["seconds"]["median"] / step_s

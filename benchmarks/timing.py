@@ -4,8 +4,8 @@ fp32 GEMM roofline, interleaved timing, min/median/max statistics and JSON resul
 Every ratio in RESULTS.md divides a kernel's FLOP rate by the GEMM rate measured *in
 the same run, interleaved with it* (roofline, kernel, roofline, kernel, ...), each call
 paired with the GEMM sample just before it, so that the load of a shared machine
-depresses both alike; the kernel's timed call follows an
-untimed one, so that it runs with warm caches, as it does in use.
+depresses both alike; the kernel's timed call follows an untimed one, so that it runs
+with warm caches, as it does in use.
 """
 
 from __future__ import annotations
