@@ -138,7 +138,8 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
             steps[f"chunk {chunk}"] = make_step(ChunkedObjective(codec(), chunk), tset, rec, [0])
     naive = make_step(NaiveObjective(codec()), tset, rec, [0])
     b, p, l = rec.batch_size, rec.encoder_pairs, rec.loss_pairs
-    flops = step_flops(codec(), b, p, l)
+    shape = codec()
+    flops = step_flops(shape, b, p, l)
     roof = Roofline()
     times = interleaved(steps, repeats, roof, warmup=2)
     # ~0.6 s a step: the cold start after a GEMM sample is ~1 %, not worth a re-warm call
@@ -146,7 +147,7 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
     roof_all = stats(times.all_roofline() + naive_times.all_roofline())
     res = {"machine": machine(threads), "samples": n, "batch": b, "pool_pairs": p,
            "loss_pairs": l, "flops_per_step": flops,
-           "nominal_flops_per_step": step_flops(codec(), b, p, l, nominal=True),
+           "nominal_flops_per_step": step_flops(shape, b, p, l, nominal=True),
            "roofline_flops": roof_all,
            "train_chunk": TRAIN_CHUNK}
     for run in (times, naive_times):

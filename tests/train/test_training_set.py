@@ -130,8 +130,9 @@ def test_step_loss_equals_per_abrdf_reference(tiny_database, name, overrides):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 @pytest.mark.parametrize("contiguous", [True, False])
 def test_step_inputs_gather_each_abrdfs_permuted_values(tiny_database, dtype, contiguous):
-    """The flat one-pass gather (and its fallback for non-contiguous values) returns each
-    ABRDF's pool and loss-pair values with its own channel permutation, as float32."""
+    """The flat one-pass gather returns each ABRDF's pool and loss-pair values with its
+    own channel permutation, as float32 (non-contiguous values: the group copies them
+    to a contiguous tensor once)."""
     tset = TrainingSet.from_database(tiny_database, recipe("cpu", batch_size=5,
                                                            encoder_pairs=20, loss_pairs=9))
     group = tset.train.groups[0]
@@ -139,6 +140,7 @@ def test_step_inputs_gather_each_abrdfs_permuted_values(tiny_database, dtype, co
     if not contiguous:  # same values, another memory layout
         values = values.transpose(0, 1).contiguous().transpose(0, 1)
     group = type(group)(group.sampling, values, group.inputs, group.offsets, group.counts)
+    assert group.values.is_contiguous()
     batch = tset.batch(1, 0, 1)
     pool_in, enc, mask, light_s, view_s, targets = step_inputs(group, batch,
                                                                torch.device("cpu"))

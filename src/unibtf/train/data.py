@@ -92,13 +92,19 @@ def read_database(folder: str | os.PathLike) -> list[DatabaseEntry]:
 
 @dataclass
 class SamplingGroup:
-    """Materials that share one sampling: their texels stacked in one tensor."""
+    """Materials that share one sampling: their texels stacked in one tensor.
+
+    ``values`` is kept contiguous (a non-contiguous tensor is copied once, here): the
+    training step gathers from its flat view (`unibtf.train.loop.step_inputs`)."""
 
     sampling: Sampling
-    values: torch.Tensor  # [T, n, 3] preprocessed (float32 or float16)
+    values: torch.Tensor  # [T, n, 3] preprocessed (float32 or float16), contiguous
     inputs: torch.Tensor  # [n, 4] stereographic (s(light), s(view)), float32
     offsets: list[int] = field(default_factory=list)  # first row of each material
     counts: list[int] = field(default_factory=list)  # texels of each material
+
+    def __post_init__(self):
+        self.values = self.values.contiguous()
 
     @property
     def n(self) -> int:

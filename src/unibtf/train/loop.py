@@ -114,7 +114,8 @@ def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
     def permuted(v):  # [B, X, 3] -> channels reordered per ABRDF
         return v.gather(2, ch[:, None, :].expand(b, v.shape[1], 3))
 
-    def gathered(pairs):  # pairs [B, X] or [X] -> values [B, X, 3] float32, permuted
+    def gathered(pairs):  # pairs [B, X] or [1, X] -> [B, X, 3] float32, permuted
+        # from the flat view of the (contiguous, see SamplingGroup) values
         index = ((rows[:, None] * n + pairs) * 3)[:, :, None] + ch[:, None, :]  # [B, X, 3]
         flat = values.view(-1).index_select(0, index.view(-1))
         return flat.view(index.shape).float()
@@ -127,13 +128,8 @@ def step_inputs(group: SamplingGroup, batch: Batch, device: torch.device):
         enc = targets if full_pool else targets[:, pool]
     else:
         lp = batch.loss_pairs.to(device)  # [B, L]
-        if values.is_contiguous():
-            targets = gathered(lp)  # [B, L, 3]
-            enc = permuted(values[rows].float()) if full_pool else gathered(pool[None, :])
-        else:
-            targets = permuted(values[rows[:, None], lp].float())
-            enc = permuted(values[rows].float() if full_pool else
-                           values[rows[:, None], pool[None, :]].float())  # [B, P, 3]
+        targets = gathered(lp)  # [B, L, 3]
+        enc = permuted(values[rows].float()) if full_pool else gathered(pool[None, :])
         pair_inputs = group.inputs[lp]  # [B, L, 4]
         light_s, view_s = pair_inputs[..., :2], pair_inputs[..., 2:]
     return group.inputs[pool], enc, batch.mask.to(device), light_s, view_s, targets
