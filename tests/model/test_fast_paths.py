@@ -1,11 +1,27 @@
-"""The decoder's fast inference path equals its plain reference (values), training still
-runs the reference (gradients), and the padded-weight cache follows weight changes."""
+"""The decoder's fast inference paths (native kernels and torch) equal its plain
+reference (values), training still runs the reference (gradients), and the padded-weight
+caches follow weight changes."""
+
+import shutil
 
 import pytest
 import torch
 
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import Decoder
+from unibtf.model.native import native_kernels, native_unavailable_reason
+
+
+def _native_or_skip():
+    """Native kernels must load wherever a C compiler exists; skip only without one."""
+    if native_kernels() is None:
+        if shutil.which("cc") or shutil.which("gcc"):
+            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
+        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
+
+
+def _close(a, ref):
+    return float((a - ref).abs().max()) <= 1e-6 * max(1.0, float(ref.abs().max()))
 
 
 def _inputs(n, k=32, seed=0):
@@ -20,16 +36,47 @@ def codec():
     return UniversalCodec(model_preset("cpu", 32)).eval()
 
 
+@pytest.mark.parametrize("native", [False, True])
 @pytest.mark.parametrize("n,chunk,workers", [(1, None, 1), (1000, 256, 1), (5000, 1024, 2),
-                                             (4099, 1000, 2), (9000, 512, 3)])
-def test_fast_path_values_equal_the_reference(codec, n, chunk, workers):
+                                             (4099, 1000, 2), (9000, 512, 3),
+                                             (4103, 7, 2)])
+def test_fast_path_values_equal_the_reference(codec, n, chunk, workers, native):
+    if native:
+        _native_or_skip()
     z, ls, vs = _inputs(n)
     ref = codec.decoder._forward_reference(z, ls, vs).detach()
     with torch.inference_mode():
-        fast = codec.decoder._forward_fast(z, ls, vs, chunk=chunk, workers=workers)
+        fast = codec.decoder._forward_fast(z, ls, vs, chunk=chunk, workers=workers,
+                                           native=native)
     assert fast.shape == (n, 3) and fast.is_contiguous()
-    assert (fast - ref).abs().max() <= 1e-6 * max(1.0, float(ref.abs().max()))
+    assert _close(fast, ref)
     assert ref.abs().max() > 0.1  # a real signal, not zeros
+
+
+@pytest.mark.parametrize("latent_size", [8, 16, 64, 128])
+def test_native_path_at_every_latent_size_and_on_strided_inputs(latent_size):
+    _native_or_skip()
+    torch.manual_seed(latent_size)
+    dec = UniversalCodec(model_preset("cpu", latent_size)).eval().decoder
+    z, ls, vs = _inputs(4500, latent_size)
+    both = torch.cat([ls, vs], dim=1)  # views with a row stride of 4
+    ref = dec._forward_reference(z, ls, vs).detach()
+    with torch.inference_mode():
+        fast = dec._forward_fast(z, both[:, :2], both[:, 2:], native=True)
+        strided = dec._forward_fast(z.T.contiguous().T, ls, vs, native=True)  # column-major
+    assert _close(fast, ref) and _close(strided, ref)
+
+
+def test_native_path_reports_why_it_is_unavailable(codec, monkeypatch):
+    import unibtf.model.native as native_module
+
+    monkeypatch.setattr(native_module, "_state", {"kernels": None, "reason": "no compiler (test)"})
+    z, ls, vs = _inputs(3000)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    with torch.inference_mode():
+        with pytest.raises(RuntimeError, match="no compiler \\(test\\)"):
+            codec.decoder._forward_fast(z, ls, vs, native=True)
+        assert _close(codec.decode_preprocessed(z, ls, vs), ref)  # the torch path instead
 
 
 def test_public_calls_take_the_fast_path_and_match(codec, monkeypatch):
@@ -45,8 +92,7 @@ def test_public_calls_take_the_fast_path_and_match(codec, monkeypatch):
     with torch.inference_mode():
         b = codec.decode_preprocessed(z, ls, vs)
     assert len(calls) == 2 and torch.get_num_threads() == threads
-    torch.testing.assert_close(a, ref, rtol=0, atol=1e-6)
-    torch.testing.assert_close(b, ref, rtol=0, atol=1e-6)
+    assert _close(a, ref) and _close(b, ref)
 
 
 def test_gradients_go_through_the_reference_and_are_unchanged(codec):
@@ -126,8 +172,8 @@ def test_addmm_fallback_without_onednn_matches_the_reference(codec, monkeypatch)
     z, ls, vs = _inputs(3000)
     ref = codec.decoder._forward_reference(z, ls, vs).detach()
     with torch.inference_mode():
-        fast = codec.decoder._forward_fast(z, ls, vs, chunk=700)
-    assert (fast - ref).abs().max() <= 1e-6 * max(1.0, float(ref.abs().max()))
+        fast = codec.decoder._forward_fast(z, ls, vs, chunk=700, native=False)
+    assert _close(fast, ref)
     dec = codec.decoder.train()
     t = torch.randn(10, 300, 3)
     zl = z[:10].clone().requires_grad_(True)

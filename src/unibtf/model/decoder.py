@@ -5,24 +5,31 @@ The shared, per-material-free "BRDF model" of the method (Rainer et al. 2019 des
 adds the inverse transform. Exported to ONNX, GLSL and Mitsuba from this module's
 layers (`linear_layers`).
 
-Two implementations of one function:
+Implementations of one function:
 
 - `Decoder._forward_reference`: ``nn.Sequential`` on the concatenated input (used
   whenever autograd records, under tracing / scripting / compiling, and for dtypes
   other than float32);
-- `Decoder._forward_fast` (inference): rows in cache-sized chunks through
-  ``torch.addmm(..., out=)`` + in-place ``relu_`` into preallocated buffers, with the
-  hidden widths zero-padded to a multiple of `PAD_TO` (106 -> 112: MKL's fp32 GEMM runs
-  about 1.5x faster on 16-aligned widths, and zero columns add exact zeros, so the
-  results equal the reference to float rounding); the 3-wide output layer runs as
-  ``W @ h^T``. The padded weight copies are cached and rebuilt whenever a parameter
-  changes value. Optionally the rows are split over Python threads running
-  single-threaded kernels (`row_threads`).
+- `Decoder._forward_fast` (inference, float32), in one of two ways:
+  - on the CPU, where the native kernels build (`unibtf.model.native`, the default):
+    the rows split into one contiguous part per intra-op thread, each decoded in a
+    Python thread by the C kernel, `NATIVE_CHUNK` rows at a time, all layers of a chunk
+    in that core's L2 (measured 1.3-1.4x the torch path below: benchmarks/README.md);
+  - otherwise (``native=False``, another device, no C compiler): rows in cache-sized
+    chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
+    in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
+    (106 -> 112: MKL's fp32 GEMM runs about 1.5x faster on 16-aligned widths), the
+    3-wide output layer as ``W @ h^T``; optionally split over Python threads running
+    single-threaded kernels (`row_threads`).
+
+  Both pad the hidden widths with zero columns, which add exact zeros, so the results
+  equal the reference to float rounding. The padded weight copies are cached and
+  rebuilt whenever a parameter changes value.
 
 Training does not differentiate through either: the step's loss runs the decoder's
 forward and backward fused, on the same padded weights (`decoder_training`).
 
-The chunk size (`FAST_CHUNK` rows) was chosen by measurement: see
+The chunk sizes (`FAST_CHUNK`, `NATIVE_CHUNK` rows) were chosen by measurement: see
 ``benchmarks/bench_decoder.py --sweep``.
 """
 
@@ -31,7 +38,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .row_threads import run_row_parts, split_bounds
+from .native import DecoderKernelWeights, NativeKernels, native_kernels
+from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder"]
 
@@ -41,6 +49,15 @@ PAD_TO = 16
 FAST_CHUNK = 4096
 """Rows per chunk of the fast path (measured best at 1 and 2 threads among 256..16,384:
 `benchmarks/bench_decoder.py --sweep`)."""
+
+
+NATIVE_CHUNK = 512
+"""Rows per chunk of the native path, in each thread (a chunk's activations, 512 x 112
+floats, stay in one core's L2; measured among 192..4,096: `benchmarks/bench_decoder.py
+--sweep`)."""
+
+NATIVE_MIN_ROWS_PER_THREAD = 2048
+"""Below this many rows per thread the native path decodes in the calling thread only."""
 
 
 def _padded(n: int) -> int:
@@ -103,6 +120,7 @@ class Decoder(nn.Module):
         mods.append(nn.Linear(dims[-1], 3))
         self.net = nn.Sequential(*mods)
         self._fast_cache: tuple | None = None  # (parameter snapshot, padded weights)
+        self._native_cache: tuple | None = None  # (those padded weights, kernel weights)
 
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
@@ -163,21 +181,56 @@ class Decoder(nn.Module):
             self._fast_cache = ([p.detach().clone() for p in params], out)
         return out
 
+    def _native_weights(self) -> DecoderKernelWeights:
+        """The padded layers (`_fast_weights`, same cache) as the native kernel reads them:
+        hidden layers share the W^T tensors (reading only their real input rows), the
+        3-wide output layer becomes W^T [in', 16] with zero columns."""
+        weights = self._fast_weights()
+        if self._native_cache is not None and self._native_cache[0] is weights:
+            return self._native_cache[1]
+        lin = self.linear_layers()
+        layers = [(wt, b, lin[i].in_features) for i, (wt, b, _) in enumerate(weights[:-1])]
+        w, b = weights[-1]
+        wt_out = w.new_zeros((w.shape[1], _padded(w.shape[0])))
+        wt_out[:, :w.shape[0]] = w.T
+        b_out = b.new_zeros(wt_out.shape[1])
+        b_out[:w.shape[0]] = b[:, 0]
+        layers.append((wt_out, b_out, lin[-1].in_features))
+        native = DecoderKernelWeights.from_layers(layers, self.latent_size, w.shape[0])
+        self._native_cache = (weights, native)
+        return native
+
     def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
                       view_s: torch.Tensor, chunk: int | None = None,
-                      workers: int | None = None) -> torch.Tensor:
+                      workers: int | None = None, native: bool | None = None) -> torch.Tensor:
         """Inference only; same values as `_forward_reference` to float rounding.
 
-        ``workers`` > 1 (CPU) splits the rows into that many contiguous parts run by as many
-        Python threads with single-threaded kernels (`row_threads`). The default, 1, lets
-        torch's intra-op threads parallelise each chunk's kernels instead: with oneDNN's
-        fused linear + ReLU and 4,096-row chunks that measured 0.80 of the 2-thread
-        roofline against 0.71-0.72 split over Python threads (whose single-threaded
-        kernels compete with the OpenMP workers still spinning after the caller's last
-        parallel region); ``benchmarks/bench_decoder.py --sweep``."""
-        chunk = int(chunk or FAST_CHUNK)
+        ``native`` None (default) takes the native kernels where they load (CPU), False
+        the torch path, True requires them (RuntimeError where unavailable).
+
+        Native: ``workers`` (default: torch's intra-op thread count) contiguous row parts,
+        each in its own Python thread, ``chunk`` (default `NATIVE_CHUNK`) rows at a time.
+
+        Torch: ``workers`` > 1 (CPU) splits the rows into that many contiguous parts run by
+        as many Python threads with single-threaded kernels (`row_threads`). The default,
+        1, lets torch's intra-op threads parallelise each chunk's kernels instead: with
+        oneDNN's fused linear + ReLU and 4,096-row chunks that measured 0.80 of the
+        2-thread roofline against 0.71-0.72 split over Python threads (whose
+        single-threaded kernels compete with the OpenMP workers still spinning after the
+        caller's last parallel region); ``benchmarks/bench_decoder.py --sweep``."""
         n = latents.shape[0]
         out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)  # [N, 3]
+        kernels = native_kernels() if native is not False and latents.device.type == "cpu" \
+            else None
+        if native and kernels is None:
+            from .native import native_unavailable_reason
+            raise RuntimeError(f"native decoder kernels unavailable: "
+                               f"{native_unavailable_reason() or 'not a CPU tensor'}")
+        if kernels is not None:
+            self._forward_native(kernels, latents, light_s, view_s, out,
+                                 int(chunk or NATIVE_CHUNK), workers)
+            return out
+        chunk = int(chunk or FAST_CHUNK)
         workers = 1 if workers is None else int(workers)
         if latents.device.type != "cpu" or workers <= 1 or n < 2 * workers * chunk:
             self._fast_rows(latents, light_s, view_s, out, chunk)
@@ -187,6 +240,18 @@ class Decoder(nn.Module):
                                                    out[a:b], chunk, weights),
                       split_bounds(n, workers))
         return out
+
+    def _forward_native(self, kernels: NativeKernels, latents: torch.Tensor,
+                        light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor,
+                        chunk: int, workers: int | None) -> None:
+        """Decode into ``out`` with the C kernel: one row part per worker thread."""
+        weights = self._native_weights()  # built once, before the threads share it
+        n = latents.shape[0]
+        workers = torch.get_num_threads() if workers is None else max(1, int(workers))
+        parts = max(1, min(workers, n // NATIVE_MIN_ROWS_PER_THREAD))
+        run_parts_in_pool(lambda a, b: kernels.decode(weights, latents[a:b], light_s[a:b],
+                                                      view_s[a:b], out[a:b], chunk),
+                          split_bounds(n, parts))
 
     def _fast_rows(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
                    out: torch.Tensor, chunk: int, weights=None) -> None:

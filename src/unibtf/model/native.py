@@ -1,0 +1,241 @@
+"""Native CPU kernels: building, caching, loading and calling `native_mlp.c`.
+
+Owns the optional C side of the model's hot paths: compiling the source once per
+machine with the system C compiler (``-O3 -march=native``) into a cache directory,
+loading it through ctypes (which releases the GIL during a call, so Python threads
+decode row ranges of one batch on several cores), and the typed calls the decoder uses
+(`NativeKernels.decode`, `NativeKernels.dense`) plus the FMA peak for the benchmarks.
+
+Everything here is optional. Without a C compiler, where the build fails, or with
+``UNIBTF_NATIVE=0`` in the environment, `native_kernels()` returns None and callers keep
+their torch path; `native_unavailable_reason()` says why. ``UNIBTF_CACHE_DIR`` moves the
+cache (default ``~/.cache/unibtf``); ``CC`` picks the compiler.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+__all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
+           "native_unavailable_reason", "native_library_path"]
+
+SOURCE = Path(__file__).with_name("native_mlp.c")
+FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
+ARCH_FLAGS = ("-march=native",)
+
+_lock = threading.Lock()
+_state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None, "path": Path
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int
+_L = ctypes.c_int64
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("UNIBTF_CACHE_DIR")
+    if base:
+        return Path(base)
+    home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return home / "unibtf"
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc) or (cc if Path(cc).is_file() else None)
+    return shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+
+
+def _cpu_signature() -> str:
+    """What -march=native depends on: the architecture and the CPU's feature flags."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return platform.machine() + ":" + line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine() + ":" + platform.processor()
+
+
+def _build(cc: str) -> Path:
+    """Compile `SOURCE` for this machine into the cache (atomic rename); reuse a
+    previous build with the same source, compiler and CPU. Raises RuntimeError."""
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True,
+                             timeout=30).stdout
+    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), version.encode(),
+                                     " ".join(FLAGS + ARCH_FLAGS).encode(),
+                                     _cpu_signature().encode()])).hexdigest()[:16]
+    cache = _cache_dir()
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        cache = Path(tempfile.gettempdir()) / f"unibtf-{os.getuid()}"
+        cache.mkdir(parents=True, exist_ok=True)
+    lib = cache / f"native_mlp-{key}.so"
+    if lib.is_file():
+        return lib
+    errors = []
+    for arch in (ARCH_FLAGS, ()):  # -march=native is not known to every compiler
+        fd, tmp = tempfile.mkstemp(prefix=lib.name + ".", suffix=".tmp", dir=cache)
+        os.close(fd)
+        try:
+            r = subprocess.run([cc, *FLAGS, *arch, "-o", tmp, str(SOURCE)],
+                               capture_output=True, text=True, timeout=120)
+            if r.returncode == 0:
+                os.replace(tmp, lib)
+                return lib
+            errors.append(r.stderr.strip().splitlines()[:3])
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    raise RuntimeError(f"{cc} could not compile {SOURCE.name}: {errors}")
+
+
+@dataclass
+class DecoderKernelWeights:
+    """A decoder's layers as `NativeKernels.decode` reads them: per layer W^T [K', NP]
+    (NP = output width padded to a multiple of 16, K' >= the real input width) and the
+    bias [NP], with the real input widths ``kin`` and the ctypes arrays of pointers. The
+    tensors are kept here so that the pointers stay valid."""
+
+    latent_size: int
+    outputs: int
+    tensors: list[torch.Tensor]
+    kin: ctypes.Array
+    np: ctypes.Array
+    wt: ctypes.Array
+    ldw: ctypes.Array
+    bias: ctypes.Array
+
+    @classmethod
+    def from_layers(cls, layers: list[tuple[torch.Tensor, torch.Tensor, int]],
+                    latent_size: int, outputs: int) -> "DecoderKernelWeights":
+        """``layers``: per layer (W^T [K', NP] fp32 contiguous, bias [NP], real K)."""
+        tensors = [t for wt, b, _ in layers for t in (wt, b)]
+        n = len(layers)
+        return cls(latent_size, outputs, tensors,
+                   kin=(_I * n)(*[k for _, _, k in layers]),
+                   np=(_I * n)(*[wt.shape[1] for wt, _, _ in layers]),
+                   wt=(_P * n)(*[wt.data_ptr() for wt, _, _ in layers]),
+                   ldw=(_L * n)(*[wt.stride(0) for wt, _, _ in layers]),
+                   bias=(_P * n)(*[b.data_ptr() for _, b, _ in layers]))
+
+
+class NativeKernels:
+    """The loaded library's calls on fp32 CPU tensors. Each call runs in the calling
+    thread (single-threaded) with the GIL released."""
+
+    def __init__(self, path: Path):
+        lib = ctypes.CDLL(str(path))
+        lib.unibtf_vector_width.restype = _I
+        lib.unibtf_dense.argtypes = [_P, _L, _L, _I, _P, _L, _I, _P, _P, _L, _I]
+        lib.unibtf_dense.restype = None
+        lib.unibtf_decode.argtypes = [_L, _I, _P, _L, _P, _L, _P, _L, _I, _P, _P, _P, _P,
+                                      _P, _P, _L, _I, _L]
+        lib.unibtf_decode.restype = _I
+        lib.unibtf_fma_peak.argtypes = [_L]
+        lib.unibtf_fma_peak.restype = ctypes.c_double
+        self._lib = lib
+        self.path = path
+        self.vector_width = int(lib.unibtf_vector_width())
+
+    @staticmethod
+    def _rows(t: torch.Tensor, name: str) -> torch.Tensor:
+        if t.dtype != torch.float32 or t.device.type != "cpu" or t.ndim != 2:
+            raise ValueError(f"{name}: expected a 2-D float32 CPU tensor, got "
+                             f"{tuple(t.shape)} {t.dtype} on {t.device}")
+        return t if t.stride(1) == 1 else t.contiguous()
+
+    def decode(self, weights: DecoderKernelWeights, latents: torch.Tensor,
+               light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor,
+               chunk: int) -> None:
+        """The decoder on latents [N, k], light_s / view_s [N, 2] into out [N, outputs]
+        (row-major, unit column stride), ``chunk`` rows at a time."""
+        z, ls, vs = (self._rows(t, n) for t, n in ((latents, "latents"), (light_s, "light_s"),
+                                                    (view_s, "view_s")))
+        n = z.shape[0]
+        if z.shape[1] != weights.latent_size or ls.shape != (n, 2) or vs.shape != (n, 2) \
+                or out.shape != (n, weights.outputs) or out.stride(1) != 1:
+            raise ValueError(f"decode: shapes {tuple(z.shape)}, {tuple(ls.shape)}, "
+                             f"{tuple(vs.shape)} -> {tuple(out.shape)} do not match a "
+                             f"k = {weights.latent_size} decoder")
+        if n == 0:
+            return
+        rc = self._lib.unibtf_decode(
+            n, weights.latent_size, z.data_ptr(), z.stride(0), ls.data_ptr(), ls.stride(0),
+            vs.data_ptr(), vs.stride(0), len(weights.kin), weights.kin, weights.np,
+            weights.wt, weights.ldw, weights.bias, out.data_ptr(), out.stride(0),
+            weights.outputs, int(chunk))
+        if rc != 0:
+            raise MemoryError(f"native decode of {n} rows: out of memory")
+
+    def dense(self, x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor,
+              relu: bool, k: int | None = None) -> torch.Tensor:
+        """act(x[:, :k] @ wt[:k] + bias) as a new [N, NP] tensor; wt [K', NP] with NP a
+        multiple of `vector_width`, bias [NP] contiguous."""
+        x = self._rows(x, "x")
+        k = x.shape[1] if k is None else int(k)
+        if wt.dtype != torch.float32 or wt.stride(1) != 1 or wt.shape[0] < k \
+                or x.shape[1] < k or wt.shape[1] % self.vector_width \
+                or bias.shape != (wt.shape[1],) or not bias.is_contiguous():
+            raise ValueError(f"dense: x {tuple(x.shape)}, wt {tuple(wt.shape)}, bias "
+                             f"{tuple(bias.shape)}, k {k}: widths must be multiples of "
+                             f"{self.vector_width}")
+        out = torch.empty((x.shape[0], wt.shape[1]), dtype=torch.float32)
+        self._lib.unibtf_dense(x.data_ptr(), x.stride(0), x.shape[0], k, wt.data_ptr(),
+                               wt.stride(0), wt.shape[1], bias.data_ptr(), out.data_ptr(),
+                               out.stride(0), int(relu))
+        return out
+
+    def fma_peak(self, iterations: int) -> float:
+        """Run ``iterations`` x 24 x `vector_width` register-only FMAs (the peak-rate
+        loop); returns a checksum."""
+        return float(self._lib.unibtf_fma_peak(int(iterations)))
+
+    def fma_peak_flops_per_iteration(self) -> float:
+        return 2.0 * 24 * self.vector_width
+
+
+def native_kernels() -> NativeKernels | None:
+    """The native kernels, built on first use; None where they are unavailable."""
+    if "kernels" in _state:
+        return _state["kernels"]
+    with _lock:
+        if "kernels" not in _state:
+            _state["kernels"], _state["reason"] = _load()
+    return _state["kernels"]
+
+
+def native_unavailable_reason() -> str | None:
+    """Why `native_kernels()` is None (None when they loaded)."""
+    native_kernels()
+    return _state.get("reason")
+
+
+def native_library_path() -> Path | None:
+    """The loaded shared library."""
+    k = native_kernels()
+    return None if k is None else k.path
+
+
+def _load() -> tuple[NativeKernels | None, str | None]:
+    if os.environ.get("UNIBTF_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None, "disabled by UNIBTF_NATIVE"
+    cc = _compiler()
+    if cc is None:
+        return None, "no C compiler found (set CC, or install gcc)"
+    try:
+        return NativeKernels(_build(cc)), None
+    except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
+        return None, str(e)

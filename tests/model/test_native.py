@@ -1,0 +1,101 @@
+"""The native kernels: their dense layer equals torch's at every tile shape, the build is
+cached per source, and without a compiler the package reports why and keeps working."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+
+import unibtf.model.native as native_module
+from unibtf.model.native import native_kernels, native_unavailable_reason
+
+
+@pytest.fixture
+def kernels():
+    k = native_kernels()
+    if k is None:
+        if shutil.which("cc") or shutil.which("gcc"):
+            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
+        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
+    return k
+
+
+@pytest.mark.parametrize("rows", [1, 5, 6, 7, 13, 100])
+@pytest.mark.parametrize("k,np_", [(1, 16), (36, 112), (106, 112), (20, 48), (64, 128)])
+@pytest.mark.parametrize("relu", [False, True])
+def test_dense_equals_torch_at_every_tile_shape(kernels, rows, k, np_, relu):
+    g = torch.Generator().manual_seed(rows * 1000 + k)
+    x = torch.randn(rows, k + 3, generator=g)  # wider than k: only k columns are read
+    wt = torch.randn(k + 5, np_, generator=g)
+    b = torch.randn(np_, generator=g)
+    out = kernels.dense(x, wt, b, relu, k=k)
+    ref = x[:, :k] @ wt[:k] + b
+    if relu:
+        ref = ref.relu()
+    assert out.shape == (rows, np_)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    if relu:
+        assert (out == 0).any() and (out > 0).any()
+
+
+def test_dense_rejects_widths_off_the_vector_width(kernels):
+    with pytest.raises(ValueError, match="multiples of"):
+        kernels.dense(torch.randn(4, 8), torch.randn(8, kernels.vector_width + 1),
+                      torch.zeros(kernels.vector_width + 1), relu=False)
+
+
+def test_decode_rejects_mismatched_shapes(kernels):
+    from unibtf.model import UniversalCodec, model_preset
+
+    dec = UniversalCodec(model_preset("cpu", 8)).eval().decoder
+    weights = dec._native_weights()
+    z, lv, out = torch.randn(10, 16), torch.randn(10, 2), torch.empty(10, 3)
+    with pytest.raises(ValueError, match="k = 8 decoder"):
+        kernels.decode(weights, z, lv, lv, out, 64)
+    with pytest.raises(ValueError, match="float32 CPU"):
+        kernels.decode(weights, z[:, :8].double(), lv, lv, out, 64)
+
+
+def test_build_is_cached_per_source(kernels, tmp_path, monkeypatch):
+    monkeypatch.setenv("UNIBTF_CACHE_DIR", str(tmp_path))
+    cc = native_module._compiler()
+    first = native_module._build(cc)
+    mtime = first.stat().st_mtime_ns
+    assert native_module._build(cc) == first and first.stat().st_mtime_ns == mtime
+    changed = tmp_path / "native_mlp.c"
+    changed.write_text(native_module.SOURCE.read_text() + "\n/* changed */\n")
+    monkeypatch.setattr(native_module, "SOURCE", changed)
+    second = native_module._build(cc)
+    assert second != first and second.is_file()
+    assert not list(tmp_path.glob("*.tmp"))  # no half-written builds left
+
+
+@pytest.mark.parametrize("env,reason", [({"CC": "/nonexistent/cc"}, "no C compiler"),
+                                        ({"UNIBTF_NATIVE": "0"}, "disabled by UNIBTF_NATIVE")])
+def test_without_native_kernels_the_decoder_still_decodes(tmp_path, env, reason):
+    script = (
+        "import torch\n"
+        "from unibtf.model import UniversalCodec, model_preset\n"
+        "from unibtf.model.native import native_kernels, native_unavailable_reason\n"
+        "c = UniversalCodec(model_preset('cpu', 32)).eval()\n"
+        "z, l = torch.randn(3000, 32), torch.rand(3000, 2)\n"
+        "with torch.inference_mode():\n"
+        "    d = (c.decode_preprocessed(z, l, l) - c.decoder._forward_reference(z, l, l))\n"
+        "print(native_kernels() is None, native_unavailable_reason(), float(d.abs().max()))\n")
+    run_env = {**os.environ, "UNIBTF_CACHE_DIR": str(tmp_path), **env}
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       env=run_env, timeout=120)
+    assert r.returncode == 0, r.stderr
+    none, rest = r.stdout.strip().split(" ", 1)
+    assert none == "True" and reason in rest
+    assert float(rest.rsplit(" ", 1)[1]) < 1e-5
+    assert not list(tmp_path.glob("*.so"))
+
+
+def test_fma_peak_loop_runs(kernels):
+    assert kernels.vector_width in (4, 8, 16)
+    assert kernels.fma_peak_flops_per_iteration() == 48 * kernels.vector_width
+    assert kernels.fma_peak(1000) == pytest.approx(kernels.fma_peak(1000))
