@@ -2,11 +2,13 @@
 
 The cpu preset decoder (k = 32: 36 -> 106 x 4 -> 3) through
 ``codec.decode_preprocessed`` under ``torch.inference_mode`` (the fast path of
-`unibtf.model.decoder`), beside the plain reference (``Decoder._forward_reference``,
-nn.Sequential on the concatenated input), interleaved with the 2048^2 fp32 GEMM
-roofline. Ratio = 2 x macs_per_eval x evals/s / roofline FLOP/s. ``--sweep`` also times
-the fast path at several chunk sizes (how `FAST_CHUNK` was chosen); ``--compile``
-times ``torch.compile`` of the reference (compile time and steady rate).
+`unibtf.model.decoder`: the native kernels where they load), beside the fast path's
+torch implementation (``native=False``) and the plain reference
+(``Decoder._forward_reference``, nn.Sequential on the concatenated input), interleaved
+with the 2048^2 fp32 GEMM roofline. Ratio = 2 x macs_per_eval x evals/s / roofline
+FLOP/s. ``--sweep`` also times both implementations at several chunk sizes (how
+`NATIVE_CHUNK` and `FAST_CHUNK` were chosen); ``--compile`` times ``torch.compile`` of
+the reference (compile time and steady rate).
 
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
 """
@@ -21,10 +23,12 @@ import torch
 from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
     stats, write_json
 from unibtf.model import UniversalCodec, model_preset
-from unibtf.model.decoder import FAST_CHUNK
+from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
+from unibtf.model.native import native_unavailable_reason
 
 BATCH = 65536
-SWEEP = (256, 512, 1024, 2048, 4096, 8192, 16384)
+SWEEP = (1024, 2048, 4096, 8192, 16384)
+NATIVE_SWEEP = (192, 256, 384, 512, 768, 1024, 2048)
 
 
 def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
@@ -39,10 +43,17 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
     flops_per_eval = 2.0 * dec.macs_per_eval()
     with torch.inference_mode():
         kernels = {"fast (decode_preprocessed)": lambda: codec.decode_preprocessed(z, ls, vs),
+                   "torch path (native=False)":
+                       lambda: dec._forward_fast(z, ls, vs, native=False),
                    "reference (nn.Sequential)": lambda: dec._forward_reference(z, ls, vs)}
         if sweep:
+            if native_unavailable_reason() is None:
+                for c in NATIVE_SWEEP:
+                    kernels[f"native, chunk {c}"] = \
+                        lambda c=c: dec._forward_fast(z, ls, vs, chunk=c, native=True)
             for c in SWEEP:
-                kernels[f"fast, chunk {c}"] = lambda c=c: dec._forward_fast(z, ls, vs, chunk=c)
+                kernels[f"torch path, chunk {c}"] = \
+                    lambda c=c: dec._forward_fast(z, ls, vs, chunk=c, native=False)
         compiled = None
         if compile_:
             t0 = time.perf_counter()
@@ -53,12 +64,15 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
                 kernels["torch.compile (reference)"] = lambda: compiled(z, ls, vs)
             except Exception as e:  # the compiler needs a C++ toolchain; report why not
                 compile_s = f"failed: {type(e).__name__}: {str(e).splitlines()[0][:200]}"
-        times = interleaved(kernels, repeats, Roofline())
+        roofline = Roofline()
+        times = interleaved(kernels, repeats, roofline)
         err = float((codec.decode_preprocessed(z, ls, vs)
                      - dec._forward_reference(z, ls, vs)).abs().max())
     roof = stats(times.all_roofline())
     res = {"machine": machine(threads), "batch": BATCH, "macs_per_eval": dec.macs_per_eval(),
-           "fast_chunk": FAST_CHUNK, "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
+           "fast_chunk": FAST_CHUNK, "native_chunk": NATIVE_CHUNK,
+           "native": native_unavailable_reason() or "loaded",
+           "roofline": roofline.describe(), "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
            "kernels": {}}
     for name, t in times.seconds.items():
         evals = rate_stats(t, BATCH)

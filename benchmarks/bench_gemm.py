@@ -1,10 +1,14 @@
 """The machine's fp32 GEMM rate (the roofline of every ratio) and GEMM at the decoder's shapes.
 
-Roofline: ``torch.mm`` of two 2048 x 2048 fp32 matrices. Decoder shapes: the cpu
-preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on 65,536 rows and on one
-fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows, at the stored widths and
-padded to 112 (what the fast path runs). Shapes are timed interleaved with the
-roofline. Prints a table; ``--json`` writes the figures.
+Roofline: two 2048 x 2048 fp32 matrices through the fastest of torch's GEMM backends
+(`timing.Roofline`: MKL's ``torch.mm`` and oneDNN's matmul, both timed here). Above it,
+the cores' peak: register-only FMAs of the native kernels, one Python thread per core.
+Decoder shapes: the cpu preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on
+65,536 rows and on one torch fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows,
+at the stored widths and padded to 112 (what the torch path runs), and the native dense
+kernel on one `NATIVE_CHUNK`-row chunk in one thread (what the native path runs in each).
+Shapes are timed interleaved with the roofline. Prints a table; ``--json`` writes the
+figures.
 
     .venv/bin/python benchmarks/bench_gemm.py [--quick] [--threads 1 2] [--json out.json]
 """
@@ -12,12 +16,15 @@ roofline. Prints a table; ``--json`` writes the figures.
 from __future__ import annotations
 
 import argparse
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
-from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
-    stats, write_json
-from unibtf.model.decoder import FAST_CHUNK
+from timing import Roofline, common_arguments, fmt_rate, gemm_backends, interleaved, \
+    machine, rate_stats, stats, write_json
+from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
+from unibtf.model.native import native_kernels, native_unavailable_reason
 
 
 def shape_kernels(rows: int) -> dict[str, tuple]:
@@ -38,15 +45,63 @@ def shape_kernels(rows: int) -> dict[str, tuple]:
     return out
 
 
+def native_shape_kernels(rows: int, threads: int, pool: ThreadPoolExecutor) -> dict[str, tuple]:
+    """name -> (callable, flops) for the native dense kernel at the decoder's shapes
+    (real input widths, outputs padded to 112 / 16): ``threads`` Python threads at once,
+    each on its own [rows, K] input (as the native decoder runs its row parts)."""
+    kernels = native_kernels()
+    if kernels is None:
+        return {}
+    out = {}
+    g = torch.Generator().manual_seed(2)
+    for k, n, real in ((36, 112, 106), (106, 112, 106), (106, 16, 3)):
+        xs = [torch.randn(rows, 112, generator=g) for _ in range(threads)]
+        wt = torch.randn(112, n, generator=g)
+        b = torch.randn(n, generator=g)
+        reps = max(1, 65536 // rows)
+
+        def part(x, wt=wt, b=b, k=k, reps=reps):
+            for _ in range(reps):
+                kernels.dense(x, wt, b, True, k=k)
+
+        def call(xs=xs, part=part):
+            list(pool.map(part, xs))
+        out[f"native [{rows}, {k}] @ [{k}, {real}] (as {n}) x {threads} thread(s)"] = (
+            call, 2.0 * rows * k * real * reps * threads)
+    return out
+
+
+def fma_peak(threads: int, repeats: int) -> dict | None:
+    """The cores' peak fp32 rate: the native register-only FMA loop in ``threads``
+    Python threads at once (the GIL is released), min/median/max over repeats."""
+    kernels = native_kernels()
+    if kernels is None:
+        return None
+    iters = 4_000_000
+    work = threads * iters * kernels.fma_peak_flops_per_iteration()
+    with ThreadPoolExecutor(threads) as pool:
+        def once():
+            t = time.perf_counter()
+            list(pool.map(kernels.fma_peak, [iters] * threads))
+            return time.perf_counter() - t
+        once()
+        return rate_stats([once() for _ in range(repeats)], work)
+
+
 def measure(threads: int, repeats: int, quick: bool) -> dict:
     torch.set_num_threads(threads)
     roof = Roofline()
-    kernels = {}
+    kernels = {f"{name} {roof.size}^2": (fn, roof.flops)
+               for name, fn in gemm_backends(roof.a, roof.b, roof.out).items()}
     for rows in ((FAST_CHUNK,) if quick else (FAST_CHUNK, 65536)):
         kernels.update(shape_kernels(rows))
-    times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
-    res = {"machine": machine(threads),
+    with ThreadPoolExecutor(threads) as pool:
+        kernels.update(native_shape_kernels(NATIVE_CHUNK, threads, pool))
+        times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
+    res = {"machine": machine(threads), "roofline": roof.describe(),
            "roofline_flops": stats(times.all_roofline()),
+           "fma_peak_flops": fma_peak(threads, repeats),
+           "native": native_unavailable_reason() or "loaded",
            "shapes": {name: rate_stats(t, kernels[name][1]) for name, t in times.seconds.items()}}
     for name, s in res["shapes"].items():
         s["ratio_to_roofline"] = times.ratio(name, kernels[name][1])
@@ -63,7 +118,11 @@ def main():
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        print(f"roofline torch.mm 2048^2 fp32: {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}")
+        print(f"roofline ({r['roofline']['backend']} 2048^2 fp32): "
+              f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}")
+        if r["fma_peak_flops"]:
+            print(f"FMA peak, {m['threads']} thread(s): "
+                  f"{fmt_rate(r['fma_peak_flops'], 'GFLOP/s', 1e9, 1)}")
         for name, s in r["shapes"].items():
             print(f"  {name:32s} {fmt_rate(s, 'GFLOP/s', 1e9, 1)}  "
                   f"ratio {s['ratio_to_roofline']:.2f}")

@@ -109,13 +109,22 @@ def _run_line(run: dict) -> str:
 
 
 def section_gemm(r):
-    out = _head("fp32 GEMM rate (the roofline)", r)
+    out = _head("fp32 GEMM rate (the roofline)", r,
+                "The roofline is the fastest of torch's fp32 GEMM backends on 2048 x 2048 "
+                "matrices (MKL's `torch.mm`, oneDNN's matmul; chosen per run, both listed). "
+                "The FMA peak above it is the cores' register-only rate (the native "
+                "kernels' FMA loop, one thread per core).")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
+        backend = run.get("roofline", {}).get("backend", "torch.mm")
         out += [f"- {_machine_line(run['machine'])}",
-                f"  - roofline `torch.mm` 2048 x 2048 fp32: "
+                f"  - roofline ({backend}, 2048 x 2048 fp32): "
                 f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}"]
+        if run.get("fma_peak_flops"):
+            peak = run["fma_peak_flops"]
+            out.append(f"  - FMA peak: {fmt_rate(peak, 'GFLOP/s', 1e9, 1)}; roofline = "
+                       f"{run['roofline_flops']['median'] / peak['median']:.2f} x peak")
         for name, s in run["shapes"].items():
             out.append(f"  - `{name}`: {fmt_rate(s, 'GFLOP/s', 1e9, 1)} "
                        f"= {s['ratio_to_roofline']:.2f} x roofline")

@@ -27,7 +27,7 @@ import torch
 from unibtf.atomic import atomic_write_text
 
 ROOFLINE_SIZE = 2048
-"""Side of the square fp32 matrices of the roofline GEMM (torch.mm)."""
+"""Side of the square fp32 matrices of the roofline GEMM."""
 
 
 def cpu_model() -> str:
@@ -68,8 +68,22 @@ def timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - t
 
 
+def gemm_backends(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> dict[str, Callable]:
+    """The fp32 GEMMs torch offers for ``out = a @ b``: MKL's sgemm (``torch.mm``) and, on
+    the CPU, oneDNN's matmul (``mkldnn._linear_pointwise`` on b^T). On AMD CPUs MKL runs
+    its AVX2 code while oneDNN runs AVX-512: measured 15-20 % apart here."""
+    out_ = {"torch.mm": lambda: torch.mm(a, b, out=out)}
+    linear = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+    if a.device.type == "cpu" and torch.backends.mkldnn.is_available() and linear is not None:
+        bt = b.T.contiguous()
+        out_["oneDNN matmul"] = lambda: linear(a, bt, None, "none", [], "")
+    return out_
+
+
 class Roofline:
-    """fp32 GEMM of two ``size x size`` matrices: one call = one roofline sample."""
+    """The machine's fp32 GEMM rate: ``size x size`` matrices through the fastest of
+    torch's GEMM backends (`gemm_backends`), chosen once at construction (best of 3 timed
+    calls each, after a warm-up); one `sample` = one timed call of that backend."""
 
     def __init__(self, size: int = ROOFLINE_SIZE, device: str = "cpu"):
         g = torch.Generator().manual_seed(0)
@@ -78,15 +92,31 @@ class Roofline:
         self.out = torch.empty(size, size, device=device)
         self.flops = 2.0 * size ** 3
         self.device = device
+        self.size = size
+        self._sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+        backends = gemm_backends(self.a, self.b, self.out)
+        self.backend_rates = {}
+        for name, fn in backends.items():
+            fn()
+            self.backend_rates[name] = max(self._rate(fn) for _ in range(3))
+        self.backend = max(self.backend_rates, key=self.backend_rates.get)
+        self._gemm = backends[self.backend]
+
+    def _rate(self, fn: Callable[[], object]) -> float:
+        self._sync()
+        t = time.perf_counter()
+        fn()
+        self._sync()
+        return self.flops / (time.perf_counter() - t)
 
     def sample(self) -> float:
         """One timed GEMM -> FLOP/s."""
-        sync = torch.cuda.synchronize if self.device.startswith("cuda") else (lambda: None)
-        sync()
-        t = time.perf_counter()
-        torch.mm(self.a, self.b, out=self.out)
-        sync()
-        return self.flops / (time.perf_counter() - t)
+        return self._rate(self._gemm)
+
+    def describe(self) -> dict:
+        """Which backend the samples use, and every backend's rate at construction."""
+        return {"size": self.size, "backend": self.backend,
+                "backend_flops_at_start": dict(self.backend_rates)}
 
 
 @dataclass
