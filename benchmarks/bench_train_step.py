@@ -19,7 +19,9 @@ Naive step (written here, for the speed-up factor): per ABRDF its own angular pa
 the pool, its own pooling and head, then the same decoder and loss. Autograd step: the
 shipped step with the decoder's loss through plain autograd
 (`reference_decoder_l1_loss`) instead of the fused chunked pass (the fused pass's
-speed-up). ``--sweep`` also times the fused pass's chunk sizes (rows per chunk).
+speed-up). Torch fused pass: the shipped step with the fused pass in torch ops
+(``native=False``) instead of the native kernels (their speed-up). ``--sweep`` also times
+both fused passes' chunk sizes (rows per chunk).
 
     .venv/bin/python benchmarks/bench_train_step.py [--quick] [--threads 1 2] [--sweep]
 """
@@ -34,8 +36,9 @@ import unibtf
 from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
     stats, write_json
 from unibtf.model import UniversalCodec, model_preset
-from unibtf.model.decoder_training import TRAIN_CHUNK, decoder_l1_loss, \
+from unibtf.model.decoder_training import NATIVE_TRAIN_CHUNK, TRAIN_CHUNK, decoder_l1_loss, \
     reference_decoder_l1_loss
+from unibtf.model.native import native_unavailable_reason
 from unibtf.synth import make_material
 from unibtf.train.data import MaterialSet, TrainingSet
 from unibtf.train.loop import TrainingObjective, make_optimizer, step_inputs
@@ -87,15 +90,17 @@ class AutogradDecoderObjective(TrainingObjective):
 
 
 class ChunkedObjective(TrainingObjective):
-    """The shipped objective with another chunk size of the fused decoder pass."""
+    """The shipped objective with another chunk size or implementation (``native``) of the
+    fused decoder pass."""
 
-    def __init__(self, codec, chunk):
+    def __init__(self, codec, chunk, native=None):
         super().__init__(codec)
         self.chunk = chunk
+        self.native = native
 
     def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
         return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets, normaliser,
-                               chunk=self.chunk)
+                               chunk=self.chunk, native=self.native)
 
 
 def make_step(objective, tset, rec, counter):
@@ -131,11 +136,20 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
         c.load_state_dict(state)
         return c
 
+    native = native_unavailable_reason() is None
     steps = {"step": make_step(TrainingObjective(codec()), tset, rec, [0]),
              "autograd": make_step(AutogradDecoderObjective(codec()), tset, rec, [0])}
+    if native:
+        steps["torch fused pass"] = make_step(ChunkedObjective(codec(), None, False), tset,
+                                              rec, [0])
     if sweep:
-        for chunk in (512, 1024, 2048, 4096, 8192):
-            steps[f"chunk {chunk}"] = make_step(ChunkedObjective(codec(), chunk), tset, rec, [0])
+        if native:
+            for chunk in (256, 512, 1024, 2048):
+                steps[f"native chunk {chunk}"] = make_step(
+                    ChunkedObjective(codec(), chunk, True), tset, rec, [0])
+        for chunk in (1024, 2048, 4096, 8192):
+            steps[f"torch chunk {chunk}"] = make_step(ChunkedObjective(codec(), chunk, False),
+                                                      tset, rec, [0])
     naive = make_step(NaiveObjective(codec()), tset, rec, [0])
     b, p, l = rec.batch_size, rec.encoder_pairs, rec.loss_pairs
     shape = codec()
@@ -148,8 +162,10 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
     res = {"machine": machine(threads), "samples": n, "batch": b, "pool_pairs": p,
            "loss_pairs": l, "flops_per_step": flops,
            "nominal_flops_per_step": step_flops(shape, b, p, l, nominal=True),
-           "roofline_flops": roof_all,
-           "train_chunk": TRAIN_CHUNK}
+           "roofline": roof.describe(), "roofline_flops": roof_all,
+           "native": native_unavailable_reason() or "loaded",
+           "train_chunk": NATIVE_TRAIN_CHUNK if native else TRAIN_CHUNK,
+           "torch_train_chunk": TRAIN_CHUNK}
     for run in (times, naive_times):
         for name, t in run.seconds.items():
             res[name] = {"seconds": stats(t), "abrdfs_per_s": rate_stats(t, b),
@@ -160,6 +176,9 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
     step_s = res["step"]["seconds"]["median"]
     res["speedup_over_naive"] = res["naive"]["seconds"]["median"] / step_s
     res["speedup_over_autograd_decoder"] = res["autograd"]["seconds"]["median"] / step_s
+    if native:
+        res["speedup_over_torch_fused_pass"] = \
+            res["torch fused pass"]["seconds"]["median"] / step_s
     return res
 
 
@@ -181,9 +200,10 @@ def main():
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
         print(f"n = {r['samples']}: roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
               f"{r['flops_per_step'] / 1e9:.2f} GFLOP/step")
-        for name in [k for k in r if k == "step" or k == "autograd" or k.startswith("chunk ")]:
+        for name in [k for k in r if k in ("step", "autograd", "torch fused pass")
+                     or "chunk " in k]:
             s = r[name]
-            print(f"  {name:10s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
+            print(f"  {name:18s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
                   f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f} "
                   f"(upper quartile {s['ratio_upper_quartile']:.2f})")
         print(f"  naive {fmt_rate(r['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}  "

@@ -180,7 +180,7 @@ def section_train(r):
                 f"{fmt_rate(s['samples_per_s'], 'samples/s')}, ratio "
                 f"{s['ratio_to_roofline']:.2f}{_upper(s)} -> target "
                 f"{_status(s['ratio_to_roofline'] >= TRAIN_TARGET)}"]
-        variants = [k for k in run if k == "autograd" or k.startswith("chunk ")]
+        variants = [k for k in run if k in ("autograd", "torch fused pass") or "chunk " in k]
         for name in variants:
             v = run[name]
             out.append(f"  - {name}: {fmt_rate(v['abrdfs_per_s'], 'ABRDFs/s')}, ratio "
@@ -188,6 +188,9 @@ def section_train(r):
         if "speedup_over_autograd_decoder" in run:
             out.append(f"  - speed-up of the fused decoder pass over autograd: "
                        f"{run['speedup_over_autograd_decoder']:.2f}x")
+        if "speedup_over_torch_fused_pass" in run:
+            out.append(f"  - speed-up of the native fused pass over the torch one: "
+                       f"{run['speedup_over_torch_fused_pass']:.2f}x")
         out.append(f"  - naive (angular MLP per texel): "
                    f"{fmt_rate(run['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}; "
                    f"speed-up of the shared angular pass: {run['speedup_over_naive']:.1f}x")

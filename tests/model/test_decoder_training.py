@@ -1,5 +1,8 @@
-"""The fused decoder loss pass: the same loss and gradients as plain autograd through the
-reference decoder, for any chunking, thread split and sizes; other dtypes fall back."""
+"""The fused decoder loss passes (native kernels and torch): the same loss and gradients
+as plain autograd through the reference decoder, for any chunking, thread split and
+sizes; other dtypes fall back."""
+
+import shutil
 
 import pytest
 import torch
@@ -7,6 +10,16 @@ import torch
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import Decoder
 from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss
+from unibtf.model.native import native_kernels, native_unavailable_reason
+
+
+@pytest.fixture(params=[False, True], ids=["torch", "native"])
+def native(request):
+    if request.param and native_kernels() is None:
+        if shutil.which("cc") or shutil.which("gcc"):
+            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
+        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
+    return request.param
 
 
 def _batch(b, l, k, seed=0, dtype=torch.float32):
@@ -28,15 +41,21 @@ def _loss_and_grads(fn, decoder, z, ls, vs, t, **kw):
 
 @pytest.mark.parametrize("b,l,chunk,workers", [(64, 256, None, 1), (64, 256, None, 2),
                                                (7, 50, 120, 2), (3, 300, 128, 1),
-                                               (5, 33, 1, 3), (1, 17, None, 2)])
-def test_fused_loss_and_gradients_equal_autograd(b, l, chunk, workers):
+                                               (5, 33, 1, 3), (1, 17, None, 2),
+                                               (6, 100, 250, 2), (2, 1000, 300, 2)])
+def test_fused_loss_and_gradients_equal_autograd(b, l, chunk, workers, native, monkeypatch):
+    import unibtf.model.decoder_training as training
+
+    if native:  # the native pass must not fall back to the torch one
+        monkeypatch.setattr(training, "_loss_and_gradients", None)
     torch.manual_seed(1)
     decoder = UniversalCodec(model_preset("cpu", 32)).train().decoder
     batch = _batch(b, l, 32)
     ref_loss, ref = _loss_and_grads(reference_decoder_l1_loss, decoder, *batch)
     threads = torch.get_num_threads()
     loss, fused = _loss_and_grads(decoder_l1_loss, decoder, *batch, chunk=chunk,
-                                  workers=workers)
+                                  workers=workers, native=native)
+    assert "Fused" in type(loss.grad_fn).__name__ if loss.grad_fn else True
     assert torch.get_num_threads() == threads
     torch.testing.assert_close(loss, ref_loss, rtol=1e-6, atol=0)
     for g, r in zip(fused, ref):
@@ -46,12 +65,14 @@ def test_fused_loss_and_gradients_equal_autograd(b, l, chunk, workers):
         assert float((g - r).abs().max()) <= 1e-5 * scale
 
 
-def test_other_widths_and_latent_sizes():
+@pytest.mark.parametrize("k,hidden,layers", [(5, 20, 2), (8, 106, 4), (128, 50, 3)])
+def test_other_widths_and_latent_sizes(native, k, hidden, layers):
     torch.manual_seed(2)
-    decoder = Decoder(latent_size=5, hidden=20, layers=2)
-    batch = _batch(9, 40, 5, seed=3)
+    decoder = Decoder(latent_size=k, hidden=hidden, layers=layers)
+    batch = _batch(9, 40, k, seed=3)
     _, ref = _loss_and_grads(reference_decoder_l1_loss, decoder, *batch)
-    _, fused = _loss_and_grads(decoder_l1_loss, decoder, *batch, chunk=64, workers=2)
+    _, fused = _loss_and_grads(decoder_l1_loss, decoder, *batch, chunk=64, workers=2,
+                               native=native)
     for g, r in zip(fused, ref):
         torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-7)
 
@@ -66,14 +87,14 @@ def test_float64_uses_autograd_and_matches():
     torch.testing.assert_close(loss, reference_decoder_l1_loss(decoder, *batch, 120.0))
 
 
-def test_a_training_step_on_the_fused_loss_reduces_it():
+def test_a_training_step_on_the_fused_loss_reduces_it(native):
     torch.manual_seed(5)
     decoder = UniversalCodec(model_preset("cpu", 16)).train().decoder
     z, ls, vs, t = _batch(16, 64, 16, seed=6)
     opt = torch.optim.Adam(list(decoder.parameters()) + [z], lr=1e-3, fused=True)
     losses = []
     for _ in range(30):
-        loss = decoder_l1_loss(decoder, z, ls, vs, t, t.numel())
+        loss = decoder_l1_loss(decoder, z, ls, vs, t, t.numel(), native=native)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -12,9 +12,10 @@ Implementations of one function:
   other than float32);
 - `Decoder._forward_fast` (inference, float32), in one of two ways:
   - on the CPU, where the native kernels build (`unibtf.model.native`, the default):
-    the rows split into one contiguous part per intra-op thread, each decoded in a
-    Python thread by the C kernel, `NATIVE_CHUNK` rows at a time, all layers of a chunk
-    in that core's L2 (measured 1.3-1.4x the torch path below: benchmarks/README.md);
+    the rows split into one contiguous part per intra-op thread, each decoded by the C
+    kernel on one of torch's OpenMP threads, `NATIVE_CHUNK` rows at a time, all layers
+    of a chunk in that core's L2 (measured 1.3-1.4x the torch path below:
+    benchmarks/README.md);
   - otherwise (``native=False``, another device, no C compiler): rows in cache-sized
     chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
     in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
@@ -244,11 +245,15 @@ class Decoder(nn.Module):
     def _forward_native(self, kernels: NativeKernels, latents: torch.Tensor,
                         light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor,
                         chunk: int, workers: int | None) -> None:
-        """Decode into ``out`` with the C kernel: one row part per worker thread."""
+        """Decode into ``out`` with the C kernel: one contiguous row part per worker, on
+        the OpenMP runtime's threads (or Python threads where it was built without)."""
         weights = self._native_weights()  # built once, before the threads share it
         n = latents.shape[0]
         workers = torch.get_num_threads() if workers is None else max(1, int(workers))
         parts = max(1, min(workers, n // NATIVE_MIN_ROWS_PER_THREAD))
+        if kernels.openmp:
+            kernels.decode(weights, latents, light_s, view_s, out, chunk, threads=parts)
+            return
         run_parts_in_pool(lambda a, b: kernels.decode(weights, latents[a:b], light_s[a:b],
                                                       view_s[a:b], out[a:b], chunk),
                           split_bounds(n, parts))

@@ -39,24 +39,38 @@ from __future__ import annotations
 
 import torch
 
-from .decoder import Decoder, hidden_buffers, relu_layers
-from .row_threads import run_row_parts, split_bounds
+from .decoder import Decoder, _padded, hidden_buffers, relu_layers
+from .native import NativeKernels, native_kernels, native_unavailable_reason
+from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
-__all__ = ["decoder_l1_loss", "TRAIN_CHUNK"]
+__all__ = ["decoder_l1_loss", "TRAIN_CHUNK", "NATIVE_TRAIN_CHUNK"]
 
 TRAIN_CHUNK = 4096
-"""Target rows (ABRDFs x pairs) per chunk of the fused pass (16 ABRDFs of the `cpu`
+"""Target rows (ABRDFs x pairs) per chunk of the torch fused pass (16 ABRDFs of the `cpu`
 recipe; measured: `benchmarks/bench_train_step.py --sweep`)."""
+
+NATIVE_TRAIN_CHUNK = 512
+"""Target rows per chunk of the native fused pass, in each thread (2 ABRDFs of the `cpu`
+recipe: five activations and two gradients of 512 x 112 floats stay within one core's
+L2; measured: `benchmarks/bench_train_step.py --sweep`)."""
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input
 
 
 def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tensor,
                     view_s: torch.Tensor, targets: torch.Tensor, normaliser: float,
-                    chunk: int | None = None, workers: int | None = None) -> torch.Tensor:
+                    chunk: int | None = None, workers: int | None = None,
+                    native: bool | None = None) -> torch.Tensor:
     """latents [B, k]; light_s, view_s [B, L, 2]; targets [B, L, 3] (preprocessed) ->
     scalar ``sum |pred - target| / normaliser``, differentiable in latents and the
-    decoder's parameters."""
+    decoder's parameters.
+
+    ``native`` None (default): the native kernels' fused pass where they load, False: the
+    torch fused pass, True: require the native one (RuntimeError where unavailable).
+    ``workers``: native, the row parts in Python threads (default: torch's intra-op
+    thread count); torch, Python threads with single-threaded kernels (default 1:
+    intra-op threads instead). ``chunk``: rows per chunk (`NATIVE_TRAIN_CHUNK` /
+    `TRAIN_CHUNK`)."""
     params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
     if not (torch.is_grad_enabled()
             and (latents.requires_grad or any(p.requires_grad for p in params))):
@@ -64,8 +78,11 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     if not _fused_applies(decoder, latents, light_s, view_s, targets):
         return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
                                          normaliser)
+    kernels = native_kernels() if native is not False else None
+    if native and kernels is None:
+        raise RuntimeError(f"native decoder kernels unavailable: {native_unavailable_reason()}")
     return _FusedDecoderL1.apply(decoder, latents, light_s, view_s, targets,
-                                 float(normaliser), chunk, workers, *params)
+                                 float(normaliser), chunk, workers, kernels, *params)
 
 
 def reference_decoder_l1_loss(decoder: Decoder, latents, light_s, view_s, targets,
@@ -94,9 +111,13 @@ def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
 class _FusedDecoderL1(torch.autograd.Function):
     @staticmethod
     def forward(ctx, decoder, latents, light_s, view_s, targets, normaliser, chunk, workers,
-                *params):
-        loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
-                                          targets, chunk, workers)
+                kernels, *params):
+        if kernels is not None:
+            loss, grads = _native_loss_and_gradients(kernels, decoder, latents.detach(),
+                                                     light_s, view_s, targets, chunk, workers)
+        else:
+            loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
+                                              targets, chunk, workers)
         scale = 1.0 / normaliser
         for g in grads:
             g.mul_(scale)
@@ -107,7 +128,7 @@ class _FusedDecoderL1(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_loss):
         g_latents, *g_params = ctx.saved_tensors
-        return (None, g_latents * grad_loss, None, None, None, None, None, None,
+        return (None, g_latents * grad_loss, None, None, None, None, None, None, None,
                 *[g * grad_loss for g in g_params])
 
 
@@ -139,6 +160,56 @@ def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chu
         else:  # accumulated as W^T [in', out'] and [out']
             grads += [dw[:k, :o].T.contiguous(), db[:o].contiguous()]
     return loss, grads
+
+
+def _native_loss_and_gradients(kernels: NativeKernels, decoder: Decoder, latents, light_s,
+                               view_s, targets, chunk, workers):
+    """`_loss_and_gradients` through the native fused pass: the ABRDFs split into one
+    contiguous part per worker thread (OpenMP, or Python threads where the kernels were
+    built without it), each with its own gradient sums, added in a fixed order."""
+    b, l = targets.shape[:2]
+    k = latents.shape[1]
+    lin = decoder.linear_layers()
+    weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
+    layers = [(wt, bias, w, lin[i].in_features) for i, (wt, bias, w) in enumerate(weights[:-1])]
+    w_out, b_out = weights[-1]  # [3, in'], [3, 1]
+    o = w_out.shape[0]
+    wt_out = w_out.new_zeros((w_out.shape[1], _padded(o)))
+    wt_out[:, :o] = w_out.T
+    b_pad = b_out.new_zeros(wt_out.shape[1])
+    b_pad[:o] = b_out[:, 0]
+    layers.append((wt_out, b_pad, w_out, lin[-1].in_features))
+    w1 = weights[0][2]  # [h', k + 4]
+    w1z = w1.new_zeros((w1.shape[0], _padded(k)))
+    w1z[:, :k] = w1[:, :k]
+    chunk = int(chunk or NATIVE_TRAIN_CHUNK)
+    workers = torch.get_num_threads() if workers is None else max(1, int(workers))
+    per = max(1, chunk // l)
+    parts = max(1, min(workers, b // per))
+    latents, light_s, view_s, targets = (t.contiguous() for t in (latents, light_s, view_s,
+                                                                  targets))
+
+    def part(a: int, e: int, threads: int = 1):
+        grads = [(torch.zeros_like(wt), torch.zeros_like(bias)) for wt, bias, _, _ in layers]
+        g_lat = latents.new_zeros((e - a, k))
+        loss = kernels.decoder_l1_train(layers, w1z, latents[a:e], light_s[a:e], view_s[a:e],
+                                        targets[a:e], grads, g_lat, chunk, threads)
+        return loss, g_lat, grads
+
+    if kernels.openmp:  # the parts on the OpenMP runtime's threads, summed in C
+        results = [part(0, b, parts)]
+    else:
+        results = run_parts_in_pool(part, split_bounds(b, parts))
+    acc = results[0][2]
+    for r in results[1:]:
+        for (dw, db), (dw2, db2) in zip(acc, r[2]):
+            dw.add_(dw2)
+            db.add_(db2)
+    grads = [torch.cat([r[1] for r in results])]  # [B, k]
+    for layer, (dw, db) in zip(lin, acc):
+        out_f, in_f = layer.weight.shape
+        grads += [dw[:in_f, :out_f].T.contiguous(), db[:out_f].contiguous()]
+    return sum(r[0] for r in results), grads
 
 
 def _rows_pass(weights, latents, light_s, view_s, targets, chunk):

@@ -2,9 +2,19 @@
 
 Owns the optional C side of the model's hot paths: compiling the source once per
 machine with the system C compiler (``-O3 -march=native``) into a cache directory,
-loading it through ctypes (which releases the GIL during a call, so Python threads
-decode row ranges of one batch on several cores), and the typed calls the decoder uses
-(`NativeKernels.decode`, `NativeKernels.dense`) plus the FMA peak for the benchmarks.
+loading it through ctypes, and the typed calls the decoder and its training loss use
+(`NativeKernels.decode`, `NativeKernels.decoder_l1_train`, `NativeKernels.dense`) plus
+the FMA peak for the benchmarks.
+
+Threads: built with OpenMP (``-fopenmp``), a call splits its rows over ``threads``
+threads of the process's OpenMP runtime. The library links ``libgomp.so.1`` by soname,
+and torch has loaded its own copy under that soname before this library loads, so the
+two share one runtime: the threads are torch's intra-op workers, which are still
+spinning after torch's last parallel region. (Two pools would fight over the cores:
+Python threads running the C code measured 28 ms per decoder training pass right after
+a torch GEMM against 21 ms alone, n = 64 x 256, 2 threads.) Without OpenMP
+(`NativeKernels.openmp` False) callers split rows over Python threads instead (ctypes
+releases the GIL during a call).
 
 Everything here is optional. Without a C compiler, where the build fails, or with
 ``UNIBTF_NATIVE=0`` in the environment, `native_kernels()` returns None and callers keep
@@ -33,6 +43,7 @@ __all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
 SOURCE = Path(__file__).with_name("native_mlp.c")
 FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
 ARCH_FLAGS = ("-march=native",)
+OPENMP_FLAGS = ("-fopenmp",)
 
 _lock = threading.Lock()
 _state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None, "path": Path
@@ -74,7 +85,7 @@ def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True,
                              timeout=30).stdout
     key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), version.encode(),
-                                     " ".join(FLAGS + ARCH_FLAGS).encode(),
+                                     " ".join(FLAGS + ARCH_FLAGS + OPENMP_FLAGS).encode(),
                                      _cpu_signature().encode()])).hexdigest()[:16]
     cache = _cache_dir()
     try:
@@ -86,11 +97,12 @@ def _build(cc: str) -> Path:
     if lib.is_file():
         return lib
     errors = []
-    for arch in (ARCH_FLAGS, ()):  # -march=native is not known to every compiler
+    # -march=native is not known to every compiler, nor -fopenmp to every toolchain
+    for extra in (OPENMP_FLAGS + ARCH_FLAGS, ARCH_FLAGS, OPENMP_FLAGS, ()):
         fd, tmp = tempfile.mkstemp(prefix=lib.name + ".", suffix=".tmp", dir=cache)
         os.close(fd)
         try:
-            r = subprocess.run([cc, *FLAGS, *arch, "-o", tmp, str(SOURCE)],
+            r = subprocess.run([cc, *FLAGS, *extra, "-o", tmp, str(SOURCE)],
                                capture_output=True, text=True, timeout=120)
             if r.returncode == 0:
                 os.replace(tmp, lib)
@@ -133,22 +145,29 @@ class DecoderKernelWeights:
 
 
 class NativeKernels:
-    """The loaded library's calls on fp32 CPU tensors. Each call runs in the calling
-    thread (single-threaded) with the GIL released."""
+    """The loaded library's calls on fp32 CPU tensors, with the GIL released. ``threads``
+    > 1 splits a call's rows over that many OpenMP threads where `openmp` is True (else
+    the call runs in the calling thread)."""
 
     def __init__(self, path: Path):
         lib = ctypes.CDLL(str(path))
         lib.unibtf_vector_width.restype = _I
+        lib.unibtf_openmp.restype = _I
         lib.unibtf_dense.argtypes = [_P, _L, _L, _I, _P, _L, _I, _P, _P, _L, _I]
         lib.unibtf_dense.restype = None
         lib.unibtf_decode.argtypes = [_L, _I, _P, _L, _P, _L, _P, _L, _I, _P, _P, _P, _P,
-                                      _P, _P, _L, _I, _L]
+                                      _P, _P, _L, _I, _L, _I]
         lib.unibtf_decode.restype = _I
+        lib.unibtf_decoder_l1_train.argtypes = [_L, _L, _I, _P, _P, _P, _P, _I, _P, _P, _P,
+                                                _P, _P, _P, _P, _P, _L, _I, _I, _P, _P, _P,
+                                                _L, _I, ctypes.POINTER(_I)]
+        lib.unibtf_decoder_l1_train.restype = ctypes.c_double
         lib.unibtf_fma_peak.argtypes = [_L]
         lib.unibtf_fma_peak.restype = ctypes.c_double
         self._lib = lib
         self.path = path
         self.vector_width = int(lib.unibtf_vector_width())
+        self.openmp = bool(lib.unibtf_openmp())
 
     @staticmethod
     def _rows(t: torch.Tensor, name: str) -> torch.Tensor:
@@ -159,9 +178,9 @@ class NativeKernels:
 
     def decode(self, weights: DecoderKernelWeights, latents: torch.Tensor,
                light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor,
-               chunk: int) -> None:
+               chunk: int, threads: int = 1) -> None:
         """The decoder on latents [N, k], light_s / view_s [N, 2] into out [N, outputs]
-        (row-major, unit column stride), ``chunk`` rows at a time."""
+        (row-major, unit column stride), ``chunk`` rows at a time in each thread."""
         z, ls, vs = (self._rows(t, n) for t, n in ((latents, "latents"), (light_s, "light_s"),
                                                     (view_s, "view_s")))
         n = z.shape[0]
@@ -176,9 +195,62 @@ class NativeKernels:
             n, weights.latent_size, z.data_ptr(), z.stride(0), ls.data_ptr(), ls.stride(0),
             vs.data_ptr(), vs.stride(0), len(weights.kin), weights.kin, weights.np,
             weights.wt, weights.ldw, weights.bias, out.data_ptr(), out.stride(0),
-            weights.outputs, int(chunk))
+            weights.outputs, int(chunk), int(threads))
         if rc != 0:
             raise MemoryError(f"native decode of {n} rows: out of memory")
+
+    def decoder_l1_train(self, layers: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]],
+                         w1z: torch.Tensor, latents: torch.Tensor, light_s: torch.Tensor,
+                         view_s: torch.Tensor, targets: torch.Tensor,
+                         grads: list[tuple[torch.Tensor, torch.Tensor]],
+                         g_latents: torch.Tensor, chunk: int, threads: int = 1) -> float:
+        """The decoder's L1 loss on latents [B, k] x L pairs (light_s, view_s [B, L, 2],
+        targets [B, L, c]) and its gradient, in one pass in this thread; returns
+        ``sum |pred - target|`` and *adds* the gradients into ``grads`` and ``g_latents``.
+        ``threads`` > 1 splits the ABRDFs into as many parts with their own sums, added in
+        a fixed order.
+
+        ``layers``: per layer (W^T [K', NP] forward, bias [NP], W [rows, NP_prev] for the
+        backward (unused for layer 0), real input width); ``w1z``: layer 0's latent columns
+        [rows, kpad]; ``grads``: per layer (dW^T [K', NP], db [NP]) contiguous, zeroed by
+        the caller or holding earlier sums."""
+        b, l = targets.shape[:2]
+        k = latents.shape[1]
+        tensors = [latents, light_s, view_s, targets, w1z, g_latents] + \
+            [t for wt, bias, w, _ in layers for t in (wt, bias, w)] + \
+            [t for pair in grads for t in pair]
+        if any(t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous()
+               for t in tensors):
+            raise ValueError("decoder_l1_train: every tensor must be contiguous float32 on the CPU")
+        if light_s.shape != (b, l, 2) or view_s.shape != (b, l, 2) or latents.shape[0] != b \
+                or g_latents.shape != latents.shape or len(grads) != len(layers):
+            raise ValueError(f"decoder_l1_train: shapes latents {tuple(latents.shape)}, "
+                             f"light_s {tuple(light_s.shape)}, targets {tuple(targets.shape)} "
+                             f"do not match")
+        if w1z.shape[1] % self.vector_width or w1z.shape[1] < k:
+            raise ValueError(f"decoder_l1_train: w1z {tuple(w1z.shape)} must have a multiple of "
+                             f"{self.vector_width} columns, at least k = {k}")
+        for (wt, bias, _, _), (dw, db) in zip(layers, grads):
+            if dw.shape != wt.shape or db.shape != bias.shape or wt.stride(0) != wt.shape[1]:
+                raise ValueError("decoder_l1_train: gradient buffers must match the layers")
+        n = len(layers)
+        status = _I(0)
+        loss = self._lib.unibtf_decoder_l1_train(
+            b, l, k, latents.data_ptr(), light_s.data_ptr(), view_s.data_ptr(),
+            targets.data_ptr(), n, (_I * n)(*[kin for *_, kin in layers]),
+            (_I * n)(*[wt.shape[1] for wt, *_ in layers]),
+            (_P * n)(*[wt.data_ptr() for wt, *_ in layers]),
+            (_L * n)(*[wt.stride(0) for wt, *_ in layers]),
+            (_P * n)(*[bias.data_ptr() for _, bias, _, _ in layers]),
+            (_P * n)(*[w.data_ptr() for _, _, w, _ in layers]),
+            (_L * n)(*[w.stride(0) for _, _, w, _ in layers]),
+            w1z.data_ptr(), w1z.stride(0), w1z.shape[1], targets.shape[2],
+            (_P * n)(*[dw.data_ptr() for dw, _ in grads]),
+            (_P * n)(*[db.data_ptr() for _, db in grads]),
+            g_latents.data_ptr(), int(chunk), int(threads), ctypes.byref(status))
+        if status.value != 0:
+            raise MemoryError(f"native decoder training pass on {b} x {l} rows: out of memory")
+        return float(loss)
 
     def dense(self, x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor,
               relu: bool, k: int | None = None) -> torch.Tensor:
