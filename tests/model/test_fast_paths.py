@@ -186,3 +186,27 @@ def test_addmm_fallback_without_onednn_matches_the_reference(codec, monkeypatch)
         grads.append([zl.grad.clone()] + [p.grad.clone() for p in dec.parameters()])
     for g, r in zip(*grads):
         assert float((g - r).abs().max()) <= 1e-5 * float(r.abs().max())
+
+
+def test_copies_and_pickles_rebuild_the_weight_caches(codec):
+    import copy
+    import io
+
+    z, ls, vs = _inputs(3000)
+    with torch.inference_mode():
+        before = codec.decode_preprocessed(z, ls, vs)  # fills the caches
+    dec = copy.deepcopy(codec.decoder)
+    assert dec._fast_cache is None and dec._native_cache is None
+    buf = io.BytesIO()
+    torch.save(codec.decoder, buf)
+    buf.seek(0)
+    loaded = torch.load(buf, weights_only=False)
+    with torch.no_grad():
+        dec.net[0].bias.add_(0.5)  # the copy's weights are its own
+        after = dec(z, ls, vs)
+        again = codec.decode_preprocessed(z, ls, vs)
+        reloaded = loaded(z, ls, vs)
+    assert (after - before).abs().max() > 1e-3
+    assert _close(after, dec._forward_reference(z, ls, vs).detach())
+    torch.testing.assert_close(again, before, rtol=0, atol=0)
+    torch.testing.assert_close(reloaded, before, rtol=0, atol=0)

@@ -123,6 +123,13 @@ class Decoder(nn.Module):
         self._fast_cache: tuple | None = None  # (parameter snapshot, padded weights)
         self._native_cache: tuple | None = None  # (those padded weights, kernel weights)
 
+    def __getstate__(self):
+        """Copies and pickles leave the weight caches behind (the native one holds raw
+        pointers into the padded tensors); they are rebuilt on first use."""
+        state = dict(super().__getstate__())
+        state["_fast_cache"] = state["_native_cache"] = None
+        return state
+
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
         # latents: [N, k], light_s, view_s: [N, 2] stereographic -> [N, 3] preprocessed

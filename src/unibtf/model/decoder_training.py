@@ -49,10 +49,11 @@ TRAIN_CHUNK = 4096
 """Target rows (ABRDFs x pairs) per chunk of the torch fused pass (16 ABRDFs of the `cpu`
 recipe; measured: `benchmarks/bench_train_step.py --sweep`)."""
 
-NATIVE_TRAIN_CHUNK = 512
-"""Target rows per chunk of the native fused pass, in each thread (2 ABRDFs of the `cpu`
-recipe: five activations and two gradients of 512 x 112 floats stay within one core's
-L2; measured: `benchmarks/bench_train_step.py --sweep`)."""
+NATIVE_TRAIN_CHUNK = 256
+"""Target rows per chunk of the native fused pass, in each thread (one ABRDF of the `cpu`
+recipe: its four activations, output, sign and two gradient buffers, ~0.8 MiB at 256
+rows, stay within one core's 1 MiB L2; measured best or equal among 256..2,048 at 1 and
+2 threads: `benchmarks/bench_train_step.py --sweep`)."""
 
 _threshold_backward = torch.ops.aten.threshold_backward.grad_input
 
