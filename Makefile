@@ -18,6 +18,8 @@ $(BIN)/python:
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e .
+	@# build the native CPU kernels now (once per machine, cached) and say how it went
+	$(BIN)/python -c "from unibtf.model.native import describe; print(describe())"
 	touch $@
 
 install: $(STAMP)

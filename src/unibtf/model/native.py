@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
-           "native_unavailable_reason", "native_library_path"]
+           "native_unavailable_reason", "native_library_path", "describe"]
 
 SOURCE = Path(__file__).with_name("native_mlp.c")
 FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
@@ -311,3 +311,12 @@ def _load() -> tuple[NativeKernels | None, str | None]:
         return NativeKernels(_build(cc)), None
     except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as e:
         return None, str(e)
+
+
+def describe() -> str:
+    """One line on the native kernels: where they were built and how, or why not."""
+    k = native_kernels()
+    if k is None:
+        return f"native kernels unavailable ({native_unavailable_reason()}): torch paths in use"
+    return (f"native kernels: {k.path} ({k.vector_width}-lane vectors, "
+            f"{'OpenMP threads' if k.openmp else 'Python threads'})")
