@@ -1,8 +1,9 @@
 """The machine's fp32 GEMM rate (the roofline of every ratio) and GEMM at the decoder's shapes.
 
 Roofline: two 2048 x 2048 fp32 matrices through the fastest of torch's GEMM backends
-(`timing.Roofline`: MKL's ``torch.mm`` and oneDNN's matmul, both timed here). Above it,
-the cores' peak: register-only FMAs of the native kernels, one Python thread per core.
+(`timing.Roofline`: MKL's ``torch.mm`` and oneDNN's matmul, both timed here). Beside it,
+the cores' register-only FMA rate (the native kernels' FMA loop, one Python thread per
+core), a cross-check that the roofline runs at the FMA rate.
 Decoder shapes: the cpu preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on
 65,536 rows and on one torch fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows,
 at the stored widths and padded to 112 (what the torch path runs), and the native dense
@@ -72,8 +73,8 @@ def native_shape_kernels(rows: int, threads: int, pool: ThreadPoolExecutor) -> d
 
 
 def fma_peak(threads: int, repeats: int) -> dict | None:
-    """The cores' peak fp32 rate: the native register-only FMA loop in ``threads``
-    Python threads at once (the GIL is released), min/median/max over repeats."""
+    """The cores' register-only fp32 FMA rate: the native FMA loop in ``threads`` Python
+    threads at once (the GIL is released), min/median/max over repeats."""
     kernels = native_kernels()
     if kernels is None:
         return None
@@ -121,7 +122,7 @@ def main():
         print(f"roofline ({r['roofline']['backend']} 2048^2 fp32): "
               f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}")
         if r["fma_peak_flops"]:
-            print(f"FMA peak, {m['threads']} thread(s): "
+            print(f"register-only FMA loop, {m['threads']} thread(s): "
                   f"{fmt_rate(r['fma_peak_flops'], 'GFLOP/s', 1e9, 1)}")
         for name, s in r["shapes"].items():
             print(f"  {name:32s} {fmt_rate(s, 'GFLOP/s', 1e9, 1)}  "

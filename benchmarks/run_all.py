@@ -112,8 +112,10 @@ def section_gemm(r):
     out = _head("fp32 GEMM rate (the roofline)", r,
                 "The roofline is the fastest of torch's fp32 GEMM backends on 2048 x 2048 "
                 "matrices (MKL's `torch.mm`, oneDNN's matmul; chosen per run, both listed). "
-                "The FMA peak above it is the cores' register-only rate (the native "
-                "kernels' FMA loop, one thread per core).")
+                "The FMA loop is the cores' register-only fp32 rate (the native kernels' 24 "
+                "independent FMA chains, one thread per core) at the clock of that moment: "
+                "a cross-check that the roofline is at the cores' FMA rate (this VM's clock "
+                "moves either by ~10 % between runs), not a bound.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
@@ -123,8 +125,8 @@ def section_gemm(r):
                 f"{fmt_rate(run['roofline_flops'], 'GFLOP/s', 1e9, 1)}"]
         if run.get("fma_peak_flops"):
             peak = run["fma_peak_flops"]
-            out.append(f"  - FMA peak: {fmt_rate(peak, 'GFLOP/s', 1e9, 1)}; roofline = "
-                       f"{run['roofline_flops']['median'] / peak['median']:.2f} x peak")
+            out.append(f"  - register-only FMA loop: {fmt_rate(peak, 'GFLOP/s', 1e9, 1)}; "
+                       f"roofline / loop = {run['roofline_flops']['median'] / peak['median']:.2f}")
         for name, s in run["shapes"].items():
             out.append(f"  - `{name}`: {fmt_rate(s, 'GFLOP/s', 1e9, 1)} "
                        f"= {s['ratio_to_roofline']:.2f} x roofline")
@@ -133,6 +135,9 @@ def section_gemm(r):
 
 def section_decoder(r):
     out = _head("Decoder throughput (batch 65,536, cpu preset, k = 32)", r,
+                "fast = `codec.decode_preprocessed` (the native kernels where they load); "
+                "torch path = its torch implementation (`native=False`); native / torch path, "
+                "chunk N = that implementation at N rows per chunk. "
                 "Ratio = 2 x macs_per_eval (37,842) x evals/s / the roofline sampled just before "
                 f"each timed call, median over rounds (upper quartile in brackets: a quarter "
                 f"of the rounds reached at least that). Target >= {DECODER_TARGET}, judged on "
@@ -162,8 +167,10 @@ def section_train(r):
                 "FLOPs = 3 x forward (angular MLP on the pool, pooling GEMMs, head, decoder on "
                 "B x L with its first layer's latent part once per ABRDF, as computed; the "
                 "nominal count, latent part on every row, in brackets). Step = the shipped "
-                "step (decoder loss fused, `unibtf.model.decoder_training`); autograd = the same step with the decoder "
-                "loss through plain autograd; chunk N = the fused pass at N rows per chunk; "
+                "step (decoder loss fused, `unibtf.model.decoder_training`: the native pass); "
+                "autograd = the same step with the decoder loss through plain autograd; torch "
+                "fused pass = the same step with the fused pass in torch ops; native / torch "
+                "chunk N = that pass at N rows per chunk; "
                 "naive = the angular MLP once per ABRDF. Ratios: median over rounds (upper "
                 f"quartile in brackets). Target >= {TRAIN_TARGET} of the roofline, judged on "
                 "the median.")
@@ -175,7 +182,8 @@ def section_train(r):
         out += [f"- n = {run['samples']:,}: {_run_line(run)}; "
                 f"{run['flops_per_step'] / 1e9:.2f} GFLOP per step"
                 + (f" ({nominal / 1e9:.2f} nominal)" if nominal else ""),
-                f"  - step (fused decoder pass, chunk {run.get('train_chunk', '?')}): "
+                f"  - step ({'native' if run.get('native') == 'loaded' else 'torch'} fused decoder "
+                f"pass, chunk {run.get('train_chunk', '?')}): "
                 f"{fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}, "
                 f"{fmt_rate(s['samples_per_s'], 'samples/s')}, ratio "
                 f"{s['ratio_to_roofline']:.2f}{_upper(s)} -> target "

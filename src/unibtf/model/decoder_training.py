@@ -6,25 +6,32 @@ loss of every training step; it is where a CPU step spends ~80 % of its FLOPs. P
 autograd runs the 5-layer MLP forward over all B x L rows, stores every activation
 (B x L x 106 x 4 layers, far beyond the caches), then runs the backward over them with
 106-wide (unaligned) GEMMs. Here the forward *and* the backward of the decoder run
-together, a few ABRDFs at a time, on activations that stay in cache:
+together, a few ABRDFs at a time, on activations that stay in cache. Two
+implementations of the pass:
 
-- per chunk: forward through the zero-padded weights of `Decoder._fast_weights`
-  (106 -> 112, exact zeros; `relu_layers`, oneDNN's linear with the ReLU fused), the
-  L1 loss and its sign gradient, then the backward
-  through the same buffers (``threshold_backward`` for ReLU), the weight gradients
-  accumulated with ``addmm`` into padded accumulators;
-- the first layer is split as z W1z^T + [s(l), s(v)] W1lv^T: the latent part is the same
-  for every row of an ABRDF, so it is computed once per ABRDF ([nb, k] @ [k, h']) and
-  broadcast onto the rows' 4-input part; no [rows, k + 4] input is assembled (measured
-  0.14 vs 0.63 ms per 4,096-row chunk at 2 threads, input assembly included). Its
-  gradients follow: the latent gradient is (row sums of dH1 per ABRDF) @ W1z, dW1z is
-  z^T @ (those row sums), dW1lv is [s(l), s(v)]^T @ dH1;
-- torch's intra-op threads parallelise each chunk's kernels; optionally (``workers`` >
-  1) the ABRDFs are split over Python threads with single-threaded kernels and their own
-  accumulators (`row_threads`), summed in a fixed order. Inside a training step the
-  intra-op default measured faster at 2 threads (0.58 vs 0.54 of the roofline, n =
-  6,561): the encoder's OpenMP workers, still spinning after its last parallel region,
-  compete with the Python threads.
+- native (the default on the CPU where `unibtf.model.native` loads):
+  ``unibtf_decoder_l1_train`` in C, one ABRDF's rows (`NATIVE_TRAIN_CHUNK`) at a time
+  per thread, forward storing each activation in L2, then the L1 sign gradient and the
+  backward through the same buffers; the ABRDFs split over torch's OpenMP threads, each
+  with its own gradient sums, added in thread order;
+- torch (``native=False``, or without the native kernels): per chunk of `TRAIN_CHUNK`
+  rows, forward through the zero-padded weights of `Decoder._fast_weights` (106 -> 112,
+  exact zeros; `relu_layers`, oneDNN's linear with the ReLU fused), the L1 loss and its
+  sign gradient, then the backward through the same buffers (``threshold_backward`` for
+  ReLU), the weight gradients accumulated with ``addmm`` into padded accumulators;
+  torch's intra-op threads parallelise each chunk's kernels; optionally (``workers`` >
+  1) the ABRDFs are split over Python threads with single-threaded kernels and their
+  own accumulators (`row_threads`), summed in a fixed order. Inside a training step the
+  intra-op default measured faster at 2 threads (0.58 vs 0.54 of the old `torch.mm`
+  roofline, n = 6,561): the encoder's OpenMP workers, still spinning after its last
+  parallel region, compete with the Python threads.
+
+Both split the first layer as z W1z^T + [s(l), s(v)] W1lv^T: the latent part is the same
+for every row of an ABRDF, so it is computed once per ABRDF ([nb, k] @ [k, h']) and
+broadcast onto the rows' 4-input part; no [rows, k + 4] input is assembled (measured
+0.14 vs 0.63 ms per 4,096-row chunk at 2 threads, input assembly included). Its
+gradients follow: the latent gradient is (row sums of dH1 per ABRDF) @ W1z, dW1z is
+z^T @ (those row sums), dW1lv is [s(l), s(v)]^T @ dH1.
 
 The gradients are computed in the forward and handed to autograd by a custom
 ``Function`` whose backward scales them by the incoming gradient, so the encoder, the
@@ -32,7 +39,7 @@ angular MLP, DDP's hooks and the optimiser see ordinary ``.grad`` values. Same l
 gradients as autograd through `Decoder._forward_reference` to float rounding (tested).
 Other devices, dtypes, tracing and double backward use the reference.
 
-Chunk size: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk).
+Chunk sizes: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk, both passes).
 """
 
 from __future__ import annotations
