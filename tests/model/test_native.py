@@ -99,3 +99,19 @@ def test_fma_peak_loop_runs(kernels):
     assert kernels.vector_width in (4, 8, 16)
     assert kernels.fma_peak_flops_per_iteration() == 48 * kernels.vector_width
     assert kernels.fma_peak(1000) == pytest.approx(kernels.fma_peak(1000))
+
+
+@pytest.mark.parametrize("m,k,n,threads", [(7, 700, 48, 2), (130, 257, 32, 3), (1, 5, 16, 2)])
+def test_gemm_transposed_long_inner_accumulating(kernels, m, k, n, threads):
+    g = torch.Generator().manual_seed(m + k)
+    a_t = torch.randn(k, m, generator=g)  # read as a = a_t^T (strides (1, m))
+    b = torch.randn(k, n, generator=g)
+    bias = torch.randn(n, generator=g)
+    out = torch.randn(m, n, generator=g)
+    start = out.clone()
+    kernels.gemm(a_t.T, b, out, accumulate=True, threads=threads)  # K > 256: blocked
+    torch.testing.assert_close(out, start + a_t.T @ b, rtol=1e-5, atol=1e-4)
+    kernels.gemm(a_t.T, b, out, bias=bias, relu=True, threads=threads)
+    torch.testing.assert_close(out, (a_t.T @ b + bias).relu(), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="multiples of"):
+        kernels.gemm(a_t.T, b[:, :n - 1], out[:, :n - 1].contiguous())

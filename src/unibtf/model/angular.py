@@ -2,13 +2,17 @@
 
 Input: ``(n, 4)`` stereographic ``(s(light), s(view))``; output ``(n, 3, m)``. It depends
 only on directions, so callers evaluate it once per distinct pair (per batch during
-training, per material when encoding), never once per texel.
+training, per material when encoding), never once per texel. On the CPU (float32) it
+runs, forward and backward, on the native kernels (`unibtf.model.dense_mlp`), elsewhere
+through its ``nn.Sequential``.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+from .dense_mlp import native_mlp
 
 __all__ = ["AngularMLP"]
 
@@ -28,4 +32,11 @@ class AngularMLP(nn.Module):
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         # inputs: [n, 4] -> [n, 3, m]
-        return self.net(inputs).view(inputs.shape[0], 3, self.width)
+        out = native_mlp(inputs, self.linear_layers())
+        if out is None:
+            out = self.net(inputs)
+        return out.view(inputs.shape[0], 3, self.width)
+
+    def linear_layers(self) -> list[nn.Linear]:
+        """The Linear layers in order (ReLU after every one but the last)."""
+        return [m for m in self.net if isinstance(m, nn.Linear)]

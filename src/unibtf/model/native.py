@@ -162,6 +162,8 @@ class NativeKernels:
                                                 _P, _P, _P, _P, _P, _L, _I, _I, _P, _P, _P,
                                                 _L, _I, ctypes.POINTER(_I)]
         lib.unibtf_decoder_l1_train.restype = ctypes.c_double
+        lib.unibtf_gemm.argtypes = [_P, _L, _L, _L, _I, _P, _L, _I, _P, _P, _L, _I, _I, _I]
+        lib.unibtf_gemm.restype = None
         lib.unibtf_fma_peak.argtypes = [_L]
         lib.unibtf_fma_peak.restype = ctypes.c_double
         self._lib = lib
@@ -251,6 +253,29 @@ class NativeKernels:
         if status.value != 0:
             raise MemoryError(f"native decoder training pass on {b} x {l} rows: out of memory")
         return float(loss)
+
+    def gemm(self, a: torch.Tensor, b: torch.Tensor, out: torch.Tensor,
+             bias: torch.Tensor | None = None, relu: bool = False, accumulate: bool = False,
+             threads: int = 1) -> torch.Tensor:
+        """``out (+)= act(a @ b + bias)`` for a [M, K] (any strides: a transposed view
+        reads as A^T), b [K, N] and out [M, N] with unit column strides, N a multiple of
+        `vector_width`, bias [N] contiguous or None; the M rows split over ``threads``.
+        Returns ``out``."""
+        m, k = a.shape
+        if b.shape[0] != k or out.shape != (m, b.shape[1]) or b.shape[1] % self.vector_width \
+                or b.stride(1) != 1 or out.stride(1) != 1 \
+                or (bias is not None and (bias.shape != (b.shape[1],)
+                                          or not bias.is_contiguous())) \
+                or any(t.dtype != torch.float32 or t.device.type != "cpu"
+                       for t in (a, b, out) + (() if bias is None else (bias,))):
+            raise ValueError(f"gemm: a {tuple(a.shape)}, b {tuple(b.shape)}, out "
+                             f"{tuple(out.shape)}: float32 CPU, unit column strides, widths "
+                             f"multiples of {self.vector_width}")
+        self._lib.unibtf_gemm(a.data_ptr(), a.stride(0), a.stride(1), m, k, b.data_ptr(),
+                              b.stride(0), b.shape[1],
+                              None if bias is None else bias.data_ptr(), out.data_ptr(),
+                              out.stride(0), int(relu), int(accumulate), int(threads))
+        return out
 
     def dense(self, x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor,
               relu: bool, k: int | None = None) -> torch.Tensor:

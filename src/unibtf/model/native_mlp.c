@@ -88,11 +88,31 @@ typedef void (*tile_fn)(const float *, int64_t, int64_t, int, const float *, int
 static const tile_fn TILE_FNS[MR + 1][NVMAX + 1] = {
     {0}, TILE_ROW(1), TILE_ROW(2), TILE_ROW(3), TILE_ROW(4), TILE_ROW(5), TILE_ROW(6)};
 
+#define KC 256 /* inner-dimension block: a block of a panel of b, 256 x 64 floats, in L2 */
+#define MC 192 /* row block: a block of A, 192 x KC floats, stays in L2 across the panels */
+
 /* c[M, NP] (row stride ldc) (op)= act(init + A @ b[K, NP]) with A[i, k] = a[i*sa + k*sk].
- * Column panels of NVMAX vectors: a panel of b stays in L1 while all rows pass. */
+ * Blocked like any GEMM: rows in blocks of MC (the block of A stays in L2 while every
+ * column panel passes over it), K in blocks of KC (weight gradients: K = rows; the later
+ * blocks accumulate onto c), and per block, column panels of NVMAX vectors (a panel of b
+ * stays in L1 while the block's rows pass, MR at a time). */
 static void gemm(const float *a, int64_t sa, int64_t sk, int64_t M, int K, const float *b,
                  int64_t ldb, int NP, const float *bias, float *c, int64_t ldc, int act,
                  int acc_c) {
+    if (K > KC) {
+        for (int k0 = 0; k0 < K; k0 += KC) {
+            int kb = K - k0 < KC ? K - k0 : KC, last = k0 + kb == K;
+            gemm(a + k0 * sk, sa, sk, M, kb, b + (int64_t)k0 * ldb, ldb, NP,
+                 k0 == 0 ? bias : 0, c, ldc, last ? act : 0, k0 == 0 ? acc_c : 1);
+        }
+        return;
+    }
+    if (M > MC) {
+        for (int64_t m0 = 0; m0 < M; m0 += MC)
+            gemm(a + m0 * sa, sa, sk, M - m0 < MC ? M - m0 : MC, K, b, ldb, NP, bias,
+                 c + m0 * ldc, ldc, act, acc_c);
+        return;
+    }
     for (int p0 = 0; p0 < NP; p0 += NVMAX * VW) {
         int nv = (NP - p0) / VW;
         if (nv > NVMAX) nv = NVMAX;
@@ -130,6 +150,24 @@ int unibtf_openmp(void) {
 void unibtf_dense(const float *a, int64_t lda, int64_t rows, int K, const float *wt,
                   int64_t ldw, int NP, const float *bias, float *c, int64_t ldc, int act) {
     gemm(a, lda, 1, rows, K, wt, ldw, NP, bias, c, ldc, act, 0);
+}
+
+/* `gemm` with its M rows split into `threads` contiguous ranges (OpenMP; ranges of whole
+ * MR-row tiles): c[M, NP] (op)= act(init + A @ b[K, NP]), A[i, k] = a[i*sa + k*sk];
+ * bias may be NULL (zero); acc = 1 adds onto c. */
+void unibtf_gemm(const float *a, int64_t sa, int64_t sk, int64_t M, int K, const float *b,
+                 int64_t ldb, int NP, const float *bias, float *c, int64_t ldc, int act,
+                 int acc, int threads) {
+    int64_t tiles = (M + MR - 1) / MR;
+    if (threads < 1) threads = 1;
+    if (threads > tiles) threads = tiles > 0 ? (int)tiles : 1;
+#pragma omp parallel num_threads(threads)
+    {
+        THREAD_RANGE(tiles, t0, t1);
+        int64_t r0 = t0 * MR, r1 = t1 * MR < M ? t1 * MR : M;
+        if (r1 > r0)
+            gemm(a + r0 * sa, sa, sk, r1 - r0, K, b, ldb, NP, bias, c + r0 * ldc, ldc, act, acc);
+    }
 }
 
 static float *alloc_floats(int64_t count) {
