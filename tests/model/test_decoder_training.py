@@ -13,12 +13,17 @@ from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_
 from unibtf.model.native import native_kernels, native_unavailable_reason
 
 
-@pytest.fixture(params=[False, True], ids=["torch", "native"])
-def native(request):
-    if request.param and native_kernels() is None:
+def _require_native():
+    if native_kernels() is None:
         if shutil.which("cc") or shutil.which("gcc"):
             pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
         pytest.skip(f"no native kernels: {native_unavailable_reason()}")
+
+
+@pytest.fixture(params=[False, True], ids=["torch", "native"])
+def native(request):
+    if request.param:
+        _require_native()
     return request.param
 
 
@@ -75,6 +80,20 @@ def test_other_widths_and_latent_sizes(native, k, hidden, layers):
                                native=native)
     for g, r in zip(fused, ref):
         torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-7)
+
+
+def test_native_pass_without_openmp_splits_abrdfs_over_python_threads(monkeypatch):
+    _require_native()
+    monkeypatch.setattr(native_kernels(), "openmp", False)
+    torch.manual_seed(9)
+    decoder = UniversalCodec(model_preset("cpu", 32)).train().decoder
+    batch = _batch(12, 64, 32, seed=10)
+    ref_loss, ref = _loss_and_grads(reference_decoder_l1_loss, decoder, *batch)
+    loss, fused = _loss_and_grads(decoder_l1_loss, decoder, *batch, chunk=128, workers=3,
+                                  native=True)
+    torch.testing.assert_close(loss, ref_loss, rtol=1e-6, atol=0)
+    for g, r in zip(fused, ref):
+        assert float((g - r).abs().max()) <= 1e-5 * float(r.abs().max())
 
 
 def test_float64_uses_autograd_and_matches():

@@ -67,6 +67,15 @@ def test_native_path_at_every_latent_size_and_on_strided_inputs(latent_size):
     assert _close(fast, ref) and _close(strided, ref)
 
 
+def test_native_path_without_openmp_splits_rows_over_python_threads(codec, monkeypatch):
+    _native_or_skip()
+    monkeypatch.setattr(native_kernels(), "openmp", False)
+    z, ls, vs = _inputs(9000)
+    ref = codec.decoder._forward_reference(z, ls, vs).detach()
+    with torch.inference_mode():
+        assert _close(codec.decoder._forward_fast(z, ls, vs, workers=3, native=True), ref)
+
+
 def test_native_path_reports_why_it_is_unavailable(codec, monkeypatch):
     import unibtf.model.native as native_module
 

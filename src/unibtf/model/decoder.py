@@ -14,8 +14,8 @@ Implementations of one function:
   - on the CPU, where the native kernels build (`unibtf.model.native`, the default):
     the rows split into one contiguous part per intra-op thread, each decoded by the C
     kernel on one of torch's OpenMP threads, `NATIVE_CHUNK` rows at a time, all layers
-    of a chunk in that core's L2 (measured 1.3-1.4x the torch path below:
-    benchmarks/README.md);
+    of a chunk in that core's L2 (measured 1.25-1.3x the torch path below at 1 thread,
+    1.4-1.6x at 2: benchmarks/README.md);
   - otherwise (``native=False``, another device, no C compiler): rows in cache-sized
     chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
     in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
@@ -217,7 +217,8 @@ class Decoder(nn.Module):
         the torch path, True requires them (RuntimeError where unavailable).
 
         Native: ``workers`` (default: torch's intra-op thread count) contiguous row parts,
-        each in its own Python thread, ``chunk`` (default `NATIVE_CHUNK`) rows at a time.
+        each on one of the OpenMP runtime's threads (Python threads where the kernels were
+        built without OpenMP), ``chunk`` (default `NATIVE_CHUNK`) rows at a time.
 
         Torch: ``workers`` > 1 (CPU) splits the rows into that many contiguous parts run by
         as many Python threads with single-threaded kernels (`row_threads`). The default,

@@ -1,13 +1,15 @@
-/* unibtf native CPU kernels: dense fp32 layers and the decoder's forward pass on a range
- * of rows, in the calling thread.
+/* unibtf native CPU kernels: blocked fp32 GEMMs with bias and ReLU fused, the decoder's
+ * forward pass, and the decoder's L1 training loss forward + backward in one pass.
  *
- * Built and loaded by unibtf/model/native.py (cc -O3 -march=native, once per machine,
- * cached); called through ctypes, which releases the GIL, so Python threads run row
- * ranges of one batch on several cores.
+ * Built and loaded by unibtf/model/native.py (cc -O3 -march=native -fopenmp, once per
+ * machine, cached); called through ctypes. With OpenMP, each call splits its rows over
+ * `threads` threads of the process's OpenMP runtime, which is torch's own libgomp (loaded
+ * before this library, under the same soname), so the threads are torch's intra-op
+ * workers; without OpenMP each call runs in the calling thread (the GIL is released).
  *
- * Why it exists: torch's fp32 GEMM on this project's layer shapes ([rows, 36..112] @
- * [.., 112]) leaves time on the table at both ends: MKL dispatches AVX2 code on AMD CPUs,
- * and oneDNN's per-call and per-layer overheads (a parallel region per layer, activations
+ * Why it exists: torch's fp32 GEMM on this project's layer shapes ([rows, 36..128] @
+ * [.., 112..384]) leaves time on the table: MKL dispatches AVX2 code on AMD CPUs, and
+ * oneDNN's per-call and per-layer overheads (a parallel region per layer, activations
  * of 4,096-row chunks that outgrow L2) cost 15-30 % of the decoder's time. Here each
  * thread runs all layers of a chunk of rows whose activations stay in its L2, through a
  * register-blocked micro-kernel written with GCC vector extensions (AVX-512: 16 lanes,
