@@ -23,3 +23,19 @@ def random_btf(small_sampling) -> ArrayBtf:
     rng = np.random.default_rng(0)
     values = rng.gamma(2.0, 0.2, size=(6, 5, len(small_sampling), 3)).astype(np.float32)
     return ArrayBtf(values, small_sampling, BtfMetadata(name="random", material_class="test"))
+
+
+@pytest.fixture
+def native_kernels():
+    """The native CPU kernels. They must load wherever a C compiler exists (a failed
+    build fails the test); without one the test is skipped."""
+    import shutil
+
+    from unibtf.model.native import native_kernels as load, native_unavailable_reason
+
+    k = load()
+    if k is None:
+        if shutil.which("cc") or shutil.which("gcc"):
+            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
+        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
+    return k

@@ -2,28 +2,18 @@
 as plain autograd through the reference decoder, for any chunking, thread split and
 sizes; other dtypes fall back."""
 
-import shutil
-
 import pytest
 import torch
 
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import Decoder
 from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss
-from unibtf.model.native import native_kernels, native_unavailable_reason
-
-
-def _require_native():
-    if native_kernels() is None:
-        if shutil.which("cc") or shutil.which("gcc"):
-            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
-        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
 
 
 @pytest.fixture(params=[False, True], ids=["torch", "native"])
 def native(request):
     if request.param:
-        _require_native()
+        request.getfixturevalue("native_kernels")
     return request.param
 
 
@@ -82,9 +72,9 @@ def test_other_widths_and_latent_sizes(native, k, hidden, layers):
         torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-7)
 
 
-def test_native_pass_without_openmp_splits_abrdfs_over_python_threads(monkeypatch):
-    _require_native()
-    monkeypatch.setattr(native_kernels(), "openmp", False)
+def test_native_pass_without_openmp_splits_abrdfs_over_python_threads(monkeypatch,
+                                                                      native_kernels):
+    monkeypatch.setattr(native_kernels, "openmp", False)
     torch.manual_seed(9)
     decoder = UniversalCodec(model_preset("cpu", 32)).train().decoder
     batch = _batch(12, 64, 32, seed=10)

@@ -1,25 +1,17 @@
 """The native MLP (`unibtf.model.dense_mlp`): the same outputs and gradients as its
 nn.Sequential under autograd, and the angular MLP takes it on the CPU."""
 
-import shutil
-
 import pytest
 import torch
 from torch import nn
 
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.dense_mlp import native_mlp
-from unibtf.model.native import native_kernels, native_unavailable_reason
 
 
 @pytest.fixture(autouse=True)
-def kernels():
-    k = native_kernels()
-    if k is None:
-        if shutil.which("cc") or shutil.which("gcc"):
-            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
-        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
-    return k
+def kernels(native_kernels):
+    return native_kernels
 
 
 def _mlp(dims, seed):

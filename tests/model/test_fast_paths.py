@@ -2,22 +2,11 @@
 reference (values), training still runs the reference (gradients), and the padded-weight
 caches follow weight changes."""
 
-import shutil
-
 import pytest
 import torch
 
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import Decoder
-from unibtf.model.native import native_kernels, native_unavailable_reason
-
-
-def _native_or_skip():
-    """Native kernels must load wherever a C compiler exists; skip only without one."""
-    if native_kernels() is None:
-        if shutil.which("cc") or shutil.which("gcc"):
-            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
-        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
 
 
 def _close(a, ref):
@@ -40,9 +29,9 @@ def codec():
 @pytest.mark.parametrize("n,chunk,workers", [(1, None, 1), (1000, 256, 1), (5000, 1024, 2),
                                              (4099, 1000, 2), (9000, 512, 3),
                                              (4103, 7, 2)])
-def test_fast_path_values_equal_the_reference(codec, n, chunk, workers, native):
+def test_fast_path_values_equal_the_reference(codec, n, chunk, workers, native, request):
     if native:
-        _native_or_skip()
+        request.getfixturevalue("native_kernels")
     z, ls, vs = _inputs(n)
     ref = codec.decoder._forward_reference(z, ls, vs).detach()
     with torch.inference_mode():
@@ -54,8 +43,7 @@ def test_fast_path_values_equal_the_reference(codec, n, chunk, workers, native):
 
 
 @pytest.mark.parametrize("latent_size", [8, 16, 64, 128])
-def test_native_path_at_every_latent_size_and_on_strided_inputs(latent_size):
-    _native_or_skip()
+def test_native_path_at_every_latent_size_and_on_strided_inputs(latent_size, native_kernels):
     torch.manual_seed(latent_size)
     dec = UniversalCodec(model_preset("cpu", latent_size)).eval().decoder
     z, ls, vs = _inputs(4500, latent_size)
@@ -67,9 +55,9 @@ def test_native_path_at_every_latent_size_and_on_strided_inputs(latent_size):
     assert _close(fast, ref) and _close(strided, ref)
 
 
-def test_native_path_without_openmp_splits_rows_over_python_threads(codec, monkeypatch):
-    _native_or_skip()
-    monkeypatch.setattr(native_kernels(), "openmp", False)
+def test_native_path_without_openmp_splits_rows_over_python_threads(codec, monkeypatch,
+                                                                   native_kernels):
+    monkeypatch.setattr(native_kernels, "openmp", False)
     z, ls, vs = _inputs(9000)
     ref = codec.decoder._forward_reference(z, ls, vs).detach()
     with torch.inference_mode():

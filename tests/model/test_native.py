@@ -2,7 +2,6 @@
 cached per source, and without a compiler the package reports why and keeps working."""
 
 import os
-import shutil
 import subprocess
 import sys
 
@@ -10,17 +9,11 @@ import pytest
 import torch
 
 import unibtf.model.native as native_module
-from unibtf.model.native import native_kernels, native_unavailable_reason
 
 
 @pytest.fixture
-def kernels():
-    k = native_kernels()
-    if k is None:
-        if shutil.which("cc") or shutil.which("gcc"):
-            pytest.fail(f"native kernels did not load: {native_unavailable_reason()}")
-        pytest.skip(f"no native kernels: {native_unavailable_reason()}")
-    return k
+def kernels(native_kernels):
+    return native_kernels
 
 
 @pytest.mark.parametrize("rows", [1, 5, 6, 7, 13, 100])
