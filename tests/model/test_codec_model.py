@@ -111,6 +111,25 @@ def test_pool_features_matches_reference_values_and_gradients(masked):
         torch.testing.assert_close(a, r, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("b,n,m", [(245, 3000, 128), (1, 7, 16), (13, 600, 48)])
+def test_unmasked_inference_pooling_runs_native_and_matches(b, n, m, native_kernels,
+                                                            monkeypatch):
+    import unibtf.model.encoder as encoder
+
+    g = torch.Generator().manual_seed(b)
+    y = torch.randn(b, n, 3, generator=g)
+    w = torch.randn(n, 3, m, generator=g)
+    with torch.no_grad():
+        fast = pool_features(y, w)
+        monkeypatch.setattr(encoder, "_native_mean_pool", lambda *a: None)
+        torch_path = pool_features(y, w)
+    ref = _pool_features_reference(y.double(), w.double()).float()
+    assert fast.shape == (b, 3, m)
+    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(torch_path, ref, rtol=1e-4, atol=1e-5)
+    assert encoder._native_mean_pool(y.requires_grad_(True), w) is None  # autograd: einsum
+
+
 def test_masked_pooling_equals_encoding_the_subset():
     s = _sampling()
     codec = _codec(SMALL)

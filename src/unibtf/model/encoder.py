@@ -7,12 +7,19 @@ order. With a mask, each ABRDF of a batch averages over its own subset while the
 angular weights are shared: one GEMM per channel, no per-texel MLP.
 
 `EncoderHead`: PReLU(features + bias) -> Linear(3m, hidden) -> ReLU -> Linear(hidden, k).
+
+Without a mask and without gradients (encoding a material: 22,801 values per texel) the
+three per-channel GEMMs run on the native kernels straight from the strided [B, n, 3]
+values and [n, 3, m] weights, where ``torch.einsum`` first copies both into channel-major
+order (measured 24.7 vs 44.5 ms for 245 texels x 22,801 pairs, m = 128, 2 threads).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+from .native import native_kernels
 
 __all__ = ["pool_features", "_pool_features_reference", "EncoderHead"]
 
@@ -25,6 +32,9 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
     Returns [B, 3, m].
     """
     if mask is None:
+        native = _native_mean_pool(y, weights)
+        if native is not None:
+            return native
         count = torch.full((y.shape[0], 1, 1), float(y.shape[1]), dtype=y.dtype,
                            device=y.device)
     else:
@@ -34,6 +44,29 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
     # per channel c: [B, n] @ [n, m]
     feats = torch.einsum("bnc,ncm->bcm", y, weights)
     return feats / count
+
+
+def _native_mean_pool(y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor | None:
+    """The unmasked `pool_features` on the native GEMMs (one per channel, reading y and
+    the weights in place), or None where it does not apply (gradients, another device
+    or dtype, m off the kernels' vector width, no native kernels)."""
+    if torch.is_grad_enabled() and (y.requires_grad or weights.requires_grad):
+        return None
+    if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in (y, weights)) \
+            or y.ndim != 3 or weights.ndim != 3 or y.shape[1] == 0:
+        return None
+    kernels = native_kernels()
+    m = weights.shape[2]
+    if kernels is None or m % kernels.vector_width:
+        return None
+    if weights.stride(2) != 1:
+        weights = weights.contiguous()
+    b, n, _ = y.shape
+    out = torch.empty((b, 3, m), dtype=torch.float32)  # [B, 3, m]
+    for c in range(3):  # [B, n] (strided) @ [n, m] -> [B, m]
+        kernels.gemm(y[:, :, c], weights[:, c, :], out[:, c, :],
+                     threads=torch.get_num_threads())
+    return out.div_(n)
 
 
 def _pool_features_reference(y, weights, mask=None):
