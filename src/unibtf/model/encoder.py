@@ -48,9 +48,12 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
 
 def _native_mean_pool(y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor | None:
     """The unmasked `pool_features` on the native GEMMs (one per channel, reading y and
-    the weights in place), or None where it does not apply (gradients, another device
-    or dtype, m off the kernels' vector width, no native kernels)."""
+    the weights in place), or None where it does not apply (gradients, tracing or
+    compiling, another device or dtype, m off the kernels' vector width, no native
+    kernels)."""
     if torch.is_grad_enabled() and (y.requires_grad or weights.requires_grad):
+        return None
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
         return None
     if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in (y, weights)) \
             or y.ndim != 3 or weights.ndim != 3 or y.shape[1] == 0:
