@@ -2,12 +2,12 @@
 
 Roofline: two 2048 x 2048 fp32 matrices through the fastest of torch's GEMM backends
 (`timing.Roofline`: MKL's ``torch.mm`` and oneDNN's matmul, both timed here). Beside it,
-the cores' register-only FMA rate (the native kernels' FMA loop, one Python thread per
+the cores' register-only FMA rate (the native kernels' FMA loop, one OpenMP thread per
 core), a cross-check that the roofline runs at the FMA rate.
 Decoder shapes: the cpu preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on
 65,536 rows and on one torch fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows,
 at the stored widths and padded to 112 (what the torch path runs), and the native dense
-kernel on one `NATIVE_CHUNK`-row chunk in one thread (what the native path runs in each).
+GEMM on one `NATIVE_CHUNK`-row chunk per thread (what the native path runs in each).
 Shapes are timed interleaved with the roofline. Prints a table; ``--json`` writes the
 figures.
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -46,47 +45,48 @@ def shape_kernels(rows: int) -> dict[str, tuple]:
     return out
 
 
-def native_shape_kernels(rows: int, threads: int, pool: ThreadPoolExecutor) -> dict[str, tuple]:
-    """name -> (callable, flops) for the native dense kernel at the decoder's shapes
-    (real input widths, outputs padded to 112 / 16): ``threads`` Python threads at once,
-    each on its own [rows, K] input (as the native decoder runs its row parts)."""
+def native_shape_kernels(rows: int, threads: int) -> dict[str, tuple]:
+    """name -> (callable, flops) for the native GEMM at the decoder's shapes (real input
+    widths, outputs padded to 112 / 16): ``rows`` rows per thread, split over ``threads``
+    OpenMP threads (as the native decoder runs its row parts)."""
     kernels = native_kernels()
     if kernels is None:
         return {}
     out = {}
     g = torch.Generator().manual_seed(2)
+    n_rows = rows * (threads if kernels.openmp else 1)
     for k, n, real in ((36, 112, 106), (106, 112, 106), (106, 16, 3)):
-        xs = [torch.randn(rows, 112, generator=g) for _ in range(threads)]
+        x = torch.randn(n_rows, 112, generator=g)
         wt = torch.randn(112, n, generator=g)
         b = torch.randn(n, generator=g)
-        reps = max(1, 65536 // rows)
+        o = torch.empty(n_rows, n)
+        reps = max(1, 65536 // n_rows)
 
-        def part(x, wt=wt, b=b, k=k, reps=reps):
+        def call(x=x, wt=wt, b=b, o=o, k=k, reps=reps):
             for _ in range(reps):
-                kernels.dense(x, wt, b, True, k=k)
-
-        def call(xs=xs, part=part):
-            list(pool.map(part, xs))
-        out[f"native [{rows}, {k}] @ [{k}, {real}] (as {n}) x {threads} thread(s)"] = (
-            call, 2.0 * rows * k * real * reps * threads)
+                kernels.gemm(x[:, :k], wt[:k], o, bias=b, relu=True, threads=threads)
+        out[f"native [{n_rows}, {k}] @ [{k}, {real}] (as {n}), {rows} rows per thread"] = (
+            call, 2.0 * n_rows * k * real * reps)
     return out
 
 
 def fma_peak(threads: int, repeats: int) -> dict | None:
-    """The cores' register-only fp32 FMA rate: the native FMA loop in ``threads`` Python
-    threads at once (the GIL is released), min/median/max over repeats."""
+    """The cores' register-only fp32 FMA rate: the native FMA loop in ``threads`` OpenMP
+    threads at once (torch's own runtime, so no pool competes with its spinning
+    workers), min/median/max over repeats."""
     kernels = native_kernels()
     if kernels is None:
         return None
     iters = 4_000_000
+    threads = threads if kernels.openmp else 1
     work = threads * iters * kernels.fma_peak_flops_per_iteration()
-    with ThreadPoolExecutor(threads) as pool:
-        def once():
-            t = time.perf_counter()
-            list(pool.map(kernels.fma_peak, [iters] * threads))
-            return time.perf_counter() - t
-        once()
-        return rate_stats([once() for _ in range(repeats)], work)
+
+    def once():
+        t = time.perf_counter()
+        kernels.fma_peak(iters, threads)
+        return time.perf_counter() - t
+    once()
+    return rate_stats([once() for _ in range(repeats)], work)
 
 
 def measure(threads: int, repeats: int, quick: bool) -> dict:
@@ -96,9 +96,8 @@ def measure(threads: int, repeats: int, quick: bool) -> dict:
                for name, fn in gemm_backends(roof.a, roof.b, roof.out).items()}
     for rows in ((FAST_CHUNK,) if quick else (FAST_CHUNK, 65536)):
         kernels.update(shape_kernels(rows))
-    with ThreadPoolExecutor(threads) as pool:
-        kernels.update(native_shape_kernels(NATIVE_CHUNK, threads, pool))
-        times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
+    kernels.update(native_shape_kernels(NATIVE_CHUNK, threads))
+    times = interleaved({k: v[0] for k, v in kernels.items()}, repeats, roof)
     res = {"machine": machine(threads), "roofline": roof.describe(),
            "roofline_flops": stats(times.all_roofline()),
            "fma_peak_flops": fma_peak(threads, repeats),

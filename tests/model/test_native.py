@@ -91,7 +91,9 @@ def test_without_native_kernels_the_decoder_still_decodes(tmp_path, env, reason)
 def test_fma_peak_loop_runs(kernels):
     assert kernels.vector_width in (4, 8, 16)
     assert kernels.fma_peak_flops_per_iteration() == 48 * kernels.vector_width
-    assert kernels.fma_peak(1000) == pytest.approx(kernels.fma_peak(1000))
+    one = kernels.fma_peak(1000)
+    assert one == pytest.approx(kernels.fma_peak(1000))
+    assert kernels.fma_peak(1000, threads=2) == pytest.approx(2 * one)  # one sum per thread
 
 
 @pytest.mark.parametrize("m,k,n,threads", [(7, 700, 48, 2), (130, 257, 32, 3), (1, 5, 16, 2)])

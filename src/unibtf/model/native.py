@@ -164,7 +164,7 @@ class NativeKernels:
         lib.unibtf_decoder_l1_train.restype = ctypes.c_double
         lib.unibtf_gemm.argtypes = [_P, _L, _L, _L, _I, _P, _L, _I, _P, _P, _L, _I, _I, _I]
         lib.unibtf_gemm.restype = None
-        lib.unibtf_fma_peak.argtypes = [_L]
+        lib.unibtf_fma_peak.argtypes = [_L, _I]
         lib.unibtf_fma_peak.restype = ctypes.c_double
         self._lib = lib
         self.path = path
@@ -295,10 +295,10 @@ class NativeKernels:
                                out.stride(0), int(relu))
         return out
 
-    def fma_peak(self, iterations: int) -> float:
-        """Run ``iterations`` x 24 x `vector_width` register-only FMAs (the peak-rate
-        loop); returns a checksum."""
-        return float(self._lib.unibtf_fma_peak(int(iterations)))
+    def fma_peak(self, iterations: int, threads: int = 1) -> float:
+        """Run ``iterations`` x 24 x `vector_width` register-only FMAs in each of
+        ``threads`` threads at once (the peak-rate loop); returns a checksum."""
+        return float(self._lib.unibtf_fma_peak(int(iterations), int(threads)))
 
     def fma_peak_flops_per_iteration(self) -> float:
         return 2.0 * 24 * self.vector_width

@@ -439,9 +439,9 @@ double unibtf_decoder_l1_train(int64_t nb, int64_t L, int k, const float *z, con
 }
 
 /* Register-only fused multiply-adds (24 independent vector chains): `iters` x 24 x VW
- * FMAs, the core's peak fp32 rate for the benchmarks. Returns a value that depends on
- * every chain, so that nothing is optimised away. */
-double unibtf_fma_peak(int64_t iters) {
+ * FMAs in one thread. Returns a value that depends on every chain, so that nothing is
+ * optimised away. */
+static double fma_loop(int64_t iters) {
     vf acc[24];
     vf x = broadcast(1.0000001f), y = broadcast(-1e-7f);
     for (int i = 0; i < 24; i++) acc[i] = broadcast((float)i);
@@ -451,5 +451,15 @@ double unibtf_fma_peak(int64_t iters) {
     double s = 0;
     for (int i = 0; i < 24; i++)
         for (int j = 0; j < VW; j++) s += acc[i][j];
+    return s;
+}
+
+/* `fma_loop` in each of `threads` OpenMP threads at once (the cores' register-only fp32
+ * rate, for the benchmarks); returns the sum of their checksums. */
+double unibtf_fma_peak(int64_t iters, int threads) {
+    double s = 0;
+    if (threads < 1) threads = 1;
+#pragma omp parallel num_threads(threads) reduction(+ : s)
+    s += fma_loop(iters);
     return s;
 }
