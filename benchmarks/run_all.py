@@ -113,9 +113,8 @@ def section_gemm(r):
                 "The roofline is the fastest of torch's fp32 GEMM backends on 2048 x 2048 "
                 "matrices (MKL's `torch.mm`, oneDNN's matmul; chosen per run, both listed). "
                 "The FMA loop is the cores' register-only fp32 rate (the native kernels' 24 "
-                "independent FMA chains, one thread per core) at the clock of that moment: "
-                "a cross-check that the roofline is at the cores' FMA rate (this VM's clock "
-                "moves either by ~10 % between runs), not a bound.")
+                "independent FMA chains, one OpenMP thread per core): a cross-check that "
+                "the roofline runs near the cores' FMA rate.")
     if "data" not in r:
         return out + _failed(r)
     for run in r["data"]["runs"]:
