@@ -75,9 +75,10 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
 
     ``native`` None (default): the native kernels' fused pass where they load, False: the
     torch fused pass, True: require the native one (RuntimeError where unavailable).
-    ``workers``: native, the row parts in Python threads (default: torch's intra-op
-    thread count); torch, Python threads with single-threaded kernels (default 1:
-    intra-op threads instead). ``chunk``: rows per chunk (`NATIVE_TRAIN_CHUNK` /
+    ``workers``: native, the row parts on the OpenMP runtime's threads (Python threads
+    where the kernels were built without OpenMP; default: torch's intra-op thread
+    count); torch, Python threads with single-threaded kernels (default 1: intra-op
+    threads instead). ``chunk``: rows per chunk (`NATIVE_TRAIN_CHUNK` /
     `TRAIN_CHUNK`)."""
     params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
     if not (torch.is_grad_enabled()

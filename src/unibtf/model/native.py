@@ -2,9 +2,11 @@
 
 Owns the optional C side of the model's hot paths: compiling the source once per
 machine with the system C compiler (``-O3 -march=native``) into a cache directory,
-loading it through ctypes, and the typed calls the decoder and its training loss use
-(`NativeKernels.decode`, `NativeKernels.decoder_l1_train`, `NativeKernels.dense`) plus
-the FMA peak for the benchmarks.
+loading it through ctypes, and the typed calls the model's hot paths use: the decoder
+(`NativeKernels.decode`), its training loss (`NativeKernels.decoder_l1_train`), and a
+threaded GEMM with bias and ReLU fused (`NativeKernels.gemm`: the angular MLP,
+`unibtf.model.dense_mlp`, and the encoder's pooling at inference), plus `dense` and the
+FMA peak loop for tests and benchmarks.
 
 Threads: built with OpenMP (``-fopenmp``), a call splits its rows over ``threads``
 threads of the process's OpenMP runtime. The library links ``libgomp.so.1`` by soname,
@@ -46,7 +48,7 @@ ARCH_FLAGS = ("-march=native",)
 OPENMP_FLAGS = ("-fopenmp",)
 
 _lock = threading.Lock()
-_state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None, "path": Path
+_state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int
