@@ -110,3 +110,41 @@ def test_gemm_transposed_long_inner_accumulating(kernels, m, k, n, threads):
     torch.testing.assert_close(out, (a_t.T @ b + bias).relu(), rtol=1e-5, atol=1e-4)
     with pytest.raises(ValueError, match="multiples of"):
         kernels.gemm(a_t.T, b[:, :n - 1], out[:, :n - 1].contiguous())
+
+
+@pytest.mark.skipif(__import__("platform").machine() != "x86_64", reason="x86 flags")
+@pytest.mark.parametrize("flags,width", [("-mno-avx512f", 8),
+                                         ("-mno-avx512f -mno-avx2 -mno-fma", 4)])
+def test_narrower_vector_builds_decode_and_train_like_the_reference(native_kernels,
+                                                                    tmp_path, flags, width):
+    """The AVX2 (8 lanes) and generic (4 lanes) kernels, built here with the wider
+    instructions switched off, on the decoder's inference, its training pass and a GEMM."""
+    script = (
+        "import torch\n"
+        "from unibtf.model import UniversalCodec, model_preset\n"
+        "from unibtf.model.native import native_kernels\n"
+        "from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss\n"
+        "k = native_kernels()\n"
+        "torch.manual_seed(0)\n"
+        "d = UniversalCodec(model_preset('cpu', 8)).train().decoder\n"
+        "z, l = torch.randn(4100, 8), torch.rand(4100, 2)\n"
+        "with torch.inference_mode():\n"
+        "    e1 = (d._forward_fast(z, l, l, native=True) - d._forward_reference(z, l, l)).abs().max()\n"
+        "zb = torch.randn(6, 8, requires_grad=True)\n"
+        "lb, tb = torch.rand(6, 300, 2), torch.randn(6, 300, 3)\n"
+        "grads = []\n"
+        "for fn in (lambda: decoder_l1_loss(d, zb, lb, lb, tb, 1.0, chunk=128, native=True),\n"
+        "           lambda: reference_decoder_l1_loss(d, zb, lb, lb, tb, 1.0)):\n"
+        "    d.zero_grad(); zb.grad = None; fn().backward()\n"
+        "    grads.append([zb.grad.clone()] + [p.grad.clone() for p in d.parameters()])\n"
+        "e2 = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(*grads))\n"
+        "a, b = torch.randn(50, 700), torch.randn(700, 2 * k.vector_width)\n"
+        "e3 = (k.gemm(a, b, torch.empty(50, 2 * k.vector_width), threads=2) - a @ b).abs().max()\n"
+        "print(k.vector_width, float(e1), e2, float(e3))\n")
+    env = {**os.environ, "UNIBTF_CACHE_DIR": str(tmp_path), "UNIBTF_NATIVE_CFLAGS": flags}
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       env=env, timeout=180)
+    assert r.returncode == 0, r.stderr
+    vw, e1, e2, e3 = r.stdout.split()
+    assert int(vw) == width
+    assert float(e1) < 1e-5 and float(e2) < 1e-5 and float(e3) < 1e-3

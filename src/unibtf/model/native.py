@@ -21,7 +21,8 @@ releases the GIL during a call).
 Everything here is optional. Without a C compiler, where the build fails, or with
 ``UNIBTF_NATIVE=0`` in the environment, `native_kernels()` returns None and callers keep
 their torch path; `native_unavailable_reason()` says why. ``UNIBTF_CACHE_DIR`` moves the
-cache (default ``~/.cache/unibtf``); ``CC`` picks the compiler.
+cache (default ``~/.cache/unibtf``); ``CC`` picks the compiler; ``UNIBTF_NATIVE_CFLAGS``
+adds compiler flags.
 """
 
 from __future__ import annotations
@@ -81,14 +82,22 @@ def _cpu_signature() -> str:
     return platform.machine() + ":" + platform.processor()
 
 
+def _extra_flags() -> tuple[str, ...]:
+    """``UNIBTF_NATIVE_CFLAGS``: compiler flags added after the defaults (e.g.
+    ``-mno-avx512f`` for the AVX2 kernels, or ``-march=x86-64-v3`` for a portable build)."""
+    return tuple(os.environ.get("UNIBTF_NATIVE_CFLAGS", "").split())
+
+
 def _build(cc: str) -> Path:
     """Compile `SOURCE` for this machine into the cache (atomic rename); reuse a
-    previous build with the same source, compiler and CPU. Raises RuntimeError."""
+    previous build with the same source, compiler, flags and CPU. Raises RuntimeError."""
     version = subprocess.run([cc, "--version"], capture_output=True, text=True,
                              timeout=30).stdout
-    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), version.encode(),
-                                     " ".join(FLAGS + ARCH_FLAGS + OPENMP_FLAGS).encode(),
-                                     _cpu_signature().encode()])).hexdigest()[:16]
+    extra_flags = _extra_flags()
+    key = hashlib.sha256(b"\0".join([
+        SOURCE.read_bytes(), version.encode(),
+        " ".join(FLAGS + ARCH_FLAGS + OPENMP_FLAGS + extra_flags).encode(),
+        _cpu_signature().encode()])).hexdigest()[:16]
     cache = _cache_dir()
     try:
         cache.mkdir(parents=True, exist_ok=True)
@@ -104,7 +113,7 @@ def _build(cc: str) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=lib.name + ".", suffix=".tmp", dir=cache)
         os.close(fd)
         try:
-            r = subprocess.run([cc, *FLAGS, *extra, "-o", tmp, str(SOURCE)],
+            r = subprocess.run([cc, *FLAGS, *extra, *extra_flags, "-o", tmp, str(SOURCE)],
                                capture_output=True, text=True, timeout=120)
             if r.returncode == 0:
                 os.replace(tmp, lib)
