@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import timing  # noqa: E402
@@ -47,3 +48,15 @@ def test_ratio_pairs_each_call_with_its_own_gemm_sample():
 def test_without_a_roofline_only_seconds_are_recorded():
     out = timing.interleaved({"k": lambda: None}, repeats=3, rewarm=1)
     assert len(out.seconds["k"]) == 3 and out.roofline == {}
+
+
+def test_the_roofline_samples_the_fastest_gemm_backend():
+    roof = timing.Roofline(size=256)
+    backends = timing.gemm_backends(roof.a, roof.b, roof.out)
+    assert set(roof.backend_rates) == set(backends) and "torch.mm" in backends
+    assert roof.backend == max(roof.backend_rates, key=roof.backend_rates.get)
+    for fn in backends.values():  # every backend computes the same product
+        got = fn()
+        got = roof.out if got is None else got
+        torch.testing.assert_close(got, roof.a @ roof.b, rtol=1e-4, atol=1e-3)
+    assert roof.sample() > 0 and roof.describe()["backend"] == roof.backend
