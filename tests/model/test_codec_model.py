@@ -111,23 +111,39 @@ def test_pool_features_matches_reference_values_and_gradients(masked):
         torch.testing.assert_close(a, r, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("b,n,m", [(245, 3000, 128), (1, 7, 16), (13, 600, 48)])
-def test_unmasked_inference_pooling_runs_native_and_matches(b, n, m, native_kernels,
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("b,n,m", [(245, 3000, 128), (1, 7, 16), (64, 1024, 48)])
+def test_native_pooling_matches_values_and_weight_gradients(b, n, m, masked, native_kernels,
                                                             monkeypatch):
     import unibtf.model.encoder as encoder
 
     g = torch.Generator().manual_seed(b)
     y = torch.randn(b, n, 3, generator=g)
-    w = torch.randn(n, 3, m, generator=g)
+    w = torch.randn(n, 3, m, generator=g).requires_grad_(True)
+    mask = (torch.rand(b, n, generator=g) < 0.5).float() if masked else None
+    if masked:
+        mask[0] = 0  # an ABRDF with no kept sample pools to zeros
+    cot = torch.randn(b, 3, m, generator=g)
+    runs = []
+    for native in (True, False):
+        if not native:
+            monkeypatch.setattr(encoder, "_native_pool", lambda *a: None)
+        w.grad = None
+        out = pool_features(y, w, mask)
+        assert ("NativePool" in type(out.grad_fn).__name__) == native
+        out.backward(cot)
+        runs.append((out.detach(), w.grad.clone()))
+    ref = _pool_features_reference(y.double(), w.detach().double(),
+                                   None if mask is None else mask.double()).float()
+    if masked:
+        ref[0] = 0  # the reference averages an empty subset to NaN
+    for out, grad in runs:
+        assert out.shape == (b, 3, m)
+        torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(grad, runs[1][1], rtol=1e-4, atol=1e-5)
     with torch.no_grad():
-        fast = pool_features(y, w)
-        monkeypatch.setattr(encoder, "_native_mean_pool", lambda *a: None)
-        torch_path = pool_features(y, w)
-    ref = _pool_features_reference(y.double(), w.double()).float()
-    assert fast.shape == (b, 3, m)
-    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(torch_path, ref, rtol=1e-4, atol=1e-5)
-    assert encoder._native_mean_pool(y.requires_grad_(True), w) is None  # autograd: einsum
+        torch.testing.assert_close(pool_features(y, w, mask), ref, rtol=1e-4, atol=1e-5)
+    assert encoder._native_pool(y.requires_grad_(True), w, mask) is None  # dy: einsum
 
 
 def test_masked_pooling_equals_encoding_the_subset():

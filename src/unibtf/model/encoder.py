@@ -8,10 +8,11 @@ angular weights are shared: one GEMM per channel, no per-texel MLP.
 
 `EncoderHead`: PReLU(features + bias) -> Linear(3m, hidden) -> ReLU -> Linear(hidden, k).
 
-Without a mask and without gradients (encoding a material: 22,801 values per texel) the
-three per-channel GEMMs run on the native kernels straight from the strided [B, n, 3]
-values and [n, 3, m] weights, where ``torch.einsum`` first copies both into channel-major
-order (measured 24.7 vs 44.5 ms for 245 texels x 22,801 pairs, m = 128, 2 threads).
+On the CPU (float32, no gradient in the values) the three per-channel GEMMs run on the
+native kernels straight from the strided [B, n, 3] values and [n, 3, m] weights, where
+``torch.einsum`` first copies both into channel-major order (measured 24.7 vs 44.5 ms
+for 245 texels x 22,801 pairs, m = 128, 2 threads, encoding a material); the weights'
+gradient (training) likewise, as per-channel GEMMs of the values' transposed views.
 """
 
 from __future__ import annotations
@@ -31,10 +32,10 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
     y: [B, n, 3] preprocessed values; weights: [n, 3, m]; mask: [B, n] (0/1) or None.
     Returns [B, 3, m].
     """
+    native = _native_pool(y, weights, mask)
+    if native is not None:
+        return native
     if mask is None:
-        native = _native_mean_pool(y, weights)
-        if native is not None:
-            return native
         count = torch.full((y.shape[0], 1, 1), float(y.shape[1]), dtype=y.dtype,
                            device=y.device)
     else:
@@ -46,12 +47,14 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
     return feats / count
 
 
-def _native_mean_pool(y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor | None:
-    """The unmasked `pool_features` on the native GEMMs (one per channel, reading y and
-    the weights in place), or None where it does not apply (gradients, tracing or
-    compiling, another device or dtype, m off the kernels' vector width, no native
+def _native_pool(y: torch.Tensor, weights: torch.Tensor,
+                 mask: torch.Tensor | None) -> torch.Tensor | None:
+    """`pool_features` on the native GEMMs (one per channel, reading the strided values
+    and weights in place; with a mask, the values are first scaled by mask / count),
+    differentiable in the weights; None where it does not apply (gradients in y, tracing
+    or compiling, another device or dtype, m off the kernels' vector width, no native
     kernels)."""
-    if torch.is_grad_enabled() and (y.requires_grad or weights.requires_grad):
+    if torch.is_grad_enabled() and y.requires_grad:
         return None
     if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
         return None
@@ -59,17 +62,52 @@ def _native_mean_pool(y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor | 
             or y.ndim != 3 or weights.ndim != 3 or y.shape[1] == 0:
         return None
     kernels = native_kernels()
-    m = weights.shape[2]
-    if kernels is None or m % kernels.vector_width:
+    if kernels is None or weights.shape[2] % kernels.vector_width:
         return None
+    y = y.detach()
+    if mask is None:
+        scaled = y * (1.0 / y.shape[1])
+    else:
+        mask = mask.to(y.dtype)
+        share = mask / mask.sum(dim=1, keepdim=True).clamp(min=1.0)  # [B, n]
+        scaled = y * share[:, :, None]
+    threads = torch.get_num_threads()
+    if torch.is_grad_enabled() and weights.requires_grad:
+        return _NativePool.apply(kernels, threads, scaled, weights)
+    return _pool_sums(kernels, threads, scaled, weights.detach())
+
+
+def _pool_sums(kernels, threads: int, scaled: torch.Tensor, weights: torch.Tensor):
+    """sum_i scaled[b, i, c] * weights[i, c, :] -> [B, 3, m], one GEMM per channel."""
     if weights.stride(2) != 1:
         weights = weights.contiguous()
-    b, n, _ = y.shape
-    out = torch.empty((b, 3, m), dtype=torch.float32)  # [B, 3, m]
+    b, m = scaled.shape[0], weights.shape[2]
+    out = torch.empty((b, 3, m), dtype=torch.float32)
     for c in range(3):  # [B, n] (strided) @ [n, m] -> [B, m]
-        kernels.gemm(y[:, :, c], weights[:, c, :], out[:, c, :],
-                     threads=torch.get_num_threads())
-    return out.div_(n)
+        kernels.gemm(scaled[:, :, c], weights[:, c, :], out[:, c, :], threads=threads)
+    return out
+
+
+class _NativePool(torch.autograd.Function):
+    """`_pool_sums` with the weights' gradient: dW[:, c, :] = scaled[:, :, c]^T g[:, c, :]."""
+
+    @staticmethod
+    def forward(ctx, kernels, threads, scaled, weights):
+        ctx.kernels, ctx.threads = kernels, threads
+        ctx.save_for_backward(scaled)
+        return _pool_sums(kernels, threads, scaled, weights.detach())
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        (scaled,) = ctx.saved_tensors
+        g = grad_out.contiguous()  # [B, 3, m]
+        n, m = scaled.shape[1], g.shape[2]
+        grad_w = torch.empty((n, 3, m), dtype=torch.float32)
+        for c in range(3):  # [n, B] (a transposed view) @ [B, m] -> [n, m]
+            ctx.kernels.gemm(scaled[:, :, c].T, g[:, c, :], grad_w[:, c, :],
+                             threads=ctx.threads)
+        return None, None, None, grad_w
 
 
 def _pool_features_reference(y, weights, mask=None):
