@@ -50,7 +50,8 @@ def pool_features(y: torch.Tensor, weights: torch.Tensor,
 def _native_pool(y: torch.Tensor, weights: torch.Tensor,
                  mask: torch.Tensor | None) -> torch.Tensor | None:
     """`pool_features` on the native GEMMs (one per channel, reading the strided values
-    and weights in place; with a mask, the values are first scaled by mask / count),
+    and weights in place; with a mask, the values are first scaled by mask / count,
+    without one the output by 1 / n),
     differentiable in the weights; None where it does not apply (gradients in y, tracing
     or compiling, another device or dtype, m off the kernels' vector width, no native
     kernels)."""
@@ -65,49 +66,50 @@ def _native_pool(y: torch.Tensor, weights: torch.Tensor,
     if kernels is None or weights.shape[2] % kernels.vector_width:
         return None
     y = y.detach()
-    if mask is None:
-        scaled = y * (1.0 / y.shape[1])
+    if mask is None:  # the mean's 1 / n goes onto the small output, not onto every value
+        values, scale = y, 1.0 / y.shape[1]
     else:
         mask = mask.to(y.dtype)
         share = mask / mask.sum(dim=1, keepdim=True).clamp(min=1.0)  # [B, n]
-        scaled = y * share[:, :, None]
+        values, scale = y * share[:, :, None], 1.0
     threads = torch.get_num_threads()
     if torch.is_grad_enabled() and weights.requires_grad:
-        return _NativePool.apply(kernels, threads, scaled, weights)
-    return _pool_sums(kernels, threads, scaled, weights.detach())
+        return _NativePool.apply(kernels, threads, values, weights, scale)
+    return _pool_sums(kernels, threads, values, weights.detach()).mul_(scale)
 
 
-def _pool_sums(kernels, threads: int, scaled: torch.Tensor, weights: torch.Tensor):
-    """sum_i scaled[b, i, c] * weights[i, c, :] -> [B, 3, m], one GEMM per channel."""
+def _pool_sums(kernels, threads: int, values: torch.Tensor, weights: torch.Tensor):
+    """sum_i values[b, i, c] * weights[i, c, :] -> [B, 3, m], one GEMM per channel."""
     if weights.stride(2) != 1:
         weights = weights.contiguous()
-    b, m = scaled.shape[0], weights.shape[2]
+    b, m = values.shape[0], weights.shape[2]
     out = torch.empty((b, 3, m), dtype=torch.float32)
     for c in range(3):  # [B, n] (strided) @ [n, m] -> [B, m]
-        kernels.gemm(scaled[:, :, c], weights[:, c, :], out[:, c, :], threads=threads)
+        kernels.gemm(values[:, :, c], weights[:, c, :], out[:, c, :], threads=threads)
     return out
 
 
 class _NativePool(torch.autograd.Function):
-    """`_pool_sums` with the weights' gradient: dW[:, c, :] = scaled[:, :, c]^T g[:, c, :]."""
+    """``scale`` x `_pool_sums`, with the weights' gradient:
+    dW[:, c, :] = values[:, :, c]^T (scale g[:, c, :])."""
 
     @staticmethod
-    def forward(ctx, kernels, threads, scaled, weights):
-        ctx.kernels, ctx.threads = kernels, threads
-        ctx.save_for_backward(scaled)
-        return _pool_sums(kernels, threads, scaled, weights.detach())
+    def forward(ctx, kernels, threads, values, weights, scale):
+        ctx.kernels, ctx.threads, ctx.scale = kernels, threads, scale
+        ctx.save_for_backward(values)
+        return _pool_sums(kernels, threads, values, weights.detach()).mul_(scale)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        (scaled,) = ctx.saved_tensors
-        g = grad_out.contiguous()  # [B, 3, m]
-        n, m = scaled.shape[1], g.shape[2]
+        (values,) = ctx.saved_tensors
+        g = grad_out * ctx.scale if ctx.scale != 1.0 else grad_out.contiguous()  # [B, 3, m]
+        n, m = values.shape[1], g.shape[2]
         grad_w = torch.empty((n, 3, m), dtype=torch.float32)
         for c in range(3):  # [n, B] (a transposed view) @ [B, m] -> [n, m]
-            ctx.kernels.gemm(scaled[:, :, c].T, g[:, c, :], grad_w[:, c, :],
+            ctx.kernels.gemm(values[:, :, c].T, g[:, c, :], grad_w[:, c, :],
                              threads=ctx.threads)
-        return None, None, None, grad_w
+        return None, None, None, grad_w, None
 
 
 def _pool_features_reference(y, weights, mask=None):
