@@ -14,8 +14,8 @@ Implementations of one function:
   - on the CPU, where the native kernels build (`unibtf.model.native`, the default):
     the rows split into one contiguous part per intra-op thread, each decoded by the C
     kernel on one of torch's OpenMP threads, `NATIVE_CHUNK` rows at a time, all layers
-    of a chunk in that core's L2 (measured 1.25-1.3x the torch path below at 1 thread,
-    1.4-1.6x at 2: benchmarks/README.md);
+    of a chunk in that core's L2 (measured 1.17-1.35x the torch path below at 1
+    thread, 1.25-1.6x at 2: benchmarks/README.md);
   - otherwise (``native=False``, another device, no C compiler): rows in cache-sized
     chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
     in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
