@@ -39,7 +39,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .native import DecoderKernelWeights, NativeKernels, native_kernels
+from .native import DecoderKernelWeights, NativeKernels, native_kernels, \
+    native_unavailable_reason
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder"]
@@ -189,22 +190,33 @@ class Decoder(nn.Module):
             self._fast_cache = ([p.detach().clone() for p in params], out)
         return out
 
+    def native_layers(self, weights: list[tuple[torch.Tensor, ...]]
+                      ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]]:
+        """The padded layers ``weights`` (`_fast_weights`) as the native kernels read them:
+        per layer (W^T [in', out'], bias [out'], W [out', in'], real input width). Hidden
+        layers share the padded tensors (the kernels read only their real input rows);
+        the 3-wide output layer becomes W^T [in', 16] and a bias [16] with zeros beyond
+        its 3 columns, its W the [3, in'] of `_fast_weights`."""
+        lin = self.linear_layers()
+        layers = [(wt, b, w, lin[i].in_features) for i, (wt, b, w) in enumerate(weights[:-1])]
+        w, b = weights[-1]  # [3, in'], [3, 1]
+        o = w.shape[0]
+        wt_out = w.new_zeros((w.shape[1], _padded(o)))
+        wt_out[:, :o] = w.T
+        b_out = b.new_zeros(wt_out.shape[1])
+        b_out[:o] = b[:, 0]
+        layers.append((wt_out, b_out, w, lin[-1].in_features))
+        return layers
+
     def _native_weights(self) -> DecoderKernelWeights:
-        """The padded layers (`_fast_weights`, same cache) as the native kernel reads them:
-        hidden layers share the W^T tensors (reading only their real input rows), the
-        3-wide output layer becomes W^T [in', 16] with zero columns."""
+        """`native_layers` of the cached padded weights (`_fast_weights`, same cache) as
+        the native decoder reads them."""
         weights = self._fast_weights()
         if self._native_cache is not None and self._native_cache[0] is weights:
             return self._native_cache[1]
-        lin = self.linear_layers()
-        layers = [(wt, b, lin[i].in_features) for i, (wt, b, _) in enumerate(weights[:-1])]
-        w, b = weights[-1]
-        wt_out = w.new_zeros((w.shape[1], _padded(w.shape[0])))
-        wt_out[:, :w.shape[0]] = w.T
-        b_out = b.new_zeros(wt_out.shape[1])
-        b_out[:w.shape[0]] = b[:, 0]
-        layers.append((wt_out, b_out, lin[-1].in_features))
-        native = DecoderKernelWeights.from_layers(layers, self.latent_size, w.shape[0])
+        layers = [(wt, b, kin) for wt, b, _, kin in self.native_layers(weights)]
+        outputs = weights[-1][0].shape[0]
+        native = DecoderKernelWeights.from_layers(layers, self.latent_size, outputs)
         self._native_cache = (weights, native)
         return native
 
@@ -232,7 +244,6 @@ class Decoder(nn.Module):
         kernels = native_kernels() if native is not False and latents.device.type == "cpu" \
             else None
         if native and kernels is None:
-            from .native import native_unavailable_reason
             raise RuntimeError(f"native decoder kernels unavailable: "
                                f"{native_unavailable_reason() or 'not a CPU tensor'}")
         if kernels is not None:

@@ -180,14 +180,7 @@ def _native_loss_and_gradients(kernels: NativeKernels, decoder: Decoder, latents
     k = latents.shape[1]
     lin = decoder.linear_layers()
     weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
-    layers = [(wt, bias, w, lin[i].in_features) for i, (wt, bias, w) in enumerate(weights[:-1])]
-    w_out, b_out = weights[-1]  # [3, in'], [3, 1]
-    o = w_out.shape[0]
-    wt_out = w_out.new_zeros((w_out.shape[1], _padded(o)))
-    wt_out[:, :o] = w_out.T
-    b_pad = b_out.new_zeros(wt_out.shape[1])
-    b_pad[:o] = b_out[:, 0]
-    layers.append((wt_out, b_pad, w_out, lin[-1].in_features))
+    layers = decoder.native_layers(weights)
     w1 = weights[0][2]  # [h', k + 4]
     w1z = w1.new_zeros((w1.shape[0], _padded(k)))
     w1z[:, :k] = w1[:, :k]
