@@ -6,7 +6,7 @@ the cores' register-only FMA rate (the native kernels' FMA loop, one OpenMP thre
 core), a cross-check that the roofline runs at the FMA rate.
 Decoder shapes: the cpu preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on
 65,536 rows and on one torch fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows,
-at the stored widths and padded to 112 (what the torch path runs), and the native dense
+at the stored widths and padded to 112 (what the torch path runs), and the native
 GEMM on one `NATIVE_CHUNK`-row chunk per thread (what the native path runs in each).
 Shapes are timed interleaved with the roofline. Prints a table; ``--json`` writes the
 figures.

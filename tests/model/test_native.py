@@ -1,4 +1,4 @@
-"""The native kernels: their dense layer equals torch's at every tile shape, the build is
+"""The native kernels: their GEMM equals torch's at every tile shape, the build is
 cached per source, and without a compiler the package reports why and keeps working."""
 
 import os
@@ -19,12 +19,12 @@ def kernels(native_kernels):
 @pytest.mark.parametrize("rows", [1, 5, 6, 7, 13, 100])
 @pytest.mark.parametrize("k,np_", [(1, 16), (36, 112), (106, 112), (20, 48), (64, 128)])
 @pytest.mark.parametrize("relu", [False, True])
-def test_dense_equals_torch_at_every_tile_shape(kernels, rows, k, np_, relu):
+def test_gemm_equals_torch_at_every_tile_shape(kernels, rows, k, np_, relu):
     g = torch.Generator().manual_seed(rows * 1000 + k)
     x = torch.randn(rows, k + 3, generator=g)  # wider than k: only k columns are read
     wt = torch.randn(k + 5, np_, generator=g)
     b = torch.randn(np_, generator=g)
-    out = kernels.dense(x, wt, b, relu, k=k)
+    out = kernels.gemm(x[:, :k], wt[:k], torch.empty(rows, np_), bias=b, relu=relu)
     ref = x[:, :k] @ wt[:k] + b
     if relu:
         ref = ref.relu()
@@ -34,10 +34,11 @@ def test_dense_equals_torch_at_every_tile_shape(kernels, rows, k, np_, relu):
         assert (out == 0).any() and (out > 0).any()
 
 
-def test_dense_rejects_widths_off_the_vector_width(kernels):
+def test_gemm_rejects_widths_off_the_vector_width(kernels):
     with pytest.raises(ValueError, match="multiples of"):
-        kernels.dense(torch.randn(4, 8), torch.randn(8, kernels.vector_width + 1),
-                      torch.zeros(kernels.vector_width + 1), relu=False)
+        kernels.gemm(torch.randn(4, 8), torch.randn(8, kernels.vector_width + 1),
+                     torch.empty(4, kernels.vector_width + 1),
+                     bias=torch.zeros(kernels.vector_width + 1))
 
 
 def test_decode_rejects_mismatched_shapes(kernels):

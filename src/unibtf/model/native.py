@@ -5,8 +5,8 @@ machine with the system C compiler (``-O3 -march=native``) into a cache director
 loading it through ctypes, and the typed calls the model's hot paths use: the decoder
 (`NativeKernels.decode`), its training loss (`NativeKernels.decoder_l1_train`), and a
 threaded GEMM with bias and ReLU fused (`NativeKernels.gemm`: the angular MLP,
-`unibtf.model.dense_mlp`, and the encoder's pooling at inference), plus `dense` and the
-FMA peak loop for tests and benchmarks.
+`unibtf.model.dense_mlp`, and the encoder's pooling), plus the FMA peak loop for the
+benchmarks.
 
 Threads: built with OpenMP (``-fopenmp``), a call splits its rows over ``threads``
 threads of the process's OpenMP runtime. The library links ``libgomp.so.1`` by soname,
@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
-           "native_unavailable_reason", "native_library_path", "describe"]
+           "native_unavailable_reason", "describe"]
 
 SOURCE = Path(__file__).with_name("native_mlp.c")
 FLAGS = ("-O3", "-std=gnu11", "-fPIC", "-shared")
@@ -164,8 +164,6 @@ class NativeKernels:
         lib = ctypes.CDLL(str(path))
         lib.unibtf_vector_width.restype = _I
         lib.unibtf_openmp.restype = _I
-        lib.unibtf_dense.argtypes = [_P, _L, _L, _I, _P, _L, _I, _P, _P, _L, _I]
-        lib.unibtf_dense.restype = None
         lib.unibtf_decode.argtypes = [_L, _I, _P, _L, _P, _L, _P, _L, _I, _P, _P, _P, _P,
                                       _P, _P, _L, _I, _L, _I]
         lib.unibtf_decode.restype = _I
@@ -288,24 +286,6 @@ class NativeKernels:
                               out.stride(0), int(relu), int(accumulate), int(threads))
         return out
 
-    def dense(self, x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor,
-              relu: bool, k: int | None = None) -> torch.Tensor:
-        """act(x[:, :k] @ wt[:k] + bias) as a new [N, NP] tensor; wt [K', NP] with NP a
-        multiple of `vector_width`, bias [NP] contiguous."""
-        x = self._rows(x, "x")
-        k = x.shape[1] if k is None else int(k)
-        if wt.dtype != torch.float32 or wt.stride(1) != 1 or wt.shape[0] < k \
-                or x.shape[1] < k or wt.shape[1] % self.vector_width \
-                or bias.shape != (wt.shape[1],) or not bias.is_contiguous():
-            raise ValueError(f"dense: x {tuple(x.shape)}, wt {tuple(wt.shape)}, bias "
-                             f"{tuple(bias.shape)}, k {k}: widths must be multiples of "
-                             f"{self.vector_width}")
-        out = torch.empty((x.shape[0], wt.shape[1]), dtype=torch.float32)
-        self._lib.unibtf_dense(x.data_ptr(), x.stride(0), x.shape[0], k, wt.data_ptr(),
-                               wt.stride(0), wt.shape[1], bias.data_ptr(), out.data_ptr(),
-                               out.stride(0), int(relu))
-        return out
-
     def fma_peak(self, iterations: int, threads: int = 1) -> float:
         """Run ``iterations`` x 24 x `vector_width` register-only FMAs in each of
         ``threads`` threads at once (the peak-rate loop); returns a checksum."""
@@ -329,12 +309,6 @@ def native_unavailable_reason() -> str | None:
     """Why `native_kernels()` is None (None when they loaded)."""
     native_kernels()
     return _state.get("reason")
-
-
-def native_library_path() -> Path | None:
-    """The loaded shared library."""
-    k = native_kernels()
-    return None if k is None else k.path
 
 
 def _load() -> tuple[NativeKernels | None, str | None]:

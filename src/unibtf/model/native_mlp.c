@@ -147,13 +147,6 @@ int unibtf_openmp(void) {
 #define THREAD_RANGE(n, a, b) int64_t a = 0, b = (n)
 #endif
 
-/* c[rows, NP] (row stride ldc) = act(a[rows, K] @ wt[K, NP] + bias[NP]); act: 1 = ReLU;
- * bias may be NULL (zero). */
-void unibtf_dense(const float *a, int64_t lda, int64_t rows, int K, const float *wt,
-                  int64_t ldw, int NP, const float *bias, float *c, int64_t ldc, int act) {
-    gemm(a, lda, 1, rows, K, wt, ldw, NP, bias, c, ldc, act, 0);
-}
-
 /* `gemm` with its M rows split into `threads` contiguous ranges (OpenMP; ranges of whole
  * MR-row tiles): c[M, NP] (op)= act(init + A @ b[K, NP]), A[i, k] = a[i*sa + k*sk];
  * bias may be NULL (zero); acc = 1 adds onto c. */
@@ -211,8 +204,8 @@ static int decode_range(int64_t n, int k, const float *z, int64_t ldz, const flo
         int64_t lda = k0;
         float *dst = h0;
         for (int l = 0; l < nlayers; l++) {
-            unibtf_dense(a, lda, rows, kin[l], wt[l], ldw[l], np[l], bias[l], dst, np[l],
-                         l < nlayers - 1);
+            gemm(a, lda, 1, rows, kin[l], wt[l], ldw[l], np[l], bias[l], dst, np[l],
+                 l < nlayers - 1, 0);
             a = dst;
             lda = np[l];
             dst = dst == h0 ? h1 : h0;
