@@ -4,6 +4,14 @@ The exported graph is `UniversalCodec.decode` without its chunking: stereographi
 inputs, the decoder MLP and the inverse preprocessing, so an engine gets linear RGB
 out. A second output, ``preprocessed``, is the MLP's raw output. N is dynamic.
 `export_onnx` checks the file with onnxruntime against torch on random inputs.
+
+The check's tolerance is in units of the float32 rounding each output can carry
+(`float32_rounding_sd`): the two runtimes sum in different orders (blocked FMAs of 8
+or 16 lanes in the native decoder, MLAS in onnxruntime, oneDNN in torch), so their
+difference scales with the magnitudes inside the MLP and, through the exponential of
+the inverse preprocessing, with the output's own magnitude (a fixed bound of 1e-5
+relative to max(1, |rgb|) tripped at 1.5e-5 on the shipped k = 32 weights with the
+AVX2 native decoder).
 """
 
 from __future__ import annotations
@@ -19,10 +27,17 @@ from torch import nn
 from ..atomic import atomic_output
 from ..errors import UnibtfError
 
-__all__ = ["export_onnx", "check_onnx", "DecodeGraph", "ONNX_TOLERANCE"]
+__all__ = ["export_onnx", "check_onnx", "float32_rounding_sd", "DecodeGraph",
+           "ONNX_TOLERANCE"]
 
-ONNX_TOLERANCE = 1e-5
-"""Max abs difference allowed between onnxruntime and torch, relative to max(1, |rgb|)."""
+ONNX_TOLERANCE = 8.0
+"""Max difference allowed between onnxruntime and torch, per output, in units of
+`float32_rounding_sd`. Measured on an AVX2 CPU over 3 x 2,000 random inputs of each
+shipped codec and two random ones: at most 1.6 on the native decoder path and on the
+torch path (``UNIBTF_NATIVE=0``); one decoder weight changed by 1 % gives 14-2,400
+wherever it reaches the output (a weight into a dead ReLU changes nothing)."""
+
+_U = float(np.finfo(np.float32).eps) / 2  # unit roundoff of float32
 
 
 class DecodeGraph(nn.Module):
@@ -54,23 +69,76 @@ def _random_inputs(k: int, n: int, seed: int = 0):
     return lat, dirs[0], dirs[1]
 
 
+def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.ndarray]:
+    """Standard deviations of the float32 rounding error of ``codec``'s decode, per
+    output: (preprocessed [N, 3], rgb [N, 3]).
+
+    A first-order statistical model, evaluated in float64 on the codec's own weights:
+    each input carries one rounding (the stereographic division); a Linear layer
+    passes its input's error variance through W**2 and adds, for a dot product of n
+    terms, n x unit-roundoff**2 x (sum of its squared terms + bias**2); a ReLU passes
+    the variance of the units it lets through. The rgb output adds the slope of the
+    inverse preprocessing, (rgb + eps) sigma, and a few roundings of the exponential.
+    """
+    lat = np.asarray(latents, np.float64)
+    light, view = np.asarray(light, np.float64), np.asarray(view, np.float64)
+    h = np.concatenate([lat, light[:, :2] / (1 + light[:, 2:3]),
+                        view[:, :2] / (1 + view[:, 2:3])], axis=1)  # [N, k + 4]
+    var = (_U * h) ** 2
+    layers = codec.decoder.linear_layers()
+    for i, layer in enumerate(layers):
+        w = layer.weight.detach().double().cpu().numpy()  # [out, in]
+        b = layer.bias.detach().double().cpu().numpy()
+        z = h @ w.T + b
+        var = var @ (w ** 2).T + _U ** 2 * w.shape[1] * ((h ** 2) @ (w ** 2).T + b ** 2)
+        if i < len(layers) - 1:
+            var *= z > 0
+            z = np.maximum(z, 0)
+        h = z
+    pre = codec.preprocessing
+    sd_y = np.sqrt(var)  # [N, 3]
+    with np.errstate(over="ignore"):
+        shifted = np.exp(h * pre.sigma + pre.mu)  # rgb + eps, [N, 3]
+    sd_rgb = np.sqrt((shifted * pre.sigma * sd_y) ** 2 + 4 * (_U * shifted) ** 2
+                     + (_U * pre.eps) ** 2)
+    return sd_y, sd_rgb
+
+
+def _in_rounding_units(got: np.ndarray, want: np.ndarray, sd: np.ndarray) -> float:
+    """Max |got - want| / (sqrt(2) sd): two independent runs each carry sd. Equal
+    values (infinities included) count 0; a NaN on either side alone counts inf."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    same = (got == want) | (np.isnan(got) & np.isnan(want))
+    with np.errstate(invalid="ignore", over="ignore"):
+        ratio = np.abs(got - want) / np.maximum(np.sqrt(2.0) * sd, np.finfo(np.float64).tiny)
+    ratio = np.where(same, 0.0, np.where(np.isnan(ratio), np.inf, ratio))
+    return float(ratio.max(initial=0.0))
+
+
 def check_onnx(codec, path: str | os.PathLike, n: int = 257, seed: int = 0) -> float:
-    """Max relative difference (see `ONNX_TOLERANCE`) between onnxruntime on ``path``
-    and ``codec.decode`` on n random inputs."""
+    """The largest difference between onnxruntime on ``path`` and ``codec.decode`` on n
+    random inputs, over both outputs (rgb and preprocessed), in units of their float32
+    rounding (`float32_rounding_sd`); compare with `ONNX_TOLERANCE`."""
     import onnxruntime as ort
 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     lat, light, view = _random_inputs(codec.latent_size, n, seed)
-    rgb_ort, _ = sess.run(None, {"latents": lat, "light": light, "view": view})
+    rgb_ort, pre_ort = sess.run(None, {"latents": lat, "light": light, "view": view})
     rgb_torch = codec.decode(lat, light, view)
-    return float(np.max(np.abs(rgb_ort - rgb_torch) / np.maximum(1.0, np.abs(rgb_torch))))
+    with torch.inference_mode():
+        pre_torch = codec.decode_preprocessed(
+            *(torch.from_numpy(a) for a in (lat, light[:, :2] / (1 + light[:, 2:3]),
+                                            view[:, :2] / (1 + view[:, 2:3])))).numpy()
+    sd_pre, sd_rgb = float32_rounding_sd(codec, lat, light, view)
+    return max(_in_rounding_units(rgb_ort, rgb_torch, sd_rgb),
+               _in_rounding_units(pre_ort, pre_torch, sd_pre))
 
 
 def export_onnx(codec, path: str | os.PathLike, check: bool = True, opset: int = 17) -> Path:
     """Write the decoder (with pre/postprocessing) to ``path`` as ONNX; atomic.
 
     With ``check`` the file is run with onnxruntime and compared with torch; an error is
-    raised (and nothing written) above `ONNX_TOLERANCE`.
+    raised (and nothing written) above `ONNX_TOLERANCE` (see `check_onnx`).
     """
     path = Path(path)
     graph = DecodeGraph(codec).eval().cpu()
@@ -86,6 +154,8 @@ def export_onnx(codec, path: str | os.PathLike, check: bool = True, opset: int =
         if check:
             err = check_onnx(codec, tmp)
             if not err <= ONNX_TOLERANCE:
-                raise UnibtfError(f"{path}: onnxruntime differs from torch by {err:.2e} "
-                                  f"(> {ONNX_TOLERANCE:g})")
+                raise UnibtfError(f"{path}: onnxruntime differs from torch by {err:.3g} times "
+                                  f"the float32 rounding of the outputs (allowed "
+                                  f"{ONNX_TOLERANCE:g}); the exported graph does not compute "
+                                  f"this decoder")
     return path
