@@ -34,8 +34,10 @@ class Blend:
     def main(self) -> int:
         from ..latent.blend import write_blend
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..output_paths import check_outputs
         from ..render.job import default_scene
 
+        check_outputs([self.output, self.latents_out], [self.a, self.b, self.mask, self.model])
         k = read_latent_file(self.a)[0].shape[2] if is_latent_file(self.a) else self.latent_size
         codec = load_codec(self.model, k)
         a = load_material(self.a, codec).latents

@@ -29,7 +29,9 @@ class Convert:
 
     def main(self) -> int:
         from ..formats.convert import convert_btf
+        from ..output_paths import check_outputs
 
+        check_outputs([self.dst], [self.src], flag="DST")
         out = convert_btf(self.src, self.dst, dtype=self.dtype, progress=self.progress,
                           ncomp=self.ncomp, scalar=self.scalar, colour_model=self.colour_model,
                           log_domain_eps=self.log_domain_eps)

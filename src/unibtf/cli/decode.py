@@ -37,7 +37,9 @@ class Decode:
 
     def main(self) -> int:
         from ..encode import decode_file
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [self.latents, self.model, self.sampling])
         out, what = decode_file(self.latents, self.output, model=self.model, light_deg=self.light,
                                 view_deg=self.view, texel=self.texel, sampling=self.sampling,
                                 exposure=self.exposure)

@@ -31,7 +31,9 @@ class Demo:
 
     def main(self) -> int:
         from ..demo import run_demo
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [self.btf])
         r = run_demo(self.btf, self.output, texels=self.texels, with_custom=self.custom,
                      eval_pairs=self.eval_pairs, progress=self.progress)
         print()

@@ -35,7 +35,11 @@ class Encode:
 
     def main(self) -> int:
         from ..encode import encode_file
+        from ..output_paths import check_outputs
 
+        meta = (self.output.with_name(self.output.name + ".json")  # latent_io: beside a .npy
+                if self.output.suffix.lower() == ".npy" else None)
+        check_outputs([self.output, meta], [self.btf, self.model])
         out, report = encode_file(self.btf, self.output, model=self.model,
                                   latent_size=self.latent_size, mode=self.mode,
                                   subset_fraction=self.subset_fraction, seed=self.seed,

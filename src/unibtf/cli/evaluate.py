@@ -44,7 +44,9 @@ class Evaluate:
 
     def main(self) -> int:
         from ..evaluate.report import run_evaluation_command
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [*self.btfs, self.db, *self.model])
         result = run_evaluation_command(
             btfs=self.btfs, db=self.db, synth=self.synth, synth_texels=self.synth_texels,
             models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,

@@ -14,7 +14,9 @@ class Export:
     preview PNG and, for a BTF input, reference images for the viewer's A/B split.
 
     MATERIAL is a latent-map file (.npy, .exr, .safetensors) or a BTF (any format
-    `unibtf info` reads), which is encoded with the model first.
+    `unibtf info` reads), which is encoded with the model first. The package folder must
+    not be, contain or lie inside the input; an existing package is replaced only with
+    --force, and nothing that is not a package of ours ever is.
 
     Example: unibtf export data/db/fabric12.h5 -o out/fabric12_pkg
     Example: unibtf export fabric12_latents.exr --model runs/cpu/model.safetensors -o pkg/
@@ -22,19 +24,24 @@ class Export:
 
     material: Path = arg(help="latent-map file (.npy/.exr/.safetensors) or BTF file/folder",
                          positional=True)
-    output: Path = arg(help="package folder to write (replaced atomically)", short="-o")
+    output: Path = arg(help="package folder to write: new, empty, or (with --force) a package "
+                            "written by unibtf export", short="-o")
     model: str = arg("default", help="codec .safetensors/.json, or 'default' for the shipped one")
     latent_size: int | None = arg(None, help="latent size of the shipped model (default: the "
                                              "latent file's k, else 32)")
     name: str | None = arg(None, help="material name in the package (default: from the input)")
     onnx: bool = arg(True, help="also write decoder.onnx (checked with onnxruntime)")
     progress: bool = arg(True, help="show a progress bar while encoding")
+    force: bool = arg(False, help="replace an existing package folder written by unibtf export "
+                                  "(atomically; any other folder or file is never replaced)")
 
     def main(self) -> int:
         from ..export.package import export_material_from
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [self.material, self.model])  # then: the package rule
         out = export_material_from(self.material, self.output, model=self.model,
                                    latent_size=self.latent_size, name=self.name,
-                                   onnx=self.onnx, progress=self.progress)
+                                   onnx=self.onnx, progress=self.progress, replace=self.force)
         print(f"wrote material package {out}")
         return 0

@@ -27,7 +27,9 @@ class Mipmap:
     def main(self) -> int:
         from ..latent.mipmap import write_mip_report
         from ..latent.source import load_codec, load_material, is_latent_file, read_latent_file
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [self.input, self.model])
         k = read_latent_file(self.input)[0].shape[2] if is_latent_file(self.input) \
             else self.latent_size
         codec = load_codec(self.model, k)

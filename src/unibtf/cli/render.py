@@ -47,8 +47,12 @@ class Render:
         import math
 
         from ..latent.source import is_latent_file, load_codec, load_material
+        from ..output_paths import check_outputs
         from ..render.job import default_scene, render_material_files
 
+        frames = (self.output.with_suffix("") if self.output.suffix.lower() != ".gif"
+                  else self.output.with_name(self.output.stem + "_frames"))  # as render/job.py
+        check_outputs([self.output, frames if self.animate else None], [self.input, self.model])
         scene = default_scene(self.shape, self.light, self.camera, self.width, self.height,
                               self.tiling, self.light_position or None,
                               self.light_direction or None,

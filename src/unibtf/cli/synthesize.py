@@ -31,7 +31,9 @@ class Synthesize:
     def main(self) -> int:
         from ..latent.quilting import write_synthesis
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output], [self.input, self.model])
         k = read_latent_file(self.input)[0].shape[2] if is_latent_file(self.input) \
             else self.latent_size
         need_codec = self.render or not is_latent_file(self.input)

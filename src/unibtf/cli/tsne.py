@@ -27,7 +27,9 @@ class Tsne:
     def main(self) -> int:
         from ..latent.embedding import write_latent_map
         from ..latent.source import is_latent_file, load_codec, load_material
+        from ..output_paths import check_outputs
 
+        check_outputs([self.output, self.output.with_suffix(".json")], [*self.inputs, self.model])
         codec = None
         if not all(is_latent_file(s) for s in self.inputs):
             codec = load_codec(self.model, self.latent_size)

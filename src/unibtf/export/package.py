@@ -15,6 +15,11 @@
     reference/ref_NN.bin      (optional) float32 H x W x 3 linear RGB images of the original
                               BTF at a few measured (light, view) pairs; ref_NN.png previews
 
+Replacing: an existing folder is replaced only when it is a package of ours, meaning
+its package.json carries ``"format": "unibtf-material-package"`` and every file in it
+is listed in that manifest (`package_foreign_reason`), and only with ``replace=True``
+(the CLI's ``--force``); a user's folder is never deleted (`unibtf.output_paths`).
+
 Latent layout: array [L][H][W][4] little-endian, latent channel c in layer c // 4,
 component c % 4 (zero padded when k is not a multiple of 4); row 0 is the top of the
 texture (largest v), the lookup convention of `unibtf.render.texture.lookup_bilinear`.
@@ -32,13 +37,14 @@ import numpy as np
 
 from ..atomic import atomic_output_dir
 from ..errors import UnibtfError
+from ..output_paths import check_replaceable_folder
 from ..preprocess import LogStandardize
 from ..sampling import directions_from_degrees
 from .glsl import (WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture,
                    generate_glsl)
 
 __all__ = ["export_material", "export_material_from", "load_material_package", "MaterialPackage",
-           "ReferenceImage",
+           "ReferenceImage", "package_foreign_reason", "check_package_target",
            "PACKAGE_FORMAT", "PACKAGE_VERSION", "DEFAULT_REFERENCE_TARGETS_DEG",
            "pack_latent_layers", "unpack_latent_layers"]
 
@@ -166,15 +172,54 @@ def _reference_pairs(btf, targets_deg) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- write
+def package_foreign_reason(path: str | os.PathLike) -> str | None:
+    """None when the folder ``path`` is a material package written by `export_material`
+    (our manifest, and nothing in the folder that the manifest does not list); else why
+    it is not one, to name in an error."""
+    path = Path(path)
+    mpath = path / "package.json"
+    if not mpath.is_file() or mpath.is_symlink():
+        return "no package.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return "package.json is not valid JSON"
+    if not isinstance(manifest, dict) or manifest.get("format") != PACKAGE_FORMAT:
+        return f"package.json is not a {PACKAGE_FORMAT} manifest"
+    if not isinstance(manifest.get("files"), dict):
+        return "package.json lists no files"
+    listed = set(manifest["files"]) | {"package.json"}
+    foreign_dir = None
+    for p in sorted(path.rglob("*")):
+        rel = p.relative_to(path).as_posix()
+        if p.is_symlink() or (not p.is_dir() and rel not in listed):
+            return f"{rel} is not one of its files"
+        if p.is_dir() and foreign_dir is None and not any(f.startswith(rel + "/") for f in listed):
+            foreign_dir = f"{rel}/ is not one of its folders"
+    return foreign_dir
+
+
+def check_package_target(out_dir: str | os.PathLike, replace: bool = False) -> None:
+    """Raise `UnibtfError` unless ``out_dir`` is missing, an empty folder, or (with
+    ``replace``) a package of ours: nothing else is ever replaced."""
+    check_replaceable_folder(out_dir, package_foreign_reason, replace, "material package",
+                             "pass --force (replace=True)")
+
+
 def export_material(codec, latents, out_dir, reference_btf=None, name: str | None = None,
-                    reference_pairs=None, onnx: bool = True, progress: bool = False) -> Path:
+                    reference_pairs=None, onnx: bool = True, progress: bool = False,
+                    replace: bool = False) -> Path:
     """Write a material package for ``latents`` (H, W, k) decoded by ``codec``.
 
     ``reference_btf``: the original BTF (same H x W) whose images at ``reference_pairs``
     (pair indices; default: nearest to `DEFAULT_REFERENCE_TARGETS_DEG`) are stored for
-    the viewer's A/B split. ``onnx=False`` skips decoder.onnx. Returns the folder.
+    the viewer's A/B split. ``onnx=False`` skips decoder.onnx. ``replace``: replace an
+    existing package of ours (never any other folder, `check_package_target`).
+    Returns the folder.
     """
     from ..encode import decode_latents
+
+    check_package_target(out_dir, replace)
 
     latents = np.asarray(latents, dtype=np.float32)
     k = codec.latent_size
@@ -342,18 +387,22 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
 # ----------------------------------------------------------------------------- inputs
 def export_material_from(material, out_dir, model=None, latent_size: int | None = None,
                          name: str | None = None, onnx: bool = True,
-                         progress: bool = True) -> Path:
+                         progress: bool = True, replace: bool = False) -> Path:
     """`export_material` for what the CLI accepts: a latent-map file (.npy / .exr /
     .safetensors, `unibtf.latent_io`) or a BTF (anything `unibtf.open` reads; encoded with
     the model, and its images at a few measured pairs kept as references).
 
     ``model``: a saved codec path, or None / ``"default"`` for the shipped codec
     (`load_codec`) with ``latent_size`` (default: the latent file's k, else 32).
+    ``replace``: as in `export_material`; checked, like the inputs, before any work.
     """
     from ..latent_io import LATENT_SUFFIXES, read_latents
     from ..model.codec import load_codec
+    from ..output_paths import check_outputs
 
     material = Path(material)
+    check_outputs([out_dir], [material, model])
+    check_package_target(out_dir, replace)
 
     if material.suffix.lower() in LATENT_SUFFIXES and material.is_file():
         latents, meta = read_latents(material)
@@ -362,7 +411,8 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
             raise UnibtfError(f"{material}: latent size {latents.shape[2]} does not match the "
                               f"model's {codec.latent_size}")
         return export_material(codec, latents, out_dir, None,
-                               name or meta.get("name") or material.stem, onnx=onnx)
+                               name or meta.get("name") or material.stem, onnx=onnx,
+                               replace=replace)
     from ..encode import encode_btf
     from ..formats import open as open_btf
 
@@ -370,4 +420,4 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     codec = load_codec(model, latent_size or 32)
     latents = encode_btf(codec, btf, progress=progress)
     return export_material(codec, latents, out_dir, btf, name or btf.name or material.stem,
-                           onnx=onnx)
+                           onnx=onnx, replace=replace)
