@@ -49,13 +49,15 @@ def describe_file(path: str | os.PathLike) -> dict:
     except BtfFormatError as btf_error:
         if p.suffix.lower() not in (".exr", ".npy", ".safetensors"):
             raise
-        from .latent_io import read_latents
+        from .latent_io import LATENT_LIMIT, read_latents
 
         try:
-            lat, meta = read_latents(p)
+            lat, meta = read_latents(p, check=False)  # report bad values, do not refuse
         except UnibtfError:
             raise btf_error from None
+        bad = int(lat.size - np.count_nonzero(np.abs(lat) <= LATENT_LIMIT))
         return {"path": os.fspath(p), "format": f"latent maps ({p.suffix.lower()[1:]})",
                 "shape": f"{lat.shape[0]} x {lat.shape[1]} texels x k = {lat.shape[2]}",
                 "value_range": [float(np.min(lat)), float(np.max(lat))],
+                **({"bad_values": f"{bad} NaN, Inf or |z| > {LATENT_LIMIT:g}"} if bad else {}),
                 "metadata": meta}

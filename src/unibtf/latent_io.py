@@ -28,11 +28,17 @@ from .atomic import atomic_output, atomic_write_text
 from .errors import UnibtfError
 
 __all__ = ["write_latents", "read_latents", "write_rgb_image", "LATENT_SUFFIXES",
-           "IMAGE_SUFFIXES", "channel_names"]
+           "IMAGE_SUFFIXES", "channel_names", "check_latent_values", "LATENT_LIMIT"]
 
 LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
 IMAGE_SUFFIXES = (".exr", ".png", ".npy")
 _META_KEY = "unibtf"
+LATENT_LIMIT = 1e4
+"""Largest |z| a latent map may hold. The shipped encoders (k = 8..128) give |z| < 1 on
+all 84 procedural materials and at most 8.2 for constant radiance 1e6 (k = 8; 4.8 at
+k = 32), and mipmaps, blends and quilts only average or copy latents, so 1e4 is three
+orders of magnitude above anything an encoder makes, yet far below where the float32
+decoder overflows (1e30 decodes to Inf). Values beyond it are damage, not a material."""
 _CHANNEL_PREFIX = "latent."
 
 
@@ -48,6 +54,20 @@ def _suffix(path: Path) -> str:
         raise UnibtfError(f"{path}: unknown latent-map file kind {path.suffix!r}; use one of "
                           f"{', '.join(LATENT_SUFFIXES)}")
     return s
+
+
+def check_latent_values(lat: np.ndarray, source=None) -> np.ndarray:
+    """Refuse (H, W, k) maps holding NaN, Inf or |z| > `LATENT_LIMIT`: the error names
+    ``source`` (a file) and the first bad texel (row y, column x, channel), row-major."""
+    ok = np.abs(lat) <= LATENT_LIMIT  # NaN compares False
+    if ok.all():
+        return lat
+    y, x, c = (int(i) for i in np.argwhere(~ok)[0])
+    count = int(ok.size - np.count_nonzero(ok))
+    prefix = f"{source}: " if source is not None else ""
+    raise UnibtfError(f"{prefix}latent maps hold {float(lat[y, x, c]):.6g} at texel (y {y}, x {x}), "
+                      f"channel {c} ({count} bad value{'s' if count > 1 else ''}); latents must "
+                      f"be finite with |z| <= {LATENT_LIMIT:g}")
 
 
 def _check_latents(latents) -> np.ndarray:
@@ -95,8 +115,11 @@ def _npy_meta_path(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def read_latents(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
-    """Read latent maps -> ``((H, W, k) float32, meta dict)``."""
+def read_latents(path: str | os.PathLike, check: bool = True) -> tuple[np.ndarray, dict]:
+    """Read latent maps -> ``((H, W, k) float32, meta dict)``.
+
+    ``check``: refuse NaN, Inf and |z| > `LATENT_LIMIT` (`check_latent_values`); only
+    ``unibtf info``, which reports what a file holds, reads without it."""
     path = Path(path)
     kind = _suffix(path)
     if not path.is_file():
@@ -124,9 +147,17 @@ def read_latents(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
         meta = json.loads(meta_json)
     except json.JSONDecodeError as e:
         raise UnibtfError(f"{path}: latent-map metadata is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise UnibtfError(f"{path}: latent-map metadata must be a JSON object, got "
+                          f"{type(meta).__name__}")
+    if np.asarray(lat).dtype.kind not in "fiu":
+        raise UnibtfError(f"{path}: latent maps must hold numbers, the file holds dtype "
+                          f"{np.asarray(lat).dtype}")
     lat = np.asarray(lat, dtype=np.float32)
-    if lat.ndim != 3:
+    if lat.ndim != 3 or 0 in lat.shape:
         raise UnibtfError(f"{path}: latent maps must be (H, W, k), file holds {lat.shape}")
+    if check:
+        check_latent_values(lat, path)
     return lat, meta
 
 

@@ -113,8 +113,22 @@ class LogStandardize:
         return {"kind": "log_standardize", "eps": self.eps, "mu": self.mu, "sigma": self.sigma}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "LogStandardize":
+    def from_dict(cls, d: dict, source: str | None = None) -> "LogStandardize":
+        """From `to_dict`'s record; errors name ``source`` (the file it came from)."""
+        where = f"{source}: " if source else ""
+        if not isinstance(d, dict):
+            raise UnibtfError(f"{where}preprocessing record must be an object, got {d!r}")
         extra = set(d) - {"kind", "eps", "mu", "sigma"}
         if extra or d.get("kind", "log_standardize") != "log_standardize":
-            raise UnibtfError(f"unknown preprocessing record {d}")
-        return cls(eps=float(d["eps"]), mu=float(d["mu"]), sigma=float(d["sigma"]))
+            raise UnibtfError(f"{where}unknown preprocessing record {d}")
+        vals = {}
+        for key in ("eps", "mu", "sigma"):
+            v = d.get(key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise UnibtfError(f"{where}preprocessing {key!r} must be a finite number, "
+                                  f"got {v!r}")
+            vals[key] = float(v)
+        if vals["eps"] <= 0 or vals["sigma"] <= 0:
+            raise UnibtfError(f"{where}preprocessing eps and sigma must be > 0, got "
+                              f"eps {vals['eps']}, sigma {vals['sigma']}")
+        return cls(**vals)

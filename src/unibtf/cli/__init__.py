@@ -2,7 +2,9 @@
 
 Each subcommand lives in its own module here (one dataclass, see `command`); this
 module discovers them, builds the argparse tree and turns deliberate errors
-(`UnibtfError`, missing files) into one-line messages instead of tracebacks.
+(`UnibtfError`) and the operating system's (missing files, read-only file systems, a
+parent that is a file, an output that is a folder: any `OSError`) into one-line
+messages, ``unibtf CMD: error: PATH: what``, instead of tracebacks.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import sys
 from ..errors import UnibtfError
 from .command import COMMANDS, add_to_parser, description
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "os_error_line"]
 
 _NOT_COMMANDS = {"command", "__main__"}
 
@@ -51,6 +53,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_line(e: OSError) -> str:
+    """``PATH: what`` for an OSError, on one line (the path when the error names one)."""
+    import os
+
+    what = e.strerror or (str(e).strip().splitlines() or [type(e).__name__])[0]
+    if e.filename is None:
+        return what
+    # a rename of our temporary file onto the output names the output (filename2)
+    path = os.fspath(e.filename if e.filename2 is None else e.filename2)
+    if isinstance(e, (FileExistsError, NotADirectoryError)) and os.path.isfile(path):
+        what = "is a file, but a folder is needed here"  # e.g. the parent of an output
+    elif isinstance(e, IsADirectoryError):
+        what = "is a folder, but a file is needed here"
+    return f"{path}: {what}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
@@ -66,6 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except FileNotFoundError as e:
         print(f"unibtf {cls.command_name}: error: {e.filename or e}: no such file or folder",
+              file=sys.stderr)
+        return 2
+    except OSError as e:  # read-only file system, a parent that is a file, a folder as -o ...
+        print(f"unibtf {cls.command_name}: error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(f"unibtf {cls.command_name}: error: out of memory; try smaller inputs or outputs",
               file=sys.stderr)
         return 2
     except KeyboardInterrupt:

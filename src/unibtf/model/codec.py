@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,7 @@ from torch import nn
 
 from ..atomic import atomic_output, atomic_write_text
 from ..errors import UnibtfError, check_known_keys
+from ..latent_io import LATENT_LIMIT
 from ..preprocess import LogStandardize, check_values
 from ..sampling import stereographic
 from .angular import AngularMLP
@@ -29,7 +31,7 @@ from .encoder import EncoderHead, pool_features
 
 __all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "load_default_codecs",
            "load_codec", "read_codec_record", "model_paths",
-           "CODEC_FORMAT", "default_weights_dir"]
+           "CODEC_FORMAT", "default_weights_dir", "check_latent_tensor", "MAX_PARAMETERS"]
 
 CODEC_FORMAT = "unibtf-codec"
 CODEC_VERSION = 1
@@ -54,13 +56,70 @@ class CodecConfig:
     decoder_layers: int = 4
     """Number of hidden layers of the decoder."""
 
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            lo, hi = _CONFIG_RANGES[f.name]
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not lo <= v <= hi:
+                raise UnibtfError(f"codec config {f.name} must be an integer in [{lo}, {hi}], "
+                                  f"got {v!r}")
+            object.__setattr__(self, f.name, int(v))  # numpy integers -> int (JSON, hashing)
+        if self.parameter_count() > MAX_PARAMETERS:
+            raise UnibtfError(f"codec config has about {self.parameter_count():,} weights, more "
+                              f"than the {MAX_PARAMETERS:,} this unibtf allocates")
+
+    def parameter_count(self) -> int:
+        """Weights of the three networks (biases aside): what allocating them costs."""
+        m3 = 3 * self.angular_width
+        ah, dh = self.angular_hidden, self.decoder_hidden
+        angular = 4 * ah + (self.angular_layers - 1) * ah * ah + ah * m3
+        head = m3 + m3 * self.encoder_hidden + self.encoder_hidden * self.latent_size
+        decoder = (self.latent_size + 4) * dh + (self.decoder_layers - 1) * dh * dh + dh * 3
+        return angular + head + decoder
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<config>") -> "CodecConfig":
+        """From `to_dict`'s record; every field is range-checked before anything is
+        allocated, and errors name ``source`` (the file)."""
+        if not isinstance(d, dict):
+            raise UnibtfError(f"{source}: codec config must be an object, got {d!r}")
         check_known_keys(d, {f.name for f in dataclasses.fields(cls)}, source, "codec config keys")
-        return cls(**{k: int(v) for k, v in d.items()})
+        try:
+            return cls(**d)
+        except UnibtfError as e:
+            raise UnibtfError(f"{source}: {e}") from None
+
+
+# Inclusive ranges of the config fields. The shipped and paper models sit far inside
+# (k 8..128, m 128..800, widths 106..128, 2..4 layers); the bounds only stop a damaged or
+# hostile JSON from allocating gigabytes or building a network that cannot run.
+_CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
+                  "angular_hidden": (1, 4096), "angular_layers": (1, 32),
+                  "encoder_hidden": (1, 4096), "decoder_hidden": (1, 4096),
+                  "decoder_layers": (1, 32)}
+MAX_PARAMETERS = 1 << 26
+"""Most weights a codec config may ask for (256 MiB of float32; the paper model has ~0.6 M)."""
+
+
+def check_latent_tensor(z: torch.Tensor, what: str = "latents") -> None:
+    """Refuse NaN, Inf and |z| > `LATENT_LIMIT` in ``z`` [N, k] (see `unibtf.latent_io`).
+
+    One pass on the good path (``aminmax``, no temporary; NaN propagates through it), so
+    the decoder's hot path does not notice it (8 M floats: ~8 ms, against seconds of
+    decoding); the first bad row is looked up only on failure."""
+    if z.numel() == 0:
+        return
+    lo, hi = torch.aminmax(z)
+    if bool(lo >= -LATENT_LIMIT) and bool(hi <= LATENT_LIMIT):
+        return
+    bad = ~(z.abs() <= LATENT_LIMIT)  # NaN compares False
+    row, col = (int(i) for i in bad.reshape(z.shape[0], -1).nonzero()[0])
+    value = float(z.reshape(z.shape[0], -1)[row, col])
+    raise UnibtfError(f"{what} row {row}, channel {col} is {value:.6g}: latents must be finite "
+                      f"with |z| <= {LATENT_LIMIT:g} (the encoder's stay below ~10)")
 
 
 def _as_tensor(x, device, dtype=torch.float32) -> torch.Tensor:
@@ -193,6 +252,7 @@ class UniversalCodec(nn.Module):
         z = _as_tensor(latents, self.device)
         if z.ndim != 2 or z.shape[1] != self.latent_size:
             raise UnibtfError(f"latents must have shape (N, {self.latent_size}), got {tuple(z.shape)}")
+        check_latent_tensor(z)
         lt = _as_tensor(light, self.device)
         vw = _as_tensor(view, self.device)
         if lt.shape != (z.shape[0], 3) or vw.shape != (z.shape[0], 3):
@@ -235,7 +295,7 @@ class UniversalCodec(nn.Module):
                 raise UnibtfError(f"{p}: no such model file (a codec is NAME.safetensors + NAME.json)")
         record = read_codec_record(json_path)
         config = CodecConfig.from_dict(record["config"], source=str(json_path))
-        pre = LogStandardize.from_dict(record["preprocessing"])
+        pre = LogStandardize.from_dict(record["preprocessing"], source=str(json_path))
         codec = cls(config, pre)
         try:
             state = load_file(str(weights_path))
@@ -265,10 +325,18 @@ def read_codec_record(path: str | os.PathLike) -> dict:
         record = json.loads(json_path.read_text())
     except json.JSONDecodeError as e:
         raise UnibtfError(f"{json_path}: not valid JSON ({e})") from None
+    if not isinstance(record, dict):
+        raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} record (a JSON object)")
     check_known_keys(record, {"format", "version", "config", "preprocessing", "training"},
                      json_path, "keys")
     if record.get("format") != CODEC_FORMAT or record.get("version") != CODEC_VERSION:
         raise UnibtfError(f"{json_path}: not a {CODEC_FORMAT} v{CODEC_VERSION} record")
+    for key in ("config", "preprocessing"):
+        if not isinstance(record.get(key), dict):
+            raise UnibtfError(f"{json_path}: the record's {key!r} must be an object, got "
+                              f"{record.get(key)!r}")
+    if not isinstance(record.get("training", {}), dict):
+        raise UnibtfError(f"{json_path}: the record's 'training' must be an object")
     return record
 
 

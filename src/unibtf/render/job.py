@@ -55,6 +55,28 @@ def relative_rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((a[sel] - b[sel]) ** 2)) / max(float(b[sel].mean()), 1e-12))
 
 
+MAX_FRAMES = 3600
+"""Most frames of an animation (5 minutes at 12 fps)."""
+MAX_ANIMATION_PIXELS = 1 << 28
+"""Most frames x width x height: all frames stay in memory for one common exposure
+(float32 RGB: 3 GiB at this bound)."""
+
+
+def _check_render_arguments(scene: SceneSpec, animate, exposure_stops, spp) -> None:
+    """Refuse numbers that would render nothing useful or allocate without bound."""
+    if isinstance(animate, bool) or not isinstance(animate, (int, np.integer)) \
+            or not 0 <= animate <= MAX_FRAMES:
+        raise UnibtfError(f"animate takes a frame count in 0..{MAX_FRAMES} (0: a still image), "
+                          f"got {animate}")
+    if animate * scene.width * scene.height > MAX_ANIMATION_PIXELS:
+        raise UnibtfError(f"{animate} frames of {scene.width} x {scene.height} are more than "
+                          f"{MAX_ANIMATION_PIXELS:,} pixels in all; use fewer or smaller frames")
+    if exposure_stops is not None and not np.isfinite(exposure_stops):
+        raise UnibtfError(f"exposure must be a finite number of stops, got {exposure_stops}")
+    if isinstance(spp, bool) or not isinstance(spp, (int, np.integer)) or not 1 <= spp <= 1 << 16:
+        raise UnibtfError(f"spp must be a whole number in 1..65536, got {spp}")
+
+
 @dataclass
 class RenderOutputs:
     paths: list[Path] = field(default_factory=list)
@@ -93,6 +115,7 @@ def render_material_files(out: str | Path, scene: SceneSpec, codec=None, latents
 
     out = Path(out)
     res = RenderOutputs()
+    _check_render_arguments(scene, animate, exposure_stops, spp)
     exposure = None if exposure_stops is None else 2.0 ** exposure_stops
     if (compare or reference_only) and btf is None:
         raise UnibtfError("a reference render needs a BTF input (not a latent-map file)")

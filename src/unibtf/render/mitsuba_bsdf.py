@@ -50,7 +50,7 @@ def load_latents(path: str) -> np.ndarray:
     if not p.is_file():
         raise ValueError(f"{p}: no such latent file")
     if p.suffix == ".npy":
-        lat = np.load(p)
+        lat = np.load(p, allow_pickle=False)
     elif p.suffix == ".exr":
         bmp = mi.Bitmap(str(p))
         lat = np.array(bmp, copy=True)
@@ -58,10 +58,14 @@ def load_latents(path: str) -> np.ndarray:
             lat = lat[..., None]
     else:
         raise ValueError(f"{p}: latent maps must be .npy or .exr")
+    if lat.dtype.kind not in "fiu":
+        raise ValueError(f"{p}: latent maps must hold numbers, got dtype {lat.dtype}")
     lat = np.asarray(lat, dtype=np.float32)
     if lat.ndim != 3:
         raise ValueError(f"{p}: latent maps must be (H, W, k), got shape {lat.shape}")
-    return lat
+    from ..latent_io import check_latent_values
+
+    return check_latent_values(lat, p)
 
 
 class NeuralBtfBSDF(mi.BSDF):

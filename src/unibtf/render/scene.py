@@ -24,9 +24,26 @@ import numpy as np
 
 from ..errors import UnibtfError
 
-__all__ = ["CameraSpec", "LightSpec", "SceneSpec", "SHAPES"]
+__all__ = ["CameraSpec", "LightSpec", "SceneSpec", "SHAPES", "MAX_SIDE", "MAX_PIXELS"]
 
 SHAPES = ("plane", "cylinder", "obj")
+MAX_SIDE = 16384
+"""Largest image width or height."""
+MAX_PIXELS = 1 << 24
+"""Largest width x height (4096 x 4096). The builtin renderer keeps rays, hits, ray
+differentials and latents per pixel, measured at ~580 bytes per pixel (peak RSS 370 MB at
+256 x 256, 940 MB at 1024 x 1024), so this is already ~10 GB; larger requests are refused
+before anything is allocated."""
+
+
+def _vector3(name: str, v) -> tuple[float, float, float]:
+    try:
+        t = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise UnibtfError(f"{name} must be three numbers x y z, got {v!r}") from None
+    if len(t) != 3 or not all(np.isfinite(t)):
+        raise UnibtfError(f"{name} must be three finite numbers x y z, got {list(t)}")
+    return t
 
 
 @dataclass
@@ -63,6 +80,14 @@ class LightSpec:
     def __post_init__(self):
         if self.kind not in ("point", "directional"):
             raise UnibtfError(f"light kind must be 'point' or 'directional', got {self.kind!r}")
+        self.position = _vector3("light position", self.position)
+        self.direction = _vector3("light direction", self.direction)
+        if float(np.linalg.norm(self.direction)) < 1e-9:
+            raise UnibtfError(f"light direction must be a non-zero vector (towards the light), "
+                              f"got {list(self.direction)}")
+        if not (np.isfinite(self.intensity) and self.intensity >= 0):
+            raise UnibtfError(f"light intensity must be a finite number >= 0, "
+                              f"got {self.intensity}")
 
 
 @dataclass
@@ -89,8 +114,18 @@ class SceneSpec:
             raise UnibtfError(f"shape must be one of {SHAPES}, got {self.shape!r}")
         if self.shape == "obj" and not self.obj_path:
             raise UnibtfError("shape 'obj' needs obj_path")
-        if self.width <= 0 or self.height <= 0:
-            raise UnibtfError(f"image size must be positive, got {self.width} x {self.height}")
+        w, h = self.width, self.height
+        if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (w, h)) \
+                or not (1 <= w <= MAX_SIDE and 1 <= h <= MAX_SIDE) or w * h > MAX_PIXELS:
+            raise UnibtfError(f"image size must be whole numbers in 1..{MAX_SIDE} with width x "
+                              f"height <= {MAX_PIXELS:,} pixels (4096 x 4096), got {w} x {h}")
+        try:
+            tiling = tuple(float(t) for t in self.tiling)
+        except (TypeError, ValueError):
+            raise UnibtfError(f"tiling must be two numbers (u, v), got {self.tiling!r}") from None
+        if len(tiling) != 2 or not all(np.isfinite(t) and t > 0 for t in tiling):
+            raise UnibtfError(f"tiling must be two finite numbers > 0 (u, v), got {list(tiling)}")
+        self.tiling = tiling
 
     def camera_rays(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel ray origins and unit directions, (H, W, 3) each, pixel centres,

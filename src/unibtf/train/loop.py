@@ -204,7 +204,9 @@ def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
           latent_size: int | None = 32, minutes: float | None = None,
           epochs: int | None = None, steps: int | None = None, resume: bool = False,
           device: str = "cpu", seed: int = 0, progress: bool = True,
-          out: str | os.PathLike | None = None, **overrides) -> UniversalCodec:
+          out: str | os.PathLike | None = None,
+          init: str | os.PathLike | UniversalCodec | None = None,
+          **overrides) -> UniversalCodec:
     """Train a universal codec on a database folder; returns the trained codec.
 
     database: a folder with ``database.json`` (train split trains, validation split
@@ -214,23 +216,50 @@ def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
     fields (e.g. ``batch_size=32``). Stops after ``steps`` steps, else ``epochs`` epochs,
     else the recipe's epochs, or earlier when ``minutes`` of training have passed
     (counted across resumes). resume: continue from ``run_dir/checkpoint.pt`` exactly.
+    init: start from a trained codec instead of a random initialisation -- ``"default"``
+    (the shipped weights of ``latent_size``), a saved model's path, or a codec: its
+    weights, its configuration (``model`` is then ignored) and its preprocessing (the
+    statistics are not refitted), recorded as the parent in the training record. A
+    resumed run takes everything from its checkpoint.
     """
     ctx = DistributedContext.from_environment(device)
     try:
         return _train(ctx, database, Path(run_dir), recipe, model, latent_size, minutes,
-                      epochs, steps, resume, device, seed, progress, out, overrides)
+                      epochs, steps, resume, device, seed, progress, out, overrides, init)
     finally:
         ctx.close()
 
 
+def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
+    """The codec ``--init`` names and what the training record keeps of it."""
+    from ..model.codec import load_codec
+
+    if isinstance(init, UniversalCodec):
+        parent, label = init, "<codec object>"
+    else:
+        parent = load_codec(init, 32 if latent_size is None else int(latent_size))
+        label = (f"default (shipped cpu_k{parent.latent_size})" if str(init) == "default"
+                 else Path(init).name)
+    t = parent.training_record or {}
+    summary = {"model": label, "config": parent.config.to_dict(),
+               "preprocessing": parent.preprocessing.to_dict(),
+               "steps": t.get("steps"), "database": t.get("database"),
+               "final_validation_mse_x1e4": t.get("final_validation_mse_x1e4")}
+    return parent, summary
+
+
 def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, steps, resume,
-           device, seed, progress, out, overrides) -> UniversalCodec:
+           device, seed, progress, out, overrides, init=None) -> UniversalCodec:
     t_wall0 = time.monotonic()
     rec = make_recipe(recipe, **overrides)
     recipe_name = recipe if isinstance(recipe, str) else "custom"
     if recipe_name != "custom" and overrides:
         recipe_name = f"{recipe_name}+overrides"
-    model_name, config = _resolve_config(model, latent_size)
+    parent, parent_record = (None, None) if init is None else _parent_codec(init, latent_size)
+    if parent is not None:
+        model_name, config = f"init:{parent_record['model']}", parent.config
+    else:
+        model_name, config = _resolve_config(model, latent_size)
     dev = ctx.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise UnibtfError("device 'cuda' requested but torch sees no CUDA device")
@@ -252,7 +281,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
             raise UnibtfError(
                 f"{ckpt_path}: the checkpoint was made with a different "
                 f"{', '.join(mismatch)} (recipe {ckpt['recipe_name']!r}, model "
-                f"{ckpt['model_name']!r}, k = {ckpt['config']['latent_size']}, seed "
+                f"{ckpt['model_name']!r}, k = {ckpt['config'].get('latent_size')}, seed "
                 f"{ckpt['seed']}); resume with the same settings")
 
     # ---- data
@@ -265,7 +294,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     else:
         from ..preprocess import LogStandardize
 
-        pre = LogStandardize.from_dict(ckpt["preprocessing"]) if ckpt else None
+        pre = LogStandardize.from_dict(ckpt["preprocessing"]) if ckpt else (
+            parent.preprocessing if parent is not None else None)
         tset = TrainingSet.from_database(database, rec, seed, progress=progress and main,
                                          preprocessing=pre)
         db_label = str(Path(database).resolve())
@@ -276,6 +306,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     # ---- model, optimiser, schedule
     torch.manual_seed(seed)
     codec = UniversalCodec(config, tset.preprocessing)
+    if parent is not None:  # the parent's weights, exactly (a checkpoint overrides them)
+        codec.load_state_dict(parent.state_dict())
     objective = TrainingObjective(codec).to(dev)
     wrapped = ctx.wrap(objective, dev)
     params = list(objective.parameters())
@@ -292,18 +324,27 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
 
     step, train_seconds, history, loss_ema = 0, 0.0, [], None
+    first_loss = None
     if ckpt is not None:
-        objective.codec.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
-        history, loss_ema = list(ckpt["history"]), ckpt["loss_ema"]
+        try:  # a damaged or hand-edited checkpoint: one line naming the file
+            objective.codec.load_state_dict(ckpt["model"])
+            opt.load_state_dict(ckpt["optimizer"])
+            sched.load_state_dict(ckpt["scheduler"])
+            step, train_seconds = int(ckpt["step"]), float(ckpt["train_seconds"])
+            history, loss_ema = list(ckpt["history"]), ckpt["loss_ema"]
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            first = (str(e).strip().splitlines() or [""])[0]
+            raise UnibtfError(f"{ckpt_path}: the checkpoint's model, optimiser or scheduler "
+                              f"state does not fit this run ({type(e).__name__}: {first})") \
+                from None
         horizon_pending = horizon_pending and not ckpt["horizon_fixed"]
         if not budget_horizon:  # the horizon is this call's step target, not the old one
             schedule.total = max_steps
             for group, base in zip(opt.param_groups, sched.base_lrs):
                 group["lr"] = base * schedule(sched.last_epoch)
         restore_rng_states(ckpt["rng"])
+    if parent_record is None and ckpt is not None:
+        parent_record = ckpt.get("parent")  # a resumed fine-tuning keeps its parent
     budget_s = None if minutes is None else float(minutes) * 60.0
 
     val_subsets = tset.validation_rows(rec.validation_texels, rec.validation_pairs)
@@ -323,7 +364,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
                 "recipe": rec.to_dict(), "recipe_name": recipe_name,
                 "config": config.to_dict(), "model_name": model_name,
                 "preprocessing": tset.preprocessing.to_dict(), "seed": int(seed),
-                "database": db_label}
+                "database": db_label, "parent": parent_record}
 
     def run_validation():
         if not main or tset.validation is None:
@@ -372,6 +413,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         loss_value = float(loss.detach()) * (len(full) / max(1, len(batch))) / ctx.world_size \
             if len(batch) else 0.0
         loss_ema = loss_value if loss_ema is None else 0.98 * loss_ema + 0.02 * loss_value
+        if step == 1:
+            first_loss = loss_value
         dt = time.monotonic() - t0
         rate = len(full) / max(dt, 1e-9)
         rate_ema = rate if rate_ema is None else 0.95 * rate_ema + 0.05 * rate
@@ -426,6 +469,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
             "steps_per_epoch": spe, "train_seconds": round(train_seconds, 1),
             "stopped_by_time_budget": stopped_by_time,
             "final_train_loss_l1": loss_ema,
+            "first_step_loss_l1": first_loss,
+            "parent": parent_record,
             "final_validation_l1": mean.get("l1"),
             "final_validation_mse_x1e4": mean.get("mse_x1e4"),
             "validation_mse_x1e4": {k: v["mse_x1e4"] for k, v in final.items()},
