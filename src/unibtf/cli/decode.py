@@ -40,6 +40,15 @@ class Decode:
         from ..output_paths import check_outputs
 
         check_outputs([self.output], [self.latents, self.model, self.sampling])
+        import math
+
+        from ..errors import UnibtfError
+
+        for name, values in (("light", self.light), ("view", self.view)):
+            if not all(math.isfinite(v) for v in values):
+                raise UnibtfError(f"--{name} takes finite angles in degrees, got {values}")
+        if not (math.isfinite(self.exposure) and self.exposure > 0):
+            raise UnibtfError(f"--exposure must be a finite number > 0, got {self.exposure}")
         out, what = decode_file(self.latents, self.output, model=self.model, light_deg=self.light,
                                 view_deg=self.view, texel=self.texel, sampling=self.sampling,
                                 exposure=self.exposure)

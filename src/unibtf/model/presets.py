@@ -32,4 +32,4 @@ def model_preset(name: str, latent_size: int | None = None) -> CodecConfig:
     except KeyError:
         raise UnibtfError(f"unknown model preset {name!r}; choose one of "
                           f"{sorted(MODEL_PRESETS)}") from None
-    return replace(cfg, latent_size=latent_size) if latent_size else cfg
+    return cfg if latent_size is None else replace(cfg, latent_size=latent_size)

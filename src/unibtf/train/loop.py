@@ -294,7 +294,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     else:
         from ..preprocess import LogStandardize
 
-        pre = LogStandardize.from_dict(ckpt["preprocessing"]) if ckpt else (
+        pre = LogStandardize.from_dict(ckpt["preprocessing"], str(ckpt_path)) if ckpt else (
             parent.preprocessing if parent is not None else None)
         tset = TrainingSet.from_database(database, rec, seed, progress=progress and main,
                                          preprocessing=pre)
