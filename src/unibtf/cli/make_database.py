@@ -13,7 +13,17 @@ class MakeDatabase:
     into OUT_DIR: one container per material, database.json, optional contact sheets.
     Resumes: finished materials are skipped.
 
+    With --from PATH..., add your own BTF files instead (UBO2014 .btf, UBO2003/ATRIUM
+    zips, UTIA folders, containers; a folder adds every BTF in it): each material's
+    class comes from --labels CSV (name,class[,split]) or its file name's leading
+    letters (carpet01.btf -> carpet); the validation split is --validation NAME... or
+    the 12th material of each class. Files are referenced where they are (training
+    reads a fixed random --max-texels of them, never a whole large file) or, with
+    --copy, converted into containers in OUT_DIR. Run both forms on one OUT_DIR to mix
+    procedural and measured materials.
+
     Example: unibtf make-database data/db --texels 32 --sampling rings81 --preview
+    Example: unibtf make-database data/bonn --from ~/bonn/*.btf --labels bonn.csv
     """
 
     out_dir: Path = arg(help="output folder", positional=True)
@@ -26,8 +36,19 @@ class MakeDatabase:
     workers: int = arg(0, help="parallel processes (0: one per CPU core)")
     dtype: str = arg("float16", help="stored value type", choices=["float16", "float32"])
     progress: bool = arg(True, help="show a progress bar")
+    from_paths: list[Path] = arg([], help="add these BTF files/folders instead of rendering",
+                                 short="--from", metavar="PATH")
+    labels: Path | None = arg(None, help="with --from: CSV of name,class[,split] per material")
+    validation: list[str] = arg([], help="with --from: names of the validation materials "
+                                         "(default: the 12th of each class)", metavar="NAME")
+    copy: bool = arg(False, help="with --from: convert into float16 containers in OUT_DIR "
+                                 "instead of referencing the files")
+    max_texels: int = arg(4096, help="with --from: texels a referenced material gives to "
+                                     "training (a fixed random subset)")
 
     def main(self) -> int:
+        if self.from_paths:
+            return self._from_files()
         from ..sampling import Sampling
         from ..synth import build_database
 
@@ -39,4 +60,17 @@ class MakeDatabase:
         print(f"wrote {len(paths)} materials and {self.out_dir / 'database.json'}")
         if self.preview:
             print(f"contact sheets in {self.out_dir / 'previews'}")
+        return 0
+
+    def _from_files(self) -> int:
+        from ..train.file_database import build_file_database
+
+        entries = build_file_database(self.out_dir, self.from_paths, labels=self.labels,
+                                      validation=self.validation or None, copy=self.copy,
+                                      max_texels=self.max_texels, progress=self.progress)
+        for e in entries:
+            how = "copied" if not e["referenced"] else f"referenced, {e['max_texels']} texels"
+            print(f"{e['name']}: class {e['class']}, {e['split']}, {e['height']} x "
+                  f"{e['width']} x {e['pairs']} pairs ({e['format']}, {how})")
+        print(f"added {len(entries)} materials to {self.out_dir / 'database.json'}")
         return 0

@@ -17,14 +17,23 @@ class Train:
     10, loss on all pairs) and cpu (economies for 2 CPU cores). Under
     'torchrun --nproc_per_node N' it trains with DistributedDataParallel.
 
+    --init default|PATH starts from trained weights (the shipped model of --latent-size,
+    or a saved model) with their configuration and preprocessing instead of a random
+    initialisation; with --recipe finetune (a tenth of cpu's rate, 30 epochs) that adapts
+    the model to your own materials (see 'unibtf make-database --from') in minutes.
+
     Example: unibtf train data/db --run-dir runs/cpu_k32 --recipe cpu --model cpu
     --latent-size 32 --minutes 30
+    Example: unibtf train data/mine --run-dir runs/adapt --init default --recipe finetune
     """
 
     database: Path = arg(help="database folder holding database.json", positional=True)
     run_dir: Path = arg(Path("runs/train"), help="folder for checkpoint.pt, tb/ and model.safetensors")
-    recipe: str = arg("cpu", help="training recipe", choices=["paper", "cpu"])
-    model: str = arg("cpu", help="model configuration", choices=["paper", "cpu"])
+    recipe: str = arg("cpu", help="training recipe", choices=["paper", "cpu", "finetune"])
+    model: str = arg("cpu", help="model configuration (ignored with --init)",
+                     choices=["paper", "cpu"])
+    init: str | None = arg(None, help="start from these weights: 'default' (the shipped "
+                                      "model of --latent-size) or a saved model's path")
     latent_size: int = arg(32, help="latent size k (8, 16, 32, 64, 128)")
     minutes: float | None = arg(None, help="stop cleanly after this many minutes of training")
     epochs: int | None = arg(None, help="epochs to train (default: the recipe's)")
@@ -53,7 +62,7 @@ class Train:
         codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
                       latent_size=self.latent_size, minutes=self.minutes, epochs=self.epochs,
                       steps=self.steps, resume=self.resume, device=self.device, seed=self.seed,
-                      progress=self.progress, out=self.out, **overrides)
+                      progress=self.progress, out=self.out, init=self.init, **overrides)
         import os
 
         if int(os.environ.get("RANK", "0")) == 0:

@@ -26,7 +26,7 @@ from ..sampling import Sampling
 from .classes import CLASSES
 from .material import GENERATOR_VERSION, INDICES, material_name
 
-__all__ = ["build_database", "load_database", "DATABASE_JSON"]
+__all__ = ["build_database", "load_database", "write_database_index", "DATABASE_JSON"]
 
 DATABASE_JSON = "database.json"
 
@@ -155,12 +155,13 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | None = None,
     finally:
         if bar is not None:
             bar.close()
-    _write_index(out, entries)
+    write_database_index(out, entries)
     return [out / e["file"] for e in entries]
 
 
-def _write_index(out: Path, entries: list[dict]) -> None:
-    """Merge ``entries`` into ``out/database.json`` (atomic), keeping other materials."""
+def write_database_index(out: Path, entries: list[dict]) -> None:
+    """Merge ``entries`` into ``out/database.json`` (atomic), keeping other materials
+    (procedural classes first, in `CLASSES` order, then the rest by class name)."""
     index_path = out / DATABASE_JSON
     merged: dict[str, dict] = {}
     if index_path.is_file():
@@ -172,7 +173,8 @@ def _write_index(out: Path, entries: list[dict]) -> None:
     for e in entries:
         merged[e["name"]] = e
     order = {c: k for k, c in enumerate(CLASSES)}
-    rows = sorted(merged.values(), key=lambda e: (order.get(e["class"], 99), e["index"]))
+    rows = sorted(merged.values(), key=lambda e: (order.get(e["class"], len(order)),
+                                                   e["class"], e["index"], e["name"]))
     atomic_write_text(index_path, json.dumps(rows, indent=1) + "\n")
 
 

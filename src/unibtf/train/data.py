@@ -3,7 +3,10 @@ deterministic draw of texels, pair pools and masks for every step.
 
 A database folder holds ``database.json`` (a list of entries ``{name, class, index,
 split, file, ...}``, or ``{"materials": [...]}``) and one container ``.h5`` per
-material (see `unibtf.formats.container`). `TrainingSet.from_database` loads every
+material (see `unibtf.formats.container`), or entries that reference BTF files of any
+format elsewhere, with a texel cap (see `unibtf.train.file_database`: a referenced file
+contributes a fixed random subset of ``max_texels`` texels, read through its reader,
+never decoded whole). `TrainingSet.from_database` loads every
 ``train`` material into memory, fits the `LogStandardize` statistics once over all of
 their values (never per material), and stores the *preprocessed* values, grouped by
 sampling (materials with the same `Sampling.fingerprint` share one tensor, so that a
@@ -57,6 +60,9 @@ class DatabaseEntry:
     index: int
     split: str
     path: Path
+    max_texels: int | None = None
+    """At most this many texels (a fixed random subset) are read for training; None:
+    all. Set for referenced files (`unibtf.train.file_database`)."""
 
 
 def read_database(folder: str | os.PathLike) -> list[DatabaseEntry]:
@@ -77,13 +83,18 @@ def read_database(folder: str | os.PathLike) -> list[DatabaseEntry]:
     entries = []
     for i, it in enumerate(items):
         try:
+            limit = it.get("max_texels")
             entries.append(DatabaseEntry(
                 name=str(it["name"]), material_class=str(it.get("class", "")),
                 index=int(it.get("index", i)), split=str(it["split"]),
-                path=folder / str(it["file"])))
-        except (KeyError, TypeError, ValueError) as e:
+                path=folder / str(it["file"]),
+                max_texels=None if limit is None else int(limit)))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise UnibtfError(f"{index_path}: material entry {i} lacks {e} "
                               f"(needs name, split, file)") from None
+        if entries[-1].max_texels is not None and entries[-1].max_texels < 1:
+            raise UnibtfError(f"{index_path}: material {entries[-1].name!r} has max_texels "
+                              f"{entries[-1].max_texels}; expected >= 1 or null")
         if entries[-1].split not in ("train", "validation"):
             raise UnibtfError(f"{index_path}: material {entries[-1].name!r} has split "
                               f"{entries[-1].split!r}; expected 'train' or 'validation'")
@@ -140,20 +151,31 @@ class MaterialSet:
 
     @classmethod
     def from_btfs(cls, btfs, preprocessing: LogStandardize | None, names=None, classes=None,
-                  progress: str | None = None) -> tuple["MaterialSet", LogStandardize]:
+                  progress: str | None = None, max_texels=None
+                  ) -> tuple["MaterialSet", LogStandardize]:
         """Stack BTFs (lazy ones are read once, one at a time) into sampling groups of
         preprocessed values; memory holds the result plus one material.
+
+        ``max_texels`` (one int or None per BTF, or None for all) caps the texels read
+        from a BTF: a fixed random subset (seeded by the material's name, so every run
+        reads the same texels), read through `Btf.texels` in small chunks, so a large
+        referenced file is never decoded whole.
 
         With ``preprocessing=None`` the `LogStandardize` statistics are fitted on the
         way (the same sums as `LogStandardize.fit`, per material in float32) and the stored values
         are transformed in place afterwards. Returns (set, preprocessing)."""
         btfs = list(btfs)
-        total = sum(b.height * b.width * len(b.sampling) * 3 * 4 for b in btfs)
+        limits = [None] * len(btfs) if max_texels is None else list(max_texels)
+        subsets = [_texel_subset(b, lim, (names or [None] * len(btfs))[i])
+                   for i, (b, lim) in enumerate(zip(btfs, limits))]
+        sizes = [b.height * b.width if sub is None else len(sub)
+                 for b, sub in zip(btfs, subsets)]
+        total = sum(t * len(b.sampling) * 3 * 4 for b, t in zip(btfs, sizes))
         dtype = torch.float16 if total > MEMORY_FLOAT32_LIMIT else torch.float32
         by_fp: dict[str, int] = {}
         groups: list[SamplingGroup] = []
         group_of, row_of = [], []
-        for b in btfs:  # layout first, then one allocation per group
+        for b, size in zip(btfs, sizes):  # layout first, then one allocation per group
             fp = b.sampling.fingerprint()
             if fp not in by_fp:
                 by_fp[fp] = len(groups)
@@ -161,7 +183,7 @@ class MaterialSet:
                 groups.append(SamplingGroup(b.sampling, torch.empty(0), inputs))
             g = groups[by_fp[fp]]
             g.offsets.append(sum(g.counts))
-            g.counts.append(b.height * b.width)
+            g.counts.append(size)
             group_of.append(by_fp[fp])
             row_of.append(len(g.counts) - 1)
         for g in groups:
@@ -177,7 +199,7 @@ class MaterialSet:
             b = btfs[i]
             g = groups[group_of[i]]
             first, texels = g.offsets[row_of[i]], g.counts[row_of[i]]
-            x = torch.from_numpy(np.ascontiguousarray(_stored_values(b))).reshape(
+            x = torch.from_numpy(np.ascontiguousarray(_stored_values(b, subsets[i]))).reshape(
                 texels, len(b.sampling), 3).float()  # stored dtype -> float32 in torch
             if preprocessing is None:  # log(x + eps) now, statistics on the way
                 lx = torch.log(x + eps)
@@ -203,11 +225,32 @@ class MaterialSet:
         return cls(names, classes, group_of, row_of, groups), preprocessing
 
 
-def _stored_values(btf) -> np.ndarray:
-    """All values of ``btf`` as (H*W, n, 3) in the file's own dtype (a container's float16
-    stays float16: torch converts it faster than numpy)."""
+def _texel_subset(btf, limit: int | None, name: str | None) -> np.ndarray | None:
+    """Sorted flat indices of at most ``limit`` texels of ``btf`` (None: all of them),
+    a pure function of the material's name and size."""
+    total = btf.height * btf.width
+    if limit is None or int(limit) >= total:
+        return None
+    import zlib
+
+    rng = np.random.default_rng(zlib.crc32(str(name or btf.name).encode()))
+    return np.sort(rng.choice(total, size=int(limit), replace=False))
+
+
+def _stored_values(btf, flat: np.ndarray | None = None) -> np.ndarray:
+    """The values of ``btf`` as (T, n, 3): all texels in the file's own dtype (a
+    container's float16 stays float16: torch converts it faster than numpy), or the
+    texels at flat indices ``flat``, read in chunks of about 16 MB."""
     from ..formats.container import ContainerBtf
 
+    n = len(btf.sampling)
+    if flat is not None:
+        out = np.empty((len(flat), n, 3), np.float32)
+        step = max(1, (16 << 20) // (n * 3 * 4))
+        for s in range(0, len(flat), step):
+            f = flat[s:s + step]
+            out[s:s + len(f)] = btf.texels(f // btf.width, f % btf.width)
+        return out
     if isinstance(btf, ContainerBtf):
         return btf.load().values.reshape(-1, len(btf.sampling), 3)
     return btf.to_array(max_bytes=1 << 40).reshape(-1, len(btf.sampling), 3)
@@ -299,12 +342,16 @@ class TrainingSet:
             raise UnibtfError(f"{Path(folder) / 'database.json'}: no 'train' materials")
 
         def open_all(es):
+            from ..formats import open as open_btf
+
             out = []
             for e in es:
-                if not e.path.is_file():
+                if not e.path.exists():
                     raise UnibtfError(f"{e.path}: material {e.name!r} listed in "
                                       f"database.json is missing")
-                out.append(ContainerBtf(e.path))  # lazy: nothing read yet
+                # lazy: nothing read yet; referenced files of any format via the readers
+                out.append(ContainerBtf(e.path) if e.path.suffix == ".h5" and e.path.is_file()
+                           else open_btf(e.path))
             return out
 
         train_btfs = open_all(train_e)
@@ -313,13 +360,15 @@ class TrainingSet:
             train, preprocessing = MaterialSet.from_btfs(
                 train_btfs, preprocessing, [e.name for e in train_e],
                 [e.material_class for e in train_e],
-                progress="load train" if progress else None)
+                progress="load train" if progress else None,
+                max_texels=[e.max_texels for e in train_e])
             validation = None
             if val_e:
                 validation, _ = MaterialSet.from_btfs(
                     val_btfs, preprocessing, [e.name for e in val_e],
                     [e.material_class for e in val_e],
-                    progress="load validation" if progress else None)
+                    progress="load validation" if progress else None,
+                    max_texels=[e.max_texels for e in val_e])
         finally:
             for b in train_btfs + val_btfs:
                 b.close()

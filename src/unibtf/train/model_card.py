@@ -68,6 +68,11 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"validation MSE x 1e4 {t.get('final_validation_mse_x1e4', float('nan')):.1f} "
                 f"({t.get('validation_texels_per_material')} texels per material)",
                 f"- date {t.get('date', '')}, hardware: {t.get('hardware', '')}",
+                *([f"- parent model (--init): {t['parent'].get('model')} "
+                   f"({t['parent'].get('steps')} steps on `{t['parent'].get('database')}`, "
+                   f"validation MSE x 1e4 "
+                   f"{t['parent'].get('final_validation_mse_x1e4')})"]
+                  if t.get("parent") else []),
                 f"- command: `{t.get('command', '')}`", ""]
     return "\n".join(out)
 

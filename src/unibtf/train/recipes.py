@@ -1,7 +1,7 @@
 """Training recipes: how the universal model is trained (optimiser, batch, sampling).
 
 A `TrainRecipe` is independent of the model's size (that is `unibtf.model.presets`).
-Two named recipes live in `RECIPES`, each with a one-line description:
+Three named recipes live in `RECIPES`, each with a one-line description:
 
 - ``paper``: SPEC 3 exactly (Rainer et al. 2020): plain SGD at lr 0.2, 10 ABRDFs a
   batch, 100 fresh texels from every training material each epoch, 1000 epochs, L1 on
@@ -19,6 +19,10 @@ Two named recipes live in `RECIPES`, each with a one-line description:
   4. Adam with a linear warm-up and a cosine decay over the planned steps instead of
      plain SGD at a constant rate;
   5. fewer epochs, and a cheaper periodic validation (a fixed subset of texels and pairs).
+- ``finetune``: for ``unibtf train --init`` (adapting trained weights to new
+  materials): the ``cpu`` recipe's batch, pools and validation with a tenth of its peak
+  rate after a short warm-up, and 30 epochs, so that a handful of materials adapts in
+  minutes on 2 cores without forgetting what the parent learnt.
 
 `TrainRecipe.from_dict` refuses unknown keys; `recipe(name, **overrides)` builds one.
 """
@@ -121,6 +125,14 @@ RECIPES: dict[str, tuple[str, TrainRecipe]] = {
                         validation_interval=500, validation_texels=64,
                         validation_pairs=1024, final_validation_texels=128,
                         checkpoint_minutes=5.0)),
+    "finetune": ("adapt a trained model to new materials (unibtf train --init): the cpu "
+                 "recipe's batch and pools, Adam 3e-4 + short warm-up + cosine, 30 epochs",
+                 TrainRecipe(optimizer="adam", lr=3e-4, schedule="cosine", warmup_steps=50,
+                             lr_floor=0.1, grad_clip=1.0, batch_size=64,
+                             texels_per_material=100, epochs=30, encoder_pairs=1024,
+                             loss_pairs=256, validation_interval=200, validation_texels=64,
+                             validation_pairs=1024, final_validation_texels=128,
+                             checkpoint_minutes=5.0)),
 }
 
 
