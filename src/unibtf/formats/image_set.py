@@ -10,11 +10,17 @@ encoded bytes). This module owns
   every view has the same *number* of lights (e.g. the light shifted off the view
   direction at one pair) the pairs are grouped per view the same way, otherwise the
   pairs are sorted by (view, light);
-- the consistency checks: duplicate angle sets, a missing combination in what is
-  clearly meant to be a light x view product, images of different sizes;
+- the consistency checks: theta outside [0, 90], phi outside [0, 360), duplicate
+  angle sets, a missing combination in what is clearly meant to be a light x view
+  product, images of different sizes;
 - lazy decoding: `image(i)` decodes one image (a small LRU keeps recent ones); texel
   reads decode every image once into a ``(H * W, n, 3)`` float32 array, in memory when
-  it fits ``cache_bytes`` and otherwise in a temporary memory-mapped file.
+  it fits ``cache_bytes`` and otherwise in a temporary memory-mapped file;
+- bounded reads: opening reads only each image's header (`NamedImage.read_head`) and
+  refuses an image whose stored size (a zip member's declared size, a file's size) is
+  more than its header implies (`ImageHeader.encoded_limit`); decoding reads or
+  inflates at most that many bytes (`NamedImage.read_bytes`), so a small zip whose
+  member inflates to gigabytes stops at a few megabytes.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ import numpy as np
 from ..btf import Btf, BtfMetadata
 from ..errors import BtfFormatError
 from ..sampling import Sampling, directions_from_degrees
-from .images import check_finite, decode_image, image_size
+from .images import ImageHeader, check_finite, decode_image, read_image_header
 
 __all__ = ["NamedImage", "ImageSetBtf", "angles_label", "DEFAULT_CACHE_BYTES"]
 
@@ -51,8 +57,32 @@ class NamedImage:
     """(theta_light, phi_light, theta_view, phi_view) in integer degrees."""
     label: str
     """File path or ``zip!member``, used in messages."""
-    read_bytes: Callable[[], bytes]
-    """Returns the encoded image."""
+    read_bytes: Callable[[int], bytes]
+    """``read_bytes(limit)``: the encoded image; a `BtfFormatError` naming the image when
+    it holds more than ``limit`` bytes (read or inflated no further than limit + 1)."""
+    read_head: Callable[[int], bytes]
+    """``read_head(n)``: the first n bytes of the encoded image (fewer if it is shorter)."""
+    stored_size: int
+    """Bytes the image says it holds (a zip member's declared size, a file's size)."""
+
+
+def check_stored_size(img: NamedImage, head: ImageHeader) -> None:
+    """Refuse an image that holds more bytes than its header implies."""
+    if img.stored_size > head.encoded_limit:
+        raise BtfFormatError(img.label, f"holds {img.stored_size} bytes but its header says "
+                                        f"{head.describe()}, which takes at most "
+                                        f"{head.encoded_limit} (a decompression bomb or a "
+                                        "corrupt file)")
+
+
+def read_limited(read_chunk: Callable[[int], bytes], limit: int, label: str) -> bytes:
+    """Read a stream through ``read_chunk(n)`` (a file's or zip member's ``read``) up to
+    its end, refusing it (`BtfFormatError` naming ``label``) past ``limit`` bytes."""
+    data = read_chunk(limit + 1)
+    if len(data) > limit:
+        raise BtfFormatError(label, f"holds more than {limit} bytes, what its header "
+                                    "implies (a decompression bomb or a corrupt file)")
+    return data
 
 
 def _check_angles(img: NamedImage, source) -> None:
@@ -61,6 +91,10 @@ def _check_angles(img: NamedImage, source) -> None:
         if not 0 <= theta <= 90:
             raise BtfFormatError(img.label, f"{name} theta {theta} deg is outside [0, 90]: "
                                             "the direction would be below the horizon")
+    for name, phi in (("light", pl), ("view", pv)):
+        if not 0 <= phi < 360:
+            raise BtfFormatError(img.label, f"{name} phi {phi} deg is outside [0, 360): name "
+                                            f"the direction with phi {phi % 360} instead")
 
 
 def _sampling_order(images: list[NamedImage], source) -> tuple[list[int], Sampling]:
@@ -128,14 +162,21 @@ class ImageSetBtf(Btf):
         order, sampling = _sampling_order(images, source)
         self._images = [images[i] for i in order]  # pair order
         first = self._images[0]
-        h, w = image_size(first.read_bytes(), first.label)
+        head = read_image_header(first.read_head, first.label)
+        check_stored_size(first, head)
+        h, w = head.height, head.width
+        # without check_sizes every image may take what the widest layout would
+        widest = ImageHeader(h, w, 4, 4).encoded_limit
+        self._limits = [head.encoded_limit] + [widest] * (len(self._images) - 1)
         if check_sizes:
-            for img in self._images[1:]:
-                hw = image_size(img.read_bytes(), img.label)
-                if hw != (h, w):
-                    raise BtfFormatError(img.label, f"image is {hw[1]} x {hw[0]} pixels but "
-                                                    f"{first.label} is {w} x {h}; all images of a "
-                                                    "BTF must have the same size")
+            for i, img in enumerate(self._images[1:], 1):
+                other = read_image_header(img.read_head, img.label)
+                if (other.height, other.width) != (h, w):
+                    raise BtfFormatError(img.label, f"image is {other.width} x {other.height} "
+                                                    f"pixels but {first.label} is {w} x {h}; all "
+                                                    "images of a BTF must have the same size")
+                check_stored_size(img, other)
+                self._limits[i] = other.encoded_limit
         md = metadata or BtfMetadata()
         md.source = md.source or os.fspath(source)
         md.extra = {**md.extra, "variant": variant, "images": len(self._images)}
@@ -153,7 +194,7 @@ class ImageSetBtf(Btf):
 
     def _decode(self, i: int) -> np.ndarray:
         img = self._images[i]
-        a = decode_image(img.read_bytes(), img.label)
+        a = decode_image(img.read_bytes(self._limits[i]), img.label)
         if a.shape[:2] != (self.height, self.width):
             raise BtfFormatError(img.label, f"image is {a.shape[1]} x {a.shape[0]} pixels, "
                                             f"expected {self.width} x {self.height}")

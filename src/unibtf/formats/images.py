@@ -16,6 +16,13 @@ Owns the pixel conventions of the image formats unibtf reads:
 Every decoder takes the encoded bytes plus a label (the file or zip member name) used
 in `BtfFormatError` messages, and returns ``(H, W, 3)`` float32 with row 0 at the top.
 `image_size` reads only the header. Non-finite values are reported by `check_finite`.
+
+Decompression bombs: `image_header` gives what a header implies (texels x channels x
+bytes per channel; `ImageHeader.encoded_limit` is the most bytes such an image may take
+encoded); images over `MAX_IMAGE_PIXELS` are refused before anything is allocated, and
+the 16-bit PNG decoder stops inflating its pixel data at the size its header implies.
+`read_image_header` finds a header in a growing prefix, so that a reader can check an
+image (a zip member, a file) before reading or inflating all of it.
 """
 
 from __future__ import annotations
@@ -24,18 +31,56 @@ import io
 import re
 import struct
 import zlib
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from ..errors import BtfFormatError
 
 __all__ = [
-    "IMAGE_EXTENSIONS", "decode_image", "image_size", "srgb_to_linear", "linear_to_srgb",
+    "IMAGE_EXTENSIONS", "decode_image", "image_size", "image_header", "read_image_header",
+    "ImageHeader", "MAX_IMAGE_PIXELS", "METADATA_BYTES", "srgb_to_linear", "linear_to_srgb",
     "read_rgbe", "write_rgbe", "check_finite",
 ]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".exr", ".hdr", ".pic")
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+MAX_IMAGE_PIXELS = 1 << 26
+"""Largest image read (8192 x 8192 texels); measured BTF images hold 0.1 - 2 Mpx."""
+
+METADATA_BYTES = 16 << 20
+"""Allowance for what an encoded image holds besides pixels (ICC profiles, EXIF, EXR
+attributes and offset tables)."""
+
+_HEADER_PREFIXES = (1 << 16, 1 << 20, METADATA_BYTES)
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image's header implies: its size and its pixel layout as stored."""
+
+    height: int
+    width: int
+    channels: int
+    bytes_per_channel: int
+
+    @property
+    def raw_bytes(self) -> int:
+        """Texels x channels x bytes per channel."""
+        return self.height * self.width * self.channels * self.bytes_per_channel
+
+    @property
+    def encoded_limit(self) -> int:
+        """The most bytes the encoded image may take: twice its raw pixels (no format
+        read here needs more: PNG adds a byte per row, RLE and JPEG stay below) plus
+        `METADATA_BYTES`."""
+        return 2 * self.raw_bytes + METADATA_BYTES
+
+    def describe(self) -> str:
+        return (f"{self.width} x {self.height} x {self.channels} channel(s) x "
+                f"{8 * self.bytes_per_channel} bit")
 
 
 # ---------------------------------------------------------------- sRGB transfer
@@ -84,6 +129,7 @@ def _kind(label: str, data: bytes) -> str:
 def decode_image(data: bytes, label: str) -> np.ndarray:
     """Encoded image bytes -> ``(H, W, 3)`` float32 linear RGB (row 0 at the top)."""
     kind = _kind(label, data)
+    image_header(data, label)  # the size checks, before any decoder allocates
     try:
         if kind == "exr":
             return _decode_exr(data, label)
@@ -100,25 +146,57 @@ def decode_image(data: bytes, label: str) -> np.ndarray:
 
 def image_size(data: bytes, label: str) -> tuple[int, int]:
     """``(height, width)`` from the header only (no pixel decoding where avoidable)."""
+    head = image_header(data, label)
+    return head.height, head.width
+
+
+def image_header(data: bytes, label: str) -> ImageHeader:
+    """The header of the encoded image ``data`` (the whole image, or a prefix holding
+    its header). Raises `BtfFormatError` for an unreadable header and for images over
+    `MAX_IMAGE_PIXELS`."""
     kind = _kind(label, data)
     try:
-        if kind == "exr":
+        if kind == "png":
+            head = _png_header(data, label)
+        elif kind == "exr":
             import OpenEXR
 
-            f = OpenEXR.File(io.BytesIO(data), header_only=True)
-            lo, hi = f.header()["dataWindow"]
-            return int(hi[1] - lo[1] + 1), int(hi[0] - lo[0] + 1)
-        if kind == "rgbe":
+            hd = OpenEXR.File(io.BytesIO(data), header_only=True).header()
+            lo, hi = hd["dataWindow"]
+            head = ImageHeader(int(hi[1]) - int(lo[1]) + 1, int(hi[0]) - int(lo[0]) + 1,
+                               max(1, len(hd.get("channels") or ())), 4)
+        elif kind == "rgbe":
             _, h, w, _ = _rgbe_header(data, label)
-            return h, w
-        from PIL import Image
+            head = ImageHeader(h, w, 4, 1)
+        else:
+            from PIL import Image
 
-        with Image.open(io.BytesIO(data)) as im:
-            return int(im.size[1]), int(im.size[0])
+            with Image.open(io.BytesIO(data)) as im:
+                head = ImageHeader(int(im.size[1]), int(im.size[0]), len(im.getbands()), 1)
     except BtfFormatError:
         raise
     except Exception as e:
         raise BtfFormatError(label, f"cannot read {kind} header: {type(e).__name__}: {e}") from None
+    if head.height <= 0 or head.width <= 0:
+        raise BtfFormatError(label, f"{kind} header says {head.width} x {head.height} pixels")
+    if head.height * head.width > MAX_IMAGE_PIXELS:
+        raise BtfFormatError(label, f"{kind} header says {head.width} x {head.height} pixels, "
+                                    f"more than the {MAX_IMAGE_PIXELS} read")
+    return head
+
+
+def read_image_header(read_head: Callable[[int], bytes], label: str) -> ImageHeader:
+    """`image_header` from the shortest prefix that holds it: ``read_head(n)`` returns
+    the first n bytes of the image (fewer when it is shorter), read or inflated no
+    further; tried with 64 KiB, 1 MiB and 16 MiB."""
+    for n in _HEADER_PREFIXES:
+        data = read_head(n)
+        try:
+            return image_header(data, label)
+        except BtfFormatError:
+            if len(data) < n or n == _HEADER_PREFIXES[-1]:
+                raise
+    raise AssertionError("unreachable")
 
 
 def check_finite(values: np.ndarray, label: str) -> np.ndarray:
@@ -168,20 +246,44 @@ def _png_bit_depth(data: bytes, label: str) -> int:
     return data[24]
 
 
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel
+
+
+def _png_header(data: bytes, label: str) -> ImageHeader:
+    depth = _png_bit_depth(data, label)
+    w, h = struct.unpack_from(">II", data, 16)
+    channels = _PNG_CHANNELS.get(data[25])
+    if channels is None or depth not in (1, 2, 4, 8, 16):
+        raise BtfFormatError(label, f"PNG header with colour type {data[25]} and bit depth "
+                                    f"{depth}: not a valid PNG", offset=24)
+    return ImageHeader(h, w, channels, 2 if depth == 16 else 1)
+
+
+def _inflate_exactly(idat: bytes, size: int, label: str) -> bytes:
+    """The zlib stream ``idat`` inflated, which must give ``size`` bytes; stops at
+    size + 1 bytes instead of inflating whatever the stream holds."""
+    d = zlib.decompressobj()
+    raw = d.decompress(idat, size + 1)
+    if len(raw) > size or (d.unconsumed_tail and d.decompress(d.unconsumed_tail, 1)):
+        raise BtfFormatError(label, f"PNG pixel data inflates past {size} bytes, what its "
+                                    "header implies (a decompression bomb or a corrupt file)")
+    return raw
+
+
 def _decode_png16(data: bytes, label: str) -> np.ndarray:
     """16-bit PNG (grey, grey+alpha, RGB, RGBA; non-interlaced) -> linear (H, W, 3)."""
     ihdr = data[16:29]
     w, h, depth, ctype, _, _, interlace = struct.unpack(">IIBBBBB", ihdr)
-    channels = {0: 1, 2: 3, 4: 2, 6: 4}.get(ctype)
+    channels = {0: 1, 2: 3, 4: 2, 6: 4}.get(ctype)  # no 16-bit palette PNGs
     if channels is None:
         raise BtfFormatError(label, f"16-bit PNG of colour type {ctype} is not supported")
     if interlace:
         raise BtfFormatError(label, "interlaced 16-bit PNGs are not supported; re-save "
                                     "without interlacing")
     idat = b"".join(d for t, d in _png_chunks(data, label) if t == b"IDAT")
-    raw = zlib.decompress(idat)
     bpp = 2 * channels
     stride = w * bpp
+    raw = _inflate_exactly(idat, h * (stride + 1), label)
     if len(raw) != h * (stride + 1):
         raise BtfFormatError(label, f"PNG pixel data holds {len(raw)} bytes, expected "
                                     f"{h * (stride + 1)} for {w} x {h} x {channels} x 16 bit")
@@ -270,7 +372,7 @@ def _rgbe_header(data: bytes, label: str) -> tuple[int, int, int, bytes]:
 def read_rgbe(data: bytes, label: str = "<rgbe>") -> np.ndarray:
     """Radiance RGBE bytes -> ``(H, W, 3)`` float32 linear."""
     pos, h, w, _ = _rgbe_header(data, label)
-    if h <= 0 or w <= 0 or h * w > 1 << 28:
+    if h <= 0 or w <= 0 or h * w > MAX_IMAGE_PIXELS:
         raise BtfFormatError(label, f"implausible Radiance HDR size {w} x {h}")
     buf = np.frombuffer(data, np.uint8)
     rgbe = np.empty((h, w, 4), np.uint8)

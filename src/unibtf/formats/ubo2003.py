@@ -6,17 +6,21 @@ view theta/phi); whatever precedes them (an image number, a folder) is ignored.
 JPEG and 8-bit PNG are sRGB and linearised; ``.hdr`` (Radiance RGBE) and ``.exr`` are
 linear. Images are read lazily from the zip (`zipfile`); the sampling comes from the
 names (see `image_set`). Members that do not carry the four angles are ignored.
+Opening inflates only each member's first bytes (its image header); a member declaring
+or inflating to more than that header implies is refused (`image_set`).
 """
 
 from __future__ import annotations
 
 import re
 import zipfile
+import zlib
 from pathlib import Path
 
 from ..btf import Btf, BtfMetadata
 from ..errors import BtfFormatError
-from .image_set import DEFAULT_CACHE_BYTES, ImageSetBtf, NamedImage, describe_image_set
+from .image_set import DEFAULT_CACHE_BYTES, ImageSetBtf, NamedImage, describe_image_set, \
+    read_limited
 from .images import IMAGE_EXTENSIONS
 
 __all__ = ["sniff", "open_btf", "describe", "parse_member_name", "Ubo2003Btf"]
@@ -57,8 +61,9 @@ class Ubo2003Btf(ImageSetBtf):
                 if angles is None:
                     continue
                 exts.add(info.filename.rsplit(".", 1)[-1].lower())
-                images.append(NamedImage(angles, f"{path}!{info.filename}",
-                                         self._member_reader(path, info)))
+                label = f"{path}!{info.filename}"
+                read, head = self._member_readers(label, info)
+                images.append(NamedImage(angles, label, read, head, info.file_size))
             kind = "HDR" if exts & {"hdr", "pic", "exr"} else "LDR"
             super().__init__(path, images, f"UBO2003/ATRIUM zip ({kind}: {', '.join(sorted(exts))})",
                              BtfMetadata(name=path.stem), cache_bytes=cache_bytes)
@@ -66,13 +71,26 @@ class Ubo2003Btf(ImageSetBtf):
             self._zip.close()
             raise
 
-    def _member_reader(self, path, info):
-        def read() -> bytes:
+    def _member_readers(self, label: str, info: zipfile.ZipInfo):
+        """(read_bytes(limit), read_head(n)) of one member, inflating no further."""
+        def stream(fn):
             try:
-                return self._zip.read(info)
-            except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
-                raise BtfFormatError(f"{path}!{info.filename}", f"cannot read zip member ({e})") from None
-        return read
+                with self._zip.open(info) as fh:
+                    return fn(fh)
+            except BtfFormatError:
+                raise
+            except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError,
+                    RuntimeError, zlib.error) as e:
+                raise BtfFormatError(label, f"cannot read zip member ({e})") from None
+
+        def read(limit: int) -> bytes:
+            if info.file_size > limit:
+                raise BtfFormatError(label, f"declares {info.file_size} bytes, more than the "
+                                            f"{limit} its header implies (a decompression bomb "
+                                            "or a corrupt zip)")
+            return stream(lambda fh: read_limited(fh.read, limit, label))
+
+        return read, lambda n: stream(lambda fh: fh.read(n))
 
     def close(self):
         super().close()

@@ -6,8 +6,9 @@ in integer degrees, either all in one folder or in one subfolder per view named
 ``tl{..}_pl{..}.png``; a full name that contradicts its folder is an error). PNG is
 sRGB (8 or 16 bit) and linearised; EXR (and Radiance ``.hdr``) is linear float. Files
 not named like this are ignored. The sampling comes from the names (see `image_set`);
-missing combinations, duplicate angles (e.g. the same pair as .png and .exr), images
-of different sizes and NaN/Inf values are `BtfFormatError`s naming the images.
+missing combinations, duplicate angles (e.g. the same pair as .png and .exr), theta
+above 90 or phi of 360 and more, images of different sizes, files larger than their
+header implies and NaN/Inf values are `BtfFormatError`s naming the images.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from pathlib import Path
 
 from ..btf import Btf, BtfMetadata
 from ..errors import BtfFormatError
-from .image_set import DEFAULT_CACHE_BYTES, ImageSetBtf, NamedImage, describe_image_set
+from .image_set import DEFAULT_CACHE_BYTES, ImageSetBtf, NamedImage, describe_image_set, \
+    read_limited
 from .images import IMAGE_EXTENSIONS
 
 __all__ = ["sniff", "open_btf", "describe", "UtiaBtf", "scan_folder"]
@@ -27,13 +29,23 @@ _LIGHT_RE = re.compile(r"^tl(\d{1,3})_pl(\d{1,3})$", re.IGNORECASE)
 _VIEW_DIR_RE = re.compile(r"^tv(\d{1,3})_pv(\d{1,3})$", re.IGNORECASE)
 
 
-def _file_reader(p: Path):
-    def read() -> bytes:
+def _named_image(angles: tuple, p: Path) -> NamedImage:
+    """The image file ``p`` with readers that read no more than asked."""
+    def stream(fn):
         try:
-            return p.read_bytes()
+            with p.open("rb") as fh:
+                return fn(fh)
         except OSError as e:
             raise BtfFormatError(p, f"cannot read image ({e.strerror or e})") from None
-    return read
+
+    def read(limit: int) -> bytes:
+        return stream(lambda fh: read_limited(fh.read, limit, str(p)))
+
+    try:
+        size = p.stat().st_size
+    except OSError as e:
+        raise BtfFormatError(p, f"cannot read image ({e.strerror or e})") from None
+    return NamedImage(angles, str(p), read, lambda n: stream(lambda fh: fh.read(n)), size)
 
 
 def _is_image(p: Path) -> bool:
@@ -48,7 +60,7 @@ def scan_folder(path: Path) -> tuple[list[NamedImage], str]:
         if _is_image(p):
             m = _FULL_RE.match(p.stem)
             if m:
-                images.append(NamedImage(tuple(int(g) for g in m.groups()), str(p), _file_reader(p)))
+                images.append(_named_image(tuple(int(g) for g in m.groups()), p))
                 layouts.add("flat")
         elif p.is_dir():
             mv = _VIEW_DIR_RE.match(p.name)
@@ -69,7 +81,7 @@ def scan_folder(path: Path) -> tuple[list[NamedImage], str]:
                     if not ml:
                         continue
                     a = tuple(int(g) for g in ml.groups()) + view
-                images.append(NamedImage(a, str(q), _file_reader(q)))
+                images.append(_named_image(a, q))
                 layouts.add("per-view folders")
     return images, " + ".join(sorted(layouts)) or "empty"
 
