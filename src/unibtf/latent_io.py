@@ -65,8 +65,9 @@ def check_latent_values(lat: np.ndarray, source=None) -> np.ndarray:
     y, x, c = (int(i) for i in np.argwhere(~ok)[0])
     count = int(ok.size - np.count_nonzero(ok))
     prefix = f"{source}: " if source is not None else ""
-    raise UnibtfError(f"{prefix}latent maps hold {float(lat[y, x, c]):.6g} at texel (y {y}, x {x}), "
-                      f"channel {c} ({count} bad value{'s' if count > 1 else ''}); latents must "
+    plural = "s" if count > 1 else ""
+    raise UnibtfError(f"{prefix}latent maps hold {float(lat[y, x, c]):.6g} at texel "
+                      f"(y {y}, x {x}), channel {c} ({count} bad value{plural}); latents must "
                       f"be finite with |z| <= {LATENT_LIMIT:g}")
 
 
