@@ -164,3 +164,15 @@ def test_npy_sidecar_metadata_must_be_an_object(tmp_path):
     (tmp_path / "m.npy.json").write_text(json.dumps([1, 2]))
     with pytest.raises(UnibtfError, match="metadata must be a JSON object"):
         read_latents(path)
+
+
+def test_render_refuses_bad_in_memory_latents(tmp_path):
+    from unibtf.render.job import default_scene, render_material_files
+
+    torch.manual_seed(0)
+    codec = UniversalCodec(TINY_CODEC).eval()
+    scene = default_scene(width=8, height=8)
+    with pytest.raises(UnibtfError, match=r"latent maps hold inf at texel \(y 2, x 1\)"):
+        render_material_files(tmp_path / "r.png", scene, codec, _maps(np.inf))
+    render_material_files(tmp_path / "r.png", scene, codec, _maps())
+    assert (tmp_path / "r.png").is_file()

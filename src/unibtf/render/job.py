@@ -116,6 +116,10 @@ def render_material_files(out: str | Path, scene: SceneSpec, codec=None, latents
     out = Path(out)
     res = RenderOutputs()
     _check_render_arguments(scene, animate, exposure_stops, spp)
+    if latents is not None:  # in-memory maps too (files were checked when read)
+        from ..latent_io import check_latent_values
+
+        check_latent_values(np.asarray(latents))
     exposure = None if exposure_stops is None else 2.0 ** exposure_stops
     if (compare or reference_only) and btf is None:
         raise UnibtfError("a reference render needs a BTF input (not a latent-map file)")
