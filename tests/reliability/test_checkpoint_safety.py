@@ -100,6 +100,7 @@ def damaged_run(tmp_path, synth_db):
 @pytest.mark.parametrize("damage, message", [
     ("drop_optimizer", r"incomplete checkpoint, missing optimizer"),
     ("drop_rng_numpy", r"RNG states missing numpy"),
+    ("short_rng_python", r"RNG states are damaged"),
     ("drop_weight", r"state does not fit this run \(RuntimeError"),
     ("step_string", r"field 'step' is a str, expected int"),
     ("truncate", r"cannot read checkpoint"),
@@ -115,6 +116,8 @@ def test_damaged_checkpoint_is_one_line(damaged_run, synth_db, damage, message, 
             del state["optimizer"]
         elif damage == "drop_rng_numpy":
             del state["rng"]["numpy"]
+        elif damage == "short_rng_python":
+            state["rng"]["python"]["internal"] = state["rng"]["python"]["internal"][:10]
         elif damage == "drop_weight":
             del state["model"][next(iter(state["model"]))]
         elif damage == "step_string":

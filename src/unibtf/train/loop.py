@@ -342,7 +342,12 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
             schedule.total = max_steps
             for group, base in zip(opt.param_groups, sched.base_lrs):
                 group["lr"] = base * schedule(sched.last_epoch)
-        restore_rng_states(ckpt["rng"])
+        try:
+            restore_rng_states(ckpt["rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as e:
+            raise UnibtfError(f"{ckpt_path}: the checkpoint's RNG states are damaged "
+                              f"({type(e).__name__}: {(str(e).splitlines() or [''])[0]})") \
+                from None
     if parent_record is None and ckpt is not None:
         parent_record = ckpt.get("parent")  # a resumed fine-tuning keeps its parent
     budget_s = None if minutes is None else float(minutes) * 60.0
