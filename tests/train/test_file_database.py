@@ -241,3 +241,32 @@ def test_referenced_400x400_file_is_never_loaded_whole(tmp_path):
     # the 400 x 400 run reads 512 texels per material, like the 24 x 24 one; decoding it
     # whole would add >= 1 GiB
     assert big["rss_mib"] - small["rss_mib"] < 0.15 * whole_mib, (small, big)
+
+
+def test_negative_dfmf_reconstructions_are_clamped_not_nan(tmp_path):
+    """A factorised file's reconstruction dips below 0 where the material is dark;
+    log(x + eps) of it would be NaN, so the trainer clamps to 0 (as the encoder does)."""
+    s = tiny_sampling()
+    rng = np.random.default_rng(0)  # full-rank, mostly dark: a rank-2 DFMF undershoots
+    v = (rng.gamma(0.3, 0.05, (6, 6, len(s), 3))).astype(np.float32)
+    src = tmp_path / "scans"
+    src.mkdir()
+    for name in ("dark01", "dark02"):
+        write_dfmf(src / f"{name}.btf", ArrayBtf(v, s, BtfMetadata(name=name)), ncomp=2)
+    import unibtf
+
+    with unibtf.open(src / "dark01.btf") as b:
+        assert b.texels(np.arange(6), np.arange(6)).min() < 0  # the premise
+    build_file_database(tmp_path / "db", [src], validation=["dark02"])
+    with pytest.warns(UserWarning, match="clamped"):
+        codec = train(tmp_path / "db", tmp_path / "run", recipe="cpu", model="cpu",
+                      latent_size=8, steps=3, progress=False)
+    t = codec.training_record
+    assert np.isfinite(t["final_train_loss_l1"]) and np.isfinite(t["final_validation_mse_x1e4"])
+
+
+def test_a_diverging_run_stops_with_an_error_instead_of_saving_nan(tiny_database, tmp_path):
+    with pytest.raises(UnibtfError, match="non-finite"):
+        train(tiny_database, tmp_path / "run", recipe="cpu", model="cpu", latent_size=8,
+              steps=40, lr=1e30, progress=False)
+    assert not (tmp_path / "run" / "model.safetensors").exists()

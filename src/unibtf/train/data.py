@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import UnibtfError
-from ..preprocess import DEFAULT_EPS, LogStandardize
+from ..preprocess import DEFAULT_EPS, LogStandardize, check_values
 from ..sampling import Sampling
 from .recipes import TrainRecipe
 
@@ -201,6 +201,10 @@ class MaterialSet:
             first, texels = g.offsets[row_of[i]], g.counts[row_of[i]]
             x = torch.from_numpy(np.ascontiguousarray(_stored_values(b, subsets[i]))).reshape(
                 texels, len(b.sampling), 3).float()  # stored dtype -> float32 in torch
+            # NaN / Inf refused naming the material; a factorised file's reconstruction
+            # can dip below 0 (log(x + eps) would be NaN): clamped, as the encoder does
+            x = check_values(x, f"material {(names or [b.name] * (i + 1))[i]!r} ({_where(b)})",
+                             clamp_negative=True)
             if preprocessing is None:  # log(x + eps) now, statistics on the way
                 lx = torch.log(x + eps)
                 count += lx.numel()
@@ -223,6 +227,11 @@ class MaterialSet:
         names = list(names or [b.name for b in btfs])
         classes = list(classes or [b.material_class for b in btfs])
         return cls(names, classes, group_of, row_of, groups), preprocessing
+
+
+def _where(btf) -> str:
+    path = getattr(btf, "path", None)
+    return str(path) if path is not None else type(btf).__name__
 
 
 def _texel_subset(btf, limit: int | None, name: str | None) -> np.ndarray | None:

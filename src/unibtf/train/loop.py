@@ -408,6 +408,12 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         l_pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
         normaliser = len(full) * l_pairs * 3 / ctx.world_size
         loss = wrapped(*inputs, normaliser)
+        if ctx.any(not bool(torch.isfinite(loss.detach())), dev):
+            # never train on (and save) NaN weights: stop, keeping the last checkpoint
+            raise UnibtfError(
+                f"step {step + 1}: the training loss is {float(loss.detach())} (non-finite); "
+                f"the database holds non-finite values or the learning rate is too high "
+                f"(--lr); {ckpt_path.name} keeps the last good state")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if rec.grad_clip is not None:
