@@ -26,7 +26,7 @@ from unibtf.train.file_database import build_file_database, class_from_name
 from unibtf.train.loop import TrainingObjective, step_inputs
 from unibtf.train.recipes import recipe
 
-from conftest import analytic_material, tiny_sampling  # tests/train/conftest.py
+from train_fixtures import analytic_material, tiny_sampling
 
 UTIA_LIGHTS = [(0, 0), (30, 0), (30, 120), (60, 240)]
 UTIA_VIEWS = [(0, 0), (45, 90), (75, 300)]
