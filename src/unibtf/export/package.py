@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -340,23 +341,81 @@ def _read_manifest(path: Path) -> dict:
 
 
 def _read_floats(path: Path, rel: str, manifest: dict, count: int, dtype: str) -> np.ndarray:
+    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() \
+            or ".." in Path(rel).parts or "\\" in rel:
+        raise UnibtfError(f"{path / 'package.json'}: file name {rel!r} is not a relative path "
+                          "inside the package")
     p = path / rel
     if not p.is_file():
         raise UnibtfError(f"{p}: file listed in the package is missing")
-    data = p.read_bytes()
     expect = count * np.dtype(dtype).itemsize
+    if p.stat().st_size != expect:  # before reading: a damaged manifest allocates nothing
+        raise UnibtfError(f"{p}: {p.stat().st_size} bytes, expected {expect} (truncated or "
+                          "corrupted)")
+    data = p.read_bytes()
     if len(data) != expect:
         raise UnibtfError(f"{p}: {len(data)} bytes, expected {expect} (truncated or corrupted)")
-    want = manifest["files"].get(rel, {}).get("sha256")
+    entry = manifest["files"].get(rel, {})
+    want = entry.get("sha256") if isinstance(entry, dict) else None
     if want and hashlib.sha256(data).hexdigest() != want:
         raise UnibtfError(f"{p}: checksum mismatch (corrupted)")
     return np.frombuffer(data, dtype=dtype)
+
+
+def _count(value, what: str, mpath: Path, low: int = 1) -> int:
+    """A manifest's integer field, at least ``low``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise UnibtfError(f"{mpath}: {what} must be an integer >= {low}, got {value!r:.40}")
+    return value
+
+
+def _finite(v) -> bool:
+    """Whether a JSON value is a finite number (not a bool, not an int past float range)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def _check_manifest_fields(m: dict, mpath: Path) -> None:
+    """Types and ranges of the fields `load_material_package` reads (a damaged manifest
+    is an error naming it, never a TypeError or an allocation of what it claims)."""
+    for key in ("height", "width", "latent_size", "latent_layers"):
+        _count(m[key], key, mpath)
+    if not isinstance(m["files"], dict) or not isinstance(m["preprocessing"], dict):
+        raise UnibtfError(f"{mpath}: 'files' and 'preprocessing' must be objects")
+    if not isinstance(m["layers"], list) or not m["layers"]:
+        raise UnibtfError(f"{mpath}: 'layers' must be a non-empty list")
+    for i, layer in enumerate(m["layers"]):
+        if not isinstance(layer, dict):
+            raise UnibtfError(f"{mpath}: layers[{i}] must be an object")
+        for key, low in (("in", 1), ("out", 1), ("weight_offset", 0), ("bias_offset", 0)):
+            _count(layer.get(key), f"layers[{i}].{key}", mpath, low)
+    refs = m.get("references", [])
+    if not isinstance(refs, list) or not all(isinstance(r, dict) for r in refs):
+        raise UnibtfError(f"{mpath}: 'references' must be a list of objects")
+    for i, r in enumerate(refs):
+        for key in ("light", "view"):
+            v = r.get(key)
+            if not isinstance(v, list) or len(v) != 3 or not all(_finite(c) for c in v):
+                raise UnibtfError(f"{mpath}: references[{i}].{key} must be 3 finite numbers")
+        if not isinstance(r.get("pair_index", -1), int):
+            raise UnibtfError(f"{mpath}: references[{i}].pair_index must be an integer")
+    p = m["preprocessing"]
+    for key in ("eps", "mu", "sigma"):
+        v = p.get(key)
+        if not _finite(v):
+            raise UnibtfError(f"{mpath}: preprocessing.{key} must be a finite number, got "
+                              f"{v!r:.40}")
 
 
 def load_material_package(path: str | os.PathLike) -> MaterialPackage:
     """Read a package folder written by `export_material`; sizes and checksums checked."""
     path = Path(path)
     m = _read_manifest(path)
+    _check_manifest_fields(m, path / "package.json")
     h, w, k, n_layers = (int(m[key]) for key in ("height", "width", "latent_size", "latent_layers"))
     if n_layers != (k + 3) // 4:
         raise UnibtfError(f"{path / 'package.json'}: {n_layers} latent layers for k = {k}")
@@ -366,18 +425,25 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
     n_weights = sum(l["in"] * l["out"] + l["out"] for l in m["layers"])
     blob = _read_floats(path, "decoder.bin", m, n_weights, "<f4")
     layers = []
-    for l in m["layers"]:
+    for i, l in enumerate(m["layers"]):
         wo, bo = int(l["weight_offset"]), int(l["bias_offset"])
+        if wo + l["in"] * l["out"] > len(blob) or bo + l["out"] > len(blob) \
+                or (i and l["in"] != m["layers"][i - 1]["out"]):
+            raise UnibtfError(f"{path / 'package.json'}: layers[{i}] does not fit decoder.bin "
+                              f"({len(blob)} floats) or its previous layer")
         layers.append((blob[wo:wo + l["in"] * l["out"]].reshape(l["out"], l["in"]).copy(),
                        blob[bo:bo + l["out"]].copy()))
     if layers[0][0].shape[1] != k + 4 or layers[-1][0].shape[0] != 3:
         raise UnibtfError(f"{path / 'package.json'}: decoder layers do not take k + 4 = {k + 4} "
                           "inputs to 3 outputs")
     p = m["preprocessing"]
-    pre = LogStandardize(eps=float(p["eps"]), mu=float(p["mu"]), sigma=float(p["sigma"]))
+    try:
+        pre = LogStandardize(eps=float(p["eps"]), mu=float(p["mu"]), sigma=float(p["sigma"]))
+    except UnibtfError as e:
+        raise UnibtfError(f"{path / 'package.json'}: preprocessing: {e}") from None
     refs = []
     for r in m.get("references", []):
-        img = _read_floats(path, r["file"], m, h * w * 3, "<f4").reshape(h, w, 3)
+        img = _read_floats(path, r.get("file"), m, h * w * 3, "<f4").reshape(h, w, 3)
         refs.append(ReferenceImage(np.array(r["light"]), np.array(r["view"]), img.copy(),
                                    int(r.get("pair_index", -1))))
     return MaterialPackage(path, m, unpack_latent_layers(f32, k),

@@ -16,6 +16,11 @@ Layout (format version 1):
   random texel costs one chunk read and a row-major pass streams.
 
 Values round-trip bit-exactly in the stored dtype.
+
+Reading checks every attribute's type and every dataset's shape and dtype before
+reading data (a damaged file claiming a huge sampling allocates nothing), and turns
+whatever h5py raises on a damaged file, when opening and on every later read, into a
+`BtfFormatError` naming the file.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import numpy as np
 
 from ..atomic import atomic_output
 from ..btf import Btf, BtfMetadata
-from ..errors import BtfFormatError
+from ..errors import BtfFormatError, UnibtfError
 from ..sampling import Sampling
 
 __all__ = ["write_container", "ContainerBtf", "sniff", "open_btf", "describe", "FORMAT", "VERSION"]
@@ -38,6 +43,9 @@ FORMAT = "unibtf-container"
 VERSION = 1
 _HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
 _CHUNK_BYTES = 1 << 20
+_MAX_PAIRS = 1 << 22  # (light, view) pairs a container may hold; measured BTFs: 6,561
+_H5_ERRORS = (OSError, RuntimeError, ValueError, TypeError, KeyError, AttributeError,
+              IndexError, OverflowError)  # what h5py raises on damaged files
 
 
 def _chunk_texels(n: int, itemsize: int, total: int) -> int:
@@ -103,14 +111,14 @@ class ContainerBtf(Btf):
         self.path = path
         try:
             self._file = h5py.File(path, "r")
-        except OSError as e:
+        except _H5_ERRORS as e:
             raise BtfFormatError(path, f"not a readable HDF5 file ({e})") from None
         f = self._file
         try:
-            if f.attrs.get("format") != FORMAT:
+            if _str_attr(f.attrs, "format", "", path) != FORMAT:
                 raise BtfFormatError(path, f"HDF5 file without format={FORMAT!r}; "
                                            "not a unibtf container")
-            version = int(f.attrs.get("version", -1))
+            version = _int_attr(f.attrs, "version", -1, path)
             if version != VERSION:
                 raise BtfFormatError(path, f"container version {version}; this unibtf reads "
                                            f"version {VERSION}")
@@ -118,20 +126,36 @@ class ContainerBtf(Btf):
                 if key not in f:
                     raise BtfFormatError(path, f"missing dataset /{key}")
             g = f["sampling"]
+            for key in ("light", "view"):
+                ds = g[key]
+                if not isinstance(ds, h5py.Dataset) or len(ds.shape) != 2 \
+                        or ds.shape[1] != 3 or not 1 <= ds.shape[0] <= _MAX_PAIRS \
+                        or ds.dtype.kind != "f":
+                    raise BtfFormatError(path, f"/sampling/{key} must be (n, 3) floats with "
+                                               f"1 <= n <= {_MAX_PAIRS}, got "
+                                               f"{getattr(ds, 'shape', None)} "
+                                               f"{getattr(ds, 'dtype', type(ds).__name__)}")
             sampling = Sampling.from_arrays(g["light"][()], g["view"][()],
-                                            g.attrs.get("name", "custom"),
-                                            g.attrs.get("n_lights", -1), g.attrs.get("n_views", -1))
-            h, w = int(f.attrs["height"]), int(f.attrs["width"])
+                                            _str_attr(g.attrs, "name", "custom", path),
+                                            _int_attr(g.attrs, "n_lights", -1, path),
+                                            _int_attr(g.attrs, "n_views", -1, path))
+            h, w = _int_attr(f.attrs, "height", None, path), _int_attr(f.attrs, "width", None, path)
+            if h < 1 or w < 1:
+                raise BtfFormatError(path, f"height {h} and width {w} must be at least 1")
             self._values = f["values"]
+            if not isinstance(self._values, h5py.Dataset) \
+                    or self._values.dtype not in (np.float32, np.float16):
+                raise BtfFormatError(path, f"/values must hold float32 or float16, got "
+                                           f"{getattr(self._values, 'dtype', 'a group')}")
             if self._values.shape != (h * w, len(sampling), 3):
                 raise BtfFormatError(
                     path, f"/values has shape {self._values.shape}, expected "
                           f"({h * w}, {len(sampling)}, 3) from height, width and sampling")
-            md = BtfMetadata.from_dict(json.loads(f.attrs.get("metadata", "{}")))
+            md = BtfMetadata.from_dict(json.loads(_str_attr(f.attrs, "metadata", "{}", path)))
         except BtfFormatError:
             f.close()
             raise
-        except (KeyError, ValueError, json.JSONDecodeError) as e:
+        except (*_H5_ERRORS, json.JSONDecodeError, UnibtfError) as e:
             f.close()
             raise BtfFormatError(path, f"malformed container: {e}") from None
         if not md.source:
@@ -142,18 +166,26 @@ class ContainerBtf(Btf):
     def stored_dtype(self) -> np.dtype:
         return self._values.dtype
 
+    def _read_values(self, selection) -> np.ndarray:
+        """``/values[selection]`` as float32; a damaged chunk is a BtfFormatError."""
+        try:
+            return self._values[selection].astype(np.float32, copy=False)
+        except _H5_ERRORS as e:
+            raise BtfFormatError(self.path, f"cannot read /values ({type(e).__name__}: "
+                                            f"{e})") from None
+
     def _read_flat(self, flat):
         flat = np.asarray(flat, dtype=np.int64)
         if flat.size == 0:
             return np.empty((0, len(self.sampling), 3), np.float32)
         if flat.size > 1 and np.all(np.diff(flat) == 1):  # contiguous run: one slice
-            return self._values[int(flat[0]):int(flat[-1]) + 1].astype(np.float32)
+            return self._read_values(slice(int(flat[0]), int(flat[-1]) + 1))
         uniq, inverse = np.unique(flat, return_inverse=True)
-        data = self._values[uniq].astype(np.float32, copy=False)  # h5py needs increasing indices
+        data = self._read_values(uniq)  # h5py needs increasing indices
         return data if len(uniq) == len(flat) and np.array_equal(uniq, flat) else data[inverse]
 
     def _read_image(self, i):
-        return self._values[:, i, :].astype(np.float32).reshape(self.height, self.width, 3)
+        return self._read_values((slice(None), i, slice(None))).reshape(self.height, self.width, 3)
 
     def close(self):
         if self._file:
@@ -163,9 +195,36 @@ class ContainerBtf(Btf):
         """The whole material in memory as an `ArrayBtf` (for training)."""
         from ..btf import ArrayBtf
 
-        values = self._values[()]
+        try:
+            values = self._values[()]
+        except _H5_ERRORS as e:
+            raise BtfFormatError(self.path, f"cannot read /values ({type(e).__name__}: "
+                                            f"{e})") from None
         return ArrayBtf(values.reshape(self.height, self.width, len(self.sampling), 3),
                         self.sampling, self.metadata)
+
+
+def _int_attr(attrs, key: str, default, path) -> int:
+    """An integer attribute (a missing one is ``default``, or an error when None)."""
+    if key not in attrs:
+        if default is None:
+            raise BtfFormatError(path, f"missing attribute {key!r}")
+        return default
+    v = attrs[key]
+    if isinstance(v, np.ndarray) and v.shape in ((), (1,)):
+        v = v.reshape(()).item()
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+        raise BtfFormatError(path, f"attribute {key!r} must be an integer, got {v!r:.60}")
+    return int(v)
+
+
+def _str_attr(attrs, key: str, default: str, path) -> str:
+    v = attrs.get(key, default)
+    if isinstance(v, bytes):
+        v = v.decode("utf-8", errors="replace")
+    if not isinstance(v, str):
+        raise BtfFormatError(path, f"attribute {key!r} must be a string, got {v!r:.60}")
+    return v
 
 
 def open_btf(path: Path) -> Btf:

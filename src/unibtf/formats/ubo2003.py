@@ -13,6 +13,7 @@ or inflating to more than that header implies is refused (`image_set`).
 from __future__ import annotations
 
 import re
+import struct
 import zipfile
 import zlib
 from pathlib import Path
@@ -26,6 +27,8 @@ from .images import IMAGE_EXTENSIONS
 __all__ = ["sniff", "open_btf", "describe", "parse_member_name", "Ubo2003Btf"]
 
 _ZIP_MAGIC = b"PK\x03\x04"
+_ZIP_ERRORS = (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError,
+               RuntimeError, zlib.error, struct.error)  # what zipfile raises on damaged zips
 _NAME_RE = re.compile(r"tl\s*(\d{1,3})[\s_]*pl\s*(\d{1,3})[\s_]*tv\s*(\d{1,3})[\s_]*pv\s*(\d{1,3})$",
                       re.IGNORECASE)
 
@@ -49,7 +52,7 @@ class Ubo2003Btf(ImageSetBtf):
         path = Path(path)
         try:
             self._zip = zipfile.ZipFile(path)
-        except (zipfile.BadZipFile, OSError, ValueError) as e:
+        except _ZIP_ERRORS as e:
             raise BtfFormatError(path, f"not a readable zip file ({e})") from None
         try:
             images = []
@@ -79,8 +82,7 @@ class Ubo2003Btf(ImageSetBtf):
                     return fn(fh)
             except BtfFormatError:
                 raise
-            except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError,
-                    RuntimeError, zlib.error) as e:
+            except _ZIP_ERRORS as e:
                 raise BtfFormatError(label, f"cannot read zip member ({e})") from None
 
         def read(limit: int) -> bytes:
@@ -106,7 +108,7 @@ def sniff(path: Path) -> bool:
     try:
         with zipfile.ZipFile(path) as z:
             return any(parse_member_name(n) for n in z.namelist())
-    except (zipfile.BadZipFile, OSError, ValueError):
+    except _ZIP_ERRORS:
         return False
 
 
