@@ -47,6 +47,17 @@ class MakeDatabase:
                                      "training (a fixed random subset)")
 
     def main(self) -> int:
+        from ..errors import UnibtfError
+        from ..output_paths import check_outputs
+
+        check_outputs([self.out_dir], [*self.from_paths, self.labels])
+        out = self.out_dir
+        if out.is_dir() and not (out / "database.json").is_file() and any(
+                not p.name.startswith(".") for p in out.iterdir()):
+            raise UnibtfError(f"{out}: a folder with files but no database.json, not a "
+                              f"unibtf database; choose a new or empty folder")
+        if out.exists() and not out.is_dir():
+            raise UnibtfError(f"{out}: exists and is not a folder")
         if self.from_paths:
             return self._from_files()
         from ..sampling import Sampling

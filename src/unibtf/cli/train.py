@@ -52,9 +52,16 @@ class Train:
     def main(self) -> int:
         import torch
 
+        from ..errors import UnibtfError
+        from ..output_paths import check_outputs
         from ..train import train
 
-        if self.threads:
+        init_path = None if self.init in (None, "default") else self.init
+        check_outputs([self.run_dir, self.out], [self.database, init_path])
+
+        if self.threads is not None:
+            if not 1 <= self.threads <= 1024:
+                raise UnibtfError(f"--threads must be 1 .. 1024, got {self.threads}")
             torch.set_num_threads(self.threads)
         overrides = {k: getattr(self, k) for k in
                      ("batch_size", "lr", "validation_interval", "checkpoint_minutes")

@@ -230,6 +230,18 @@ def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
         ctx.close()
 
 
+def _check_budget(minutes, epochs, steps, seed) -> None:
+    """Refuse a budget or seed that cannot mean anything, before any data is read."""
+    if minutes is not None and not (math.isfinite(float(minutes)) and float(minutes) > 0):
+        raise UnibtfError(f"minutes must be a finite number > 0, got {minutes}")
+    if epochs is not None and int(epochs) < 1:
+        raise UnibtfError(f"epochs must be >= 1, got {epochs}")
+    if steps is not None and int(steps) < 0:
+        raise UnibtfError(f"steps must be >= 0, got {steps}")
+    if not 0 <= int(seed) < 2 ** 32:
+        raise UnibtfError(f"seed must be in 0 .. 2^32 - 1, got {seed}")
+
+
 def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
     """The codec ``--init`` names and what the training record keeps of it."""
     from ..model.codec import load_codec
@@ -251,6 +263,7 @@ def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
 def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, steps, resume,
            device, seed, progress, out, overrides, init=None) -> UniversalCodec:
     t_wall0 = time.monotonic()
+    _check_budget(minutes, epochs, steps, seed)
     rec = make_recipe(recipe, **overrides)
     recipe_name = recipe if isinstance(recipe, str) else "custom"
     if recipe_name != "custom" and overrides:

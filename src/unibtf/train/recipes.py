@@ -30,6 +30,7 @@ Three named recipes live in `RECIPES`, each with a one-line description:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, replace
 
 from ..errors import UnibtfError, check_known_keys
@@ -101,8 +102,19 @@ class TrainRecipe:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise UnibtfError(f"{name} must be >= 1 or None, got {v}")
-        if self.lr <= 0:
-            raise UnibtfError(f"lr must be positive, got {self.lr}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise UnibtfError(f"lr must be a finite number > 0, got {self.lr}")
+        if not 0.0 <= self.lr_floor <= 1.0:
+            raise UnibtfError(f"lr_floor must be in [0, 1], got {self.lr_floor}")
+        if self.grad_clip is not None and not (math.isfinite(self.grad_clip)
+                                               and self.grad_clip > 0):
+            raise UnibtfError(f"grad_clip must be a finite number > 0 or None, "
+                              f"got {self.grad_clip}")
+        if not (math.isfinite(self.checkpoint_minutes) and self.checkpoint_minutes >= 0):
+            raise UnibtfError(f"checkpoint_minutes must be a finite number >= 0, "
+                              f"got {self.checkpoint_minutes}")
+        if int(self.warmup_steps) < 0:
+            raise UnibtfError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -1,0 +1,43 @@
+"""`unibtf train` and `unibtf make-database` refuse meaningless arguments and unsafe
+outputs with one line, before reading any data."""
+
+from __future__ import annotations
+
+import pytest
+
+from unibtf.cli import main
+
+
+@pytest.mark.parametrize("flags,expect", [
+    (["--lr", "nan"], "lr must be a finite number"),
+    (["--lr", "-1"], "lr must be a finite number"),
+    (["--minutes", "nan"], "minutes must be a finite number"),
+    (["--minutes", "0"], "minutes must be a finite number"),
+    (["--epochs", "0"], "epochs must be >= 1"),
+    (["--steps", "-3"], "steps must be >= 0"),
+    (["--seed", "-1"], "seed must be in"),
+    (["--threads", "2147483648"], "--threads must be"),
+    (["--checkpoint-minutes", "inf"], "checkpoint_minutes must be"),
+])
+def test_train_refuses_bad_numbers(tiny_database, tmp_path, capsys, flags, expect):
+    assert main(["train", str(tiny_database), "--run-dir", str(tmp_path / "r"), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_train_refuses_a_run_dir_inside_the_database(tiny_database, capsys):
+    before = sorted(p.name for p in tiny_database.iterdir())
+    assert main(["train", str(tiny_database), "--run-dir", str(tiny_database / "run")]) == 2
+    assert "inside" in capsys.readouterr().err
+    assert sorted(p.name for p in tiny_database.iterdir()) == before
+
+
+def test_make_database_refuses_a_folder_of_other_files(tmp_path, capsys):
+    mine = tmp_path / "photos"
+    mine.mkdir()
+    (mine / "wood01.h5").write_bytes(b"not ours")
+    assert main(["make-database", str(mine), "--classes", "wood", "--indices", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "not a unibtf database" in err and str(mine) in err
+    assert (mine / "wood01.h5").read_bytes() == b"not ours"
