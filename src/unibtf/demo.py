@@ -60,6 +60,10 @@ def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLi
     from .evaluate.report import EvaluationConfig, evaluate_materials, open_material
     from .model.codec import load_default_codecs
 
+    if not 1 <= int(texels) <= 4096:
+        raise UnibtfError(f"--texels must be 1 .. 4096, got {texels}")
+    if eval_pairs is not None and int(eval_pairs) < 1:
+        raise UnibtfError(f"--eval-pairs must be >= 1, got {eval_pairs}")
     t0 = time.perf_counter()
     if codecs is None:
         codecs = load_default_codecs(latent_sizes, log)

@@ -50,6 +50,17 @@ class MakeDatabase:
         from ..errors import UnibtfError
         from ..output_paths import check_outputs
 
+        for name, value, lo, hi in (("texels", self.texels, 1, 4096),
+                                    ("workers", self.workers, 0, 256),
+                                    ("max-texels", self.max_texels, 1, None)):
+            if value < lo or (hi is not None and value > hi):
+                bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
+                raise UnibtfError(f"--{name} must be {bound}, got {value}")
+        if not self.from_paths and (self.labels or self.validation or self.copy):
+            raise UnibtfError("--labels, --validation and --copy apply to --from PATH...; "
+                              "the procedural database has its own classes and split")
+        if self.labels is not None and not self.labels.is_file():
+            raise UnibtfError(f"{self.labels}: no such labels CSV")
         check_outputs([self.out_dir], [*self.from_paths, self.labels])
         out = self.out_dir
         if out.is_dir() and not (out / "database.json").is_file() and any(

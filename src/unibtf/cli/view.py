@@ -78,8 +78,11 @@ class View:
 
     def main(self) -> int:
         from ..atomic import owner_tag
+        from ..errors import UnibtfError
         from ..export.viewer_server import start_viewer_server
 
+        if not 0 <= self.port <= 65535:
+            raise UnibtfError(f"--port must be 0 .. 65535 (0: any free port), got {self.port}")
         _sweep_stale_view_folders(Path(tempfile.gettempdir()))
         with _signals_exit(), \
                 tempfile.TemporaryDirectory(prefix=f"{_TEMP_PREFIX}{owner_tag()}-") as tmp:

@@ -344,6 +344,16 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
 
+    limits = {"threads": (threads, 1, 1024), "synth_texels": (synth_texels, 1, 4096),
+              "custom_steps": (custom_steps, 0, 10 ** 7), "eval_pairs": (eval_pairs, 1, None),
+              "max_texels": (max_texels, 1, None), "fig7_texels": (fig7_texels, 1, None)}
+    for name, (value, lo, hi) in limits.items():
+        if value is not None and not (lo <= int(value) and (hi is None or int(value) <= hi)):
+            bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
+            raise UnibtfError(f"--{name.replace('_', '-')} must be {bound}, got {value}")
+    bad_k = [k for k in latent_sizes if int(k) < 1]
+    if bad_k:
+        raise UnibtfError(f"--latent-sizes must be positive, got {bad_k}")
     if threads:
         torch.set_num_threads(int(threads))
     sources = sum(bool(x) for x in (list(btfs), db, synth))

@@ -31,6 +31,9 @@ def convert_btf(src: str | os.PathLike, dst: str | os.PathLike, dtype="float32",
     from .container import write_container
 
     src, dst = Path(src), Path(dst)
+    if dst.suffix.lower() not in (".h5", ".hdf5", ".btf"):
+        raise UnibtfError(f"{dst}: the output must end in .h5 (a unibtf container) or .btf "
+                          f"(a DFMF file), not {dst.suffix or 'no suffix'!r}")
     if src.resolve() == dst.resolve():
         raise UnibtfError(f"source and destination are the same file: {src}")
     with open_btf(src) as btf:

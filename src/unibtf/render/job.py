@@ -121,6 +121,9 @@ def render_material_files(out: str | Path, scene: SceneSpec, codec=None, latents
 
         check_latent_values(np.asarray(latents))
     exposure = None if exposure_stops is None else 2.0 ** exposure_stops
+    if compare and reference_only:
+        raise UnibtfError("--compare (neural | measured) and --reference (measured only) "
+                          "exclude each other; choose one")
     if (compare or reference_only) and btf is None:
         raise UnibtfError("a reference render needs a BTF input (not a latent-map file)")
     if reference_only:
