@@ -176,3 +176,17 @@ def test_render_refuses_bad_in_memory_latents(tmp_path):
         render_material_files(tmp_path / "r.png", scene, codec, _maps(np.inf))
     render_material_files(tmp_path / "r.png", scene, codec, _maps())
     assert (tmp_path / "r.png").is_file()
+
+
+def test_package_with_nan_latents_is_refused_on_load(tmp_path):
+    from unibtf.export.package import export_material, load_material_package
+    from unibtf.model import model_preset
+
+    codec = UniversalCodec(model_preset("cpu", latent_size=8))
+    pkg = export_material(codec, np.zeros((3, 4, 8), np.float32), tmp_path / "pkg", onnx=False)
+    assert load_material_package(pkg).latents.shape == (3, 4, 8)
+    raw = bytearray((pkg / "latents_f32.bin").read_bytes())
+    raw[4 * 5: 4 * 6] = np.float32(np.nan).tobytes()  # one value of the first layer
+    (pkg / "latents_f32.bin").write_bytes(bytes(raw))
+    with pytest.raises(UnibtfError, match=r"latents_f32\.bin: latent maps hold nan"):
+        load_material_package(pkg)

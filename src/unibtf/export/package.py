@@ -446,8 +446,11 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
         img = _read_floats(path, r.get("file"), m, h * w * 3, "<f4").reshape(h, w, 3)
         refs.append(ReferenceImage(np.array(r["light"]), np.array(r["view"]), img.copy(),
                                    int(r.get("pair_index", -1))))
-    return MaterialPackage(path, m, unpack_latent_layers(f32, k),
-                           unpack_latent_layers(f16, k), layers, pre, refs)
+    from ..latent_io import check_latent_values
+
+    lat32 = check_latent_values(unpack_latent_layers(f32, k), path / "latents_f32.bin")
+    lat16 = check_latent_values(unpack_latent_layers(f16, k), path / "latents_f16.bin")
+    return MaterialPackage(path, m, lat32, lat16, layers, pre, refs)
 
 
 # ----------------------------------------------------------------------------- inputs
