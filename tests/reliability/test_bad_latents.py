@@ -188,5 +188,10 @@ def test_package_with_nan_latents_is_refused_on_load(tmp_path):
     raw = bytearray((pkg / "latents_f32.bin").read_bytes())
     raw[4 * 5: 4 * 6] = np.float32(np.nan).tobytes()  # one value of the first layer
     (pkg / "latents_f32.bin").write_bytes(bytes(raw))
+    import hashlib  # a package written with NaN latents: its checksum agrees with them
+
+    manifest = json.loads((pkg / "package.json").read_text())
+    manifest["files"]["latents_f32.bin"]["sha256"] = hashlib.sha256(raw).hexdigest()
+    (pkg / "package.json").write_text(json.dumps(manifest))
     with pytest.raises(UnibtfError, match=r"latents_f32\.bin: latent maps hold nan"):
         load_material_package(pkg)
