@@ -104,8 +104,9 @@ def snapshot(root: Path) -> dict[str, str]:
 
 INTS = [-(2 ** 40), -1, 0, 1, 2, 3, 8, 2 ** 31]
 FLOATS = ["nan", "inf", "-inf", "-1", "0", "0.5", "1", "1e30", "-1e30"]
-BAD_FLOATS = ["nan", "inf", "-inf", "-1", "1e30"]
-BAD_INTS = ["-1", str(-(2 ** 40)), str(2 ** 31)]
+# surely invalid wherever they appear (a huge count may legitimately mean "all")
+BAD_FLOATS = ["nan", "inf", "-inf", "-1"]
+BAD_INTS = ["-1", str(-(2 ** 40))]
 
 
 @dataclasses.dataclass

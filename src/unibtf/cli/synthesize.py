@@ -33,6 +33,13 @@ class Synthesize:
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
         from ..output_paths import check_outputs
 
+        from ..errors import UnibtfError
+
+        if not 1 <= self.pixels <= 4096:
+            raise UnibtfError(f"--pixels must be 1 .. 4096, got {self.pixels}")
+        if self.patch < 0 or self.overlap < -1:
+            raise UnibtfError(f"--patch must be >= 0 and --overlap >= -1 (0 and -1: "
+                              f"automatic), got {self.patch} and {self.overlap}")
         check_outputs([self.output], [self.input, self.model])
         k = read_latent_file(self.input)[0].shape[2] if is_latent_file(self.input) \
             else self.latent_size

@@ -30,6 +30,8 @@ __all__ = ["QuiltResult", "quilt_latents", "minimum_error_cut", "default_patch_s
            "DEFAULT_FACTOR"]
 
 DEFAULT_FACTOR = 5
+MAX_OUTPUT_TEXELS = 1 << 24
+"""Largest quilt (H x W texels) made: 4096 x 4096 x k = 32 float32 is 2 GiB."""
 """Default enlargement of `quilt_latents` (output side = factor x source side)."""
 
 
@@ -103,12 +105,17 @@ def quilt_latents(latents, factor: float = DEFAULT_FACTOR, out_size: tuple[int, 
         raise UnibtfError(f"latent maps must be (H, W, k), got {src_np.shape}")
     h, w, k = src_np.shape
     if out_size is None:
-        if factor <= 0:
-            raise UnibtfError(f"enlargement factor must be positive, got {factor}")
+        if not (np.isfinite(factor) and factor > 0):
+            raise UnibtfError(f"enlargement factor must be a finite number > 0, got {factor}")
         out_size = (int(round(h * factor)), int(round(w * factor)))
     oh, ow = (int(s) for s in out_size)
     if oh < 1 or ow < 1:
         raise UnibtfError(f"output size must be positive, got {out_size}")
+    if oh * ow > MAX_OUTPUT_TEXELS:
+        raise UnibtfError(f"output of {oh} x {ow} texels is more than the "
+                          f"{MAX_OUTPUT_TEXELS:,} this quilts (4096 x 4096); use a smaller factor")
+    if not 0 <= int(seed) < 2 ** 63:
+        raise UnibtfError(f"seed must be a non-negative integer, got {seed}")
     dp, do = default_patch_size(h, w)
     patch = int(patch or dp)
     overlap = int(do if overlap is None else overlap)
