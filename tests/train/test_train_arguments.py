@@ -18,6 +18,7 @@ from unibtf.cli import main
     (["--seed", "-1"], "seed must be in"),
     (["--threads", "2147483648"], "--threads must be"),
     (["--checkpoint-minutes", "inf"], "checkpoint_minutes must be"),
+    (["--device", "gpu0"], "device must be a torch device"),
 ])
 def test_train_refuses_bad_numbers(tiny_database, tmp_path, capsys, flags, expect):
     assert main(["train", str(tiny_database), "--run-dir", str(tmp_path / "r"), *flags]) == 2

@@ -242,6 +242,14 @@ def _check_budget(minutes, epochs, steps, seed) -> None:
         raise UnibtfError(f"seed must be in 0 .. 2^32 - 1, got {seed}")
 
 
+def _check_device(device: str) -> None:
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError):
+        raise UnibtfError(f"device must be a torch device such as 'cpu', 'cuda' or "
+                          f"'cuda:1', got {device!r}") from None
+
+
 def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
     """The codec ``--init`` names and what the training record keeps of it."""
     from ..model.codec import load_codec
@@ -264,6 +272,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
            device, seed, progress, out, overrides, init=None) -> UniversalCodec:
     t_wall0 = time.monotonic()
     _check_budget(minutes, epochs, steps, seed)
+    _check_device(device)
     rec = make_recipe(recipe, **overrides)
     recipe_name = recipe if isinstance(recipe, str) else "custom"
     if recipe_name != "custom" and overrides:
