@@ -1,7 +1,7 @@
 """Encode throughput (texels/s) and peak memory on 22,801-sample (UBO2014) materials.
 
-Three measurements, each in its own subprocess (peak RSS = the child's
-``resource.getrusage(RUSAGE_SELF).ru_maxrss``, beside its RSS before encoding):
+Three measurements, each in its own subprocess (peak RSS = the child's own high-water
+mark, `unibtf.process_memory.peak_rss_mib`, beside its RSS before encoding):
 
 - ``direct``: `unibtf.encode_btf` on an in-memory `ArrayBtf` (a procedural material,
   `unibtf.synth.make_material`, 16 x 16 texels tiled to 32 x 32; every texel's 22,801
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -40,7 +39,9 @@ TARGET_SECONDS = 30.0
 
 
 def _rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from unibtf.process_memory import peak_rss_mib  # this process's own, not inherited
+
+    return peak_rss_mib()
 
 
 def _codec():

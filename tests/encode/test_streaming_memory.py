@@ -8,7 +8,7 @@ import textwrap
 import pytest
 
 _SCRIPT = textwrap.dedent("""
-    import json, resource, sys
+    import json, sys
     import numpy as np, torch
     import unibtf
     from unibtf.btf import Btf
@@ -16,8 +16,7 @@ _SCRIPT = textwrap.dedent("""
     from unibtf.model import model_preset
     torch.set_num_threads(1)
     side = int(sys.argv[1])
-    def rss_mb():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from unibtf.process_memory import peak_rss_mib as rss_mb  # not ru_maxrss: inherited
     class Procedural(Btf):
         # values computed on demand: the BTF is never held whole
         def _read_flat(self, flat):

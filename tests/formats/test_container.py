@@ -71,14 +71,13 @@ def test_describe_reports_variant_and_range(tmp_path, random_btf):
 
 
 _RSS_SCRIPT = textwrap.dedent("""
-    import resource, sys, json
+    import sys, json
     import numpy as np
     import unibtf
     from unibtf.btf import Btf
     from unibtf.formats.container import write_container
     path, mode = sys.argv[1], sys.argv[2]
-    def rss_mb():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from unibtf.process_memory import peak_rss_mib as rss_mb  # not ru_maxrss: inherited
     class Procedural(Btf):
         # a BTF computed on demand: the test never holds it whole
         def _read_flat(self, flat):

@@ -7,7 +7,6 @@ headers claim (peak RSS checked around the whole run).
 
 from __future__ import annotations
 
-import resource
 import struct
 import time
 
@@ -107,7 +106,10 @@ def test_mutated_files_raise_only_btf_format_error(tmp_path, mutations):
 def test_fuzzing_keeps_memory_bounded(tmp_path):
     """A few hundred files claiming up to 2^32-sized arrays: peak RSS grows < 100 MB."""
     rng = np.random.default_rng(0)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    from unibtf.process_memory import peak_rss_mib, reset_peak_rss, rss_mib
+
+    reset_peak_rss()  # this long-lived pytest process: measure this loop's own growth
+    before = rss_mib()
     path = tmp_path / "m.btf"
     for _ in range(300):
         data = bytearray(VALID)
@@ -115,7 +117,7 @@ def test_fuzzing_keeps_memory_bounded(tmp_path):
                          int(rng.choice([2**32 - 1, 2**31, 2**24, rng.integers(0, 2**32)])))
         path.write_bytes(bytes(data))
         _exercise(path)
-    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    grown_mb = peak_rss_mib() - before
     assert grown_mb < 100, grown_mb
 
 

@@ -14,7 +14,8 @@ each through `unibtf.cli.main` in this process. For each it checks:
   with exit 2 before doing any work.
 
 It prints one JSON line: examples run, exit codes, failures (with the command line and
-what went wrong), and ``ru_maxrss`` of this process in MiB.
+what went wrong), and this process's own peak RSS in MiB (`unibtf.process_memory`:
+``ru_maxrss`` would report the parent pytest's size) with the command line that set it.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import hashlib
 import io
 import json
 import os
-import resource
 import signal
 import sys
 import time
@@ -252,6 +252,7 @@ def run(root: Path, examples: int, seed: int) -> dict:
 
     from unibtf.cli import main
     from unibtf.cli.command import COMMANDS
+    from unibtf.process_memory import peak_rss_mib
     from unibtf.cli import build_parser
 
     build_parser()  # discovers the subcommands
@@ -261,7 +262,8 @@ def run(root: Path, examples: int, seed: int) -> dict:
     os.chdir(root)
     names = sorted(COMMANDS)
     strategies = {n: argv_strategy(n, COMMANDS[n], inputs, out_root) for n in names}
-    record = {"examples": 0, "codes": {}, "failures": [], "per_command": {}}
+    record = {"examples": 0, "codes": {}, "failures": [], "per_command": {},
+              "peak_rss_mib": 0.0, "peak_argv": None}
 
     def on_alarm(signum, frame):
         raise Hang()
@@ -287,6 +289,10 @@ def run(root: Path, examples: int, seed: int) -> dict:
         finally:
             signal.alarm(0)
         seconds = time.perf_counter() - t0
+        peak = peak_rss_mib()
+        if peak > record["peak_rss_mib"]:  # which command line raised the peak
+            record["peak_rss_mib"] = round(peak, 1)
+            record["peak_argv"] = argv
         after = snapshot(root)
         record["examples"] += 1
         record["codes"][str(code)] = record["codes"].get(str(code), 0) + 1
@@ -331,7 +337,6 @@ def run(root: Path, examples: int, seed: int) -> dict:
         test = settings(max_examples=per_command, deadline=None, database=None,
                         suppress_health_check=list(HealthCheck))(test)
         hseed(seed)(test)()
-    record["peak_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return record
 
 

@@ -2,7 +2,8 @@
 
 Each bomb is built here (a deflate stream of 512 MiB of zeros is a 0.5 MB repetition
 of one full-flushed 1 MiB block) and read in a fresh interpreter whose peak RSS growth
-(``ru_maxrss`` after the read minus after the imports) must stay under `CAP_MB`; the
+(the peak after the read minus the RSS after the imports, `unibtf.process_memory`:
+``ru_maxrss`` would carry the parent pytest's size) must stay under `CAP_MB`; the
 old readers inflated the whole member or IDAT first (1 GB and more for these files).
 """
 
@@ -72,12 +73,14 @@ def _zip(path, name: str, stream: bytes, crc: int, size: int) -> None:
 
 
 _READ = """
-import json, resource, sys
+import json, sys
 from unibtf.errors import BtfFormatError
 from unibtf.formats import ubo2003, utia
 from unibtf.formats.images import decode_image
+from unibtf.process_memory import peak_rss_mib, reset_peak_rss, rss_mib
 kind, path = sys.argv[1], sys.argv[2]
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+reset_peak_rss()
+before = rss_mib()
 error = None
 try:
     if kind == "image":
@@ -88,8 +91,8 @@ try:
         btf.close()
 except BtfFormatError as e:
     error = str(e)
-grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
-print(json.dumps({"error": error, "grown_mb": grown / 1024}))
+grown = peak_rss_mib() - before
+print(json.dumps({"error": error, "grown_mb": grown}))
 """
 
 

@@ -459,11 +459,12 @@ def _check_error(e: BaseException) -> None:
 
 
 def _child(family: str, root: Path, examples: int) -> dict:
-    import resource
     import shutil
     import time
 
     from hypothesis import HealthCheck, given, settings
+
+    from unibtf.process_memory import peak_rss_mib, reset_peak_rss, rss_mib
 
     inputs = _Inputs(root)
     fam = {"ubo2003": _Ubo2003, "utia": _Utia, "container": _Container, "latents": _Latents,
@@ -479,7 +480,9 @@ def _child(family: str, root: Path, examples: int) -> dict:
         state["cases"] += 1
         shutil.rmtree(where, ignore_errors=True)
         where.mkdir()
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        overall[0] = max(overall[0], peak_rss_mib())
+        reset_peak_rss()
+        base = rss_mib()
         try:
             fam.run(case, where)
         except Exception as e:  # noqa: BLE001 - sorting clean errors from the rest
@@ -489,17 +492,19 @@ def _child(family: str, root: Path, examples: int) -> dict:
                 state["failure"] = f"{case!r}: {type(bad).__name__}: {bad}"
                 raise
         finally:  # the case that raised the peak most, for the report
-            grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak) / 1024
+            grew = peak_rss_mib() - base
             if grew > state["worst_mb"]:
                 state["worst_mb"], state["worst_case"] = round(grew, 1), repr(case)[:400]
 
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    reset_peak_rss()
+    before = rss_mib()
+    overall = [before]  # the highest peak over the cases (each case resets the mark)
     t0 = time.perf_counter()
     try:
         fuzz()
     except Exception as e:  # noqa: BLE001 - reported, with the minimal case, to the test
         state["failure"] = state["failure"] or f"{type(e).__name__}: {e}"
-    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    grown = max(overall[0], peak_rss_mib()) - before
     return {"family": family, "cases": state["cases"], "seconds": round(time.perf_counter() - t0, 2),
             "grown_mb": round(grown, 1), "failure": state["failure"],
             "worst_case_mb": state["worst_mb"], "worst_case": state["worst_case"]}

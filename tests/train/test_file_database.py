@@ -197,7 +197,7 @@ def test_init_default_records_the_shipped_parent_in_the_model_card(tiny_database
 
 
 RSS_SCRIPT = textwrap.dedent("""
-    import json, resource, sys
+    import json, sys
     import numpy as np
     from unibtf.formats.dfmf_writer import write_dfmf_factors
     from unibtf.sampling import Sampling, directions_from_degrees
@@ -220,7 +220,8 @@ RSS_SCRIPT = textwrap.dedent("""
                         validation=["scan02"], max_texels=512)
     codec = train(f"{root}/db", f"{root}/run", recipe="cpu", model="cpu", latent_size=8,
                   steps=2, progress=False)
-    print(json.dumps({"rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    from unibtf.process_memory import peak_rss_mib
+    print(json.dumps({"rss_mib": peak_rss_mib(),
                       "steps": codec.training_record["steps"]}))
 """)
 
