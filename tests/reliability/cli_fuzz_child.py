@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -34,6 +33,7 @@ import typing
 from pathlib import Path
 
 import numpy as np
+from reliability_fixtures import tree_snapshot
 
 # Commands whose valid arguments mean minutes of work or a server that runs until
 # stopped: every drawn command line carries at least one value that must be refused.
@@ -82,24 +82,6 @@ def unibtf_rings():
     from unibtf import Sampling
 
     return Sampling.rings81()
-
-
-def snapshot(root: Path) -> dict[str, str]:
-    """Relative path -> content hash (folders as 'dir') of everything under root."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        for d in dirnames:
-            out[os.path.relpath(os.path.join(dirpath, d), root)] = "dir"
-        for f in filenames:
-            p = os.path.join(dirpath, f)
-            if os.path.islink(p):
-                out[os.path.relpath(p, root)] = "link:" + os.readlink(p)
-                continue
-            h = hashlib.blake2b(digest_size=16)
-            with open(p, "rb") as fh:
-                h.update(fh.read())
-            out[os.path.relpath(p, root)] = h.hexdigest()
-    return out
 
 
 INTS = [-(2 ** 40), -1, 0, 1, 2, 3, 8, 2 ** 31]
@@ -272,7 +254,7 @@ def run(root: Path, examples: int, seed: int) -> dict:
 
     def one(name, drawn):
         argv, forced = drawn
-        before = snapshot(root)
+        before = tree_snapshot(root)
         err, out = io.StringIO(), io.StringIO()
         code, problem = None, None
         t0 = time.perf_counter()
@@ -293,7 +275,7 @@ def run(root: Path, examples: int, seed: int) -> dict:
         if peak > record["peak_rss_mib"]:  # which command line raised the peak
             record["peak_rss_mib"] = round(peak, 1)
             record["peak_argv"] = argv
-        after = snapshot(root)
+        after = tree_snapshot(root)
         record["examples"] += 1
         record["codes"][str(code)] = record["codes"].get(str(code), 0) + 1
         pc = record["per_command"].setdefault(name, {"n": 0, "seconds": 0.0})

@@ -5,7 +5,6 @@ that the input and the victim are unchanged byte for byte."""
 
 from __future__ import annotations
 
-import hashlib
 import io
 import os
 
@@ -22,20 +21,9 @@ from unibtf.latent_io import read_latents, write_latents
 from unibtf.model import model_preset
 from unibtf.output_paths import check_outputs
 
+from reliability_fixtures import tree_snapshot
 
-def _tree(root) -> dict:
-    """Every entry under ``root`` (or the file itself): relative path -> sha256 / 'dir'."""
-    root = os.fspath(root)
-    if os.path.isfile(root):
-        return {".": hashlib.sha256(open(root, "rb").read()).hexdigest()}
-    out = {}
-    for dirpath, dirs, files in os.walk(root):
-        for d in dirs:
-            out[os.path.relpath(os.path.join(dirpath, d), root)] = "dir"
-        for f in files:
-            p = os.path.join(dirpath, f)
-            out[os.path.relpath(p, root)] = hashlib.sha256(open(p, "rb").read()).hexdigest()
-    return out
+
 
 
 def _codec():
@@ -81,12 +69,12 @@ def test_export_leaves_an_unrelated_folder_untouched(tmp_path, latents, model, c
     (victim / "sub").mkdir(parents=True)
     (victim / "notes.txt").write_text("mine")
     (victim / "sub" / "data.bin").write_bytes(b"\x00\x01\x02")
-    before = _tree(victim)
+    before = tree_snapshot(victim)
     for force in ([], ["--force"]):
         assert _export(latents, "--model", model, "-o", victim, *force) == 2
         err = capsys.readouterr().err
         assert "victim" in err and "not a material package" in err and "no package.json" in err
-        assert _tree(victim) == before
+        assert tree_snapshot(victim) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lat.npy", "lat.npy.json",
                                                           "model.json", "model.safetensors",
                                                           "victim"]
@@ -101,63 +89,63 @@ def test_export_leaves_an_unrelated_file_untouched(tmp_path, latents, model, cap
 
 
 def test_export_onto_its_utia_input_is_refused(utia, model, capsys):
-    before = _tree(utia)
+    before = tree_snapshot(utia)
     assert _export(utia, "--model", model, "-o", utia, "--force") == 2
     assert "the output is the input" in capsys.readouterr().err
-    assert _tree(utia) == before
+    assert tree_snapshot(utia) == before
 
 
 def test_export_onto_its_latent_file_is_refused(latents, model, capsys):
-    before = _tree(latents)
+    before = tree_snapshot(latents)
     assert _export(latents, "--model", model, "-o", latents, "--force") == 2
     assert "the output is the input" in capsys.readouterr().err
-    assert latents.is_file() and _tree(latents) == before
+    assert latents.is_file() and tree_snapshot(latents) == before
 
 
 def test_export_inside_its_input_is_refused(utia, model, capsys):
-    before = _tree(utia)
+    before = tree_snapshot(utia)
     assert _export(utia, "--model", model, "-o", utia / "pkg") == 2
     assert "lies inside the input" in capsys.readouterr().err
-    assert _tree(utia) == before and not (utia / "pkg").exists()
+    assert tree_snapshot(utia) == before and not (utia / "pkg").exists()
 
 
 def test_export_into_a_folder_holding_its_input_is_refused(tmp_path, model, capsys):
     work = tmp_path / "work"
     lat = write_latents(work / "lat.npy", np.zeros((3, 3, 8), np.float32))
-    before = _tree(work)
+    before = tree_snapshot(work)
     assert _export(lat, "--model", model, "-o", work, "--force") == 2
     assert "contains the input" in capsys.readouterr().err
-    assert _tree(work) == before
+    assert tree_snapshot(work) == before
 
 
 def test_a_symlink_to_the_input_is_seen_through(tmp_path, utia, model, capsys):
     link = tmp_path / "link"
     link.symlink_to(utia, target_is_directory=True)
-    before = _tree(utia)
+    before = tree_snapshot(utia)
     assert _export(utia, "--model", model, "-o", link, "--force") == 2
     assert "the output is the input" in capsys.readouterr().err
-    assert _tree(utia) == before and link.is_symlink()
+    assert tree_snapshot(utia) == before and link.is_symlink()
 
 
 def test_force_replaces_only_our_own_package(tmp_path, latents, model, capsys):
     pkg = tmp_path / "pkg"
     assert _export(latents, "--model", model, "-o", pkg) == 0
-    first = _tree(pkg)
+    first = tree_snapshot(pkg)
     other = write_latents(tmp_path / "other.npy", np.full((5, 4, 8), 0.5, np.float32))
 
     assert _export(other, "--model", model, "-o", pkg) == 2  # ours, but no --force
     assert "a material package exists there; pass --force" in capsys.readouterr().err
-    assert _tree(pkg) == first
+    assert tree_snapshot(pkg) == first
 
     assert _export(other, "--model", model, "-o", pkg, "--force") == 0
     np.testing.assert_array_equal(load_material_package(pkg).latents, read_latents(other)[0])
 
     (pkg / "reference").mkdir()
     (pkg / "reference" / "my_photo.png").write_bytes(b"not ours")
-    second = _tree(pkg)
+    second = tree_snapshot(pkg)
     assert _export(latents, "--model", model, "-o", pkg, "--force") == 2
     assert "reference/my_photo.png is not one of its files" in capsys.readouterr().err
-    assert _tree(pkg) == second
+    assert tree_snapshot(pkg) == second
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
 
 
@@ -190,35 +178,35 @@ def exr_latents(tmp_path):
 
 
 def test_decode_onto_its_input_is_refused(tmp_path, exr_latents, model, capsys):
-    before = _tree(exr_latents)
+    before = tree_snapshot(exr_latents)
     hard = tmp_path / "hard.exr"
     os.link(exr_latents, hard)  # a second name of the same file: compared by inode
     for out in (exr_latents, hard):
         assert main(["decode", str(exr_latents), "--model", str(model), "-o", str(out)]) == 2
         assert "the output is the input" in capsys.readouterr().err
-    assert _tree(exr_latents) == before
+    assert tree_snapshot(exr_latents) == before
     assert main(["decode", str(exr_latents), "--model", str(model), "-o",
                  str(tmp_path / "img.exr")]) == 0  # a fresh name works
-    assert _tree(exr_latents) == before
+    assert tree_snapshot(exr_latents) == before
 
 
 def test_render_onto_its_input_is_refused(exr_latents, model, capsys):
-    before = _tree(exr_latents)
+    before = tree_snapshot(exr_latents)
     assert main(["render", str(exr_latents), "--model", str(model), "--width", "8",
                  "--height", "8", "--no-progress", "-o", str(exr_latents)]) == 2
     assert "the output is the input" in capsys.readouterr().err
-    assert _tree(exr_latents) == before
+    assert tree_snapshot(exr_latents) == before
 
 
 def test_encode_onto_its_model_and_convert_into_its_input_are_refused(tmp_path, utia, model,
                                                                       capsys):
-    before_model, before_utia = _tree(model), _tree(utia)
+    before_model, before_utia = tree_snapshot(model), tree_snapshot(utia)
     assert main(["encode", str(utia), "--model", str(model), "-o", str(model),
                  "--no-progress"]) == 2
     assert "the output is the input" in capsys.readouterr().err
     assert main(["convert", str(utia), str(utia / "utia.h5"), "--no-progress"]) == 2
     assert "lies inside the input" in capsys.readouterr().err
-    assert _tree(model) == before_model and _tree(utia) == before_utia
+    assert tree_snapshot(model) == before_model and tree_snapshot(utia) == before_utia
 
 
 def test_check_outputs_skips_what_is_not_a_path(tmp_path):

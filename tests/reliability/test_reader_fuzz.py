@@ -116,7 +116,6 @@ class _Inputs:
         import struct
         import zlib
 
-        import numpy as np
 
         def chunk(kind, body):
             return struct.pack(">I", len(body)) + kind + body + struct.pack(

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from train_fixtures import analytic_material, tiny_sampling, write_tiny_database  # noqa: F401
+from train_fixtures import tiny_sampling, write_tiny_database
 
 
 @pytest.fixture(scope="session")
