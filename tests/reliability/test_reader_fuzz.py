@@ -116,7 +116,6 @@ class _Inputs:
         import struct
         import zlib
 
-
         def chunk(kind, body):
             return struct.pack(">I", len(body)) + kind + body + struct.pack(
                 ">I", zlib.crc32(kind + body))
