@@ -197,12 +197,16 @@ def test_sigkill_leaves_the_old_or_the_complete_new_output(command, inputs, fork
     _restore(pristine, target)
     rng = random.Random(f"kill {command}")
     seen = {"old": 0, "new": 0, "killed": 0, "leftovers": 0}
-    for i in range(KILLS):
+    for i in range(4 * KILLS):  # until KILLS kills landed inside a run (bounded)
+        if seen["killed"] >= KILLS:
+            break
         # a few anywhere in the run, most near its end, where the output is written
         delay = seconds * (rng.uniform(0.0, 1.0) if i < 3 else rng.uniform(0.6, 1.15))
-        outcome, _ = fork_server.run(argv(target), kill_after=delay)
+        outcome, took = fork_server.run(argv(target), kill_after=delay)
         assert outcome in ("killed", "exit 0"), f"kill {i} at {delay:.3f} s: {outcome}"
         seen["killed"] += outcome == "killed"
+        if outcome == "exit 0":  # runs got faster (warm caches): aim at the new length
+            seconds = took
         seen["leftovers"] += any(p.name.startswith(".") for p in folder.iterdir())
         if target.exists() and _snapshot(target) == old:
             seen["old"] += 1
