@@ -1,0 +1,123 @@
+"""Architecture ablations at equal CPU time (issue 18): one fixed recipe, one variant a run.
+
+Each variant is the shipped ``cpu`` model (m = 128, angular 4 x 128, encoder 128,
+decoder 4 x 106, k = 32) with some fields changed, trained with the ``cpu`` recipe for
+the same minutes on one thread from the same seed on the same database. Reported per
+variant: steps reached, the trainer's final validation (MSE x 1e4 on preprocessed
+values at all pairs, 128 fixed texels of each of the 7 held-out materials: the model
+card's metric), and the decoder's speed (evaluations per second, batch 65,536, on this
+machine's default decoder path), because a renderer pays for every neuron.
+
+    python benchmarks/accuracy_ablation.py --db data/db --out out/ablation \\
+        --variant baseline --minutes 12
+    python benchmarks/accuracy_ablation.py --out out/ablation --report   # the table
+
+Variants (``--list`` prints them): see `VARIANTS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "baseline": ("the shipped cpu model", {}),
+    "wide": ("decoder 4 x 212 (2x wider: ~4x the decoder FLOPs)", {"decoder_hidden": 212}),
+    "deep": ("decoder 8 x 106 (2x deeper)", {"decoder_layers": 8}),
+    "m800": ("angular width m = 800 (the paper's encoder) with the cpu decoder",
+             {"angular_width": 800}),
+    "narrow": ("decoder 4 x 64", {"decoder_hidden": 64}),
+}
+
+
+def decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -> float:
+    """Median decoder evaluations per second at ``batch`` rows (latent + 2 directions)."""
+    import statistics
+
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(batch, codec.latent_size, generator=g) * 0.05
+    d = torch.nn.functional.normalize(torch.rand(batch, 3, generator=g) + 0.1, dim=1)
+    codec.decode(z[:1024], d[:1024], d[:1024])  # warm-up
+    times = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        codec.decode(z, d, d)
+        times.append(time.perf_counter() - t0)
+    return batch / statistics.median(times)
+
+
+def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> dict:
+    import torch
+
+    from unibtf.model import model_preset
+    from unibtf.model.codec import CodecConfig
+    from unibtf.train import train
+
+    torch.set_num_threads(1)
+    base = model_preset("cpu", 32)
+    config = CodecConfig(**{**base.to_dict(), **VARIANTS[name][1]})
+    t0 = time.process_time()
+    codec = train(db, out / name, recipe="cpu", model=config, minutes=minutes, seed=seed,
+                  progress=False)
+    cpu_seconds = time.process_time() - t0
+    rec = codec.training_record
+    result = {"variant": name, "description": VARIANTS[name][0], "config": config.to_dict(),
+              "parameters": config.parameter_count(), "minutes": minutes,
+              "steps": rec["steps"], "epochs": round(rec["epochs"], 2),
+              "train_seconds": rec["train_seconds"], "process_cpu_seconds": round(cpu_seconds, 1),
+              "validation_mse_x1e4": rec["final_validation_mse_x1e4"],
+              "per_material": rec["validation_mse_x1e4"],
+              "decoder_evals_per_s": round(decoder_evals_per_second(codec)),
+              "cpu": platform.processor() or platform.machine(), "threads": 1}
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def report(out: Path) -> str:
+    rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    order = list(VARIANTS)
+    rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
+    base = next((r for r in rows if r["variant"] == "baseline"), None)
+    lines = ["| variant | what | steps | validation MSE x 1e4 | vs baseline | decoder M evals/s |",
+             "|---|---|---:|---:|---:|---:|"]
+    for r in rows:
+        rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        lines.append(f"| {r['variant']} | {r['description']} | {r['steps']:,} | "
+                     f"{r['validation_mse_x1e4']:.0f} | {rel} | "
+                     f"{r['decoder_evals_per_s'] / 1e6:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=__doc__.split("\n\n", 2)[2])
+    p.add_argument("--db", type=Path, default=Path("data/db"), help="training database")
+    p.add_argument("--out", type=Path, default=Path("out/ablation"), help="results folder")
+    p.add_argument("--variant", choices=sorted(VARIANTS), help="the variant to train")
+    p.add_argument("--minutes", type=float, default=12.0, help="training minutes (1 thread)")
+    p.add_argument("--seed", type=int, default=0, help="seed of every run")
+    p.add_argument("--report", action="store_true", help="print the table of finished runs")
+    p.add_argument("--list", action="store_true", help="list the variants")
+    a = p.parse_args(argv)
+    if a.list:
+        for k, (d, o) in VARIANTS.items():
+            print(f"{k}: {d} {o}")
+        return 0
+    a.out.mkdir(parents=True, exist_ok=True)
+    if a.variant:
+        r = run_variant(a.db, a.out, a.variant, a.minutes, a.seed)
+        print(json.dumps({k: r[k] for k in ("variant", "steps", "validation_mse_x1e4",
+                                            "decoder_evals_per_s")}))
+    if a.report or not a.variant:
+        print(report(a.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
