@@ -30,7 +30,7 @@ Examples:
     # (a)-(c) on all 7 held-out materials, 1 thread, ~40 minutes
     .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out out/accuracy
     # a quick look at one material with short budgets
-    .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out /tmp/acc \\
+    .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out out/acc_quick \\
         --materials fabric12 --minutes-refine 0.3 --minutes-fit 0.3 --minutes-scratch 0.3
     # (d), after `unibtf train data/db --run-dir RUN ... --validation-interval 200`
     .venv/bin/python benchmarks/accuracy_diagnosis.py --parts d --train-run RUN --out out/accuracy
