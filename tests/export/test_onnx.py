@@ -7,7 +7,7 @@ import onnx
 import pytest
 import torch
 
-from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx
+from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx, float32_rounding_sd
 
 
 def _inputs(rng, n, k):
@@ -32,12 +32,18 @@ def test_onnx_matches_torch_on_random_inputs(tmp_path, k, codec_factory):
         rgb, pre = sess.run(None, {"latents": lat, "light": light, "view": view})
         want = codec.decode(lat, light, view)
         assert rgb.shape == (n, 3)
-        assert np.max(np.abs(rgb - want) / np.maximum(1, np.abs(want))) <= 1e-5
         with torch.no_grad():
             ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:]))
             vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:]))
             want_pre = codec.decode_preprocessed(torch.from_numpy(lat), ls, vs).numpy()
-        assert np.abs(pre - want_pre).max() <= 1e-5
+        # within float32 rounding (units of its estimated spread, as the export's own
+        # check), not a fixed 1e-5 that one CPU's kernels round past and another's not
+        sd_pre, sd_rgb = float32_rounding_sd(codec, lat, light, view)
+        tiny = np.finfo(np.float64).tiny
+        assert np.max(np.abs(rgb - want) / np.maximum(np.sqrt(2) * sd_rgb, tiny)) <= ONNX_TOLERANCE
+        assert np.max(np.abs(pre - want_pre) / np.maximum(np.sqrt(2) * sd_pre, tiny)) \
+            <= ONNX_TOLERANCE
+        assert np.abs(pre - want_pre).max() <= 1e-4  # and small in absolute terms
     assert want.std() > 1e-3  # the comparison is over a varied signal
 
 
