@@ -34,11 +34,28 @@ def test_train_refuses_a_run_dir_inside_the_database(tiny_database, capsys):
     assert sorted(p.name for p in tiny_database.iterdir()) == before
 
 
+def test_make_database_resumes_a_build_killed_before_its_index(tmp_path, capsys):
+    from unibtf.synth import build_database
+    from unibtf.synth.database import DATABASE_JSON
+
+    from train_fixtures import tiny_sampling
+
+    out = tmp_path / "db"
+    build_database(out, texels=4, sampling=tiny_sampling(), classes=("wood",), indices=(1,),
+                   progress=False, workers=1)
+    (out / DATABASE_JSON).unlink()  # killed after its containers, before the index
+    assert main(["make-database", str(out), "--classes", "wood", "--indices", "1",
+                 "--texels", "4", "--no-progress"]) == 0
+    assert (out / DATABASE_JSON).is_file()
+
+
 def test_make_database_refuses_a_folder_of_other_files(tmp_path, capsys):
     mine = tmp_path / "photos"
     mine.mkdir()
     (mine / "wood01.h5").write_bytes(b"not ours")
+    (mine / "holiday.jpg").write_bytes(b"also not ours")
     assert main(["make-database", str(mine), "--classes", "wood", "--indices", "1"]) == 2
     err = capsys.readouterr().err
     assert "not a unibtf database" in err and str(mine) in err
     assert (mine / "wood01.h5").read_bytes() == b"not ours"
+    assert "holiday.jpg" in err

@@ -63,10 +63,18 @@ class MakeDatabase:
             raise UnibtfError(f"{self.labels}: no such labels CSV")
         check_outputs([self.out_dir], [*self.from_paths, self.labels])
         out = self.out_dir
-        if out.is_dir() and not (out / "database.json").is_file() and any(
-                not p.name.startswith(".") for p in out.iterdir()):
-            raise UnibtfError(f"{out}: a folder with files but no database.json, not a "
-                              f"unibtf database; choose a new or empty folder")
+        if out.is_dir() and not (out / "database.json").is_file():
+            # a build killed before its index holds only our containers and previews
+            from ..synth import CLASSES, material_name
+
+            ours = {"previews"} | {f"{material_name(c, i)}.h5" for c in CLASSES
+                                   for i in range(1, 13)}
+            foreign = [p.name for p in out.iterdir()
+                       if not p.name.startswith(".") and p.name not in ours]
+            if foreign:
+                raise UnibtfError(f"{out}: a folder with files but no database.json (e.g. "
+                                  f"{sorted(foreign)[0]}), not a unibtf database; choose a "
+                                  f"new or empty folder")
         if out.exists() and not out.is_dir():
             raise UnibtfError(f"{out}: exists and is not a folder")
         if self.from_paths:
