@@ -1,4 +1,4 @@
-"""Architecture ablations at equal CPU time (issue 18): one fixed recipe, one variant a run.
+"""Ablations at equal CPU time (issue 18): one change to the shipped model or recipe a run.
 
 Each variant is the shipped ``cpu`` model (m = 128, angular 4 x 128, encoder 128,
 decoder 4 x 106, k = 32) with some fields changed, trained with the ``cpu`` recipe for
@@ -12,7 +12,8 @@ machine's default decoder path), because a renderer pays for every neuron.
         --variant baseline --minutes 12
     python benchmarks/accuracy_ablation.py --out out/ablation --report   # the table
 
-Variants (``--list`` prints them): see `VARIANTS`.
+Variants (``--list`` prints them): `VARIANTS` change the architecture, `RECIPE_VARIANTS`
+the recipe.
 """
 
 from __future__ import annotations
@@ -31,6 +32,13 @@ VARIANTS: dict[str, tuple[str, dict]] = {
              {"angular_width": 800}),
     "narrow": ("decoder 4 x 64", {"decoder_hidden": 64}),
 }
+"""Architecture variants: `CodecConfig` fields changed from the ``cpu`` preset."""
+
+RECIPE_VARIANTS: dict[str, tuple[str, dict]] = {
+    "loss1024": ("loss on 1,024 pairs per ABRDF (4x the recipe's 256)", {"loss_pairs": 1024}),
+    "lr5e-3": ("peak learning rate 5e-3 (the recipe's 2e-3)", {"lr": 5e-3}),
+}
+"""Recipe variants: `TrainRecipe` fields changed from the ``cpu`` recipe, shipped model."""
 
 
 def decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -> float:
@@ -60,13 +68,16 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
     torch.set_num_threads(1)
     base = model_preset("cpu", 32)
-    config = CodecConfig(**{**base.to_dict(), **VARIANTS[name][1]})
+    arch, overrides = (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    config = CodecConfig(**{**base.to_dict(), **arch})
     t0 = time.process_time()
     codec = train(db, out / name, recipe="cpu", model=config, minutes=minutes, seed=seed,
-                  progress=False)
+                  progress=False, **overrides)
     cpu_seconds = time.process_time() - t0
     rec = codec.training_record
-    result = {"variant": name, "description": VARIANTS[name][0], "config": config.to_dict(),
+    description = (VARIANTS.get(name) or RECIPE_VARIANTS[name])[0]
+    result = {"variant": name, "description": description, "config": config.to_dict(),
+              "recipe_overrides": overrides,
               "parameters": config.parameter_count(), "minutes": minutes,
               "steps": rec["steps"], "epochs": round(rec["epochs"], 2),
               "train_seconds": rec["train_seconds"], "process_cpu_seconds": round(cpu_seconds, 1),
@@ -80,7 +91,7 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
 def report(out: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
-    order = list(VARIANTS)
+    order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
     lines = ["| variant | what | steps | validation MSE x 1e4 | vs baseline | decoder M evals/s |",
@@ -99,14 +110,15 @@ def main(argv=None) -> int:
                                 epilog=__doc__.split("\n\n", 2)[2])
     p.add_argument("--db", type=Path, default=Path("data/db"), help="training database")
     p.add_argument("--out", type=Path, default=Path("out/ablation"), help="results folder")
-    p.add_argument("--variant", choices=sorted(VARIANTS), help="the variant to train")
+    p.add_argument("--variant", choices=sorted(VARIANTS) + sorted(RECIPE_VARIANTS),
+                   help="the variant to train")
     p.add_argument("--minutes", type=float, default=12.0, help="training minutes (1 thread)")
     p.add_argument("--seed", type=int, default=0, help="seed of every run")
     p.add_argument("--report", action="store_true", help="print the table of finished runs")
     p.add_argument("--list", action="store_true", help="list the variants")
     a = p.parse_args(argv)
     if a.list:
-        for k, (d, o) in VARIANTS.items():
+        for k, (d, o) in {**VARIANTS, **RECIPE_VARIANTS}.items():
             print(f"{k}: {d} {o}")
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
