@@ -137,15 +137,12 @@ RECIPES: dict[str, tuple[str, TrainRecipe]] = {
                         validation_interval=500, validation_texels=64,
                         validation_pairs=1024, final_validation_texels=128,
                         checkpoint_minutes=5.0)),
-    "finetune": ("adapt a trained model to new materials (unibtf train --init): the cpu "
-                 "recipe's batch and pools, Adam 3e-4 + short warm-up + cosine, 30 epochs",
-                 TrainRecipe(optimizer="adam", lr=3e-4, schedule="cosine", warmup_steps=50,
-                             lr_floor=0.1, grad_clip=1.0, batch_size=64,
-                             texels_per_material=100, epochs=30, encoder_pairs=1024,
-                             loss_pairs=256, validation_interval=200, validation_texels=64,
-                             validation_pairs=1024, final_validation_texels=128,
-                             checkpoint_minutes=5.0)),
 }
+RECIPES["finetune"] = (
+    "adapt a trained model to new materials (unibtf train --init): the cpu recipe's batch "
+    "and pools, Adam 3e-4 + short warm-up + cosine, 30 epochs",
+    replace(RECIPES["cpu"][1], lr=3e-4, warmup_steps=50, lr_floor=0.1, epochs=30,
+            validation_interval=200))
 
 
 def recipe(name: str | TrainRecipe = "cpu", **overrides) -> TrainRecipe:
