@@ -165,9 +165,9 @@ class MaterialSet:
         way (the same sums as `LogStandardize.fit`, per material in float32) and the stored values
         are transformed in place afterwards. Returns (set, preprocessing)."""
         btfs = list(btfs)
+        names = list(names or [b.name for b in btfs])
         limits = [None] * len(btfs) if max_texels is None else list(max_texels)
-        subsets = [_texel_subset(b, lim, (names or [None] * len(btfs))[i])
-                   for i, (b, lim) in enumerate(zip(btfs, limits))]
+        subsets = [_texel_subset(b, lim, name) for b, lim, name in zip(btfs, limits, names)]
         sizes = [b.height * b.width if sub is None else len(sub)
                  for b, sub in zip(btfs, subsets)]
         total = sum(t * len(b.sampling) * 3 * 4 for b, t in zip(btfs, sizes))
@@ -203,8 +203,7 @@ class MaterialSet:
                 texels, len(b.sampling), 3).float()  # stored dtype -> float32 in torch
             # NaN / Inf refused naming the material; a factorised file's reconstruction
             # can dip below 0 (log(x + eps) would be NaN): clamped, as the encoder does
-            x = check_values(x, f"material {(names or [b.name] * (i + 1))[i]!r} ({_where(b)})",
-                             clamp_negative=True)
+            x = check_values(x, f"material {names[i]!r} ({_where(b)})", clamp_negative=True)
             if preprocessing is None:  # log(x + eps) now, statistics on the way
                 lx = torch.log(x + eps)
                 count += lx.numel()
@@ -224,7 +223,6 @@ class MaterialSet:
                 for s in range(0, g.values.shape[0], step):
                     chunk = g.values[s:s + step]
                     chunk.copy_(((chunk.float() - mu) / preprocessing.sigma).to(dtype))
-        names = list(names or [b.name for b in btfs])
         classes = list(classes or [b.material_class for b in btfs])
         return cls(names, classes, group_of, row_of, groups), preprocessing
 
@@ -234,7 +232,7 @@ def _where(btf) -> str:
     return str(path) if path is not None else type(btf).__name__
 
 
-def _texel_subset(btf, limit: int | None, name: str | None) -> np.ndarray | None:
+def _texel_subset(btf, limit: int | None, name: str) -> np.ndarray | None:
     """Sorted flat indices of at most ``limit`` texels of ``btf`` (None: all of them),
     a pure function of the material's name and size."""
     total = btf.height * btf.width
@@ -242,7 +240,7 @@ def _texel_subset(btf, limit: int | None, name: str | None) -> np.ndarray | None
         return None
     import zlib
 
-    rng = np.random.default_rng(zlib.crc32(str(name or btf.name).encode()))
+    rng = np.random.default_rng(zlib.crc32(str(name).encode()))
     return np.sort(rng.choice(total, size=int(limit), replace=False))
 
 
@@ -342,8 +340,6 @@ class TrainingSet:
                       ) -> "TrainingSet":
         """Load ``folder``'s train (and validation) materials; fit the statistics on train
         (unless ``preprocessing`` is given, e.g. from a checkpoint). Each file is read once."""
-        from ..formats.container import ContainerBtf
-
         entries = read_database(folder)
         train_e = [e for e in entries if e.split == "train"]
         val_e = [e for e in entries if e.split == "validation"]
@@ -358,9 +354,7 @@ class TrainingSet:
                 if not e.path.exists():
                     raise UnibtfError(f"{e.path}: material {e.name!r} listed in "
                                       f"database.json is missing")
-                # lazy: nothing read yet; referenced files of any format via the readers
-                out.append(ContainerBtf(e.path) if e.path.suffix == ".h5" and e.path.is_file()
-                           else open_btf(e.path))
+                out.append(open_btf(e.path))  # lazy: nothing read yet; any reader's format
             return out
 
         train_btfs = open_all(train_e)
