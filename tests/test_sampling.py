@@ -91,3 +91,25 @@ def test_serialisation_round_trip_and_fingerprint():
 def test_nearest_pair_finds_exact_pair():
     s = Sampling.rings81()
     assert s.nearest_pair(s.light[1234], s.view[1234]) == 1234
+
+
+def test_sparse_sampling_is_a_seeded_jittered_capture():
+    from unibtf.sampling import SPARSE_MAX_THETA_DEG, sampling_kind
+
+    s = Sampling.sparse(300, seed=7)
+    assert len(s) == 300 and s.name == "sparse300" and s.n_lights is None
+    assert sampling_kind(s.name) == "sparse" and sampling_kind("rings81") == "rings81"
+    assert sampling_kind("custom") == "custom" and sampling_kind("sparsely") == "custom"
+    assert s == Sampling.sparse(300, seed=7) and s != Sampling.sparse(300, seed=8)
+    assert Sampling.by_name("sparse", seed=7) == s
+    for d in (s.light, s.view):
+        theta = np.degrees(np.arccos(d[:, 2]))
+        assert theta.max() <= SPARSE_MAX_THETA_DEG + 1e-9
+        # stratified in cos theta: each tenth of the cap's solid angle holds 30 +- 1
+        cos_min = np.cos(np.radians(SPARSE_MAX_THETA_DEG))
+        band = np.floor((1 - d[:, 2]) / (1 - cos_min) * 10).clip(0, 9)
+        assert np.all(np.abs(np.bincount(band.astype(int), minlength=10) - 30) <= 1)
+    # light and view are paired at random, not aligned
+    assert abs(np.corrcoef(s.light[:, 2], s.view[:, 2])[0, 1]) < 0.2
+    with pytest.raises(SamplingError, match="sparse"):
+        Sampling.by_name("dome2")

@@ -4,7 +4,9 @@ Owns the direction conventions of SPEC 2: unit vectors in the material's local f
 (z = surface normal, x = the texture's u axis), conversion from (theta, phi) in
 degrees, the stereographic parametrisation ``s(d) = (d.x, d.y) / (1 + d.z)`` used as
 network input and its inverse, the two standard measurement setups (Bonn Dome 1 with
-151 x 151 pairs; the 81-direction ring set with 81 x 81 pairs), and random subsets.
+151 x 151 pairs; the 81-direction ring set with 81 x 81 pairs), sparse captures (a few
+hundred pairs with jittered, independent light and view directions, as a handheld or
+gonioreflectometer scan gives), the sampling kinds a database mixes, and random subsets.
 
 Pair order for products of a light set and a view set follows UBO2014: the light index
 runs fastest, ``pair = v * n_lights + l``.
@@ -28,6 +30,9 @@ __all__ = [
     "inverse_stereographic",
     "DOME1_RINGS",
     "RINGS81",
+    "SAMPLING_KINDS",
+    "SPARSE_MAX_THETA_DEG",
+    "sampling_kind",
 ]
 
 # (theta_deg, count, phi_offset_deg) per ring, SPEC 2b.
@@ -51,6 +56,12 @@ RINGS81: tuple[tuple[float, int, float], ...] = (
     (60.0, 20, 0.0),
     (75.0, 24, 0.0),
 )
+
+SAMPLING_KINDS: tuple[str, ...] = ("ubo2014", "rings81", "sparse")
+"""The kinds of sampling a database is built at (``make-database --sampling``)."""
+SPARSE_MAX_THETA_DEG = 80.0
+"""Sparse captures draw directions up to this elevation from the normal."""
+SPARSE_DEFAULT_PAIRS = 300
 
 _UNIT_TOL = 1e-4
 _HORIZON_TOL = 1e-6
@@ -100,6 +111,32 @@ def _ring_directions(rings) -> np.ndarray:
             thetas.append(theta)
             phis.append(offset + 360.0 * k / count)
     return directions_from_degrees(thetas, phis)
+
+
+def sampling_kind(name: str) -> str:
+    """The kind of a sampling's name: ``"ubo2014"``, ``"rings81"``, ``"sparse"`` (any
+    ``"sparse{N}"``) or ``"custom"`` (everything else)."""
+    name = str(name)
+    if name in ("ubo2014", "rings81"):
+        return name
+    if name.startswith("sparse") and name[6:].isdigit():
+        return "sparse"
+    return "custom"
+
+
+def _jittered_hemisphere(count: int, rng: np.random.Generator, max_theta_deg: float
+                         ) -> np.ndarray:
+    """``count`` directions stratified over the cap ``theta <= max_theta_deg`` (equal
+    solid angle per stratum: a golden-angle spiral in cos theta), each jittered within
+    its stratum and the whole set rotated by a random azimuth."""
+    cos_min = np.cos(np.radians(max_theta_deg))
+    k = np.arange(count, dtype=np.float64)
+    u = (k + rng.uniform(0.0, 1.0, count)) / count  # one jittered sample per band
+    cos_t = 1.0 - u * (1.0 - cos_min)
+    golden = np.pi * (3.0 - np.sqrt(5.0))
+    phi = k * golden + rng.uniform(0.0, 2 * np.pi) + rng.uniform(-0.5, 0.5, count) * golden
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    return np.stack([sin_t * np.cos(phi), sin_t * np.sin(phi), cos_t], axis=1)
 
 
 def _validate_directions(d: np.ndarray, what: str) -> np.ndarray:
@@ -209,15 +246,36 @@ class Sampling:
         return cls.product(d, d, name="rings81")
 
     @classmethod
-    def by_name(cls, name: str) -> "Sampling":
-        """``"ubo2014"`` or ``"rings81"``; an error naming the choices otherwise."""
+    def sparse(cls, pairs: int = SPARSE_DEFAULT_PAIRS, seed: int = 0,
+               max_theta_deg: float = SPARSE_MAX_THETA_DEG) -> "Sampling":
+        """A sparse capture: ``pairs`` (light, view) pairs, not a product, with light and
+        view directions each jittered-stratified over the cap up to ``max_theta_deg`` and
+        paired at random (a handheld or gonioreflectometer scan). Named ``f"sparse{pairs}"``;
+        a pure function of (pairs, seed, max_theta_deg)."""
+        pairs = int(pairs)
+        if not 1 <= pairs <= 1 << 20:
+            raise SamplingError(f"a sparse sampling needs 1 .. {1 << 20} pairs, got {pairs}")
+        if not 0.0 < float(max_theta_deg) <= 90.0:
+            raise SamplingError(f"max_theta_deg must be in (0, 90], got {max_theta_deg}")
+        rng = np.random.default_rng([int(seed), pairs, 0x5BA75E])
+        light = _jittered_hemisphere(pairs, rng, float(max_theta_deg))
+        view = _jittered_hemisphere(pairs, rng, float(max_theta_deg))[rng.permutation(pairs)]
+        return cls(light, view, name=f"sparse{pairs}")
+
+    @classmethod
+    def by_name(cls, name: str, seed: int = 0) -> "Sampling":
+        """``"ubo2014"``, ``"rings81"``, ``"sparse"`` (300 pairs) or ``"sparse{N}"``
+        (``seed`` picks a sparse capture's directions); an error naming the choices
+        otherwise."""
         builders = {"ubo2014": cls.ubo2014, "rings81": cls.rings81}
-        try:
+        if name in builders:
             return builders[name]()
-        except KeyError:
-            raise SamplingError(
-                f"unknown sampling {name!r}; choose one of {sorted(builders)}"
-            ) from None
+        if name == "sparse":
+            return cls.sparse(SPARSE_DEFAULT_PAIRS, seed)
+        if sampling_kind(name) == "sparse":
+            return cls.sparse(int(name[6:]), seed)
+        raise SamplingError(f"unknown sampling {name!r}; choose one of ubo2014, rings81, "
+                            f"sparse or sparseN (N pairs)")
 
     # ------------------------------------------------------------------ access
     def __len__(self) -> int:
