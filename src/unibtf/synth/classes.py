@@ -31,9 +31,12 @@ import numpy as np
 from .heightfield import fbm, smoothstep, streak_noise, tile_coords, value_noise, worley
 from .surface import MicroSurface
 
-__all__ = ["CLASSES", "GENERATORS", "generate_surface"]
+__all__ = ["CLASSES", "ALL_CLASSES", "CLASS_DESCRIPTIONS", "GENERATORS", "generate_surface"]
 
 CLASSES: tuple[str, ...] = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "fabric")
+"""The seven Bonn classes (the defaults and Table 1)."""
+ALL_CLASSES: tuple[str, ...] = CLASSES
+"""Every class `generate_surface` makes: the Bonn seven first, then the new ones."""
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:

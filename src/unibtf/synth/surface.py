@@ -15,7 +15,18 @@ field), all lobes evaluated against the local normal of the height field:
   with Schlick Fresnel from ``spec_color`` (F0) and Smith masking;
 - coat: an isotropic sharp GGX lobe on a smoothed normal (varnish, glossy finish),
   weight ``coat_weight``, roughness ``coat_alpha``;
-- sheen: a Charlie-style grazing lobe (felt, carpet), ``sheen_color``, ``sheen_rough``.
+- sheen: a Charlie-style grazing lobe (felt, carpet), ``sheen_color``, ``sheen_rough``;
+- flakes / sparkle: ``spec_slope`` tilts the normal that the specular lobe (only) sees,
+  per pixel (metallic flakes under a clear coat, scratches), leaving shadows, masking
+  and the diffuse and coat lobes on the height field's own normal;
+- translucency: a thin sheet (leaf, paper) passes part of the light that falls on it
+  through to every point, shadowed or not: ``translucency`` (per channel) times the
+  plane irradiance ``max(0, l_z)``, leaving diffusely (``/ pi``);
+- ``bounce_map`` scales the interreflection term per pixel; where it is 0 (and there is
+  no subsurface blur) a fully shadowed point renders an exact 0.0 (deep pile, velvet).
+
+Every field after ``alpha_b`` defaults to "off", so a surface that does not set it
+renders exactly as before the field existed.
 """
 
 from __future__ import annotations
@@ -59,6 +70,19 @@ class MicroSurface:
     """Gaussian sigma of that blur in pixels of this grid."""
     bounce: float = 1.0
     """Scale of the one-bounce interreflection term."""
+    spec_slope: np.ndarray | None = None
+    """``(R, R, 2)`` extra height gradient ``(dh/du, dh/dv)`` (tile units per tile unit)
+    added to the height field's for the specular lobe's normal only; None = none."""
+    translucency: np.ndarray | None = None
+    """``(R, R, 3)`` fraction per channel of the plane irradiance ``max(0, l_z)`` that
+    reaches the point through the sheet (shadowed or not) and leaves it diffusely, added
+    as ``translucency * max(0, l_z) / pi`` (under the coat's attenuation); None = opaque."""
+    bounce_map: np.ndarray | None = None
+    """``(R, R)`` per-pixel factor in [0, 1] on the interreflection term (times
+    ``bounce``); None = 1 everywhere."""
+    metallic: bool = False
+    """A hint for other renderers (Mitsuba): the specular lobe is a conductor's (F0 =
+    ``spec_color``, albedo about 0). Our renderer evaluates the same lobes either way."""
     params: dict = field(default_factory=dict)
     """The drawn parameters (JSON-serialisable) for the metadata."""
 
@@ -70,11 +94,13 @@ class MicroSurface:
         r = self.height.shape[0]
         if self.height.shape != (r, r):
             raise ValueError(f"height must be square (R, R), got {self.height.shape}")
-        for name in ("albedo", "spec_color", "sheen_color"):
+        for name in ("albedo", "spec_color", "sheen_color", "translucency"):
             a = getattr(self, name)
             if a is not None and a.shape != (r, r, 3):
                 raise ValueError(f"{name} must have shape ({r}, {r}, 3), got {a.shape}")
-        for name in ("alpha_t", "alpha_b", "tangent_angle", "coat_weight"):
+        for name in ("alpha_t", "alpha_b", "tangent_angle", "coat_weight", "bounce_map"):
             a = getattr(self, name)
             if a is not None and a.shape != (r, r):
                 raise ValueError(f"{name} must have shape ({r}, {r}), got {a.shape}")
+        if self.spec_slope is not None and self.spec_slope.shape != (r, r, 2):
+            raise ValueError(f"spec_slope must have shape ({r}, {r}, 2), got {self.spec_slope.shape}")
