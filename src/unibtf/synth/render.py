@@ -21,6 +21,13 @@ How it is fast (all tensor code, no loop over texels):
   lobe evaluation, batched over (lights of one view, pixels);
 - rendering happens at ``supersample`` times the texel resolution and is box-filtered
   down (antialiasing), then mild multiplicative sensor noise is added.
+
+Exact zeros: a point that is fully shadowed (shadow map 0) gets no direct light and no
+lobe; with no subsurface blur and a zero ``bounce_map`` there it has no indirect light
+either, so it renders 0.0 exactly, and the sensor noise, being multiplicative, keeps it
+0.0 (deep pile, velvet). Optional lobes (``spec_slope`` flakes, ``translucency``) are
+evaluated only when the surface sets them, so a surface that does not renders the same
+bytes as before they existed.
 """
 
 from __future__ import annotations
@@ -239,7 +246,8 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
     if surface.bounce > 0:
         lit = irr[..., None] * surface.albedo[None]  # (Lu, R, R, 3) radiosity / pi * pi
         neigh = gaussian_blur(np.moveaxis(lit, -1, 1), max(1.0, r / 24.0))  # (Lu, 3, R, R)
-        diffuse_irr += surface.bounce * (1.0 - vis)[None, ..., None] * np.moveaxis(neigh, 1, -1)
+        reach = (1.0 - vis) if surface.bounce_map is None else (1.0 - vis) * surface.bounce_map
+        diffuse_irr += surface.bounce * reach[None, ..., None] * np.moveaxis(neigh, 1, -1)
     diffuse_irr = _as_tensor(diffuse_irr).reshape(len(lights_u), p, 3)  # (Lu, P, 3)
 
     # ---- per view: hit points and attributes there ----------------------------------
@@ -260,6 +268,14 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
         smooth = gaussian_blur(surface.height.astype(np.float64), surface.coat_smoothing_px)
         coat_normals = _as_tensor(height_normals(smooth))
     normal_grid = normals.reshape(r, r, 3)
+    spec_normal_grid = None
+    if surface.spec_slope is not None:  # the flakes' normals: extra gradient, spec lobe only
+        nz = normal_grid[..., 2:3]
+        slope = _as_tensor(surface.spec_slope)
+        spec_normal_grid = torch.cat([normal_grid[..., :2] / nz - slope, torch.ones_like(nz)], -1)
+        spec_normal_grid = spec_normal_grid / spec_normal_grid.norm(dim=-1, keepdim=True)
+    trans = grid(surface.translucency)
+    light_z = lights_t[:, 2].clamp_min(0.0)  # (Lu,) plane irradiance of each light
     albedo_grid = albedo.reshape(r, r, 3)
 
     out = np.empty((t_res * t_res, n, 3), np.float32)
@@ -282,13 +298,18 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
         ab = sample_wrapped(alpha_b, c, rw)
         v = torch.as_tensor(views_u[g], dtype=torch.float32)
         ndv = (nh[:, 0] * v[0] + nh[:, 1] * v[1] + nh[:, 2] * v[2]).clamp_min(1e-3)  # (P,)
+        ns, ndv_s = nh, ndv  # the specular lobe's normal (flakes tilt it)
+        if spec_normal_grid is not None:
+            ns = sample_wrapped(spec_normal_grid, c, rw)
+            ns = ns / ns.norm(dim=-1, keepdim=True)
+            ndv_s = (ns[:, 0] * v[0] + ns[:, 1] * v[1] + ns[:, 2] * v[2]).clamp_min(1e-3)
         tdir = bdir = None
         if tangent is not None:
             ang = sample_wrapped(tangent, c, rw)
             tdir = torch.stack([torch.cos(ang), torch.sin(ang), torch.zeros_like(ang)], -1)
-            tdir = tdir - (tdir * nh).sum(-1, keepdim=True) * nh
+            tdir = tdir - (tdir * ns).sum(-1, keepdim=True) * ns
             tdir = tdir / tdir.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            bdir = torch.linalg.cross(nh, tdir)
+            bdir = torch.linalg.cross(ns, tdir)
         if coat_w is not None:
             cw = sample_wrapped(coat_w, c, rw)
             nc = sample_wrapped(coat_normals, c, rw)
@@ -296,8 +317,11 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
             ndv_c = (nc[:, 0] * v[0] + nc[:, 1] * v[1] + nc[:, 2] * v[2]).clamp_min(1e-3)
         if sheen_c is not None:
             shc = sample_wrapped(sheen_c, c, rw)
+        if trans is not None:
+            tr = sample_wrapped(trans, c, rw) / math.pi  # (P, 3)
         idx = near[g]  # (P,)
         nh_c = _components(nh)
+        ns_c = nh_c if ns is nh else _components(ns)
         tdir_c = bdir_c = nc_c = None
         if tdir is not None:
             tdir_c, bdir_c = _components(tdir), _components(bdir)
@@ -316,18 +340,22 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
             w5 = (1.0 - (l * hv).sum(-1).clamp(0.0, 1.0)) ** 5  # (L,) Schlick weight
             ndl = _dot(l, nh_c).clamp_min(0.0)  # (L, P)
             ndh = _dot(hv, nh_c)
+            ndl_s, ndh_s = ndl, ndh
+            if ns is not nh:
+                ndl_s = _dot(l, ns_c).clamp_min(0.0)
+                ndh_s = _dot(hv, ns_c)
             whole = all_lights and len(lid) == len(lights_u)
             sh = (shadow if whole else shadow[lid]).index_select(1, idx)  # (L, P)
             if tdir is not None:
                 th = _dot(hv, tdir_c)
                 bh = _dot(hv, bdir_c)
-                den = th * th / (at * at) + bh * bh / (ab * ab) + ndh * ndh
+                den = th * th / (at * at) + bh * bh / (ab * ab) + ndh_s * ndh_s
                 d = 1.0 / (math.pi * at * ab * den * den)
                 alpha = torch.sqrt(at * ab)
             else:
-                d = _ggx(ndh, at)
+                d = _ggx(ndh_s, at)
                 alpha = at
-            spec = (d * _smith(ndl, ndv, alpha) / (4.0 * ndv)) * (ndh > 0)  # (L, P)
+            spec = (d * _smith(ndl_s, ndv_s, alpha) / (4.0 * ndv_s)) * (ndh_s > 0)  # (L, P)
             fres = f0[None] + (1.0 - f0[None]) * w5[:, None, None]  # (L, P, 3)
             value = spec[..., None] * fres
             base_att = None
@@ -349,6 +377,8 @@ def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
             value *= sh[..., None]
             diff = (diffuse_irr if whole else diffuse_irr[lid]).index_select(1, idx)
             diff *= (alb / math.pi)[None]  # (L, P, 3)
+            if trans is not None:  # light through the sheet: shadowed points glow too
+                diff += light_z[lid][:, None, None] * tr[None]
             if base_att is not None:
                 diff *= base_att[..., None]
             value += diff  # (L, P, 3) on the fine grid
