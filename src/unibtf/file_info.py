@@ -1,8 +1,10 @@
 """describe_file: what any file unibtf reads holds, for ``unibtf info``.
 
 BTF files and folders go to the format readers (`unibtf.formats.describe`); saved
-universal codecs (NAME.safetensors + NAME.json) and latent maps (.exr, .npy,
-.safetensors written by `unibtf.latent_io`) are described here.
+universal codecs (NAME.safetensors + NAME.json), latent maps (.exr, .npy,
+.safetensors written by `unibtf.latent_io`) and training databases (a folder with a
+database.json: materials by class, source and sampling, texels, bytes) are described
+here.
 """
 
 from __future__ import annotations
@@ -15,7 +17,77 @@ import numpy as np
 
 from .errors import BtfFormatError, UnibtfError
 
-__all__ = ["describe_file"]
+__all__ = ["describe_file", "describe_database"]
+
+_PAIRS = {"ubo2014": 22801, "rings81": 6561}
+
+
+def _bytes_on_disk(path: Path) -> int:
+    if path.is_dir():
+        return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    return path.stat().st_size if path.is_file() else 0
+
+
+def _pairs(entry: dict) -> int | None:
+    if "pairs" in entry:
+        return int(entry["pairs"])
+    name = str(entry.get("sampling", ""))
+    if name in _PAIRS:
+        return _PAIRS[name]
+    if name.startswith("sparse") and name[6:].isdigit():
+        return int(name[6:])
+    return None
+
+
+def describe_database(folder: str | os.PathLike) -> dict:
+    """A summary of a training database folder: materials by class (train /
+    validation), by source and by sampling, texel grids, stored values and bytes on disk
+    (a referenced file counts at its own size)."""
+    from collections import Counter
+
+    folder = Path(folder)
+    index = folder / "database.json"
+    try:
+        rows = json.loads(index.read_text())
+        rows = rows.get("materials", rows) if isinstance(rows, dict) else rows
+        if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+            raise ValueError("expected a list of materials")
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise UnibtfError(f"{index}: not a database index ({e})") from None
+    by_class: dict[str, Counter] = {}
+    sources: Counter = Counter()
+    samplings: Counter = Counter()
+    grids: Counter = Counter()
+    total_bytes, values, missing = 0, 0, []
+    for r in rows:
+        c = str(r.get("class", "?"))
+        by_class.setdefault(c, Counter())[str(r.get("split", "?"))] += 1
+        refs = "referenced" in r or r.get("source") == "file"
+        sources[str(r.get("source", "file" if refs else "synth"))] += 1
+        samplings[str(r.get("sampling", f"{r.get('pairs', '?')} pairs"))] += 1
+        h = r.get("height", r.get("texels"))
+        w = r.get("width", r.get("texels"))
+        grids[f"{h} x {w}"] += 1
+        path = Path(str(r.get("file", "")))
+        path = path if path.is_absolute() else folder / path
+        if not path.exists():
+            missing.append(str(r.get("name")))
+        total_bytes += _bytes_on_disk(path)
+        n = _pairs(r)
+        if n is not None and isinstance(h, int) and isinstance(w, int):
+            values += h * w * n * 3
+    classes = {c: f"{sum(k.values())} ({k.get('train', 0)} train, "
+                  f"{k.get('validation', 0)} validation)" for c, k in sorted(by_class.items())}
+    info = {"path": os.fspath(folder), "format": "unibtf training database",
+            "materials": len(rows), "classes": classes,
+            "sources": dict(sorted(sources.items())),
+            "samplings": dict(sorted(samplings.items())),
+            "texel grids": dict(sorted(grids.items())),
+            "values": f"{values:,} RGB values ({values * 2 / 2**30:.2f} GiB as float16)",
+            "bytes on disk": f"{total_bytes:,} ({total_bytes / 2**30:.2f} GiB)"}
+    if missing:
+        info["missing"] = f"{len(missing)} listed material(s) missing, e.g. {missing[0]}"
+    return info
 
 
 def _codec_record(path: Path) -> dict | None:
@@ -35,6 +107,8 @@ def describe_file(path: str | os.PathLike) -> dict:
     from .formats import describe
 
     p = Path(path)
+    if p.is_dir() and (p / "database.json").is_file():
+        return describe_database(p)
     record = _codec_record(p)
     if record is not None:
         t = record.get("training", {})

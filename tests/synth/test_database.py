@@ -90,8 +90,13 @@ def test_load_database_errors_name_the_folder(tmp_path):
 
 
 def test_bad_class_is_a_clear_error(tmp_path):
-    with pytest.raises(UnibtfError, match="unknown material class 'velvet'"):
-        build_database(tmp_path, classes=["velvet"], progress=False)
+    with pytest.raises(UnibtfError, match="unknown material class 'marble'"):
+        build_database(tmp_path, classes=["marble"], progress=False)
+    with pytest.raises(UnibtfError, match="unknown sampling 'dome2'"):
+        build_database(tmp_path, classes=["wood"], samplings=["dome2"], progress=False)
+    with pytest.raises(UnibtfError, match="unknown source"):
+        build_database(tmp_path, classes=["wood"], sources=["blender"], progress=False)
+    assert not (tmp_path / "database.json").exists()
 
 
 def test_cli_make_database(tmp_path, capsys):

@@ -92,7 +92,9 @@ def test_any_sampling_even_unstructured():
 
 
 def test_bad_arguments_are_clear_errors():
-    with pytest.raises(UnibtfError, match="unknown material class 'velvet'"):
-        make_material("velvet")
-    with pytest.raises(UnibtfError, match="1..12"):
-        make_material("wood", index=13)
+    with pytest.raises(UnibtfError, match="unknown material class 'marble'"):
+        make_material("marble")
+    with pytest.raises(UnibtfError, match=">= 1"):
+        make_material("wood", index=0)
+    with pytest.raises(UnibtfError, match="unknown source 'blender'"):
+        make_material("wood", source="blender")

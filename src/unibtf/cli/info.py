@@ -11,14 +11,16 @@ from .command import arg, command
 @command("info")
 class Info:
     """Describe a BTF file or folder (any supported format): format variant, texel grid,
-    sampling, value range and metadata; also saved codecs and latent-map files.
+    sampling, value range and metadata; also saved codecs, latent-map files and training
+    databases (a folder with database.json: classes, sources, samplings, sizes, bytes).
 
     Example: unibtf info data/db/fabric12.h5
+    Example: unibtf info data/db
     """
 
     path: Path = arg(help="BTF file or folder (container .h5, UBO2014 .btf, UBO2003 zip, "
-                          "UTIA folder), a codec (.safetensors/.json) or latent maps "
-                          "(.exr/.npy/.safetensors)", positional=True)
+                          "UTIA folder), a codec (.safetensors/.json), latent maps "
+                          "(.exr/.npy/.safetensors) or a database folder", positional=True)
     json: bool = arg(False, help="print JSON instead of text")
 
     def main(self) -> int:

@@ -9,9 +9,19 @@ from .command import arg, command
 
 @command("make-database")
 class MakeDatabase:
-    """Render the procedural database (7 classes x 12 materials, index 12 = validation)
-    into OUT_DIR: one container per material, database.json, optional contact sheets.
-    Resumes: finished materials are skipped.
+    """Render a procedural BTF database into OUT_DIR: every --classes x --count draws x
+    --source x --sampling material, one file per material, database.json, optional
+    contact sheets (one per material and one per class). Resumes: finished materials
+    are skipped, so a killed or extended build only renders what is missing.
+
+    The default is the 7 Bonn classes x 12 draws at rings81 from our renderer (index 12
+    of each class is the validation split; in general every index divisible by 12 is).
+    --classes all adds conductors, plastics, paints, tiles, rubber, foliage, paper,
+    velvet and mixtures (--list-classes prints them). --source mitsuba path traces the
+    same draws with Mitsuba 3 (stored as UTIA image folders at rings81, UBO2014 DFMF
+    files at ubo2014, containers at sparse); --sampling takes several of ubo2014 (Bonn
+    Dome 1, 22,801 pairs), rings81 (6,561 pairs) and sparse / sparseN (N jittered
+    pairs, a different scan per material) into one database.
 
     With --from PATH..., add your own BTF files instead (UBO2014 .btf, UBO2003/ATRIUM
     zips, UTIA folders, containers; a folder adds every BTF in it): each material's
@@ -23,16 +33,28 @@ class MakeDatabase:
     procedural and measured materials.
 
     Example: unibtf make-database data/db --texels 32 --sampling rings81 --preview
+    Example: unibtf make-database data/big --classes all --count 24 --source all \\
+             --sampling rings81 sparse ubo2014
+    Example: unibtf make-database --list-classes
     Example: unibtf make-database data/bonn --from ~/bonn/*.btf --labels bonn.csv
     """
 
-    out_dir: Path = arg(help="output folder", positional=True)
+    out_dir: Path | None = arg(None, help="output folder", positional=True)
     texels: int = arg(32, help="texel grid side")
-    sampling: str = arg("rings81", help="direction sampling", choices=["rings81", "ubo2014"])
-    preview: bool = arg(False, help="also write previews/{name}.png contact sheets")
-    classes: list[str] = arg(["wood", "wallpaper", "stone", "leather", "felt", "carpet",
-                              "fabric"], help="material classes to build")
-    indices: list[int] = arg(list(range(1, 13)), help="material indices (1..12) to build")
+    sampling: list[str] = arg(["rings81"], help="direction samplings: ubo2014, rings81, "
+                                                "sparse (300 pairs) or sparseN")
+    source: str = arg("synth", help="renderer: synth (ours), mitsuba (Mitsuba 3 path "
+                                    "tracer) or all", choices=["synth", "mitsuba", "all"])
+    preview: bool = arg(False, help="also write previews/{name}.png and "
+                                    "previews/class-{class}.png contact sheets")
+    classes: list[str] = arg(["bonn"], help="material classes to build; 'bonn' = the 7 Bonn "
+                                            "classes, 'all' = every class")
+    count: int = arg(12, help="draws per class (indices 1..COUNT)")
+    indices: list[int] = arg([], help="these material indices (>= 1) instead of 1..COUNT")
+    spp: int = arg(16, help="with --source mitsuba/all: path-tracing samples per texel "
+                            "and pair (its Monte Carlo noise)")
+    list_classes: bool = arg(False, help="print every class with the sources that can make "
+                                         "it, and exit")
     workers: int = arg(0, help="parallel processes (0: one per CPU core)")
     dtype: str = arg("float16", help="stored value type", choices=["float16", "float32"])
     progress: bool = arg(True, help="show a progress bar")
@@ -50,8 +72,14 @@ class MakeDatabase:
         from ..errors import UnibtfError
         from ..output_paths import check_outputs
 
-        for name, value, lo, hi in (("texels", self.texels, 1, 4096),
+        if self.list_classes:
+            return self._list_classes()
+        if self.out_dir is None:
+            raise UnibtfError("give OUT_DIR (or --list-classes)")
+        for name, value, lo, hi in (("texels", self.texels, 4, 4096),
                                     ("workers", self.workers, 0, 256),
+                                    ("count", self.count, 1, 100000),
+                                    ("spp", self.spp, 1, 1 << 16),
                                     ("max-texels", self.max_texels, 1, None)):
             if value < lo or (hi is not None and value > hi):
                 bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
@@ -64,13 +92,11 @@ class MakeDatabase:
         check_outputs([self.out_dir], [*self.from_paths, self.labels])
         out = self.out_dir
         if out.is_dir() and not (out / "database.json").is_file():
-            # a build killed before its index holds only our containers and previews
-            from ..synth import CLASSES, material_name
+            # a build killed before its index holds only our outputs and previews
+            from ..synth.database import is_database_file
 
-            ours = {"previews"} | {f"{material_name(c, i)}.h5" for c in CLASSES
-                                   for i in range(1, 13)}
             foreign = [p.name for p in out.iterdir()
-                       if not p.name.startswith(".") and p.name not in ours]
+                       if not p.name.startswith(".") and not is_database_file(p.name)]
             if foreign:
                 raise UnibtfError(f"{out}: a folder with files but no database.json (e.g. "
                                   f"{sorted(foreign)[0]}), not a unibtf database; choose a "
@@ -79,17 +105,39 @@ class MakeDatabase:
             raise UnibtfError(f"{out}: exists and is not a folder")
         if self.from_paths:
             return self._from_files()
-        from ..sampling import Sampling
         from ..synth import build_database
 
-        paths = build_database(self.out_dir, texels=self.texels,
-                               sampling=Sampling.by_name(self.sampling), classes=self.classes,
-                               indices=self.indices, preview=self.preview,
-                               progress=self.progress, workers=self.workers or None,
-                               dtype=self.dtype)
-        print(f"wrote {len(paths)} materials and {self.out_dir / 'database.json'}")
+        sources = ["synth", "mitsuba"] if self.source == "all" else [self.source]
+        paths = build_database(out, texels=self.texels, samplings=self.sampling,
+                               classes=self._classes(), sources=sources,
+                               indices=self.indices or range(1, self.count + 1),
+                               preview=self.preview, progress=self.progress,
+                               workers=self.workers or None, dtype=self.dtype, spp=self.spp)
+        print(f"wrote {len(paths)} materials and {out / 'database.json'}")
         if self.preview:
-            print(f"contact sheets in {self.out_dir / 'previews'}")
+            print(f"contact sheets in {out / 'previews'}")
+        return 0
+
+    def _classes(self) -> list[str]:
+        from ..synth.classes import ALL_CLASSES, CLASSES
+
+        out: list[str] = []
+        for c in self.classes:
+            for name in {"bonn": CLASSES, "all": ALL_CLASSES}.get(c, (c,)):
+                if name not in out:
+                    out.append(name)
+        return out
+
+    @staticmethod
+    def _list_classes() -> int:
+        from ..synth.classes import ALL_CLASSES, CLASS_DESCRIPTIONS, CLASSES
+        from ..synth.mitsuba_source import MITSUBA_CLASSES
+
+        width = max(len(c) for c in ALL_CLASSES)
+        for c in ALL_CLASSES:
+            sources = "synth" + (",mitsuba" if c in MITSUBA_CLASSES else "")
+            bonn = " (Bonn)" if c in CLASSES else ""
+            print(f"{c:<{width}}  {sources:<13}  {CLASS_DESCRIPTIONS.get(c, '')}{bonn}")
         return 0
 
     def _from_files(self) -> int:
