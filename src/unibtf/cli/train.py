@@ -22,8 +22,16 @@ class Train:
     initialisation; with --recipe finetune (a tenth of cpu's rate, 30 epochs) that adapts
     the model to your own materials (see 'unibtf make-database --from') in minutes.
 
+    --sources / --classes / --samplings train on part of a mixed database (entries'
+    "source", "class" and "sampling"; a sampling by name or kind); --sampling-mix
+    KIND=WEIGHT ... shares each epoch's batches among sampling kinds. A set whose
+    preprocessed values exceed --memory-limit GB is cached once in RUN_DIR/stream_cache.h5
+    and streamed from disk with prefetch: the same batches as in memory.
+
     Example: unibtf train data/db --run-dir runs/cpu_k32 --recipe cpu --model cpu
     --latent-size 32 --minutes 30
+    Example: unibtf train data/big --run-dir runs/mix --sources synth mitsuba --samplings
+    rings81 sparse --sampling-mix rings81=1 sparse=1 --memory-limit 8
     Example: unibtf train data/mine --run-dir runs/adapt --init default --recipe finetune
     """
 
@@ -47,6 +55,19 @@ class Train:
     validation_interval: int | None = arg(None, help="override: validate every this many steps")
     checkpoint_minutes: float | None = arg(None, help="override: checkpoint every this many minutes")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
+    sources: list[str] | None = arg(None, help="train on these sources only: synth, "
+                                               "mitsuba, file (default: all)")
+    classes: list[str] | None = arg(None, help="train on these material classes only "
+                                               "(default: all)")
+    samplings: list[str] | None = arg(None, help="train on these samplings only, by name or "
+                                                 "kind: rings81, ubo2014, sparse, sparse300 "
+                                                 "(default: all)")
+    sampling_mix: list[str] | None = arg(None, help="share of each epoch's batches per "
+                                                    "sampling kind, as KIND=WEIGHT (e.g. "
+                                                    "rings81=3 sparse=1); default: by materials")
+    memory_limit: float | None = arg(None, help="RAM cap in GB for the preprocessed values; "
+                                                "above it training streams from disk "
+                                                "(default: the recipe's, 16)")
     progress: bool = arg(True, help="show a progress bar")
 
     def main(self) -> int:
@@ -66,10 +87,16 @@ class Train:
         overrides = {k: getattr(self, k) for k in
                      ("batch_size", "lr", "validation_interval", "checkpoint_minutes")
                      if getattr(self, k) is not None}
+        if self.memory_limit is not None:
+            overrides["memory_limit_gb"] = self.memory_limit
+        if self.sampling_mix is not None:
+            overrides["sampling_mix"] = _parse_mix(self.sampling_mix)
         codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
                       latent_size=self.latent_size, minutes=self.minutes, epochs=self.epochs,
                       steps=self.steps, resume=self.resume, device=self.device, seed=self.seed,
-                      progress=self.progress, out=self.out, init=self.init, **overrides)
+                      progress=self.progress, out=self.out, init=self.init,
+                      sources=self.sources, classes=self.classes, samplings=self.samplings,
+                      **overrides)
         import os
 
         if int(os.environ.get("RANK", "0")) == 0:
@@ -83,3 +110,20 @@ class Train:
                 print(f"validation MSE x1e4: {rec['final_validation_mse_x1e4']:.3f} "
                       f"({rec['steps']} steps, {rec['train_seconds']:.0f} s)")
         return 0
+
+
+def _parse_mix(items: list[str]) -> tuple[tuple[str, float], ...]:
+    """``["rings81=3", "sparse=1"]`` -> (("rings81", 3.0), ("sparse", 1.0))."""
+    from ..errors import UnibtfError
+
+    out = []
+    for item in items:
+        kind, sep, weight = item.partition("=")
+        try:
+            out.append((kind, float(weight)))
+        except ValueError:
+            sep = ""
+        if not sep or not kind:
+            raise UnibtfError(f"--sampling-mix: expected KIND=WEIGHT (e.g. rings81=3), "
+                              f"got {item!r}")
+    return tuple(out)

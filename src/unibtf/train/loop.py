@@ -206,7 +206,7 @@ def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
           device: str = "cpu", seed: int = 0, progress: bool = True,
           out: str | os.PathLike | None = None,
           init: str | os.PathLike | UniversalCodec | None = None,
-          **overrides) -> UniversalCodec:
+          sources=None, classes=None, samplings=None, **overrides) -> UniversalCodec:
     """Train a universal codec on a database folder; returns the trained codec.
 
     database: a folder with ``database.json`` (train split trains, validation split
@@ -221,13 +221,33 @@ def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
     weights, its configuration (``model`` is then ignored) and its preprocessing (the
     statistics are not refitted), recorded as the parent in the training record. A
     resumed run takes everything from its checkpoint.
+    sources / classes / samplings: train (and validate) on the database entries of these
+    sources (``synth``, ``mitsuba``, ``file``), classes and samplings (names or kinds:
+    ``rings81``, ``ubo2014``, ``sparse``, ``sparse300``) only; None: all. Recorded in the
+    training record (``selection``), with what the selection holds.
     """
     ctx = DistributedContext.from_environment(device)
     try:
+        selection = {"sources": sources, "classes": classes, "samplings": samplings}
         return _train(ctx, database, Path(run_dir), recipe, model, latent_size, minutes,
-                      epochs, steps, resume, device, seed, progress, out, overrides, init)
+                      epochs, steps, resume, device, seed, progress, out, overrides, init,
+                      {k: None if v is None else [str(x) for x in v]
+                       for k, v in selection.items()})
     finally:
         ctx.close()
+
+
+def _recipe_key(fields: dict) -> dict:
+    """A recipe's fields as a resume compares them: the RAM cap left out (it changes
+    where the values are read from, not the batches), a None sampling mix like a
+    recipe written before the field, the mix's pairs as lists."""
+    d = dict(fields)
+    d.pop("memory_limit_gb", None)
+    if d.get("sampling_mix") is None:
+        d.pop("sampling_mix", None)
+    else:
+        d["sampling_mix"] = [[str(k), float(w)] for k, w in d["sampling_mix"]]
+    return d
 
 
 def _check_budget(minutes, epochs, steps, seed) -> None:
@@ -269,7 +289,8 @@ def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
 
 
 def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, steps, resume,
-           device, seed, progress, out, overrides, init=None) -> UniversalCodec:
+           device, seed, progress, out, overrides, init=None, selection=None
+           ) -> UniversalCodec:
     t_wall0 = time.monotonic()
     _check_budget(minutes, epochs, steps, seed)
     _check_device(device)
@@ -293,8 +314,11 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     if resume:
         ckpt = load_checkpoint(ckpt_path)
         mismatch = []
-        if ckpt["recipe"] != rec.to_dict():
+        if _recipe_key(ckpt["recipe"]) != _recipe_key(rec.to_dict()):
             mismatch.append("recipe")
+        if (ckpt.get("selection") or {}) != {k: v for k, v in (selection or {}).items()
+                                             if v is not None}:
+            mismatch.append("selection of sources, classes or samplings")
         if ckpt["config"] != config.to_dict():
             mismatch.append("model config")
         if ckpt["seed"] != int(seed):
@@ -308,10 +332,13 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
 
     # ---- data
     if isinstance(database, TrainingSet):
+        if any(v is not None for v in (selection or {}).values()):
+            raise UnibtfError("sources / classes / samplings select from a database folder, "
+                              "not from a prepared TrainingSet")
         tset = database
         if tset.recipe != rec:
             tset = TrainingSet(tset.train, tset.preprocessing, rec, seed, tset.validation,
-                               tset.database)
+                               tset.database, tset.selection, tset.stream)
         db_label = tset.database or "<in-memory>"
     else:
         from ..preprocess import LogStandardize
@@ -319,7 +346,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         pre = LogStandardize.from_dict(ckpt["preprocessing"], str(ckpt_path)) if ckpt else (
             parent.preprocessing if parent is not None else None)
         tset = TrainingSet.from_database(database, rec, seed, progress=progress and main,
-                                         preprocessing=pre)
+                                         preprocessing=pre, cache_dir=run_dir,
+                                         **(selection or {}))
         db_label = str(Path(database).resolve())
     tset.seed = int(seed)
     tset = tset.to(dev)
@@ -391,7 +419,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
                 "recipe": rec.to_dict(), "recipe_name": recipe_name,
                 "config": config.to_dict(), "model_name": model_name,
                 "preprocessing": tset.preprocessing.to_dict(), "seed": int(seed),
-                "database": db_label, "parent": parent_record}
+                "database": db_label, "parent": parent_record,
+                "selection": {k: v for k, v in (selection or {}).items() if v is not None}}
 
     def run_validation():
         if not main or tset.validation is None:
@@ -424,8 +453,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
         t0 = time.monotonic()
         epoch, index = divmod(step, spe)
         full = tset.batch(step, epoch, index)
-        batch = full.share(ctx.rank, ctx.world_size)
-        group = tset.train.groups[batch.group]
+        group, local = tset.batch_values(step, full)  # streaming: just the batch's rows
+        batch = local.share(ctx.rank, ctx.world_size)
         inputs = step_inputs(group, batch, dev)
         l_pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
         normaliser = len(full) * l_pairs * 3 / ctx.world_size
@@ -485,6 +514,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
             last_ckpt = time.monotonic()
     if bar is not None:
         bar.close()
+    tset.close()  # the stream's loader, if any
 
     codec = objective.codec
     if main:
@@ -504,6 +534,8 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
             "final_train_loss_l1": loss_ema,
             "first_step_loss_l1": first_loss,
             "parent": parent_record,
+            "selection": tset.selection,
+            "stream": tset.stream_stats(),
             "final_validation_l1": mean.get("l1"),
             "final_validation_mse_x1e4": mean.get("mse_x1e4"),
             "validation_mse_x1e4": {k: v["mse_x1e4"] for k, v in final.items()},

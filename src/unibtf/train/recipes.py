@@ -85,6 +85,16 @@ class TrainRecipe:
     (all pairs; capped at the material's texel count)."""
     checkpoint_minutes: float = 5.0
     """Write ``checkpoint.pt`` every this many minutes of training (0: every step)."""
+    memory_limit_gb: float | None = 16.0
+    """RAM cap (GB, 1e9 bytes) for the preprocessed values: a set that needs more is
+    written once to ``RUN_DIR/stream_cache.h5`` and streamed from disk with prefetch
+    (`unibtf.train.stream`; the same batches either way). None: always in memory.
+    16 leaves a 24 GiB machine room for the model, torch and the system."""
+    sampling_mix: tuple[tuple[str, float], ...] | None = None
+    """(sampling kind, weight) pairs (kinds of `unibtf.sampling.sampling_kind`): the
+    share of each epoch's batches drawn from each kind; every kind of the train set
+    must be named (weight 0 leaves it out). None: batches in proportion to the
+    materials (unchanged)."""
 
     def __post_init__(self):
         if self.optimizer not in ("sgd", "adam"):
@@ -115,6 +125,12 @@ class TrainRecipe:
                               f"got {self.checkpoint_minutes}")
         if int(self.warmup_steps) < 0:
             raise UnibtfError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.memory_limit_gb is not None and not (
+                math.isfinite(float(self.memory_limit_gb)) and float(self.memory_limit_gb) > 0):
+            raise UnibtfError(f"memory_limit_gb must be a finite number > 0 or None, "
+                              f"got {self.memory_limit_gb}")
+        if self.sampling_mix is not None:
+            object.__setattr__(self, "sampling_mix", _check_mix(self.sampling_mix))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -123,6 +139,33 @@ class TrainRecipe:
     def from_dict(cls, d: dict, source: str = "<recipe>") -> "TrainRecipe":
         check_known_keys(d, {f.name for f in dataclasses.fields(cls)}, source, "recipe keys")
         return cls(**d)
+
+
+def _check_mix(mix) -> tuple[tuple[str, float], ...]:
+    """``sampling_mix`` as a tuple of (kind, weight) pairs (JSON lists accepted): known
+    kinds, each once, weights finite and >= 0, not all 0."""
+    from ..sampling import SAMPLING_KINDS
+
+    kinds = (*SAMPLING_KINDS, "custom")
+    try:
+        pairs = tuple((str(k), float(w)) for k, w in (mix.items() if isinstance(mix, dict)
+                                                       else mix))
+    except (TypeError, ValueError):
+        raise UnibtfError(f"sampling_mix must be (kind, weight) pairs, got {mix!r:.80}") \
+            from None
+    for k, w in pairs:
+        if k not in kinds:
+            raise UnibtfError(f"sampling_mix: unknown sampling kind {k!r}; choose from "
+                              f"{', '.join(kinds)}")
+        if not (math.isfinite(w) and w >= 0):
+            raise UnibtfError(f"sampling_mix: the weight of {k!r} must be a finite number "
+                              f">= 0, got {w}")
+    names = [k for k, _ in pairs]
+    if len(set(names)) != len(names):
+        raise UnibtfError(f"sampling_mix names a kind twice: {names}")
+    if not pairs or not any(w > 0 for _, w in pairs):
+        raise UnibtfError("sampling_mix needs at least one kind with a weight > 0")
+    return pairs
 
 
 RECIPES: dict[str, tuple[str, TrainRecipe]] = {
