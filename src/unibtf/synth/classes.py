@@ -1,4 +1,6 @@
-"""The seven material classes: class-typical micro-geometry and reflectance, seeded.
+"""The material classes: the seven Bonn classes' generators here, and the registry of all
+(`ALL_CLASSES`, `CLASS_DESCRIPTIONS`, `generate_surface`); the others' generators live in
+`unibtf.synth.more_classes`. Class-typical micro-geometry and reflectance, seeded.
 
 Each generator takes a random generator and a grid resolution R and returns a
 `MicroSurface`. All random draws happen before (and independently of) R, and every
@@ -35,8 +37,11 @@ __all__ = ["CLASSES", "ALL_CLASSES", "CLASS_DESCRIPTIONS", "GENERATORS", "genera
 
 CLASSES: tuple[str, ...] = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "fabric")
 """The seven Bonn classes (the defaults and Table 1)."""
-ALL_CLASSES: tuple[str, ...] = CLASSES
-"""Every class `generate_surface` makes: the Bonn seven first, then the new ones."""
+ALL_CLASSES: tuple[str, ...] = CLASSES + (
+    "metal", "brushed", "stamped", "plastic", "paint", "tiles", "rubber", "leaf", "paper",
+    "velvet", "print", "rust")
+"""Every class `generate_surface` makes: the Bonn seven first, then the others
+(`unibtf.synth.more_classes`). Class names are letters only."""
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
@@ -360,6 +365,26 @@ GENERATORS: dict[str, Callable[[np.random.Generator, int], MicroSurface]] = {
     "felt": _felt, "carpet": _carpet, "fabric": _fabric,
 }
 
+# The other classes live in more_classes, which uses this module's helpers above; the
+# package imports this module first, so importing it here (at the end) is not circular.
+from .more_classes import NEW_DESCRIPTIONS, NEW_GENERATORS  # noqa: E402
+
+GENERATORS.update(NEW_GENERATORS)
+if tuple(GENERATORS) != ALL_CLASSES:
+    raise ImportError(f"unibtf.synth: generators {list(GENERATORS)} do not match ALL_CLASSES")
+
+CLASS_DESCRIPTIONS: dict[str, str] = {
+    "wood": "wood: growth rings with grooved late wood, pores and streaks under varnish",
+    "wallpaper": "wallpaper: an embossed motif printed in two or three inks, sometimes metallic",
+    "stone": "stone: fractal or ridged relief, mottled or speckled, rough, a little subsurface",
+    "leather": "leather: bulging cells between creases under a glossy coat",
+    "felt": "felt: a tangle of fibres, saturated colour, sheen, strong subsurface glow",
+    "carpet": "carpet: jittered tufts with deep gaps (deep self-shadowing), sheen, subsurface",
+    "fabric": "fabric: woven warp and weft (plain, twill or satin), anisotropic highlights",
+    **NEW_DESCRIPTIONS,
+}
+"""One line per class of `ALL_CLASSES`, in its order."""
+
 
 def generate_surface(material_class: str, rng: np.random.Generator, resolution: int) -> MicroSurface:
     """The `MicroSurface` of one random draw of ``material_class`` on an R x R grid."""
@@ -367,5 +392,5 @@ def generate_surface(material_class: str, rng: np.random.Generator, resolution: 
         gen = GENERATORS[material_class]
     except KeyError:
         raise ValueError(f"unknown material class {material_class!r}; choose one of "
-                         f"{list(CLASSES)}") from None
+                         f"{list(ALL_CLASSES)}") from None
     return gen(rng, int(resolution))
