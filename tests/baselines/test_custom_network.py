@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -48,3 +50,38 @@ def test_training_on_one_material_reduces_its_error(random_btf):
     before, after = mse(untrained), mse(net)
     assert after < 0.25 * before, (before, after)
     assert record["texels"] == 30 and record["pairs"] == 169 and record["seconds"] > 0
+
+
+def test_until_converged_stops_on_a_plateau_and_says_so(random_btf):
+    s = random_btf.sampling
+    rng = np.random.default_rng(1)
+    albedo = rng.uniform(0.05, 0.8, size=(6, 5, 1, 3))
+    btf = unibtf.ArrayBtf((albedo * (0.2 + s.light[:, 2])[None, None, :, None]).astype(
+        np.float32), s)
+    pre = LogStandardize.fit([btf.values])
+    cfg = CustomNetworkConfig(batch=8, loss_pairs=64, lr=3e-3, check_every=20, patience=1,
+                              lr_drops=2, plateau_tolerance=0.05, max_steps=4000)
+    assert cfg.steps is None  # the default: until converged
+    _, record = train_custom_network(btf, pre, cfg)
+    assert record["stopped_by"] == "converged"
+    assert 40 <= record["steps"] < 4000 and record["steps"] % 20 == 0
+    # with a cap it cannot reach, it stops at the cap and does not claim convergence
+    _, capped = train_custom_network(btf, pre, replace(cfg, max_steps=40, lr_drops=99))
+    assert capped["steps"] == 40 and capped["stopped_by"] == "steps"
+    # a fixed budget is that many steps, as before
+    _, fixed = train_custom_network(btf, pre, replace(cfg, steps=30))
+    assert fixed["steps"] == 30 and fixed["stopped_by"] == "steps"
+
+
+def test_plateau_rule_drops_the_rate_then_stops():
+    from unibtf.baselines.custom_network import _Plateau
+
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    rule = _Plateau(CustomNetworkConfig(patience=2, lr_drops=2, lr_decay=0.5,
+                                        plateau_tolerance=0.01))
+    assert not rule.check(1.0, opt) and not rule.check(0.5, opt)  # progress
+    assert not rule.check(0.499, opt)  # < 1 %: stale once
+    assert not rule.check(0.499, opt) and opt.param_groups[0]["lr"] == 0.5  # first drop
+    assert not rule.check(0.3, opt)  # progress resets
+    assert not rule.check(0.3, opt)
+    assert rule.check(0.3, opt)  # second drop: converged

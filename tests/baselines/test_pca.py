@@ -54,3 +54,19 @@ def test_material_pca_works_in_the_preprocessed_space(random_btf):
     np.testing.assert_allclose(m.reconstruct(m.project(y)), y, atol=1e-4)
     sub = fit_material_pca(random_btf, pre, 3, fit_texels=10, seed=0)
     assert sub.components == 3 and sub.mean.shape == (169 * 3,)
+
+
+def test_total400_budget_amortises_the_basis_over_a_full_size_material():
+    from unibtf.baselines.pca import BUDGETS, components_for_budget
+
+    assert "total400" in BUDGETS
+    # the figures: k = 32 -> 28 components at rings81, 22 at Dome 1
+    assert components_for_budget("total400", 32, 1024, 3 * 6561) == 28
+    assert components_for_budget("total400", 32, 1024, 3 * 22801) == 22
+    # independent of the evaluated material's own size, unlike "total"
+    assert components_for_budget("total400", 32, 16, 3 * 6561) == 28
+    assert components_for_budget("total", 32, 16, 3 * 6561) is None
+    for k in (8, 16, 64, 128):
+        q = components_for_budget("total400", k, 1024, 3 * 6561)
+        # 400 x 400 x q + q x dims <= 400 x 400 x k < 400 x 400 x (q + 1) + (q + 1) x dims
+        assert 160000 * q + q * 3 * 6561 <= 160000 * k < 160000 * (q + 1) + (q + 1) * 3 * 6561

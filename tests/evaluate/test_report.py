@@ -23,7 +23,8 @@ def test_evaluation_table_has_every_row_and_column(tmp_path, two_materials, rand
     r = evaluate_materials(two_materials, random_codecs, tmp_path, _config(), log=lambda s: None)
     expected_rows = ["Custom network [RJGW19] (8)", "Universal (8)", "Universal (32)",
                      "PCA per-texel storage (8)", "PCA per-texel storage (32)",
-                     "PCA total storage (8)", "PCA total storage (32)"]
+                     "PCA total storage (8)", "PCA total storage (32)",
+                     "PCA total storage at 400 x 400 (8)", "PCA total storage at 400 x 400 (32)"]
     assert list(dict.fromkeys(x["method"] for x in r.records)) == expected_rows
     assert r.materials == ["alpha12", "beta12"]
     md = r.paths["table_md"].read_text()
@@ -41,6 +42,11 @@ def test_evaluation_table_has_every_row_and_column(tmp_path, two_materials, rand
     assert by[("PCA total storage (8)", "alpha12")]["components"] == 0
     # total storage at k = 32: q = (120*32 - 507) // (120 + 507) = 5 components
     assert by[("PCA total storage (32)", "alpha12")]["components"] == 5
+    # at 400 x 400 texels of this sampling (169 pairs): floor(k 160000 / (160000 + 507))
+    assert by[("PCA total storage at 400 x 400 (32)", "alpha12")]["components"] == 31
+    assert by[("PCA total storage at 400 x 400 (8)", "alpha12")]["components"] == 7
+    # the caption states the custom network's training (here a 5-step budget)
+    assert "alpha12 5 steps" in md and "(budget, not converged)" in md
     # per-texel PCA keeps more components than total storage, so it is at least as good
     assert by[("PCA per-texel storage (32)", "alpha12")]["mse_x1e4"] <= \
         by[("PCA total storage (32)", "alpha12")]["mse_x1e4"] + 1e-9

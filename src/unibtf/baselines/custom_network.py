@@ -8,14 +8,17 @@ Decoder: the same design as the universal model's (`unibtf.model.decoder.Decoder
 latent + s(light) + s(view) -> 4 x 106 ReLU -> RGB), so the decoding budget is equal.
 
 Training: on that material alone, L2 loss on preprocessed values (as Rainer et al.),
-Adam with a cosine learning-rate decay, a fixed number of steps; per step a batch of
-texels is encoded from all its pairs and the loss is taken on a fresh random subset of
-pairs (``loss_pairs``), the CPU economy that makes a per-material training take about
-a minute on 2 cores (the step count is the budget; `CustomNetworkConfig`).
+Adam; per step a batch of texels is encoded from all its pairs and the loss is taken on
+a fresh random subset of pairs (``loss_pairs``). By default until converged (the rate
+drops on each plateau of the loss; a fair baseline, not a fixed budget); with a fixed
+``steps`` a cosine decay over them instead (500 steps: about a minute on 2 cores).
+The record states the steps taken, why it stopped and its seconds
+(`CustomNetworkConfig`).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -54,8 +57,24 @@ class CustomNetworkConfig:
     """Decoder hidden width (the universal model's)."""
     decoder_layers: int = 4
     """Decoder hidden layers (the universal model's)."""
-    steps: int = 500
-    """Training steps: the budget (about a minute on 2 cores at rings81)."""
+    steps: int | None = None
+    """Training steps with a cosine schedule (500: about a minute on 2 cores at rings81);
+    None: train until converged (the fair baseline): constant rate, multiplied by
+    ``lr_decay`` whenever the mean loss of the last ``check_every`` steps has not
+    improved on the best by ``plateau_tolerance`` (relative) for ``patience`` checks,
+    stopping after ``lr_drops`` such drops or at ``max_steps``."""
+    max_steps: int = 10000
+    """Cap of a run until convergence."""
+    check_every: int = 250
+    """Steps per convergence check (the loss is averaged over them)."""
+    plateau_tolerance: float = 0.01
+    """Smallest relative improvement of the averaged loss that counts as progress."""
+    patience: int = 2
+    """Checks without progress before the rate drops."""
+    lr_decay: float = 0.3
+    """Factor of each rate drop."""
+    lr_drops: int = 3
+    """Rate drops after which a run until convergence stops (converged)."""
     batch: int = 32
     """Texels per step."""
     loss_pairs: int = 128
@@ -147,34 +166,77 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
     dirs_l = torch.as_tensor(stereographic(btf.sampling.light), dtype=torch.float32)  # [n, 2]
     dirs_v = torch.as_tensor(stereographic(btf.sampling.view), dtype=torch.float32)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, c.steps),
-                                                       eta_min=0.05 * c.lr)
+    converge = c.steps is None
+    total = c.max_steps if converge else int(c.steps)
+    sched = None if converge else torch.optim.lr_scheduler.CosineAnnealingLR(
+        opt, T_max=max(1, total), eta_min=0.05 * c.lr)
     loss_pairs = min(c.loss_pairs, n)
     t0 = time.perf_counter()
-    losses = []
-    steps = range(c.steps)
+    losses: list[float] = []
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        steps = tqdm(steps, desc=f"custom network {btf.name or ''}".strip(), unit="step")
+        bar = tqdm(total=total, desc=f"custom network {btf.name or ''}".strip(), unit="step")
     net.train()
     threads_before = torch.get_num_threads()
     if c.train_threads:
         torch.set_num_threads(int(c.train_threads))
+    plateau = _Plateau(c) if converge else None
+    stopped_by = "steps"
     try:
-        _train_steps(net, opt, sched, steps, y_all, dirs_l, dirs_v, c, gen, loss_pairs, losses)
+        while len(losses) < total:
+            chunk = min(c.check_every if converge else total, total - len(losses))
+            _train_steps(net, opt, sched, range(chunk), y_all, dirs_l, dirs_v, c, gen,
+                         loss_pairs, losses)
+            if bar is not None:
+                bar.update(chunk)
+            if plateau is not None and plateau.check(float(np.mean(losses[-chunk:])), opt):
+                stopped_by = "converged"
+                break
     finally:
         torch.set_num_threads(threads_before)
+        if bar is not None:
+            bar.close()
     net.eval()
     record = {
         "config": c.to_dict(),
         "material": btf.name,
         "texels": int(t_count),
         "pairs": int(n),
+        "steps": len(losses),
+        "stopped_by": stopped_by if converge else "steps",
         "seconds": round(time.perf_counter() - t0, 2),
         "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
     }
     return net, record
+
+
+class _Plateau:
+    """The until-convergence rule of `CustomNetworkConfig` (rate drops on plateaus)."""
+
+    def __init__(self, c: CustomNetworkConfig):
+        self.c = c
+        self.best = math.inf
+        self.stale = 0
+        self.drops = 0
+
+    def check(self, loss: float, opt) -> bool:
+        """Record one check's mean loss; True when converged."""
+        if loss < self.best * (1.0 - self.c.plateau_tolerance):
+            self.best, self.stale = loss, 0
+            return False
+        self.best = min(self.best, loss)
+        self.stale += 1
+        if self.stale < self.c.patience:
+            return False
+        self.stale = 0
+        self.drops += 1
+        if self.drops >= self.c.lr_drops:
+            return True
+        for group in opt.param_groups:
+            group["lr"] *= self.c.lr_decay
+        return False
 
 
 def _train_steps(net, opt, sched, steps, y_all, dirs_l, dirs_v, c, gen, loss_pairs, losses):
@@ -193,5 +255,6 @@ def _train_steps(net, opt, sched, steps, y_all, dirs_l, dirs_v, c, gen, loss_pai
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        sched.step()
+        if sched is not None:
+            sched.step()
         losses.append(float(loss.detach()))

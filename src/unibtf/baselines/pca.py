@@ -27,7 +27,13 @@ from ..errors import UnibtfError
 __all__ = ["PcaModel", "fit_pca", "total_storage_components", "components_for_budget",
            "fit_material_pca", "BUDGETS"]
 
-BUDGETS = ("per_texel", "total")
+BUDGETS = ("per_texel", "total", "total400")
+"""PCA storage budgets: k floats per texel (``per_texel``); all of the material's floats
+(coefficients, basis and mean) within H x W x k (``total``); and the same for a
+400 x 400 material of this sampling (``total400``): the basis amortised over 160,000
+texels, as on a real Bonn / UTIA scan, whatever size the evaluated material has."""
+REFERENCE_TEXELS = 400 * 400
+"""Texels of a full-size measured material (the ``total400`` budget)."""
 
 
 @dataclass
@@ -98,11 +104,15 @@ def total_storage_components(texels: int, dims: int, latent_size: int) -> int | 
 
 
 def components_for_budget(budget: str, latent_size: int, texels: int, dims: int) -> int | None:
-    """q for ``budget`` (``per_texel`` or ``total``) at latent size k."""
+    """q for ``budget`` (``per_texel``, ``total`` or ``total400``, see `BUDGETS`) at latent
+    size k; ``total400`` is ``floor(k * 160,000 / (160,000 + dims))`` (dims = 3 n): 28
+    components at k = 32 for rings81, 22 for Dome 1."""
     if budget == "per_texel":
         return int(latent_size)
     if budget == "total":
         return total_storage_components(texels, dims, latent_size)
+    if budget == "total400":
+        return int(latent_size) * REFERENCE_TEXELS // (REFERENCE_TEXELS + int(dims))
     raise UnibtfError(f"unknown PCA budget {budget!r}; choose one of {BUDGETS}")
 
 

@@ -33,7 +33,8 @@ class Evaluate:
     output: Path = arg(Path("eval_out"), help="output folder", short="-o")
     quick: bool = arg(False, help="small, fast run (64 texels x 512 pairs, 30 custom steps)")
     custom: bool = arg(True, help="train and score the custom network")
-    custom_steps: int | None = arg(None, help="custom-network training steps (default 500)")
+    custom_steps: int | None = arg(None, help="custom-network training steps, cosine schedule "
+                                                "(default: until converged, at most 10,000)")
     eval_pairs: int | None = arg(None, help="score a seeded random subset of this many measured "
                                             "pairs per texel (default 1024; 0 = all pairs)")
     max_texels: int | None = arg(None, help="score at most this many texels per material "

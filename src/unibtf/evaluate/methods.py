@@ -4,7 +4,8 @@ reconstructs any texels at any of its measured pairs in the table's preprocessed
 - `UniversalMethod`: a trained `UniversalCodec` (the material is unseen): `encode_btf`
   from all pairs, `decode_at_pairs`.
 - `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material.
-- `PcaMethod`: per-material PCA at a budget (``per_texel`` or ``total``); the PCA rows
+- `PcaMethod`: per-material PCA at a budget (``per_texel``, ``total`` or ``total400``,
+  `unibtf.baselines.pca.BUDGETS`); the PCA rows
   of one material share one fit (`MaterialPca`: q_max components; coefficient j does not
   depend on how many are kept, so each row keeps the first q).
 
@@ -144,7 +145,8 @@ class PcaMethod:
     def __init__(self, budget: str, latent_size: int):
         self.budget = budget
         self.latent_size = int(latent_size)
-        name = {"per_texel": "PCA per-texel storage", "total": "PCA total storage"}[budget]
+        name = {"per_texel": "PCA per-texel storage", "total": "PCA total storage",
+                "total400": "PCA total storage at 400 x 400"}[budget]
         self.label = f"{name} ({self.latent_size})"
         self.family = f"pca_{budget}"
         self.components: int | None = None

@@ -88,6 +88,15 @@ class EvaluationConfig:
         return d
 
 
+def custom_training_summary(trainings: dict[str, dict]) -> str:
+    """One sentence: how long the custom network trained on each material, and why it
+    stopped (converged or its step budget)."""
+    parts = [f"{name} {t.get('steps', '?')} steps / {t.get('seconds', 0):.0f} s"
+             f"{'' if t.get('stopped_by') == 'converged' else ' (budget, not converged)'}"
+             for name, t in trainings.items()]
+    return "Custom network trained on each material: " + ", ".join(parts) + "."
+
+
 def quick_config() -> EvaluationConfig:
     """A small, fast configuration for tests and smoke runs (numbers are indicative only)."""
     return EvaluationConfig(max_eval_texels=64, eval_pairs=512,
@@ -310,6 +319,8 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
                f"{records[0]['eval_texels']} texels x {records[0]['eval_pairs']} pairs per "
                f"material (first material). Reference preprocessing: "
                f"eps={reference.eps:g}, mu={reference.mu:.4f}, sigma={reference.sigma:.4f}.")
+    if trainings:
+        caption += " " + custom_training_summary(trainings)
     md, csv_path = write_tables(out, records, names, caption)
     paths = {"table_md": md, "table_csv": csv_path}
     if fig7:
