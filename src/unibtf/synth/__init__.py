@@ -8,11 +8,12 @@ sheen and sharp coat lobes, HDR values and mild sensor noise. Values are linear
 radiance for unit irradiance (see `unibtf.synth.render`).
 """
 
-from .classes import CLASSES, generate_surface
+from .classes import ALL_CLASSES, CLASS_DESCRIPTIONS, CLASSES, generate_surface
 from .database import build_database, load_database
 from .material import make_material, material_name, material_seed
 from .render import render_surface
 from .surface import MicroSurface
 
-__all__ = ["CLASSES", "make_material", "build_database", "load_database", "material_name",
-           "material_seed", "generate_surface", "render_surface", "MicroSurface"]
+__all__ = ["CLASSES", "ALL_CLASSES", "CLASS_DESCRIPTIONS", "make_material", "build_database",
+           "load_database", "material_name", "material_seed", "generate_surface", "render_surface",
+           "MicroSurface"]
