@@ -329,18 +329,20 @@ def _leaf(rng: np.random.Generator, r: int) -> MicroSurface:
         "autumn": autumn,
         "areoles": int(rng.integers(3, 8)),
         "vein_width": float(rng.uniform(0.03, 0.09)),
-        "vein_height": float(rng.uniform(0.002, 0.006)),
+        "vein_height": float(rng.uniform(0.003, 0.01)),
+        "undulation": float(rng.uniform(0.015, 0.05)),
+        "pucker": float(rng.uniform(0.3, 1.0)),
         "midribs": int(rng.integers(1, 3)),
         "alpha": float(rng.uniform(0.15, 0.45)),
         "wax": float(rng.uniform(0.0, 0.6)),
-        "translucency": float(rng.uniform(0.2, 0.5)),
+        "translucency": float(rng.uniform(0.6, 1.2)),
         "sss_weight": float(rng.uniform(0.3, 0.6)),
     }
     hue = (0.0, 0.12) if autumn else (0.17, 0.36)
     blade = _colour(rng, hue, (0.5, 0.95), (0.2, 0.6))
     vein_c = np.clip(blade * rng.uniform(1.1, 1.6) + 0.02 * rng.uniform(0, 1, 3), 0, 1)
-    # light through a leaf is yellower and brighter than its reflection
-    through = np.clip(blade / max(float(blade.max()), 1e-3) * np.array([1.0, 1.0, 0.3]) + 0.05, 0, 1)
+    # a leaf transmits about as much as it reflects, a little yellower
+    through = np.clip(blade * np.array([1.15, 1.05, 0.6]), 0, 1)
     p["blade_rgb"] = blade.round(4).tolist()
     u, v = tile_coords(r)
     f1, f2, _ = worley(u, v, p["areoles"], rng)
@@ -351,7 +353,9 @@ def _leaf(rng: np.random.Generator, r: int) -> MicroSurface:
     veins = np.maximum(0.5 * minor, major)
     bulge = smoothstep(0.0, 0.5, f2 - f1)
     cells = fbm(u, v, 24, 2, rng)
-    height = p["vein_height"] * veins + 0.3 * p["vein_height"] * bulge + 0.0003 * cells
+    wave = fbm(u, v, 2, 2, rng)  # the blade is not flat: it bulges and curls
+    height = p["vein_height"] * (veins + p["pucker"] * bulge) + 0.0003 * cells \
+        + p["undulation"] * wave
     albedo = _mix(blade, vein_c, veins) * (1 + 0.08 * cells)[..., None]
     trans = p["translucency"] * through[None, None] * (1 - 0.6 * veins)[..., None]
     coat = p["wax"] * (1 - 0.5 * veins) if p["wax"] > 0.2 else None
@@ -368,7 +372,8 @@ def _paper(rng: np.random.Generator, r: int) -> MicroSurface:
         "fibre_layers": int(rng.integers(4, 8)),
         "fibre_freq": int(rng.integers(24, 64)),
         "fibre_depth": float(rng.uniform(0.0005, 0.002)),
-        "crumple": float(rng.uniform(0.0, 0.012)) if rng.random() < 0.4 else 0.0,
+        "crumple": float(rng.uniform(0.01, 0.05)) if rng.random() < 0.6 else 0.0,
+        "sag": float(rng.uniform(0.003, 0.015)),
         "laid": bool(rng.random() < 0.3),
         "alpha": float(rng.uniform(0.55, 0.9)),
         "translucency": float(rng.uniform(0.1, 0.3)),
@@ -385,8 +390,9 @@ def _paper(rng: np.random.Generator, r: int) -> MicroSurface:
     p["rgb"] = col.round(4).tolist()
     u, v = tile_coords(r)
     fib, _ = _fibre_field(u, v, rng, p["fibre_layers"], 3, p["fibre_freq"])
-    crumple = fbm(u, v, 2, 4, rng, gain=0.6)
-    height = p["fibre_depth"] * fib + p["crumple"] * crumple
+    crumple = 1 - 2 * np.abs(fbm(u, v, 2, 4, rng, gain=0.6))  # ridged: creases and folds
+    sag = fbm(u, v, 1, 2, rng)
+    height = p["fibre_depth"] * fib + p["crumple"] * crumple + p["sag"] * sag
     albedo = col[None, None] * (0.92 + 0.08 * fib)[..., None]
     thick = np.ones((r, r))
     if p["laid"]:  # laid lines: thinner lines let more light through
@@ -441,30 +447,34 @@ def _print(rng: np.random.Generator, r: int) -> MicroSurface:
     p = dict(base.params)
     p.update({
         "motif": str(rng.choice(["dots", "stripes", "checks", "blobs"])),
-        "print_repeat": int(rng.integers(1, 5)),
+        "print_repeat": int(rng.integers(1, 4)),
         "inks": int(rng.integers(1, 4)),
         "coverage": float(rng.uniform(0.25, 0.6)),
         "bleed": float(rng.uniform(0.02, 0.08)),
     })
-    inks = [_colour(rng, (0.0, 1.0), (0.5, 1.0), (0.1, 0.8)) for _ in range(3)]
+    # inks contrast with the cloth: dark on a light cloth, light on a dark one
+    light_cloth = float(np.mean(p["warp_rgb"])) > 0.12
+    val = (0.05, 0.35) if light_cloth else (0.55, 0.95)
+    inks = [_colour(rng, (0.0, 1.0), (0.5, 1.0), val) for _ in range(3)]
     p["ink_rgb"] = [c.round(4).tolist() for c in inks[:p["inks"]]]
     u, v = tile_coords(r)
     k = p["print_repeat"]
     b = p["bleed"]
+    # motifs at the scale of the tile (1..3 repeats), coarser than the weave
     if p["motif"] == "dots":
-        d = np.hypot(np.mod(2 * k * u, 1.0) - 0.5, np.mod(2 * k * v + 0.5 * np.floor(2 * k * u), 1.0) - 0.5)
+        d = np.hypot(np.mod(k * u, 1.0) - 0.5, np.mod(k * v + 0.5 * np.floor(k * u), 1.0) - 0.5)
         field = 1 - d / (0.5 * math.sqrt(p["coverage"]) + 1e-6)
-        which = np.mod(np.floor(2 * k * u), p["inks"])
+        which = np.mod(np.floor(k * u), p["inks"])
     elif p["motif"] == "stripes":
-        s = np.mod(2 * k * u, 1.0)
+        s = np.mod(k * u, 1.0)
         field = p["coverage"] - s
-        which = np.mod(np.floor(2 * k * u), p["inks"])
+        which = np.mod(np.floor(k * u), p["inks"])
     elif p["motif"] == "checks":
-        su, sv = np.mod(2 * k * u, 1.0) < math.sqrt(p["coverage"]), np.mod(2 * k * v, 1.0) < 0.5
+        su, sv = np.mod(k * u, 1.0) < math.sqrt(p["coverage"]), np.mod(k * v, 1.0) < 0.5
         field = np.where(su ^ sv, 1.0, -1.0)
-        which = np.mod(np.floor(2 * k * v), p["inks"])
+        which = np.mod(np.floor(k * v), p["inks"])
     else:  # blobs: a thresholded noise
-        field = fbm(u, v, 2 * k, 3, rng) - 0.5 * (1 - 2 * p["coverage"])
+        field = fbm(u, v, k + 1, 3, rng) - 0.5 * (1 - 2 * p["coverage"])
         which = np.mod(np.floor(3 * (fbm(u, v, k, 2, rng) + 1)), p["inks"])
     mask = smoothstep(-b, b, field)
     ink = np.zeros((r, r, 3))
