@@ -369,6 +369,25 @@ class MaterialSet:
         return cls(names, classes, group_of, row_of, groups), preprocessing
 
 
+class _MaterialFile:
+    """A material file's layout (size, name, class, sampling), read once and closed; its
+    values are read by opening it again (`_stored_values`). A database of thousands of
+    materials thus holds no open file (each costs ~1-3 MB of HDF5 caches once read) and
+    one `Sampling` per distinct sampling (``samplings``: fingerprint -> shared object)."""
+
+    def __init__(self, path: Path, samplings: dict):
+        from ..formats import open as open_btf
+
+        self.path = path
+        with open_btf(path) as b:  # any reader's format
+            self.height, self.width = b.height, b.width
+            self.name, self.material_class = b.name, b.material_class
+            self.sampling = samplings.setdefault(b.sampling.fingerprint(), b.sampling)
+
+    def close(self) -> None:
+        pass
+
+
 def _where(btf) -> str:
     path = getattr(btf, "path", None)
     return str(path) if path is not None else type(btf).__name__
@@ -392,6 +411,11 @@ def _stored_values(btf, flat: np.ndarray | None = None) -> np.ndarray:
     texels at flat indices ``flat``, read in chunks of about 16 MB."""
     from ..formats.container import ContainerBtf
 
+    if isinstance(btf, _MaterialFile):
+        from ..formats import open as open_btf
+
+        with open_btf(btf.path) as b:
+            return _stored_values(b, flat)  # a fresh array: the file may close
     n = len(btf.sampling)
     if flat is not None:
         out = np.empty((len(flat), n, 3), np.float32)
@@ -562,6 +586,14 @@ def _streamed_sets(train_e, val_e, train_btfs, val_btfs, preprocessing, cache_di
     return train, validation, pre, info
 
 
+def _add_loader_counts(done: dict, loader) -> dict:
+    """``done`` plus a `BatchPrefetcher`'s steps read and waits."""
+    return {"steps_read": done["steps_read"] + loader.steps,
+            "first_wait_s": done["first_wait_s"] + loader.first_wait_seconds,
+            "steady_wait_s": done["steady_wait_s"] + loader.wait_seconds,
+            "steady_waits": done["steady_waits"] + loader.waits}
+
+
 def _chunk_budget(recipe: TrainRecipe) -> int:
     """Bytes the cache build's standardisation chunks may use: a quarter of the cap."""
     limit = recipe.memory_limit_gb
@@ -589,6 +621,8 @@ class TrainingSet:
         """Where the set streams from ({"cache", "bytes", "reused", ...}); None: in memory."""
         self._plans: dict[int, list[tuple[int, torch.Tensor]]] = {}
         self._prefetcher = None
+        self._stream_done = {"steps_read": 0, "first_wait_s": 0.0, "steady_wait_s": 0.0,
+                             "steady_waits": 0}
         self._tempdir = None  # a temporary stream cache folder (removed with the last set)
         if recipe.sampling_mix is not None:
             check_sampling_mix(recipe.sampling_mix,
@@ -624,15 +658,15 @@ class TrainingSet:
                      "samplings": None if samplings is None else list(samplings),
                      **selection_summary(entries)}
 
-        def open_all(es):
-            from ..formats import open as open_btf
+        samplings_seen: dict[str, Sampling] = {}
 
+        def open_all(es):
             out = []
             for e in es:
                 if not e.path.exists():
                     raise UnibtfError(f"{e.path}: material {e.name!r} listed in "
                                       f"database.json is missing")
-                out.append(open_btf(e.path))  # lazy: nothing read yet; any reader's format
+                out.append(_MaterialFile(e.path, samplings_seen))  # layout only, closed
             return out
 
         train_btfs = open_all(train_e)
@@ -804,17 +838,19 @@ class TrainingSet:
         """The stream's figures so far (cache, bytes, queue depth, waits); None in memory."""
         if self.stream is None:
             return None
+        done = dict(self._stream_done)
         p = self._prefetcher
+        if p is not None:
+            done = _add_loader_counts(done, p)
         return {**self.stream, "queue_depth": self.prefetch_depth(),
-                "steps_read": 0 if p is None else p.steps,
-                "first_wait_s": None if p is None else round(p.first_wait_seconds, 4),
-                "steady_wait_s": None if p is None else round(p.wait_seconds, 4),
-                "steady_waits": None if p is None else p.waits}
+                **{k: round(v, 4) if isinstance(v, float) else v for k, v in done.items()}}
 
     def close(self) -> None:
-        """Stop the background loader (a later `batch_values` starts a new one)."""
+        """Stop the background loader (a later `batch_values` starts a new one); its
+        counts stay in `stream_stats`."""
         if self._prefetcher is not None:
             self._prefetcher.close()
+            self._stream_done = _add_loader_counts(self._stream_done, self._prefetcher)
             self._prefetcher = None
 
     # -------------------------------------------------------------- validation
