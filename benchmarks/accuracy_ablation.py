@@ -12,6 +12,17 @@ machine's default decoder path), because a renderer pays for every neuron.
         --variant baseline --minutes 12
     python benchmarks/accuracy_ablation.py --out out/ablation --report   # the table
 
+Equal *CPU* time (``--cpu-minutes``, the second round's protocol): ``--minutes`` is the
+trainer's wall-clock budget, which a machine shared with other jobs turns into fewer
+steps. With ``--cpu-minutes B`` each variant first calibrates its process CPU seconds
+per step (a run of `CALIBRATION_WARMUP` steps and one of `CALIBRATION_WARMUP` +
+`CALIBRATION_STEPS`, both without validation, 1 thread: their difference over
+`CALIBRATION_STEPS`), then trains ``steps = B * 60 / (CPU s per step)`` steps with
+``train(..., steps=N)`` (the cosine schedule then spans exactly those steps):
+
+    OMP_NUM_THREADS=1 python benchmarks/accuracy_ablation.py --db data/db \
+        --out out/ablation_cpu --variant fourier4 --cpu-minutes 8
+
 Variants (``--list`` prints them): `VARIANTS` change the architecture, `RECIPE_VARIANTS`
 the recipe.
 """
@@ -31,12 +42,19 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "m800": ("angular width m = 800 (the paper's encoder) with the cpu decoder",
              {"angular_width": 800}),
     "narrow": ("decoder 4 x 64", {"decoder_hidden": 64}),
+    "fourier4": ("directions as s(l), s(v) + sin/cos at 4 octaves (36 inputs)",
+                 {"direction_encoding": "fourier", "direction_frequencies": 4}),
+    "fourier8": ("directions as s(l), s(v) + sin/cos at 8 octaves (68 inputs)",
+                 {"direction_encoding": "fourier", "direction_frequencies": 8}),
+    "half4": ("fourier4 of s(l), s(v), s(half), s(difference) (72 inputs)",
+              {"direction_encoding": "half", "direction_frequencies": 4}),
 }
 """Architecture variants: `CodecConfig` fields changed from the ``cpu`` preset."""
 
 RECIPE_VARIANTS: dict[str, tuple[str, dict]] = {
     "loss1024": ("loss on 1,024 pairs per ABRDF (4x the recipe's 256)", {"loss_pairs": 1024}),
     "lr5e-3": ("peak learning rate 5e-3 (the recipe's 2e-3)", {"lr": 5e-3}),
+    "l2": ("squared-error loss (the metric's; the recipe's is L1)", {"loss": "l2"}),
 }
 """Recipe variants: `TrainRecipe` fields changed from the ``cpu`` recipe, shipped model."""
 
@@ -57,6 +75,103 @@ def decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -> floa
         codec.decode(z, d, d)
         times.append(time.perf_counter() - t0)
     return batch / statistics.median(times)
+
+
+CALIBRATION_WARMUP = 10
+"""Steps of the first calibration run (paid by both runs, so cancelled)."""
+CALIBRATION_STEPS = 40
+"""Extra steps of the second calibration run: the steps timed."""
+
+
+def torch_decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -> float:
+    """Median decoder evaluations per second at ``batch`` rows on the torch fast path
+    (preprocessed values: the decoder alone, every encoding; `Decoder._forward_fast` with
+    ``native=False``)."""
+    import statistics
+
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(batch, codec.latent_size, generator=g) * 0.05
+    s = torch.rand(batch, 4, generator=g) * 1.2 - 0.6
+    dec = codec.decoder
+    with torch.inference_mode():
+        dec._forward_fast(z[:1024], s[:1024, :2], s[:1024, 2:], native=False)  # warm-up
+        times = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            dec._forward_fast(z, s[:, :2], s[:, 2:], native=False)
+            times.append(time.perf_counter() - t0)
+    return batch / statistics.median(times)
+
+
+def _variant_setup(name: str):
+    """(CodecConfig, recipe overrides, description) of a variant."""
+    from unibtf.model import model_preset
+    from unibtf.model.codec import CodecConfig
+
+    base = model_preset("cpu", 32)
+    arch, overrides = (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    config = CodecConfig(**{**base.to_dict(), **arch})
+    return config, overrides, (VARIANTS.get(name) or RECIPE_VARIANTS[name])[0]
+
+
+def calibrate_cpu_per_step(tset, config, overrides: dict, seed: int, scratch: Path) -> float:
+    """Process CPU seconds per training step of this variant (module docstring)."""
+    from unibtf.train import train
+
+    quiet = {"validation_interval": 10 ** 9, "final_validation_texels": 1,
+             "checkpoint_minutes": 1e6}
+    cpu = []
+    for steps in (CALIBRATION_WARMUP, CALIBRATION_WARMUP + CALIBRATION_STEPS):
+        t0 = time.process_time()
+        train(tset, scratch / f"calibrate{steps}", recipe="cpu", model=config, steps=steps,
+              seed=seed, progress=False, **{**overrides, **quiet})
+        cpu.append(time.process_time() - t0)
+    return (cpu[1] - cpu[0]) / CALIBRATION_STEPS
+
+
+def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: int) -> dict:
+    """Train ``name`` for ``cpu_minutes`` of calibrated process CPU time (1 thread)."""
+    import shutil
+
+    import torch
+
+    from unibtf.train import train
+    from unibtf.train.data import TrainingSet
+    from unibtf.train.recipes import recipe
+
+    torch.set_num_threads(1)
+    config, overrides, description = _variant_setup(name)
+    rec = recipe("cpu", **overrides)
+    tset = TrainingSet.from_database(db, rec, seed)
+    scratch = out / f"{name}_calibration"
+    per_step = calibrate_cpu_per_step(tset, config, overrides, seed, scratch)
+    shutil.rmtree(scratch, ignore_errors=True)
+    steps = int(cpu_minutes * 60.0 / per_step)
+    t0, w0 = time.process_time(), time.monotonic()
+    codec = train(tset, out / name, recipe="cpu", model=config, steps=steps, seed=seed,
+                  progress=False, **overrides)
+    cpu_seconds, wall = time.process_time() - t0, time.monotonic() - w0
+    rec_ = codec.training_record
+    native = config.direction_encoding == "stereographic"
+    result = {"variant": name, "description": description, "config": config.to_dict(),
+              "recipe_overrides": overrides, "parameters": config.parameter_count(),
+              "protocol": "cpu", "cpu_minutes": cpu_minutes,
+              "cpu_seconds_per_step": round(per_step, 5), "steps": rec_["steps"],
+              "epochs": round(rec_["epochs"], 2),
+              "process_cpu_seconds": round(cpu_seconds, 1),
+              "budget_cpu_seconds": round(steps * per_step, 1), "wall_seconds": round(wall, 1),
+              "training_path": "native" if native and overrides.get("loss", "l1") == "l1"
+              else "torch",
+              "validation_mse_x1e4": rec_["final_validation_mse_x1e4"],
+              "per_material": rec_["validation_mse_x1e4"],
+              "decoder_evals_per_s": round(decoder_evals_per_second(codec)),
+              "torch_decoder_evals_per_s": round(torch_decoder_evals_per_second(codec)),
+              "decoder_macs_per_eval": codec.decoder.macs_per_eval(),
+              "cpu": platform.processor() or platform.machine(), "threads": 1}
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+    return result
 
 
 def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> dict:
@@ -91,6 +206,8 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
 def report(out: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    if rows and all(r.get("protocol") == "cpu" for r in rows):
+        return report_cpu(rows)
     order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
@@ -104,6 +221,28 @@ def report(out: Path) -> str:
     return "\n".join(lines)
 
 
+def report_cpu(rows: list[dict]) -> str:
+    """The ``--cpu-minutes`` table: steps, CPU, per-material validation, decoder speed."""
+    order = list(VARIANTS) + list(RECIPE_VARIANTS)
+    rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
+    base = next((r for r in rows if r["variant"] == "baseline"), None)
+    names = list(rows[0]["per_material"])
+    lines = ["| variant | what | CPU s / step | steps | process CPU s | "
+             + " | ".join(names) + " | **mean** | vs baseline | decoder MACs | "
+             "torch-path M evals/s | default-path M evals/s |",
+             "|---|---|---:|---:|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---:|"]
+    for r in rows:
+        rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        per = " | ".join(f"{r['per_material'][n]:.0f}" for n in names)
+        lines.append(f"| {r['variant']} | {r['description']} | {r['cpu_seconds_per_step']:.3f} | "
+                     f"{r['steps']:,} | {r['process_cpu_seconds']:.0f} | {per} | "
+                     f"**{r['validation_mse_x1e4']:.0f}** | {rel} | "
+                     f"{r['decoder_macs_per_eval']:,} | "
+                     f"{r['torch_decoder_evals_per_s'] / 1e6:.2f} | "
+                     f"{r['decoder_evals_per_s'] / 1e6:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -113,6 +252,9 @@ def main(argv=None) -> int:
     p.add_argument("--variant", choices=sorted(VARIANTS) + sorted(RECIPE_VARIANTS),
                    help="the variant to train")
     p.add_argument("--minutes", type=float, default=12.0, help="training minutes (1 thread)")
+    p.add_argument("--cpu-minutes", type=float, default=None,
+                   help="train for this many calibrated process CPU minutes instead of "
+                        "--minutes of wall clock (module docstring)")
     p.add_argument("--seed", type=int, default=0, help="seed of every run")
     p.add_argument("--report", action="store_true", help="print the table of finished runs")
     p.add_argument("--list", action="store_true", help="list the variants")
@@ -123,7 +265,8 @@ def main(argv=None) -> int:
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
     if a.variant:
-        r = run_variant(a.db, a.out, a.variant, a.minutes, a.seed)
+        r = run_variant(a.db, a.out, a.variant, a.minutes, a.seed) if a.cpu_minutes is None \
+            else run_variant_cpu(a.db, a.out, a.variant, a.cpu_minutes, a.seed)
         print(json.dumps({k: r[k] for k in ("variant", "steps", "validation_mse_x1e4",
                                             "decoder_evals_per_s")}))
     if a.report or not a.variant:

@@ -21,8 +21,15 @@ texels x the same seeded 1,024 measured pairs, `unibtf.evaluate.report`):
       from the shipped weights' recorded validation history and from a fresh training
       run's TensorBoard scalars (--train-run); figure accuracy_learning_curve.png.
 
+  (e) the per-material decoder floor of other trained models (--floor-models NAME=PATH,
+      e.g. the direction-encoding ablations of benchmarks/accuracy_ablation.py): (b)'s
+      fit "from shipped" started from each model's own decoder and encoder latents, for
+      --floor-steps steps (equal steps; the process CPU seconds are recorded), so that
+      models whose decoders take other inputs are compared on one material alone;
+      table OUT/floors.md.
+
 Parts (a)-(c) share one pass over the materials (--parts a b c); (d) reads finished
-runs only (--parts d). Results merge into OUT/diagnosis.json (materials already there
+runs only (--parts d); (e) is a pass of its own (--parts e). Results merge into OUT/diagnosis.json (materials already there
 are replaced, others kept), tables go to OUT/tables.md, figures to --figures.
 
 Examples:
@@ -214,6 +221,80 @@ def run_materials(args) -> None:
         data["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
         _save(result_path, data)
         print(f"  {name} done in {rec['seconds']:.0f} s", flush=True)
+
+
+def run_floors(args) -> None:
+    """Part (e): per model of --floor-models and material, encoder-only and fitted MSE."""
+    from unibtf import encode_btf
+    from unibtf.evaluate.diagnosis import FitConfig, fit_material, score_latents
+    from unibtf.evaluate.report import EvaluationConfig, _eval_subset, held_out_materials, \
+        open_material
+    from unibtf.model.codec import UniversalCodec
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result_path = out / "floors.json"
+    data = _load(result_path)
+    data.setdefault("models", {})
+    models = dict(m.split("=", 1) for m in args.floor_models)
+    paths = held_out_materials(args.db)
+    for label, model_path in models.items():
+        codec = UniversalCodec.load(model_path).eval()
+        pre = codec.preprocessing
+        k = codec.latent_size
+        rec_m = data["models"].setdefault(label, {})
+        rec_m.update({"path": str(model_path), "config": codec.config.to_dict(),
+                      "preprocessing": pre.to_dict()})
+        for mi, path in enumerate(paths):
+            btf = open_material(path)
+            name = btf.name or Path(path).stem
+            if args.materials and name not in args.materials:
+                continue
+            flat, pairs = _eval_subset(btf, EvaluationConfig(), mi)
+            total = btf.height * btf.width
+            v_all = np.clip(np.asarray(btf._read_flat(np.arange(total)), np.float32), 0.0, None)
+            y_all = torch.from_numpy(pre.forward(v_all).astype(np.float32))  # [T, n, 3]
+            inputs = torch.from_numpy(btf.sampling.network_inputs())  # [n, 4]
+            p_idx = np.arange(len(btf.sampling)) if pairs is None else pairs
+            ls, vs = inputs[p_idx, :2], inputs[p_idx, 2:]
+            y_true = y_all[:, p_idx]
+            z_enc = torch.from_numpy(encode_btf(codec, btf).reshape(-1, k))
+            cfg = FitConfig(train_decoder=True, minutes=None, max_steps=args.floor_steps,
+                            texels_per_step=256, pairs_per_step=128, lr_latents=1e-3,
+                            lr_decoder=5e-4, check_every=50, patience=4, tolerance=0.002,
+                            seed=args.seed)
+            c0 = time.process_time()
+            res = fit_material(codec.decoder, z_enc, y_all, inputs, pairs, cfg)
+            cpu = time.process_time() - c0
+            rec_m[name] = {"encoder": score_latents(codec.decoder, z_enc, ls, vs, y_true),
+                           "fit": _fit_record(res, score_latents(res.decoder, res.latents,
+                                                                 ls, vs, y_true), cfg, cpu)}
+            print(f"{label} {name}: encoder {rec_m[name]['encoder']:.1f}, fitted "
+                  f"{rec_m[name]['fit']['mse_x1e4']:.1f} after {res.steps} steps, "
+                  f"{cpu:.0f} CPU s ({res.stopped_by})", flush=True)
+            data["machine"] = _machine(torch.get_num_threads())
+            data["command"] = "python benchmarks/accuracy_diagnosis.py " + " ".join(args.argv)
+            _save(result_path, data)
+    (out / "floors.md").write_text(floor_table(data) + "\n")
+
+
+def floor_table(data: dict) -> str:
+    """Part (e)'s table: per model and material, encoder-only -> fitted (steps, CPU s)."""
+    models = data.get("models", {})
+    names = sorted({n for m in models.values() for n in m
+                    if isinstance(m[n], dict) and "fit" in m[n]})
+    lines = ["| model | " + " | ".join(f"{n} encoder | {n} fitted (steps, CPU s)"
+                                        for n in names) + " |",
+             "|---|" + "---:|---:|" * len(names)]
+    for label, m in models.items():
+        cells = []
+        for n in names:
+            r = m.get(n)
+            cells += ["-", "-"] if r is None else [
+                f"{r['encoder']:.0f}", f"{r['fit']['mse_x1e4']:.0f} ({r['fit']['steps']}, "
+                f"{r['fit']['cpu_seconds']:.0f})"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------ learning curves
@@ -510,7 +591,8 @@ def main() -> None:
                     help="folder for diagnosis.json and tables.md (default: out/accuracy)")
     ap.add_argument("--figures", default="docs/img",
                     help="folder for the accuracy_*.png figures (default: docs/img)")
-    ap.add_argument("--parts", nargs="+", default=["a", "b", "c"], choices=["a", "b", "c", "d"],
+    ap.add_argument("--parts", nargs="+", default=["a", "b", "c"],
+                    choices=["a", "b", "c", "d", "e"],
                     help="which parts to run (default: a b c; d reads training runs)")
     ap.add_argument("--materials", nargs="+", default=None,
                     help="only these held-out materials, e.g. fabric12 (default: all 7)")
@@ -522,6 +604,10 @@ def main() -> None:
                     help="(b) budget per material, fit from scratch (default: 1.5)")
     ap.add_argument("--train-run", nargs="*", default=None,
                     help="(d) run folders of `unibtf train` (their tb/ and model.json)")
+    ap.add_argument("--floor-models", nargs="*", default=[],
+                    help="(e) NAME=PATH of trained models (.safetensors, .json or a run folder)")
+    ap.add_argument("--floor-steps", type=int, default=600,
+                    help="(e) steps of each per-material fit (default: 600)")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of every random draw (default: 0)")
     import sys
@@ -534,6 +620,11 @@ def main() -> None:
         run_materials(args)
     if "d" in args.parts:
         run_curves(args)
+    if "e" in args.parts:
+        run_floors(args)
+        if set(args.parts) == {"e"}:
+            print(f"wrote {Path(args.out) / 'floors.json'} and {Path(args.out) / 'floors.md'}")
+            return
     data = _load(Path(args.out) / "diagnosis.json")
     write_tables(data, Path(args.out) / "tables.md")
     for p in write_figures(data, Path(args.figures)):

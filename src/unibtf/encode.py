@@ -253,6 +253,8 @@ class EncodeReport:
     seconds: float
     reason: str
     subset_seed: int | None = None
+    refine: dict | None = None
+    """`unibtf.refine.RefineReport.to_dict` when the latents were refined."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -305,8 +307,8 @@ def decode_at_pairs(decoder, latents, light_s, view_s, rows_per_step: int = 1 <<
     layers = decoder.linear_layers()
     first = layers[0]
     k = latents.shape[1]
-    wz, wd = first.weight[:, :k], first.weight[:, k:]  # [h, k], [h, 4]
-    dirs = torch.cat([light_s, view_s], dim=-1).to(wd.dtype)  # [n, 4]
+    wz, wd = first.weight[:, :k], first.weight[:, k:]  # [h, k], [h, F]
+    dirs = decoder.direction_features(light_s, view_s).to(wd.dtype)  # [n, F]
     dpart = dirs @ wd.T + first.bias  # [n, h]
     n = dirs.shape[0]
     out = torch.empty((latents.shape[0], n, 3), dtype=torch.float32, device=latents.device)
@@ -368,9 +370,11 @@ def load_codec(model=None, latent_size: int = 32):
 
 def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",
                 subset_fraction: float = SUBSET_FRACTION, seed: int = 0,
-                chunk_texels: int | None = None, progress: bool = False):
-    """Open ``btf_path``, encode it (`encode_material`), write the latent maps to ``output``
-    with their metadata; atomic. Returns (output path, `EncodeReport`)."""
+                chunk_texels: int | None = None, progress: bool = False, refine=None):
+    """Open ``btf_path``, encode it (`encode_material`), optionally refine the latents
+    against the material's values (``refine``: a `unibtf.refine.RefineConfig`), write the
+    latent maps to ``output`` with their metadata; atomic. Returns (output path,
+    `EncodeReport`); the refinement's report is ``report.refine``."""
     from .formats import open as open_btf
     from .latent_io import LATENT_SUFFIXES, write_latents
     from pathlib import Path
@@ -382,6 +386,11 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
     with open_btf(btf_path) as btf:
         latents, report = encode_material(codec, btf, mode=mode, subset_fraction=subset_fraction,
                                           seed=seed, chunk_texels=chunk_texels, progress=progress)
+        if refine is not None and refine.steps > 0:
+            from .refine import refine_latents
+
+            latents, refined = refine_latents(codec, btf, latents, refine, progress=progress)
+            report.refine = refined.to_dict()
         meta = {"source": str(btf_path), "material": btf.name,
                 "model": str(getattr(codec, "source_path", model)), "latent_size": codec.latent_size,
                 "height": btf.height, "width": btf.width, "sampling": btf.sampling.name,

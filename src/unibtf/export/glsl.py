@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..model.decoder import require_stereographic
+
 __all__ = ["generate_glsl", "decoder_weight_texture", "decoder_layer_arrays",
            "WEIGHT_TEXTURE_WIDTH"]
 
@@ -39,6 +41,7 @@ def _pad4(n: int) -> int:
 
 def decoder_layer_arrays(codec) -> list[tuple[np.ndarray, np.ndarray]]:
     """The decoder's Linear layers as float32 (weight [out, in], bias [out]) pairs."""
+    require_stereographic(codec.decoder, "the GLSL / material-package export")
     return [(l.weight.detach().cpu().numpy().astype(np.float32),
              l.bias.detach().cpu().numpy().astype(np.float32))
             for l in codec.decoder.linear_layers()]

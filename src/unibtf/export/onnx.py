@@ -26,6 +26,7 @@ from torch import nn
 
 from ..atomic import atomic_output
 from ..errors import UnibtfError
+from ..model.decoder import require_stereographic
 
 __all__ = ["export_onnx", "check_onnx", "float32_rounding_sd", "DecodeGraph",
            "ONNX_TOLERANCE"]
@@ -45,6 +46,7 @@ class DecodeGraph(nn.Module):
 
     def __init__(self, codec):
         super().__init__()
+        require_stereographic(codec.decoder, "the ONNX export")
         self.decoder = codec.decoder
         self.eps = float(codec.preprocessing.eps)
         self.mu = float(codec.preprocessing.mu)

@@ -55,9 +55,24 @@ class CodecConfig:
     """Width of the decoder's hidden layers."""
     decoder_layers: int = 4
     """Number of hidden layers of the decoder."""
+    direction_encoding: str = "stereographic"
+    """How light and view enter the decoder (`unibtf.model.decoder.DIRECTION_ENCODINGS`):
+    ``"stereographic"`` (s(light), s(view): the shipped models, and the only one the native
+    kernels, ONNX, GLSL, the viewer and the Mitsuba plugin take), ``"fourier"`` (plus
+    sin/cos at L octave frequencies) or ``"half"`` (plus the half and difference vectors)."""
+    direction_frequencies: int = 4
+    """L: octave frequencies of the ``fourier`` / ``half`` encodings (unused by
+    ``stereographic``)."""
 
     def __post_init__(self):
+        from .decoder import DIRECTION_ENCODINGS
+
+        if self.direction_encoding not in DIRECTION_ENCODINGS:
+            raise UnibtfError(f"codec config direction_encoding must be one of "
+                              f"{sorted(DIRECTION_ENCODINGS)}, got {self.direction_encoding!r}")
         for f in dataclasses.fields(self):
+            if f.name == "direction_encoding":
+                continue
             v = getattr(self, f.name)
             lo, hi = _CONFIG_RANGES[f.name]
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not lo <= v <= hi:
@@ -71,14 +86,23 @@ class CodecConfig:
     def parameter_count(self) -> int:
         """Weights of the three networks (biases aside): what allocating them costs."""
         m3 = 3 * self.angular_width
+        from .decoder import direction_feature_count
+
         ah, dh = self.angular_hidden, self.decoder_hidden
         angular = 4 * ah + (self.angular_layers - 1) * ah * ah + ah * m3
         head = m3 + m3 * self.encoder_hidden + self.encoder_hidden * self.latent_size
-        decoder = (self.latent_size + 4) * dh + (self.decoder_layers - 1) * dh * dh + dh * 3
+        inputs = direction_feature_count(self.direction_encoding, self.direction_frequencies)
+        decoder = (self.latent_size + inputs) * dh + (self.decoder_layers - 1) * dh * dh + dh * 3
         return angular + head + decoder
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields; the direction-encoding fields only where the encoding is not the
+        stereographic default, so that every record written before they existed (saved
+        models, checkpoints, model cards) is still exactly this config's."""
+        d = dataclasses.asdict(self)
+        if d["direction_encoding"] == "stereographic" and d["direction_frequencies"] == 4:
+            del d["direction_encoding"], d["direction_frequencies"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<config>") -> "CodecConfig":
@@ -99,7 +123,7 @@ class CodecConfig:
 _CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
                   "angular_hidden": (1, 4096), "angular_layers": (1, 32),
                   "encoder_hidden": (1, 4096), "decoder_hidden": (1, 4096),
-                  "decoder_layers": (1, 32)}
+                  "decoder_layers": (1, 32), "direction_frequencies": (0, 16)}
 MAX_PARAMETERS = 1 << 26
 """Most weights a codec config may ask for (256 MiB of float32; the paper model has ~0.6 M)."""
 
@@ -141,7 +165,8 @@ class UniversalCodec(nn.Module):
         c = self.config
         self.angular = AngularMLP(c.angular_width, c.angular_hidden, c.angular_layers)
         self.head = EncoderHead(c.angular_width, c.latent_size, c.encoder_hidden)
-        self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers)
+        self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers,
+                               c.direction_encoding, c.direction_frequencies)
         self.preprocessing = preprocessing or LogStandardize()
         self.training_record: dict = {}
         self.reset_parameters()

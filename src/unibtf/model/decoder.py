@@ -1,9 +1,18 @@
-"""Decoder: latent k + s(light) 2 + s(view) 2 -> hidden x layers (ReLU) -> RGB.
+"""Decoder: latent k + direction features -> hidden x layers (ReLU) -> RGB.
 
 The shared, per-material-free "BRDF model" of the method (Rainer et al. 2019 design:
 4 hidden layers of 106). Works in the preprocessed value space; `UniversalCodec.decode`
 adds the inverse transform. Exported to ONNX, GLSL and Mitsuba from this module's
 layers (`linear_layers`).
+
+How the directions enter (`DIRECTION_ENCODINGS`, `direction_features`): the shipped
+``"stereographic"`` takes s(light), s(view) (4 inputs) as they are; the issue-18
+ablations add ``"fourier"`` (those 4 coordinates and sin/cos of 2^j pi times each,
+j < L: NeRF's positional encoding) and ``"half"`` (the same of the half vector's and the
+Rusinkiewicz difference vector's stereographic coordinates too). The encodings have no
+weights; only the first layer's input width changes. The torch paths below run every
+encoding; the native kernels and the exporters take only the stereographic inputs and
+refuse the others (`require_stereographic`).
 
 Implementations of one function:
 
@@ -36,14 +45,88 @@ The chunk sizes (`FAST_CHUNK`, `NATIVE_CHUNK` rows) were chosen by measurement: 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
+from ..errors import UnibtfError
 from .native import DecoderKernelWeights, NativeKernels, native_kernels, \
     native_unavailable_reason
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
-__all__ = ["Decoder"]
+__all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
+           "require_stereographic"]
+
+DIRECTION_ENCODINGS = {
+    "stereographic": "s(light), s(view): 4 inputs (the shipped model)",
+    "fourier": "s(light), s(view) and sin/cos(2^j pi x) of each of their 4 coordinates x, "
+               "j < L: 4 + 8L inputs",
+    "half": "as fourier, of s(light), s(view), s(half vector) and s(difference vector): "
+            "8 + 16L inputs",
+}
+"""How directions enter the decoder (``CodecConfig.direction_encoding``): name -> inputs."""
+
+
+def direction_feature_count(encoding: str, frequencies: int) -> int:
+    """Decoder inputs the directions take under ``encoding`` with L = ``frequencies``."""
+    if encoding == "stereographic":
+        return 4
+    coords = {"fourier": 4, "half": 8}[encoding]
+    return coords * (1 + 2 * int(frequencies))
+
+
+def _half_difference(light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+    """[..., 2] stereographic light and view -> [..., 4] (s(h), s(d)): the half vector h and
+    the difference vector d (the light in the frame where h is the pole: rotated by -phi_h
+    about z, then by -theta_h about y; Rusinkiewicz 1998), both stereographic."""
+    def unit(s):  # inverse stereographic, [..., 2] -> [..., 3]
+        r2 = (s * s).sum(dim=-1, keepdim=True)
+        return torch.cat([2.0 * s, 1.0 - r2], dim=-1) / (1.0 + r2)
+
+    lt, vw = unit(light_s), unit(view_s)
+    h = lt + vw
+    h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-12)  # [..., 3]
+    hx, hy, hz = h.unbind(-1)
+    r = torch.sqrt(hx * hx + hy * hy)  # sin theta_h
+    safe = r > 1e-9
+    cos_p = torch.where(safe, hx / r.clamp_min(1e-9), torch.ones_like(r))
+    sin_p = torch.where(safe, hy / r.clamp_min(1e-9), torch.zeros_like(r))
+    lx, ly, lz = lt.unbind(-1)
+    px, py = cos_p * lx + sin_p * ly, cos_p * ly - sin_p * lx  # rotated by -phi_h
+    dx, dy, dz = hz * px - r * lz, py, r * px + hz * lz  # then by -theta_h
+    s_h = torch.stack([hx, hy], dim=-1) / (1.0 + hz)[..., None]
+    s_d = torch.stack([dx, dy], dim=-1) / (1.0 + dz).clamp_min(1e-6)[..., None]
+    return torch.cat([s_h, s_d], dim=-1)
+
+
+def direction_features(light_s: torch.Tensor, view_s: torch.Tensor, encoding: str,
+                       frequencies: int) -> torch.Tensor:
+    """[..., 2] stereographic light and view -> [..., F] decoder inputs
+    (F = `direction_feature_count`): the coordinates x, then per frequency j < L
+    sin(2^j pi x) and cos(2^j pi x) of every coordinate."""
+    x = torch.cat([light_s, view_s], dim=-1)  # [..., 4]
+    if encoding == "stereographic":
+        return x
+    if encoding == "half":
+        x = torch.cat([x, _half_difference(light_s, view_s)], dim=-1)  # [..., 8]
+    feats = [x]
+    for j in range(int(frequencies)):
+        a = x * (math.pi * 2.0 ** j)
+        feats += [torch.sin(a), torch.cos(a)]
+    return torch.cat(feats, dim=-1)
+
+
+def require_stereographic(decoder: "Decoder", consumer: str) -> None:
+    """Refuse a decoder whose directions enter otherwise than as s(light), s(view), naming
+    the encoding: ``consumer`` (the native kernels, an exporter, a plugin) would feed it
+    the wrong inputs."""
+    enc = getattr(decoder, "direction_encoding", "stereographic")
+    if enc != "stereographic":
+        raise UnibtfError(
+            f"{consumer} takes only the 'stereographic' direction encoding (s(light), "
+            f"s(view)); this model's decoder uses {enc!r} (L = {decoder.direction_frequencies}): "
+            f"decode it with UniversalCodec.decode (the torch path)")
 
 PAD_TO = 16
 """Hidden widths are padded to a multiple of this in the fast path."""
@@ -112,10 +195,18 @@ def relu_layers(x: torch.Tensor, hidden: list[tuple[torch.Tensor, ...]],
 
 
 class Decoder(nn.Module):
-    def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4):
+    def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4,
+                 direction_encoding: str = "stereographic", direction_frequencies: int = 4):
         super().__init__()
+        if direction_encoding not in DIRECTION_ENCODINGS:
+            raise UnibtfError(f"unknown direction encoding {direction_encoding!r}; choose one "
+                              f"of {sorted(DIRECTION_ENCODINGS)}")
         self.latent_size = latent_size
-        dims = [latent_size + 4] + [hidden] * layers
+        self.direction_encoding = direction_encoding
+        self.direction_frequencies = int(direction_frequencies)
+        self.direction_width = direction_feature_count(direction_encoding,
+                                                       direction_frequencies)
+        dims = [latent_size + self.direction_width] + [hidden] * layers
         mods: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
             mods += [nn.Linear(a, b), nn.ReLU()]
@@ -141,7 +232,15 @@ class Decoder(nn.Module):
     def _forward_reference(self, latents: torch.Tensor, light_s: torch.Tensor,
                            view_s: torch.Tensor) -> torch.Tensor:
         """The plain definition (what the fast path is tested against)."""
-        return self.net(torch.cat([latents, light_s, view_s], dim=-1))
+        if self.direction_encoding == "stereographic":
+            return self.net(torch.cat([latents, light_s, view_s], dim=-1))
+        return self.net(torch.cat([latents, self.direction_features(light_s, view_s)], dim=-1))
+
+    def direction_features(self, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+        """[..., 2] stereographic light and view -> [..., F] this decoder's direction inputs
+        (`direction_features` under its encoding)."""
+        return direction_features(light_s, view_s, self.direction_encoding,
+                                  self.direction_frequencies)
 
     # ------------------------------------------------------------- fast path
     def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
@@ -175,7 +274,7 @@ class Decoder(nn.Module):
         with torch.no_grad():
             for i, layer in enumerate(layers):
                 o, k = layer.weight.shape
-                kp = k if i == 0 else _padded(k)  # the first input is [z, s(l), s(v)]
+                kp = k if i == 0 else _padded(k)  # the first input is [z, directions]
                 if i == len(layers) - 1:  # RGB out: [3, in'] and a bias column [3, 1]
                     w = layer.weight.new_zeros((o, kp))
                     w[:, :k] = layer.weight.detach()
@@ -210,7 +309,8 @@ class Decoder(nn.Module):
 
     def _native_weights(self) -> DecoderKernelWeights:
         """`native_layers` of the cached padded weights (`_fast_weights`, same cache) as
-        the native decoder reads them."""
+        the native decoder reads them (which take s(light), s(view) only)."""
+        require_stereographic(self, "the native decoder kernels")
         weights = self._fast_weights()
         if self._native_cache is not None and self._native_cache[0] is weights:
             return self._native_cache[1]
@@ -225,8 +325,9 @@ class Decoder(nn.Module):
                       workers: int | None = None, native: bool | None = None) -> torch.Tensor:
         """Inference only; same values as `_forward_reference` to float rounding.
 
-        ``native`` None (default) takes the native kernels where they load (CPU), False
-        the torch path, True requires them (RuntimeError where unavailable).
+        ``native`` None (default) takes the native kernels where they load (CPU) and the
+        decoder's encoding is the stereographic one, False the torch path, True requires
+        them (RuntimeError where unavailable, UnibtfError for another encoding).
 
         Native: ``workers`` (default: torch's intra-op thread count) contiguous row parts,
         each on one of the OpenMP runtime's threads (Python threads where the kernels were
@@ -241,8 +342,10 @@ class Decoder(nn.Module):
         caller's last parallel region); ``benchmarks/bench_decoder.py --sweep``."""
         n = latents.shape[0]
         out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)  # [N, 3]
+        if native and self.direction_encoding != "stereographic":
+            require_stereographic(self, "the native decoder kernels")
         kernels = native_kernels() if native is not False and latents.device.type == "cpu" \
-            else None
+            and self.direction_encoding == "stereographic" else None
         if native and kernels is None:
             raise RuntimeError(f"native decoder kernels unavailable: "
                                f"{native_unavailable_reason() or 'not a CPU tensor'}")
@@ -284,15 +387,20 @@ class Decoder(nn.Module):
         n, k = latents.shape
         dev = latents.device
         rows = min(chunk, max(1, n))
-        x = torch.empty((rows, k + 4), dtype=torch.float32, device=dev)  # [c, k + 4]
+        plain = self.direction_encoding == "stereographic"
+        x = torch.empty((rows, k + self.direction_width), dtype=torch.float32,
+                        device=dev)  # [c, k + F]
         bufs = hidden_buffers(weights[:-1], rows, dev)  # [c, hidden'] or None
         rgb_t = torch.empty((3, rows), dtype=torch.float32, device=dev)  # [3, c]
         for s in range(0, n, rows):
             e = min(n, s + rows)
             xi = x[:e - s]
             xi[:, :k].copy_(latents[s:e])
-            xi[:, k:k + 2].copy_(light_s[s:e])
-            xi[:, k + 2:].copy_(view_s[s:e])
+            if plain:
+                xi[:, k:k + 2].copy_(light_s[s:e])
+                xi[:, k + 2:].copy_(view_s[s:e])
+            else:
+                xi[:, k:].copy_(self.direction_features(light_s[s:e], view_s[s:e]))
             h = relu_layers(xi, weights[:-1], bufs)[-1]
             w, b = weights[-1]
             ot = rgb_t[:, :e - s]

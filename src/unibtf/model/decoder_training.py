@@ -39,6 +39,11 @@ angular MLP, DDP's hooks and the optimiser see ordinary ``.grad`` values. Same l
 gradients as autograd through `Decoder._forward_reference` to float rounding (tested).
 Other devices, dtypes, tracing and double backward use the reference.
 
+Decoders whose directions enter through another encoding than the stereographic one
+(`unibtf.model.decoder.DIRECTION_ENCODINGS`), and the squared loss (``loss="l2"``, an
+issue-18 ablation), take the torch pass: the encoding's features are computed once for
+all rows and stand in for [s(l), s(v)] in the first layer's direction part.
+
 Chunk sizes: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk, both passes).
 """
 
@@ -46,7 +51,8 @@ from __future__ import annotations
 
 import torch
 
-from .decoder import Decoder, _padded, hidden_buffers, relu_layers
+from ..errors import UnibtfError
+from .decoder import Decoder, _padded, hidden_buffers, relu_layers, require_stereographic
 from .native import NativeKernels, native_kernels, native_unavailable_reason
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
@@ -68,10 +74,10 @@ _threshold_backward = torch.ops.aten.threshold_backward.grad_input
 def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tensor,
                     view_s: torch.Tensor, targets: torch.Tensor, normaliser: float,
                     chunk: int | None = None, workers: int | None = None,
-                    native: bool | None = None) -> torch.Tensor:
+                    native: bool | None = None, loss: str = "l1") -> torch.Tensor:
     """latents [B, k]; light_s, view_s [B, L, 2]; targets [B, L, 3] (preprocessed) ->
-    scalar ``sum |pred - target| / normaliser``, differentiable in latents and the
-    decoder's parameters.
+    scalar ``sum |pred - target| / normaliser`` (``loss="l2"``: ``sum (pred - target)^2 /
+    normaliser``), differentiable in latents and the decoder's parameters.
 
     ``native`` None (default): the native kernels' fused pass where they load, False: the
     torch fused pass, True: require the native one (RuntimeError where unavailable).
@@ -80,32 +86,41 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     count); torch, Python threads with single-threaded kernels (default 1: intra-op
     threads instead). ``chunk``: rows per chunk (`NATIVE_TRAIN_CHUNK` /
     `TRAIN_CHUNK`)."""
+    if loss not in ("l1", "l2"):
+        raise UnibtfError(f"decoder loss must be 'l1' or 'l2', got {loss!r}")
     params = [p for layer in decoder.linear_layers() for p in (layer.weight, layer.bias)]
     if not (torch.is_grad_enabled()
             and (latents.requires_grad or any(p.requires_grad for p in params))):
-        return _l1(decoder, latents, light_s, view_s, targets, normaliser)  # no gradients
+        return _l1(decoder, latents, light_s, view_s, targets, normaliser, loss)  # no grads
     if not _fused_applies(decoder, latents, light_s, view_s, targets):
         return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
-                                         normaliser)
-    kernels = native_kernels() if native is not False else None
+                                         normaliser, loss)
+    plain = decoder.direction_encoding == "stereographic" and loss == "l1"
+    if native and not plain:  # the native pass: stereographic inputs and L1 only
+        require_stereographic(decoder, "the native training pass")
+        raise UnibtfError(f"the native training pass takes only the L1 loss, not {loss!r}")
+    kernels = native_kernels() if native is not False and plain else None
     if native and kernels is None:
         raise RuntimeError(f"native decoder kernels unavailable: {native_unavailable_reason()}")
     return _FusedDecoderL1.apply(decoder, latents, light_s, view_s, targets,
-                                 float(normaliser), chunk, workers, kernels, *params)
+                                 float(normaliser), chunk, workers, kernels, loss, *params)
 
 
 def reference_decoder_l1_loss(decoder: Decoder, latents, light_s, view_s, targets,
-                              normaliser: float) -> torch.Tensor:
+                              normaliser: float, loss: str = "l1") -> torch.Tensor:
     """The same loss through plain autograd (what the fused pass is tested against)."""
-    return _l1(decoder._forward_reference, latents, light_s, view_s, targets, normaliser)
+    return _l1(decoder._forward_reference, latents, light_s, view_s, targets, normaliser,
+               loss)
 
 
-def _l1(decode, latents, light_s, view_s, targets, normaliser: float) -> torch.Tensor:
+def _l1(decode, latents, light_s, view_s, targets, normaliser: float,
+        loss: str = "l1") -> torch.Tensor:
     b, l = targets.shape[:2]
     k = latents.shape[1]
     pred = decode(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
                   light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
-    return (pred.view(b, l, 3) - targets).abs().sum() / normaliser
+    d = pred.view(b, l, 3) - targets
+    return (d.abs().sum() if loss == "l1" else (d * d).sum()) / normaliser
 
 
 def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
@@ -120,13 +135,13 @@ def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
 class _FusedDecoderL1(torch.autograd.Function):
     @staticmethod
     def forward(ctx, decoder, latents, light_s, view_s, targets, normaliser, chunk, workers,
-                kernels, *params):
+                kernels, kind, *params):
         if kernels is not None:
             loss, grads = _native_loss_and_gradients(kernels, decoder, latents.detach(),
                                                      light_s, view_s, targets, chunk, workers)
         else:
             loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
-                                              targets, chunk, workers)
+                                              targets, chunk, workers, kind)
         scale = 1.0 / normaliser
         for g in grads:
             g.mul_(scale)
@@ -137,21 +152,23 @@ class _FusedDecoderL1(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_loss):
         g_latents, *g_params = ctx.saved_tensors
-        return (None, g_latents * grad_loss, None, None, None, None, None, None, None,
+        return (None, g_latents * grad_loss, None, None, None, None, None, None, None, None,
                 *[g * grad_loss for g in g_params])
 
 
-def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chunk, workers):
-    """(sum |pred - target|, [d latents, dW1, db1, ..., dW5, db5]) unscaled."""
+def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chunk, workers,
+                        kind: str = "l1"):
+    """(sum |pred - target| (or its square), [d latents, dW1, db1, ..., dW5, db5]) unscaled."""
     b, l = targets.shape[:2]
+    dirs = torch.cat([light_s, view_s], dim=-1) if decoder.direction_encoding == \
+        "stereographic" else decoder.direction_features(light_s, view_s)  # [B, L, F]
     weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
     chunk = int(chunk or TRAIN_CHUNK)
     workers = 1 if workers is None else int(workers)
     per = max(1, chunk // l)  # ABRDFs per chunk (L > chunk: one ABRDF, rows split)
     parts = max(1, min(workers, b // per))
     results = run_row_parts(
-        lambda a, e: _rows_pass(weights, latents[a:e], light_s[a:e], view_s[a:e],
-                                targets[a:e], chunk),
+        lambda a, e: _rows_pass(weights, latents[a:e], dirs[a:e], targets[a:e], chunk, kind),
         split_bounds(b, parts))
     loss = sum(r[0] for r in results)
     g_latents = torch.cat([r[1] for r in results])  # [B, k]
@@ -214,15 +231,16 @@ def _native_loss_and_gradients(kernels: NativeKernels, decoder: Decoder, latents
     return sum(r[0] for r in results), grads
 
 
-def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
-    """Forward + backward for ABRDFs latents [b, k] x L pairs, in this thread."""
+def _rows_pass(weights, latents, dirs, targets, chunk, kind="l1"):
+    """Forward + backward for ABRDFs latents [b, k] x L pairs with direction inputs dirs
+    [b, L, F], in this thread."""
     b, l = targets.shape[:2]
     k = latents.shape[1]
     dev = latents.device
     hidden = weights[:-1]
     w_out, b_out = weights[-1]  # [3, in'], [3, 1]
     w1_t, b1 = hidden[0][:2]  # [k + 4, h'], [h']
-    w1z_t, w1lv_t = w1_t[:k], w1_t[k:]  # latent rows [k, h'], direction rows [4, h']
+    w1z_t, w1lv_t = w1_t[:k], w1_t[k:]  # latent rows [k, h'], direction rows [F, h']
     acc = []
     for wt, bias, _ in hidden:
         acc += [torch.zeros_like(wt), torch.zeros_like(bias)]
@@ -232,7 +250,8 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
     per = max(1, chunk // l)  # ABRDFs per chunk
     rows = per * l if whole else chunk
     f32 = dict(dtype=torch.float32, device=dev)
-    lv = torch.empty((rows, 4), **f32)  # [c, 4]: s(light), s(view)
+    f = dirs.shape[-1]
+    lv = torch.empty((rows, f), **f32)  # [c, F]: s(light), s(view) or their features
     h1 = torch.empty((rows, w1_t.shape[1]), **f32)  # [c, h'] first hidden layer
     acts = hidden_buffers(hidden[1:], rows, dev)  # [c, h'] or None (oneDNN allocates)
     grad_a = torch.empty_like(h1)
@@ -250,8 +269,7 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             nb, nl = e0 - a0, s1 - s0
             c = nb * nl
             lvi = lv[:c]
-            lvi[:, :2].view(nb, nl, 2).copy_(light_s[a0:e0, s0:s1])
-            lvi[:, 2:].view(nb, nl, 2).copy_(view_s[a0:e0, s0:s1])
+            lvi.view(nb, nl, f).copy_(dirs[a0:e0, s0:s1])
             # layer 1 = ReLU(z W1z^T + b1 + [s(l), s(v)] W1lv^T): the latent part is the
             # same for all rows of an ABRDF, computed once per ABRDF, not per row
             z_part = torch.addmm(b1, latents[a0:e0], w1z_t)  # [nb, h']
@@ -265,9 +283,13 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             torch.addmm(b_out, w_out, h.T, out=pt)  # [3, c]
             tgt = targets[a0:e0, s0:s1].reshape(c, 3).T  # [3, c]
             pt.sub_(tgt)
-            loss += float(pt.abs().sum())
             st = sign_t[:, :c]
-            torch.sign(pt, out=st)
+            if kind == "l1":
+                loss += float(pt.abs().sum())
+                torch.sign(pt, out=st)
+            else:  # squared: d/dpred (pred - target)^2 = 2 (pred - target)
+                loss += float((pt * pt).sum())
+                torch.mul(pt, 2.0, out=st)
             # output layer: dW [3, in'] += sign @ h; db += row sums; dh = sign^T @ W
             acc[-2].addmm_(st, h)
             acc[-1].add_(st.sum(dim=1, keepdim=True))
@@ -285,7 +307,7 @@ def _rows_pass(weights, latents, light_s, view_s, targets, chunk):
             # the latent part's gradients are per-ABRDF sums over its rows of g
             rows_sum = g.view(nb, nl, -1).sum(dim=1)  # [nb, h']
             acc[0][:k].addmm_(latents[a0:e0].T, rows_sum)  # dW1z^T
-            acc[0][k:].addmm_(lvi.T, g)  # dW1lv^T [4, h'] += [s(l), s(v)]^T @ g
+            acc[0][k:].addmm_(lvi.T, g)  # dW1lv^T [F, h'] += directions^T @ g
             acc[1].add_(rows_sum.sum(dim=0))
             g_latents[a0:e0].addmm_(rows_sum, w1z_t.T)  # d latent_b = rows_sum_b @ W1z
     return loss, g_latents, acc

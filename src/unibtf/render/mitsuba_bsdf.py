@@ -26,6 +26,9 @@ __all__ = ["NeuralBtfBSDF", "decoder_properties", "load_latents"]
 
 def decoder_properties(codec) -> dict:
     """Plugin properties that carry a codec's decoder: weights as tensors + preprocessing."""
+    from ..model.decoder import require_stereographic
+
+    require_stereographic(codec.decoder, "the Mitsuba plugin")
     layers = [(l.weight.detach().cpu().numpy(), l.bias.detach().cpu().numpy())
               for l in codec.decoder.linear_layers()]
     return _layer_properties(layers, codec.preprocessing)

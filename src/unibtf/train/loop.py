@@ -65,9 +65,10 @@ class LearningRateSchedule:
 class TrainingObjective(nn.Module):
     """The codec plus the step's loss, as one module (what DDP wraps)."""
 
-    def __init__(self, codec: UniversalCodec):
+    def __init__(self, codec: UniversalCodec, loss: str = "l1"):
         super().__init__()
         self.codec = codec
+        self.loss = loss  # the recipe's: "l1" or "l2"
 
     def forward(self, encoder_inputs: torch.Tensor, encoder_values: torch.Tensor,
                 mask: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
@@ -83,7 +84,7 @@ class TrainingObjective(nn.Module):
         """The L1 loss of the decoder on the loss pairs; its forward + backward run fused,
         chunk by chunk (float32 CPU; `decoder_l1_loss`)."""
         return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
-                               normaliser)
+                               normaliser, loss=self.loss)
 
 
 def make_optimizer(params, rec: TrainRecipe) -> torch.optim.Optimizer:
@@ -358,7 +359,7 @@ def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, 
     codec = UniversalCodec(config, tset.preprocessing)
     if parent is not None:  # the parent's weights, exactly (a checkpoint overrides them)
         codec.load_state_dict(parent.state_dict())
-    objective = TrainingObjective(codec).to(dev)
+    objective = TrainingObjective(codec, rec.loss).to(dev)
     wrapped = ctx.wrap(objective, dev)
     params = list(objective.parameters())
     opt = make_optimizer(params, rec)

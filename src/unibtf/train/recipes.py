@@ -95,6 +95,9 @@ class TrainRecipe:
     share of each epoch's batches drawn from each kind; every kind of the train set
     must be named (weight 0 leaves it out). None: batches in proportion to the
     materials (unchanged)."""
+    loss: str = "l1"
+    """The decoder's loss on preprocessed values: ``"l1"`` (SPEC 3, every named recipe) or
+    ``"l2"`` (squared error, the metric's own; an issue-18 ablation, on the torch pass)."""
 
     def __post_init__(self):
         if self.optimizer not in ("sgd", "adam"):
@@ -131,9 +134,16 @@ class TrainRecipe:
                               f"got {self.memory_limit_gb}")
         if self.sampling_mix is not None:
             object.__setattr__(self, "sampling_mix", _check_mix(self.sampling_mix))
+        if self.loss not in ("l1", "l2"):
+            raise UnibtfError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields; ``loss`` only where it is not the default L1 (so that checkpoints and
+        records written before the field existed are still this recipe's)."""
+        d = dataclasses.asdict(self)
+        if d["loss"] == "l1":
+            del d["loss"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<recipe>") -> "TrainRecipe":
