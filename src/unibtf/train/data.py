@@ -43,7 +43,7 @@ import torch
 
 from ..errors import UnibtfError
 from ..preprocess import DEFAULT_EPS, LogStandardize, check_values
-from ..sampling import SAMPLING_KINDS, Sampling, sampling_kind
+from ..sampling import Sampling, sampling_kind
 from .recipes import TrainRecipe
 
 __all__ = ["DatabaseEntry", "read_database", "select_entries", "MaterialSet", "SamplingGroup",
@@ -191,9 +191,9 @@ def selection_summary(entries: list[DatabaseEntry]) -> dict:
 
     return {"train_materials": len(train),
             "validation_materials": sum(e.split == "validation" for e in entries),
-            "sources": counts(e.source for e in train),
-            "classes": counts(e.material_class for e in train),
-            "samplings": counts(e.sampling or "unrecorded" for e in train)}
+            "sources_held": counts(e.source for e in train),
+            "classes_held": counts(e.material_class for e in train),
+            "samplings_held": counts(e.sampling or "unrecorded" for e in train)}
 
 
 class _MemoryStore:
