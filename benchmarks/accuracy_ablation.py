@@ -15,9 +15,9 @@ machine's default decoder path), because a renderer pays for every neuron.
 Equal *CPU* time (``--cpu-minutes``, the second round's protocol): ``--minutes`` is the
 trainer's wall-clock budget, which a machine shared with other jobs turns into fewer
 steps. With ``--cpu-minutes B`` each variant first calibrates its process CPU seconds
-per step (a run of `CALIBRATION_WARMUP` steps and one of `CALIBRATION_WARMUP` +
-`CALIBRATION_STEPS`, both without validation, 1 thread: their difference over
-`CALIBRATION_STEPS`), then trains ``steps = B * 60 / (CPU s per step)`` steps with
+per step (after a throwaway run that pays the process's one-time costs, a run of
+`CALIBRATION_WARMUP` steps and one of `CALIBRATION_WARMUP` + `CALIBRATION_STEPS`, all
+without validation, 1 thread: their difference over `CALIBRATION_STEPS`), then trains ``steps = B * 60 / (CPU s per step)`` steps with
 ``train(..., steps=N)`` (the cosine schedule then spans exactly those steps):
 
     OMP_NUM_THREADS=1 python benchmarks/accuracy_ablation.py --db data/db \
@@ -123,12 +123,15 @@ def calibrate_cpu_per_step(tset, config, overrides: dict, seed: int, scratch: Pa
     quiet = {"validation_interval": 10 ** 9, "final_validation_texels": 1,
              "checkpoint_minutes": 1e6}
     cpu = []
-    for steps in (CALIBRATION_WARMUP, CALIBRATION_WARMUP + CALIBRATION_STEPS):
+    # the first run pays one-time costs (kernel loading, allocator and oneDNN warm-up:
+    # measured 7 CPU s, which made a first 10-step run cost more than 40 steps more)
+    for steps in (CALIBRATION_WARMUP, CALIBRATION_WARMUP,
+                  CALIBRATION_WARMUP + CALIBRATION_STEPS):
         t0 = time.process_time()
         train(tset, scratch / f"calibrate{steps}", recipe="cpu", model=config, steps=steps,
               seed=seed, progress=False, **{**overrides, **quiet})
         cpu.append(time.process_time() - t0)
-    return (cpu[1] - cpu[0]) / CALIBRATION_STEPS
+    return (cpu[2] - cpu[1]) / CALIBRATION_STEPS
 
 
 def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: int) -> dict:
