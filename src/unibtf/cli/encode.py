@@ -19,7 +19,13 @@ class Encode:
     files take the paper's fast path (a random 10% of the pairs); everything else is
     encoded from all measured pairs. --mode forces a path.
 
+    --refine STEPS then optimises each texel's latent against the material's own values
+    with the decoder frozen (STEPS Adam steps per chunk of texels on --refine-pairs
+    random pairs per step): lower error, same decoder, at a cost of minutes per 1,000
+    texels (docs/accuracy.md has the measured trade-off).
+
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr
+    Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --refine 50
     """
 
     btf: Path = arg(help="BTF file or folder to encode", positional=True)
@@ -31,20 +37,38 @@ class Encode:
     subset_fraction: float = arg(0.1, help="fraction of pairs the subset path gives the encoder")
     seed: int = arg(0, help="seed of the subset path's random pairs")
     chunk_texels: int | None = arg(None, help="texels per streamed chunk (default: ~64 MiB of values)")
+    refine: int = arg(0, help="refine the latents for this many Adam steps per chunk, "
+                              "decoder frozen (0: the encoder's latents as they are)",
+                      metavar="STEPS")
+    refine_pairs: int = arg(256, help="with --refine: random measured pairs per step")
+    refine_lr: float = arg(0.05, help="with --refine: Adam learning rate on the latents")
     progress: bool = arg(True, help="show a progress bar")
 
     def main(self) -> int:
         from ..encode import encode_file
+        from ..errors import UnibtfError
         from ..output_paths import check_outputs
 
         meta = (self.output.with_name(self.output.name + ".json")  # latent_io: beside a .npy
                 if self.output.suffix.lower() == ".npy" else None)
+        from ..refine import RefineConfig
+
         check_outputs([self.output, meta], [self.btf, self.model])
+        if not 0 <= self.refine <= 100000:
+            raise UnibtfError(f"--refine must be 0 .. 100000 steps, got {self.refine}")
+        refine = RefineConfig(steps=self.refine, pairs_per_step=self.refine_pairs,
+                              lr=self.refine_lr, seed=self.seed) if self.refine else None
         out, report = encode_file(self.btf, self.output, model=self.model,
                                   latent_size=self.latent_size, mode=self.mode,
                                   subset_fraction=self.subset_fraction, seed=self.seed,
-                                  chunk_texels=self.chunk_texels, progress=self.progress)
+                                  chunk_texels=self.chunk_texels, progress=self.progress,
+                                  refine=refine)
         print(f"encoded {self.btf} ({report.path} path: {report.pairs_used} of "
               f"{report.pairs_total} pairs, {report.reason}) in {report.seconds:.1f} s")
+        if report.refine is not None:
+            r = report.refine
+            print(f"refined {r['texels']} texels x {r['steps']} steps in {r['seconds']:.1f} s "
+                  f"({r['seconds_per_1000_texels']:.1f} s per 1,000 texels): loss MSE x 1e4 "
+                  f"{r['mse_x1e4_before']:.1f} -> {r['mse_x1e4_after']:.1f}")
         print(f"latent maps written to {out}")
         return 0
