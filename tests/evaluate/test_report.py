@@ -101,3 +101,15 @@ def test_markdown_marks_missing_cells():
             {"method": "A", "material": "m2", "mse_x1e4": None, "floats_per_texel": 8}]
     md = table_markdown(recs, ["m1", "m2"])
     assert "| A | 8 | 1.23 | n/a | n/a |" in md
+
+
+def test_refined_rows_score_below_the_encoder_rows(tmp_path, two_materials, random_codecs):
+    """--refine adds a row per k whose latents were refined against the material."""
+    cfg = replace(_config(), include_custom=False, pca_budgets=(), fig7_percents=(),
+                  refine_steps=15, write_latent_maps=False)
+    r = evaluate_materials(two_materials[:1], random_codecs[:1], tmp_path, cfg, log=lambda s: None)
+    by = {x["method"]: x for x in r.records}
+    assert set(by) == {"Universal (8)", "Universal (8) + refine 15"}
+    assert by["Universal (8) + refine 15"]["family"] == "universal_refined"
+    assert by["Universal (8) + refine 15"]["mse_x1e4"] < by["Universal (8)"]["mse_x1e4"]
+    assert by["Universal (8) + refine 15"]["seconds"] > by["Universal (8)"]["seconds"]

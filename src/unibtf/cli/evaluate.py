@@ -40,6 +40,9 @@ class Evaluate:
     max_texels: int | None = arg(None, help="score at most this many texels per material "
                                             "(default 4096; all of a smaller material)")
     fig7_texels: int | None = arg(None, help="texels per material for Fig. 7 (default 256)")
+    refine: int = arg(0, help="also score the encoder's latents refined this many steps "
+                              "against each material (encode --refine), a row per k",
+                      metavar="STEPS")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
     progress: bool = arg(False, help="show per-training progress bars")
 
@@ -53,7 +56,8 @@ class Evaluate:
             models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,
             quick=self.quick, custom=self.custom, custom_steps=self.custom_steps,
             eval_pairs=self.eval_pairs, max_texels=self.max_texels,
-            fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress)
+            fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress,
+            refine_steps=self.refine)
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():

@@ -2,7 +2,8 @@
 reconstructs any texels at any of its measured pairs in the table's preprocessed space.
 
 - `UniversalMethod`: a trained `UniversalCodec` (the material is unseen): `encode_btf`
-  from all pairs, `decode_at_pairs`.
+  from all pairs, `decode_at_pairs`; with a `RefineConfig`, the latents are then refined
+  against the material with the decoder frozen (`unibtf.refine`, ``encode --refine``).
 - `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material.
 - `PcaMethod`: per-material PCA at a budget (``per_texel``, ``total`` or ``total400``,
   `unibtf.baselines.pca.BUDGETS`); the PCA rows
@@ -47,11 +48,15 @@ class UniversalMethod:
 
     family = "universal"
 
-    def __init__(self, codec, reference):
+    def __init__(self, codec, reference, refine=None):
         self.codec = codec
         self.reference = reference
+        self.refine = refine if refine is not None and refine.steps > 0 else None
         self.latent_size = codec.latent_size
-        self.label = f"Universal ({self.latent_size})"
+        self.label = f"Universal ({self.latent_size})" if self.refine is None else \
+            f"Universal ({self.latent_size}) + refine {self.refine.steps}"
+        if self.refine is not None:
+            self.family = "universal_refined"
         self.floats_per_texel = float(self.latent_size)
         self.latents: np.ndarray | None = None  # [H*W, k]
         self.seconds: dict = {}
@@ -59,8 +64,14 @@ class UniversalMethod:
 
     def prepare(self, btf: Btf, **_) -> None:
         t0 = time.perf_counter()
-        self.latents = encode_btf(self.codec, btf).reshape(-1, self.latent_size)
+        latents = encode_btf(self.codec, btf)
         self.seconds = {"encode": time.perf_counter() - t0}
+        if self.refine is not None:
+            from ..refine import refine_latents
+
+            latents, report = refine_latents(self.codec, btf, latents, self.refine)
+            self.seconds["refine"] = report.seconds
+        self.latents = latents.reshape(-1, self.latent_size)
         self._sampling = btf.sampling
 
     @torch.inference_mode()

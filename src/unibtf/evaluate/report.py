@@ -80,6 +80,9 @@ class EvaluationConfig:
     sheet_view_deg: tuple[float, float] = (45.0, 0.0)
     """(theta, phi) of its view: azimuth 0, elevation 45."""
     write_latent_maps: bool = True
+    refine_steps: int = 0
+    """With > 0: a row per latent size for the encoder's latents refined this many steps
+    against each material, decoder frozen (`unibtf.refine`, default pairs and rate)."""
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -238,6 +241,11 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
         if config.include_custom:
             methods.append(CustomNetworkMethod(reference, config.custom, progress=progress))
         methods += [UniversalMethod(c, reference) for c in codecs.values()]
+        if config.refine_steps > 0:
+            from ..refine import RefineConfig
+
+            refine = RefineConfig(steps=int(config.refine_steps), seed=config.seed)
+            methods += [UniversalMethod(c, reference, refine) for c in codecs.values()]
         pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
         methods += pca_rows
         pca = None
@@ -289,7 +297,7 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
         gt_img = np.clip(btf.image(p), 0.0, None)  # [H, W, 3]
         gt_y = reference.forward(gt_img)
         tiles = [{"title": "ground truth", "rgb": gt_img, "error": ""}]
-        chosen = [m for m in methods if isinstance(m, UniversalMethod)
+        chosen = [m for m in methods if isinstance(m, UniversalMethod) and m.refine is None
                   and m.latent_size in (min(codecs), main_codec.latent_size)]
         chosen += [m for m in methods if isinstance(m, CustomNetworkMethod)]
         chosen += [m for m in methods if isinstance(m, PcaMethod) and m.budget == "per_texel"
@@ -306,7 +314,7 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
         # latent maps of the main codec
         if config.write_latent_maps:
             um = next(m for m in methods if isinstance(m, UniversalMethod)
-                      and m.codec is main_codec)
+                      and m.codec is main_codec and m.refine is None)
             lp = out / "latents" / f"{name}_k{main_codec.latent_size}.exr"
             write_latents(lp, um.latents.reshape(btf.height, btf.width, -1),
                           {"material": name, "latent_size": main_codec.latent_size,
@@ -349,15 +357,16 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
                            models=(), latent_sizes=(8, 16, 32, 64, 128), out_dir="eval_out",
                            quick: bool = False, custom: bool = True, custom_steps=None,
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
-                           progress: bool = False, log: Callable[[str], None] = print
-                           ) -> EvaluationResult:
+                           progress: bool = False, log: Callable[[str], None] = print,
+                           refine_steps=None) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
 
     limits = {"threads": (threads, 1, 1024), "synth_texels": (synth_texels, 1, 4096),
               "custom_steps": (custom_steps, 0, 10 ** 7), "eval_pairs": (eval_pairs, 1, None),
-              "max_texels": (max_texels, 1, None), "fig7_texels": (fig7_texels, 1, None)}
+              "max_texels": (max_texels, 1, None), "fig7_texels": (fig7_texels, 1, None),
+              "refine": (refine_steps, 0, 10 ** 5)}
     for name, (value, lo, hi) in limits.items():
         if value is not None and not (lo <= int(value) and (hi is None or int(value) <= hi)):
             bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
@@ -400,4 +409,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
         config = replace(config, max_eval_texels=int(max_texels))
     if fig7_texels is not None:
         config = replace(config, fig7_texels=int(fig7_texels))
+    if refine_steps:
+        config = replace(config, refine_steps=int(refine_steps))
     return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)
