@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import math
 
 import numpy as np
@@ -126,7 +127,8 @@ def _statistics(v: np.ndarray) -> dict[str, float]:
         # shadow depth: darkest 5% of grazing-lit texels, relative to head-on lit
         "shadow": float(np.percentile(ratio, 5) / (np.median(ratio) + 1e-9)),
         # colour and brightness variation at a coarse scale (prints, rust, tiles, flakes)
-        "coarse_variation": float((blocks.std(axis=(0, 1)) / (blocks.mean(axis=(0, 1)) + 1e-9)).max()),
+        "coarse_variation": float((blocks.std(axis=(0, 1))
+                                   / (blocks.mean(axis=(0, 1)) + 1e-9)).max()),
         # texels that are exactly black
         "zeros": float((v == 0).all(-1).mean()),
     }
@@ -138,8 +140,9 @@ def test_every_pair_of_classes_is_told_apart_by_a_physical_statistic(draws):
     each class's wide seeded variation."""
     stats = {key: _statistics(v) for key, v in draws.items()}
     names = list(next(iter(stats.values())))
-    ranges = {c: {n: (min(stats[(c, i)][n] for i in INDICES), max(stats[(c, i)][n] for i in INDICES))
-                  for n in names} for c in ALL_CLASSES}
+    ranges = {c: {n: (min(stats[(c, i)][n] for i in INDICES),
+                      max(stats[(c, i)][n] for i in INDICES)) for n in names}
+              for c in ALL_CLASSES}
     alike = []
     for a, b in itertools.combinations(ALL_CLASSES, 2):
         if not any(ranges[a][n][1] < ranges[b][n][0] or ranges[b][n][1] < ranges[a][n][0]
@@ -164,11 +167,13 @@ def test_same_seed_gives_the_same_bytes():
 
 
 def test_a_seed_is_the_same_material_at_every_resolution():
-    """All draws happen before the grid: the parameters do not depend on R."""
+    """All draws happen before the grid: the parameters do not depend on R (and they are
+    plain JSON for the metadata)."""
     for c in ALL_CLASSES[7:]:
         a = generate_surface(c, np.random.default_rng(9), 16).params
         b = generate_surface(c, np.random.default_rng(9), 48).params
         assert a == b, c
+        assert json.loads(json.dumps(a)) == a, c
 
 
 # ---- each new class's defining effect ---------------------------------------------------
@@ -239,8 +244,8 @@ def test_translucency_lights_the_shadow_by_its_stated_amount():
     shadowed = (~top) & (np.abs(v - 0.5) < 0.05) & (u > 0.27) & (u < 0.33)
     assert shadowed.sum() >= 6
     assert (vo[shadowed] == 0).all()
-    np.testing.assert_allclose(vt[shadowed], np.broadcast_to(tr * 0.5 / math.pi, vt[shadowed].shape),
-                               rtol=1e-5)
+    expected = np.broadcast_to(tr * 0.5 / math.pi, vt[shadowed].shape)
+    np.testing.assert_allclose(vt[shadowed], expected, rtol=1e-5)
 
 
 @pytest.mark.parametrize("material_class", ["leaf", "paper"])
@@ -255,7 +260,8 @@ def test_thin_sheets_glow_in_shadow(material_class):
     sunlit = (~top) & (np.abs(v - 0.5) < 0.05) & (u > 0.68) & (u < 0.8)
     s = Sampling.from_degrees([60], [0], [0], [0])
     for i in INDICES:
-        surf = dataclasses.replace(_surface(material_class, i), height=(h - h.mean()).astype(np.float32))
+        surf = dataclasses.replace(_surface(material_class, i),
+                                   height=(h - h.mean()).astype(np.float32))
         assert surf.translucency is not None
         glow = render_surface(surf, s, noise_level=0.0)[:, :, 0].mean(-1)
         opaque = render_surface(dataclasses.replace(surf, translucency=None), s,
@@ -290,7 +296,8 @@ def test_spec_slope_moves_the_highlight_and_nothing_else():
     theta = math.degrees(2 * math.atan(0.3))  # mirror of the head-on view about it
     s = Sampling.from_degrees([0, theta], [0, 180], [0, 0], [0, 0])
     plain = render_surface(MicroSurface(**kw), s, noise_level=0.0).mean(axis=(0, 1, 3))
-    tilted = render_surface(MicroSurface(**kw, spec_slope=slope), s, noise_level=0.0).mean(axis=(0, 1, 3))
+    tilted = render_surface(MicroSurface(**kw, spec_slope=slope), s,
+                            noise_level=0.0).mean(axis=(0, 1, 3))
     assert plain[0] > 50 * plain[1]
     assert tilted[1] > 50 * tilted[0]
     kw["spec_color"] = np.zeros((r, r, 3), np.float32)

@@ -153,7 +153,8 @@ def _stamped(rng: np.random.Generator, r: int) -> MicroSurface:
         flip = (np.floor(k * u) + np.floor(k * v)) % 2 == 0
         along = np.where(flip, x + y, x - y) / math.sqrt(2)
         across = np.where(flip, x - y, x + y) / math.sqrt(2)
-        relief = (1 - smoothstep(0.28, 0.36, np.abs(along))) * (1 - smoothstep(0.05, 0.1, np.abs(across)))
+        relief = ((1 - smoothstep(0.28, 0.36, np.abs(along)))
+                  * (1 - smoothstep(0.05, 0.1, np.abs(across))))
     elif p["relief"] == "dimples":  # pressed round dimples on a grid
         d = np.hypot(np.mod(k * u, 1.0) - 0.5, np.mod(k * v, 1.0) - 0.5)
         relief = -(1 - smoothstep(0.15, 0.35, d)) ** 1.5
@@ -217,8 +218,8 @@ def _paint(rng: np.random.Generator, r: int) -> MicroSurface:
     if p["pearl"]:  # interference flakes: a hue shifted from the pigment
         flake = _srgb_to_linear(_hsv(rng.uniform(0, 1), rng.uniform(0.3, 0.7), 0.95))
     else:
-        flake = np.clip(0.6 * pigment / max(float(pigment.max()), 1e-3) + 0.4 * rng.uniform(0.6, 1.0),
-                        0, 1)
+        tint = pigment / max(float(pigment.max()), 1e-3)
+        flake = np.clip(0.6 * tint + 0.4 * rng.uniform(0.6, 1.0), 0, 1)
     p["pigment_rgb"] = pigment.round(4).tolist()
     p["flake_rgb"] = flake.round(4).tolist()
     u, v = tile_coords(r)
@@ -282,8 +283,8 @@ def _tiles(rng: np.random.Generator, r: int) -> MicroSurface:
     if p["crackle"]:
         f1, f2, _ = worley(u, v, 6 * k, rng)
         colour = colour * (1 - 0.5 * (1 - smoothstep(0.0, 0.06, f2 - f1)))[..., None]
-    albedo = colour * tile_mask[..., None] + grout_c[None, None] * (1 - 0.3 * grout_tex)[..., None] * \
-        (1 - tile_mask)[..., None]
+    grout = grout_c[None, None] * (1 - 0.3 * grout_tex)[..., None]
+    albedo = colour * tile_mask[..., None] + grout * (1 - tile_mask)[..., None]
     return _make(height, albedo, 0.04, 0.3 * tile_mask + 0.9 * (1 - tile_mask), alpha_min=0.02,
                  coat_weight=p["glaze_weight"] * tile_mask, coat_alpha=p["glaze_alpha"],
                  coat_smoothing_px=max(0.5, r / 96), sss_weight=0.15, sss_radius_px=r / 96,
@@ -518,9 +519,9 @@ def _rust(rng: np.random.Generator, r: int) -> MicroSurface:
     f0_map = f0[None, None] * (1 - mask)[..., None] + 0.04 * mask[..., None]
     alpha = p["metal_alpha"] * (1 - mask) + 0.9 * mask
     kw = {}
-    if p["brushed"]:
+    if p["brushed"]:  # grooves: rougher across them, on the bare metal only
         kw = {"tangent_angle": _full(r, math.atan2(d[1], d[0]))}
-    alpha_b = alpha * (1 - mask) * (2.5 if p["brushed"] else 1.0) + 0.9 * mask
+    alpha_b = p["metal_alpha"] * (2.5 if p["brushed"] else 1.0) * (1 - mask) + 0.9 * mask
     return _make(height, albedo, f0_map, alpha, alpha_b, alpha_min=0.02, sss_weight=0.1,
                  sss_radius_px=r / 64, bounce=0.8, params=p, **kw)
 
@@ -533,7 +534,7 @@ NEW_GENERATORS: dict[str, Callable[[np.random.Generator, int], MicroSurface]] = 
 NEW_CLASSES: tuple[str, ...] = tuple(NEW_GENERATORS)
 
 NEW_DESCRIPTIONS: dict[str, str] = {
-    "metal": "polished conductor (silver, gold, copper, chrome, ...): mirror highlights of hundreds",
+    "metal": "polished conductor (silver, gold, copper, chrome, ...): mirror peaks of hundreds",
     "brushed": "brushed metal: fine grooves along one direction, anisotropic highlight",
     "stamped": "stamped or engraved metal: tread plate, dimples, engraved lines or hammered",
     "plastic": "glossy plastic: saturated diffuse colour under one dielectric lobe, moulded grain",

@@ -103,4 +103,5 @@ class MicroSurface:
             if a is not None and a.shape != (r, r):
                 raise ValueError(f"{name} must have shape ({r}, {r}), got {a.shape}")
         if self.spec_slope is not None and self.spec_slope.shape != (r, r, 2):
-            raise ValueError(f"spec_slope must have shape ({r}, {r}, 2), got {self.spec_slope.shape}")
+            raise ValueError(f"spec_slope must have shape ({r}, {r}, 2), "
+                             f"got {self.spec_slope.shape}")
