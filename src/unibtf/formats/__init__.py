@@ -17,8 +17,9 @@ from pathlib import Path
 
 from ..btf import Btf
 from ..errors import BtfFormatError
+from .utia_writer import write_utia_folder
 
-__all__ = ["open", "describe", "READERS", "reader_for"]
+__all__ = ["open", "describe", "READERS", "reader_for", "write_utia_folder"]
 
 # module names inside unibtf.formats, tried in order
 READERS: tuple[str, ...] = ("container", "ubo2014", "ubo2003", "utia")
