@@ -105,6 +105,42 @@ def torch_decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -
     return batch / statistics.median(times)
 
 
+def decoder_speeds(names, batch: int = 65536, rounds: int = 7) -> dict[str, dict]:
+    """Per variant: decoder evaluations per *CPU* second (1 thread, process time, so that
+    other jobs on a shared machine do not count) at ``batch`` rows, torch fast path and,
+    for the stereographic encoding, the native kernels; median over ``rounds`` rounds,
+    the variants interleaved round by round. Random weights (the cost does not depend on
+    them)."""
+    import statistics
+
+    import torch
+
+    from unibtf.model.codec import UniversalCodec
+
+    torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(batch, 32, generator=g) * 0.05
+    s = torch.rand(batch, 4, generator=g) * 1.2 - 0.6
+    decoders = {n: UniversalCodec(_variant_setup(n)[0]).eval().decoder for n in names}
+    paths = [(n, False) for n in names] + [(n, None) for n in names
+                                             if decoders[n].direction_encoding == "stereographic"]
+    times: dict = {key: [] for key in paths}
+    with torch.inference_mode():
+        for n, native in paths:  # warm-up
+            decoders[n]._forward_fast(z[:4096], s[:4096, :2], s[:4096, 2:], native=native)
+        for _ in range(rounds):
+            for n, native in paths:
+                t0 = time.process_time()
+                decoders[n]._forward_fast(z, s[:, :2], s[:, 2:], native=native)
+                times[(n, native)].append(time.process_time() - t0)
+    out: dict[str, dict] = {}
+    for (n, native), t in times.items():
+        key = "torch" if native is False else "default"
+        out.setdefault(n, {"macs_per_eval": decoders[n].macs_per_eval()})[key] = \
+            batch / statistics.median(t)
+    return out
+
+
 def _variant_setup(name: str):
     """(CodecConfig, recipe overrides, description) of a variant."""
     from unibtf.model import model_preset
@@ -208,9 +244,11 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
 
 def report(out: Path) -> str:
-    rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
+            if p.name != "decoder_speed.json"]
     if rows and all(r.get("protocol") == "cpu" for r in rows):
-        return report_cpu(rows)
+        speed = out / "decoder_speed.json"
+        return report_cpu(rows, json.loads(speed.read_text()) if speed.is_file() else None)
     order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
@@ -224,8 +262,10 @@ def report(out: Path) -> str:
     return "\n".join(lines)
 
 
-def report_cpu(rows: list[dict]) -> str:
-    """The ``--cpu-minutes`` table: steps, CPU, per-material validation, decoder speed."""
+def report_cpu(rows: list[dict], speeds: dict | None = None) -> str:
+    """The ``--cpu-minutes`` table: steps, CPU, per-material validation, decoder speed
+    (from ``speeds``, `decoder_speeds`' evals per CPU second, where given; else the
+    wall-clock evals/s each run measured after training)."""
     order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
@@ -237,6 +277,10 @@ def report_cpu(rows: list[dict]) -> str:
     for r in rows:
         rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
         per = " | ".join(f"{r['per_material'][n]:.0f}" for n in names)
+        sp = (speeds or {}).get(r["variant"])
+        if sp is not None:
+            r = {**r, "torch_decoder_evals_per_s": sp["torch"],
+                 "decoder_evals_per_s": sp.get("default", sp["torch"])}
         lines.append(f"| {r['variant']} | {r['description']} | {r['cpu_seconds_per_step']:.3f} | "
                      f"{r['steps']:,} | {r['process_cpu_seconds']:.0f} | {per} | "
                      f"**{r['validation_mse_x1e4']:.0f}** | {rel} | "
@@ -260,6 +304,9 @@ def main(argv=None) -> int:
                         "--minutes of wall clock (module docstring)")
     p.add_argument("--seed", type=int, default=0, help="seed of every run")
     p.add_argument("--report", action="store_true", help="print the table of finished runs")
+    p.add_argument("--speed", nargs="*", metavar="VARIANT",
+                   help="decoder evals per CPU second of these variants (1 thread, torch and "
+                        "native paths), written to OUT/decoder_speed.json")
     p.add_argument("--list", action="store_true", help="list the variants")
     a = p.parse_args(argv)
     if a.list:
@@ -267,6 +314,13 @@ def main(argv=None) -> int:
             print(f"{k}: {d} {o}")
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.speed:
+        speeds = decoder_speeds(a.speed)
+        (a.out / "decoder_speed.json").write_text(json.dumps(speeds, indent=1) + "\n")
+        for n, r in speeds.items():
+            print(f"{n}: {r['macs_per_eval']:,} MACs, torch {r['torch'] / 1e6:.3f} M evals/CPU s"
+                  + (f", default {r['default'] / 1e6:.3f}" if "default" in r else ""))
+        return 0
     if a.variant:
         r = run_variant(a.db, a.out, a.variant, a.minutes, a.seed) if a.cpu_minutes is None \
             else run_variant_cpu(a.db, a.out, a.variant, a.cpu_minutes, a.seed)
