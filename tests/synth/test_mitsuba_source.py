@@ -13,10 +13,11 @@ import pytest
 
 from unibtf.render.mitsuba import available
 from unibtf.sampling import Sampling
-from unibtf.synth.classes import generate_surface
+from unibtf.synth.classes import ALL_CLASSES, generate_surface
 from unibtf.synth.heightfield import tile_coords
-from unibtf.synth.mitsuba_source import (MITSUBA_CLASSES, render_surface_mitsuba,
-                                         surface_mesh_arrays, tile_copies)
+from unibtf.synth.mitsuba_source import (MAPPING, MITSUBA_CLASSES, _spec_normal_map,
+                                         render_surface_mitsuba, surface_mesh_arrays,
+                                         tile_copies)
 from unibtf.synth.render import render_surface
 from unibtf.synth.surface import MicroSurface
 
@@ -61,9 +62,42 @@ def test_mesh_is_periodic_faces_up_and_follows_the_grid():
     assert tile_copies(v_groove(16, slope=1.0), 80) == 3  # span 0.25: 2 x 0.25 x tan 80
 
 
-def test_every_bonn_class_is_listed():
-    assert set(MITSUBA_CLASSES) >= {"wood", "wallpaper", "stone", "leather", "felt",
-                                    "carpet", "fabric"}
+def test_every_class_and_every_surface_field_is_accounted_for():
+    assert MITSUBA_CLASSES == ALL_CLASSES
+    named = {f for key in MAPPING for f in key.split("/")}
+    fields = set(MicroSurface.__dataclass_fields__) - {"params"}
+    assert fields <= named, fields - named  # a new MicroSurface field needs a MAPPING line
+
+
+def test_spec_normal_map_is_the_shading_normal_without_slope_and_tilts_with_it():
+    r = 16
+    u, v = tile_coords(r)
+    h = 0.05 * np.sin(2 * np.pi * u) * np.cos(2 * np.pi * v)
+    surface = lambertian(h, 0.5)
+    surface.spec_slope = np.zeros((r, r, 2), np.float32)
+    np.testing.assert_allclose(_spec_normal_map(surface), np.broadcast_to([0.5, 0.5, 1.0],
+                                                                          (r, r, 3)), atol=1e-12)
+    flat = lambertian(np.zeros((r, r)), 0.5)
+    flat.spec_slope = np.broadcast_to(np.float32([0.5, 0.0]), (r, r, 2)).copy()
+    local = _spec_normal_map(flat) * 2 - 1  # on a flat plane the frame is (u, v, z)
+    np.testing.assert_allclose(local, np.broadcast_to([-0.5, 0.0, 1.0] / np.sqrt(1.25),
+                                                      (r, r, 3)), atol=1e-6)
+
+
+@needs_mitsuba
+def test_spec_slope_moves_the_highlight_as_our_renderer_does():
+    r = 8
+    flat = lambertian(np.zeros((r, r)), 0.1)
+    flat.spec_color = np.full((r, r, 3), 0.9, np.float32)
+    flat.alpha_t = flat.alpha_b = np.full((r, r), 0.1, np.float32)
+    flat.spec_slope = np.broadcast_to(np.float32([0.5, 0.0]), (r, r, 2)).copy()
+    # n_spec ~ (-slope, 1) leans 26.6 deg towards -u: a light overhead mirrors to 53 deg,
+    # phi 180
+    s = Sampling.from_degrees([0, 0], [0, 0], [53.13, 53.13], [0, 180])
+    ours = render_surface(flat, s, noise_level=0.0).mean(axis=(0, 1, 3))
+    mine = render_surface_mitsuba(flat, s, spp=4).mean(axis=(0, 1, 3))
+    assert ours[1] > 20 * ours[0] and mine[1] > 20 * mine[0]
+    np.testing.assert_allclose(mine[1], ours[1], rtol=0.15)
 
 
 @needs_mitsuba

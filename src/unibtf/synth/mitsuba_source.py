@@ -40,14 +40,14 @@ import numpy as np
 
 from ..errors import UnibtfError
 from ..sampling import Sampling
-from .classes import CLASSES
+from .classes import ALL_CLASSES
 from .heightfield import height_normals
 from .surface import MicroSurface
 
 __all__ = ["render_surface_mitsuba", "MITSUBA_CLASSES", "MAPPING", "MAX_LANES",
            "tile_copies", "surface_mesh_arrays"]
 
-MITSUBA_CLASSES: tuple[str, ...] = tuple(CLASSES)
+MITSUBA_CLASSES: tuple[str, ...] = tuple(ALL_CLASSES)
 """The material classes this source makes (their MicroSurface fields are all mapped
 or stated as not modelled in `MAPPING`)."""
 
@@ -69,7 +69,14 @@ MAPPING: dict[str, str] = {
     "sheen_color/sheen_rough": "not modelled (no sheen lobe); the geometry's own masking "
                                "and grazing interreflection remain",
     "sss_weight/sss_radius_px": "not modelled (no subsurface transport)",
-    "bounce": "not used: interreflection is traced (max_depth)",
+    "bounce/bounce_map": "not used: interreflection is traced (max_depth); exact zeros "
+                         "come where no path reaches the light",
+    "spec_slope": "a normal map (Mitsuba normalmap) on the specular lobe only: the tilted "
+                  "normal expressed in the mesh's shading frame",
+    "translucency": "approximated: added to the diffuse reflectance, so the glow is "
+                    "shadowed by the geometry (ours: shadowed or not; no light comes "
+                    "through the sheet in this one-sided scene)",
+    "metallic": "a hint only: the specular lobe is the same conductor lobe either way",
 }
 """What each MicroSurface field becomes in the Mitsuba scene."""
 
@@ -138,6 +145,12 @@ def _bitmap(mi, values: np.ndarray) -> dict:
             "wrap_mode": "repeat"}
 
 
+def _texture(mi, values: np.ndarray):
+    """A bitmap, or a plain float where the map is constant (no lookups)."""
+    a = np.asarray(values, np.float64)
+    return float(a.flat[0]) if a.size and np.all(a == a.flat[0]) else _bitmap(mi, a)
+
+
 def _lobes(mi, s: MicroSurface) -> list[dict]:
     """The additive lobes of ``s`` as Mitsuba BSDF dicts, each before scaling (see
     `MAPPING`); the caller scales each lobe's reflectance by the lobe count."""
@@ -149,7 +162,10 @@ def _lobes(mi, s: MicroSurface) -> list[dict]:
         coat = {"type": "roughconductor", "distribution": "ggx",
                 "alpha": float(s.coat_alpha), "eta": 1.5, "k": 0.0,
                 "specular_reflectance": np.repeat(np.asarray(s.coat_weight)[..., None], 3, -1)}
-    lobes.append({"type": "diffuse", "reflectance": np.asarray(s.albedo, np.float64) * base})
+    diffuse = np.asarray(s.albedo, np.float64)
+    if s.translucency is not None:
+        diffuse = diffuse + np.asarray(s.translucency, np.float64)
+    lobes.append({"type": "diffuse", "reflectance": diffuse * base})
     f0 = np.clip(np.asarray(s.spec_color, np.float64), 0.0, 0.999)
     if float(f0.max()) > _BLACK:
         sq = np.sqrt(f0)
@@ -157,29 +173,59 @@ def _lobes(mi, s: MicroSurface) -> list[dict]:
         ab = np.asarray(s.alpha_b, np.float64)
         if s.tangent_angle is not None:
             c2 = np.cos(s.tangent_angle) ** 2
-            au, av = np.sqrt(at * at * c2 + ab * ab * (1 - c2)), np.sqrt(at * at * (1 - c2) + ab * ab * c2)
+            au = np.sqrt(at * at * c2 + ab * ab * (1 - c2))
+            av = np.sqrt(at * at * (1 - c2) + ab * ab * c2)
         else:
             au, av = at, ab
-        lobes.append({"type": "roughconductor", "distribution": "ggx",
-                      "alpha_u": au, "alpha_v": av, "eta": (1 + sq) / (1 - sq), "k": 0.0,
-                      "specular_reflectance": np.broadcast_to(base, f0.shape)})
+        spec = {"type": "roughconductor", "distribution": "ggx",
+                "alpha_u": au, "alpha_v": av, "eta": (1 + sq) / (1 - sq), "k": 0.0,
+                "specular_reflectance": np.broadcast_to(base, f0.shape)}
+        if s.spec_slope is not None:
+            spec = {"type": "normalmap", "normalmap": _spec_normal_map(s), "bsdf": spec}
+        lobes.append(spec)
     if coat is not None:
         lobes.append(coat)
     return lobes
 
 
+def _spec_normal_map(s: MicroSurface) -> np.ndarray:
+    """``(R, R, 3)`` in [0, 1]: the specular lobe's normal (the height field's gradient
+    plus ``spec_slope``) in the mesh's shading frame (n = the vertex normal, s = dp/du
+    made orthogonal to n, t = n x s, as Mitsuba's normalmap reads it), encoded n/2 + 1/2."""
+    n = height_normals(np.asarray(s.height, np.float64))  # (R, R, 3)
+    slope = np.asarray(s.spec_slope, np.float64)
+    ns = np.concatenate([n[..., :2] / n[..., 2:3] - slope, np.ones_like(n[..., :1])], -1)
+    ns /= np.linalg.norm(ns, axis=-1, keepdims=True)
+    dpdu = np.stack([np.ones_like(n[..., 0]), np.zeros_like(n[..., 0]),
+                     -n[..., 0] / n[..., 2]], -1)  # (1, 0, dh/du)
+    tangent = dpdu - n * (n * dpdu).sum(-1, keepdims=True)
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True)
+    bitangent = np.cross(n, tangent)
+    local = np.stack([(ns * f).sum(-1) for f in (tangent, bitangent, n)], -1)
+    return local * 0.5 + 0.5
+
+
+def _built(mi, lobe: dict, scale: float) -> dict:
+    """A lobe dict with its arrays as bitmaps and its reflectances times ``scale``
+    (nested lobes, e.g. a normalmap's, likewise)."""
+    d = {}
+    for key, val in lobe.items():
+        if isinstance(val, dict):
+            val = _built(mi, val, scale)
+        elif key in ("reflectance", "specular_reflectance"):
+            val = _texture(mi, np.asarray(val, np.float64) * scale)
+        elif key == "normalmap":
+            val = _bitmap(mi, val)
+        elif isinstance(val, np.ndarray):
+            val = _texture(mi, val)
+        d[key] = val
+    return d
+
+
 def _bsdf_dict(mi, s: MicroSurface) -> dict:
     """Sum of the lobes as nested ``blendbsdf`` (weights 1/K, reflectances times K)."""
     lobes = _lobes(mi, s)
-    k = len(lobes)
-    built = []
-    for lobe in lobes:
-        d = {}
-        for key, val in lobe.items():
-            if key in ("reflectance", "specular_reflectance"):
-                val = np.asarray(val, np.float64) * k
-            d[key] = _bitmap(mi, val) if isinstance(val, np.ndarray) else val
-        built.append(d)
+    built = [_built(mi, lobe, len(lobes)) for lobe in lobes]
     total = built[0]
     for i, nxt in enumerate(built[1:], start=2):
         # blend(w)(A, B) = (1 - w) A + w B: the running mean of i - 1 lobes, then the i-th
@@ -196,11 +242,14 @@ def _scene(mi, surface: MicroSurface, copies: int, max_depth: int):
     mesh = mi.Mesh("heightfield", len(pos), len(faces), props=props,
                    has_vertex_normals=True, has_vertex_texcoords=True)
     p = mi.traverse(mesh)
+    def cols(a, kind, cls):
+        return dr.ravel(cls(*[kind(np.ascontiguousarray(a[:, k])) for k in range(a.shape[1])]))
+
     f32 = np.float32
-    p["vertex_positions"] = dr.ravel(mi.Point3f(*[mi.Float(pos[:, k].astype(f32)) for k in range(3)]))
-    p["vertex_normals"] = dr.ravel(mi.Normal3f(*[mi.Float(nrm[:, k].astype(f32)) for k in range(3)]))
-    p["vertex_texcoords"] = dr.ravel(mi.Point2f(*[mi.Float(uv[:, k].astype(f32)) for k in range(2)]))
-    p["faces"] = dr.ravel(mi.Vector3u(*[mi.UInt32(faces[:, k].astype(np.uint32)) for k in range(3)]))
+    p["vertex_positions"] = cols(pos.astype(f32), mi.Float, mi.Point3f)
+    p["vertex_normals"] = cols(nrm.astype(f32), mi.Float, mi.Normal3f)
+    p["vertex_texcoords"] = cols(uv.astype(f32), mi.Float, mi.Point2f)
+    p["faces"] = cols(faces.astype(np.uint32), mi.UInt32, mi.Vector3u)
     p.update()
     return mi.load_dict({
         "type": "scene",
