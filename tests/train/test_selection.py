@@ -92,6 +92,11 @@ def test_a_run_records_its_selection_and_resumes_only_with_it(mixed, tmp_path):
     assert set(codec.training_record["validation_mse_x1e4"]) == {"wood03-mitsuba"}
     saved = json.loads((tmp_path / "r" / "model.json").read_text())["training"]["selection"]
     assert saved == sel
+    from unibtf.train.model_card import write_model_card
+
+    card = write_model_card([tmp_path / "r" / "model.safetensors"], tmp_path / "CARD.md")
+    assert "- trained on: sources mitsuba; classes wood (2 train materials: mitsuba 2, " \
+           "tiny49 2)" in card.read_text()
     with pytest.raises(UnibtfError, match="selection of sources, classes or samplings"):
         train(mixed, tmp_path / "r", steps=4, resume=True, classes=["wood"], **kw)
     again = train(mixed, tmp_path / "r", steps=4, resume=True, classes=["wood"],

@@ -101,7 +101,8 @@ def test_a_run_from_disk_ends_with_the_weights_of_a_run_in_memory(two_samplings,
     kw = dict(recipe="cpu", model=SMALL, steps=10, progress=False, seed=2, **FAST)
     a = train(two_samplings, tmp_path / "mem", memory_limit_gb=None, **kw)
     b = train(two_samplings, tmp_path / "disk", memory_limit_gb=STREAM, **kw)
-    assert (tmp_path / "disk" / CACHE_NAME).is_file() and not (tmp_path / "mem" / CACHE_NAME).exists()
+    assert (tmp_path / "disk" / CACHE_NAME).is_file()
+    assert not (tmp_path / "mem" / CACHE_NAME).exists()
     sa, sb = a.state_dict(), b.state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     ra, rb = a.training_record, b.training_record

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -336,20 +337,31 @@ class MaterialSet:
         for i in it:
             b = btfs[i]
             g = groups[group_of[i]]
-            first, texels = g.offsets[row_of[i]], g.counts[row_of[i]]
-            x = torch.from_numpy(np.ascontiguousarray(_stored_values(b, subsets[i]))).reshape(
-                texels, len(b.sampling), 3).float()  # stored dtype -> float32 in torch
-            # NaN / Inf refused naming the material; a factorised file's reconstruction
-            # can dip below 0 (log(x + eps) would be NaN): clamped, as the encoder does
-            x = check_values(x, f"material {names[i]!r} ({_where(b)})", clamp_negative=True)
-            if preprocessing is None:  # log(x + eps) now, statistics on the way
-                lx = torch.log(x + eps)
-                count += lx.numel()
-                s1 += float(lx.sum())  # torch's cascade sum: ~1e-7 relative in float32
-                s2 += float(lx.square().sum())
-                store.write(group_of[i], first, lx.to(dtype))
-            else:
-                store.write(group_of[i], first, preprocessing.forward(x).to(dtype))
+            first = g.offsets[row_of[i]]
+            where = f"material {names[i]!r} ({_where(b)})"
+            clamped = 0
+            # block by block (`_value_blocks`: ~4 MB of float32 each), so that loading
+            # holds a few blocks beyond the stored values, however large the material
+            for start, block in _value_blocks(b, subsets[i]):
+                x = torch.from_numpy(np.ascontiguousarray(block)).float()  # -> float32
+                # NaN / Inf refused naming the material; a factorised file's reconstruction
+                # can dip below 0 (log(x + eps) would be NaN): clamped, as the encoder does
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    y = check_values(x, where, clamp_negative=True)
+                if caught:
+                    clamped += int((x < 0).sum())
+                if preprocessing is None:  # log(x + eps) now, statistics on the way
+                    lx = torch.log(y + eps)
+                    count += lx.numel()
+                    s1 += float(lx.sum())  # torch's cascade sum: ~1e-7 relative in float32
+                    s2 += float(lx.square().sum())
+                    store.write(group_of[i], first + start, lx.to(dtype))
+                else:
+                    store.write(group_of[i], first + start, preprocessing.forward(y).to(dtype))
+            if clamped:
+                warnings.warn(f"{where}: clamped {clamped} negative measurements to 0",
+                              stacklevel=2)
         if preprocessing is None:
             if count == 0:
                 raise UnibtfError("cannot fit preprocessing statistics on no values")
@@ -405,28 +417,52 @@ def _texel_subset(btf, limit: int | None, name: str) -> np.ndarray | None:
     return np.sort(rng.choice(total, size=int(limit), replace=False))
 
 
-def _stored_values(btf, flat: np.ndarray | None = None) -> np.ndarray:
-    """The values of ``btf`` as (T, n, 3): all texels in the file's own dtype (a
-    container's float16 stays float16: torch converts it faster than numpy), or the
-    texels at flat indices ``flat``, read in chunks of about 16 MB."""
+_BLOCK_BYTES = 4 << 20
+"""Float32 bytes of one block of a material's values as `MaterialSet.from_btfs` loads it."""
+
+
+def _value_blocks(btf, flat: np.ndarray | None = None):
+    """Yield (first texel, values [t, n, 3]) of ``btf`` in blocks of about 4 MB of float32
+    (`_BLOCK_BYTES`), in texel order: all texels, or those at flat indices ``flat``.
+
+    A container is read block by block in its own dtype (torch converts float16 faster
+    than numpy); the texel subset of a referenced file through `Btf.texels` in reads of
+    about 16 MB; any other file whole (its reader's `to_array`, as before). A layout-only
+    `_MaterialFile` is opened for the reading and closed after it."""
     from ..formats.container import ContainerBtf
 
     if isinstance(btf, _MaterialFile):
         from ..formats import open as open_btf
 
         with open_btf(btf.path) as b:
-            return _stored_values(b, flat)  # a fresh array: the file may close
+            yield from _value_blocks(b, flat)
+        return
     n = len(btf.sampling)
+    block = max(1, _BLOCK_BYTES // (n * 3 * 4))
     if flat is not None:
-        out = np.empty((len(flat), n, 3), np.float32)
-        step = max(1, (16 << 20) // (n * 3 * 4))
-        for s in range(0, len(flat), step):
-            f = flat[s:s + step]
-            out[s:s + len(f)] = btf.texels(f // btf.width, f % btf.width)
-        return out
+        read = block * max(1, (16 << 20) // (n * 3 * 4) // block)
+        for s in range(0, len(flat), read):
+            f = flat[s:s + read]
+            values = btf.texels(f // btf.width, f % btf.width)
+            for b0 in range(0, len(f), block):
+                yield s + b0, values[b0:b0 + block]
+        return
+    total = btf.height * btf.width
     if isinstance(btf, ContainerBtf):
-        return btf.load().values.reshape(-1, len(btf.sampling), 3)
-    return btf.to_array(max_bytes=1 << 40).reshape(-1, len(btf.sampling), 3)
+        ds = btf._values
+        for s in range(0, total, block):
+            try:
+                values = ds[s:min(total, s + block)]
+            except (OSError, RuntimeError, ValueError, KeyError) as e:
+                from ..errors import BtfFormatError
+
+                raise BtfFormatError(btf.path, f"cannot read /values ({type(e).__name__}: "
+                                               f"{e})") from None
+            yield s, values
+        return
+    values = btf.to_array(max_bytes=1 << 40).reshape(-1, n, 3)
+    for s in range(0, total, block):
+        yield s, values[s:s + block]
 
 
 @dataclass

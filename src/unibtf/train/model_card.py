@@ -60,6 +60,8 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"(`{json.dumps(t.get('recipe_fields', {}))}`)",
                 f"- data: `{t.get('database', '')}` (train split; validation = index 12 of "
                 f"each class)",
+                *([f"- trained on: {_selection_line(t['selection'])}"]
+                  if t.get("selection") else []),
                 f"- steps {t.get('steps')}, epochs {t.get('epochs', 0):.2f}, training time "
                 f"{t.get('train_seconds', 0) / 60:.1f} min, stopped by time budget: "
                 f"{t.get('stopped_by_time_budget')}",
@@ -83,3 +85,13 @@ def write_model_card(models: list[str | os.PathLike], out_path: str | os.PathLik
     out_path = Path(out_path)
     atomic_write_text(out_path, model_card_markdown(models, title, preamble) + "\n")
     return out_path
+
+
+def _selection_line(sel: dict) -> str:
+    """What a run trained on: its selection and the train materials per source/sampling."""
+    asked = "; ".join(f"{k} {', '.join(sel[k])}" for k in ("sources", "classes", "samplings")
+                      if sel.get(k)) or "the whole database"
+    held = ", ".join(f"{k} {v}" for part in ("sources_held", "samplings_held")
+                     for k, v in (sel.get(part) or {}).items())
+    return f"{asked} ({sel.get('train_materials')} train materials: {held})"
+

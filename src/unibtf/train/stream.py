@@ -106,17 +106,16 @@ class DiskValues:
                           dtype=np.int64).reshape(-1)
         if rows.size and (rows.min() < 0 or rows.max() >= len(self)):
             raise IndexError(f"rows {rows.min()}..{rows.max()} outside 0..{len(self) - 1}")
-        uniq, inverse = np.unique(rows, return_inverse=True)
-        out = np.empty((len(uniq), *self.shape[1:]), self._np_dtype)
+        out = np.empty((len(rows), *self.shape[1:]), self._np_dtype)
         flat = memoryview(out.reshape(-1).view(np.uint8))
-        starts = np.flatnonzero(np.diff(uniq, prepend=-2) != 1)  # runs of consecutive rows
-        ends = np.append(starts[1:], len(uniq))
+        # each row straight into its place (no sort, no gather copy: the GIL is held only
+        # between reads); a run of consecutive rows is one read
+        starts = np.flatnonzero(np.diff(rows, prepend=-2) != 1)
+        ends = np.append(starts[1:], len(rows))
         rb = self._row_bytes
         for a, b in zip(starts.tolist(), ends.tolist()):
-            _pread_into(self._fd, flat[a * rb:b * rb], self.offset + int(uniq[a]) * rb,
+            _pread_into(self._fd, flat[a * rb:b * rb], self.offset + int(rows[a]) * rb,
                         self.path)
-        if len(uniq) != len(rows) or not np.array_equal(uniq, rows):
-            out = out[inverse.reshape(-1)]
         return torch.from_numpy(out)
 
     def __getitem__(self, index) -> torch.Tensor:
