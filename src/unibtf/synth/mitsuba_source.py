@@ -22,9 +22,10 @@ height field, aimed along ``-view`` so that each passes through a uniformly rand
 of the texel's footprint on the reference plane (height 0), and go to the integrator's
 ``sample``; their mean is the texel's value. One integrator call renders every view of
 one light direction at once (at most `MAX_LANES` rays, else a few calls); the light
-changes through ``mi.traverse`` + ``update()`` on one loaded scene, so Dr.Jit compiles
-the kernel once per material. Sparse samplings (one light per pair) are grouped by
-light the same way.
+changes through ``mi.traverse`` + ``update()`` on one loaded scene, and everything that
+varies per call is an opaque (evaluated) array, so Dr.Jit compiles the path kernel once
+per lobe structure and process (its on-disk cache serves later processes). Sparse
+samplings (one light per pair) are grouped by light the same way.
 
 Reflectance. Per-pixel maps become ``bitmap`` textures (bilinear, repeat) on a sum of
 lobes, built as nested ``blendbsdf`` with equal weights over reflectances scaled by the
@@ -315,7 +316,8 @@ def _render(mi, dr, surface, sampling, ss, spp, seed, max_depth, progress) -> np
     lights_u, light_of_pair = np.unique(np.asarray(sampling.light), axis=0, return_inverse=True)
     light_of_pair = light_of_pair.reshape(-1)
     out = np.zeros((texels, n, 3), np.float32)
-    groups = [np.flatnonzero(light_of_pair == g) for g in range(len(lights_u))]
+    order = np.argsort(light_of_pair, kind="stable")
+    groups = np.split(order, np.cumsum(np.bincount(light_of_pair))[:-1])  # pairs per light
     per_call = max(1, MAX_LANES // (texels * spp))  # views per integrator call
     it = range(len(lights_u))
     if progress:
