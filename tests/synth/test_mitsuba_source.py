@@ -85,6 +85,23 @@ def test_spec_normal_map_is_the_shading_normal_without_slope_and_tilts_with_it()
 
 
 @needs_mitsuba
+def test_sheen_lobe_equals_our_renderers_on_a_flat_plane():
+    r = 8
+    plain = lambertian(np.zeros((r, r)), 0.0)
+    sheen = lambertian(np.zeros((r, r)), 0.0)
+    sheen.sheen_color = np.full((r, r, 3), 0.5, np.float32)
+    sheen.sheen_rough = 0.4
+    s = Sampling.from_degrees([0, 60, 75, 80, 60], [0, 0, 0, 180, 0], [30, 60, 75, 80, 0],
+                              [0, 0, 0, 180, 0])
+    # ours adds a Schlick specular lobe even at F0 = 0: compare the sheen's share only
+    ours = (render_surface(sheen, s, noise_level=0.0)
+            - render_surface(plain, s, noise_level=0.0)).mean(axis=(0, 1, 3))
+    mine = render_surface_mitsuba(sheen, s, spp=4, max_depth=2).mean(axis=(0, 1, 3))
+    assert ours[2] > 10 * ours[0] > 0  # a grazing lobe
+    np.testing.assert_allclose(mine, ours, rtol=1e-3)
+
+
+@needs_mitsuba
 def test_spec_slope_moves_the_highlight_as_our_renderer_does():
     r = 8
     flat = lambertian(np.zeros((r, r)), 0.1)

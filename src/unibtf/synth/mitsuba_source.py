@@ -67,8 +67,8 @@ MAPPING: dict[str, str] = {
                               "(1 - 0.04 coat_weight) at every angle (our renderer: "
                               "1 - coat_weight F(angle))",
     "coat_smoothing_px": "not modelled: the coat follows the mesh normal",
-    "sheen_color/sheen_rough": "not modelled (no sheen lobe); the geometry's own masking "
-                               "and grazing interreflection remain",
+    "sheen_color/sheen_rough": "the same Charlie-style sheen lobe as our renderer "
+                               "(plugin unibtf_sheen, cosine-sampled), on the mesh normal",
     "sss_weight/sss_radius_px": "not modelled (no subsurface transport)",
     "bounce/bounce_map": "not used: interreflection is traced (max_depth); exact zeros "
                          "come where no path reaches the light",
@@ -99,7 +99,70 @@ def _mitsuba():
 
     if mi.variant() != "llvm_ad_rgb":
         mi.set_variant("llvm_ad_rgb")
+    _register_sheen(mi)
     return mi
+
+
+_SHEEN_REGISTERED: list[str] = []
+
+
+def _register_sheen(mi) -> None:
+    """Register the ``unibtf_sheen`` BSDF (once per variant)."""
+    if mi.variant() in _SHEEN_REGISTERED:
+        return
+    import drjit as dr
+
+    class SheenBSDF(mi.BSDF):
+        """``unibtf_sheen``: the grazing sheen lobe of `unibtf.synth.render`, f =
+        color (2 + 1/r) / (2 pi) sin^2(theta_h)^(1/(2r)) / (4 (cos_l + cos_v - cos_l
+        cos_v)). Parameters: ``color`` (texture or float), ``rough`` (r, float).
+        Cosine-weighted sampling; glossy reflection, front side only."""
+
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            c = props.get("color", 1.0)
+            self.texture = c if isinstance(c, mi.Texture) else None
+            self.const = None if self.texture is not None else mi.Color3f(c)
+            self.inv_r = 1.0 / float(props.get("rough", 0.4))
+            flags = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
+            self.m_components = [flags]
+            self.m_flags = flags
+
+        def _value(self, si, wo, active):  # f * cos(light)
+            ndv, ndl = mi.Frame3f.cos_theta(si.wi), mi.Frame3f.cos_theta(wo)
+            h = dr.normalize(si.wi + wo)
+            sin2 = dr.maximum(1.0 - h.z * h.z, 0.0)
+            d = (2.0 + self.inv_r) / (2.0 * dr.pi) * dr.power(sin2, 0.5 * self.inv_r)
+            vis = 1.0 / dr.maximum(4.0 * (ndl + ndv - ndl * ndv), 1e-3)
+            ok = active & (ndv > 0) & (ndl > 0)
+            color = self.texture.eval(si, active) if self.texture is not None else self.const
+            return dr.select(ok, color * (d * vis * ndl), 0.0), ok
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            bs = mi.BSDFSample3f()
+            bs.wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            bs.pdf = mi.warp.square_to_cosine_hemisphere_pdf(bs.wo)
+            bs.eta = 1.0
+            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.GlossyReflection)
+            bs.sampled_component = mi.UInt32(0)
+            value, ok = self._value(si, bs.wo, active)
+            return bs, dr.select(ok & (bs.pdf > 0), value / bs.pdf, 0.0)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self._value(si, wo, active)[0]
+
+        def pdf(self, ctx, si, wo, active=True):
+            ok = active & (mi.Frame3f.cos_theta(si.wi) > 0)
+            return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self.eval(ctx, si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def to_string(self):
+            return f"unibtf_sheen[rough={1.0 / self.inv_r:g}]"
+
+    mi.register_bsdf("unibtf_sheen", lambda props: SheenBSDF(props))
+    _SHEEN_REGISTERED.append(mi.variant())
 
 
 def tile_copies(height: np.ndarray, max_theta_deg: float) -> int:
@@ -186,6 +249,9 @@ def _lobes(mi, s: MicroSurface) -> list[dict]:
         lobes.append(spec)
     if coat is not None:
         lobes.append(coat)
+    if s.sheen_color is not None and float(np.max(s.sheen_color)) > _BLACK:
+        lobes.append({"type": "unibtf_sheen", "rough": float(s.sheen_rough),
+                      "color": np.asarray(s.sheen_color, np.float64)})  # not under the coat
     return lobes
 
 
@@ -213,7 +279,7 @@ def _built(mi, lobe: dict, scale: float) -> dict:
     for key, val in lobe.items():
         if isinstance(val, dict):
             val = _built(mi, val, scale)
-        elif key in ("reflectance", "specular_reflectance"):
+        elif key in ("reflectance", "specular_reflectance", "color"):
             val = _texture(mi, np.asarray(val, np.float64) * scale)
         elif key == "normalmap":
             val = _bitmap(mi, val)
