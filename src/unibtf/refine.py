@@ -11,8 +11,10 @@ Streaming and bounded memory: texels are refined in chunks (a chunk's values, it
 latents and Adam's two moments are all that is held), each chunk for ``steps`` Adam
 steps; every step draws ``pairs_per_step`` random measured pairs (shared by the chunk's
 texels, seeded by (seed, chunk, step)), so the cost per step does not grow with the
-sampling. The report gives the time per 1,000 texels and the chunk-averaged loss
-before and after (on the pairs each step drew).
+sampling. Afterwards each texel keeps the better of its start and its refined latent
+on a fixed set of check pairs, so refinement never makes a texel worse there. The
+report gives the time per 1,000 texels and the error on the check pairs before and
+after.
 """
 
 from __future__ import annotations
@@ -39,8 +41,12 @@ class RefineConfig:
     """Adam steps per texel chunk (0: no refinement)."""
     pairs_per_step: int = 256
     """Random measured pairs per step (all pairs when the sampling has fewer)."""
-    lr: float = 0.05
+    lr: float = 0.01
     """Adam learning rate on the latents (they are O(1)); cosine decay to 10 % of it."""
+    check_pairs: int = 1024
+    """Fixed random pairs on which each texel's refined latent is compared with its start:
+    a texel keeps whichever is better there, so refinement never makes a texel worse on
+    them (all pairs when the sampling has fewer)."""
     chunk_texels: int = 1024
     """Texels refined together (memory: chunk x pairs of values plus chunk x k x 3)."""
     seed: int = 0
@@ -48,8 +54,8 @@ class RefineConfig:
     def __post_init__(self):
         if int(self.steps) < 0:
             raise UnibtfError(f"refine steps must be >= 0, got {self.steps}")
-        if int(self.pairs_per_step) < 1 or int(self.chunk_texels) < 1:
-            raise UnibtfError("refine pairs_per_step and chunk_texels must be >= 1")
+        if min(int(self.pairs_per_step), int(self.chunk_texels), int(self.check_pairs)) < 1:
+            raise UnibtfError("refine pairs_per_step, check_pairs and chunk_texels must be >= 1")
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UnibtfError(f"refine lr must be a finite number > 0, got {self.lr}")
 
@@ -63,9 +69,11 @@ class RefineReport:
     pairs_per_step: int
     seconds: float
     mse_x1e4_before: float
-    """Chunk-averaged loss (MSE x 1e4, preprocessed) at the first step's pairs."""
+    """MSE x 1e4 (preprocessed) of the starting latents on the check pairs."""
     mse_x1e4_after: float
-    """The same after the last update, at a fresh draw of pairs."""
+    """The same for the returned latents (per texel the better of start and refined)."""
+    kept_fraction: float = 0.0
+    """Fraction of texels whose refined latent beat its start on the check pairs."""
 
     @property
     def seconds_per_1000_texels(self) -> float:
@@ -77,14 +85,15 @@ class RefineReport:
         return d
 
 
-def _chunk_loss(decoder, z, y, light_s, view_s, pairs) -> torch.Tensor:
-    """Mean squared error of latents ``z [B, k]`` at ``pairs [P]`` against ``y [B, n, 3]``."""
+def _texel_errors(decoder, z, y, light_s, view_s, pairs) -> torch.Tensor:
+    """Per-texel mean squared error ``[B]`` of latents ``z [B, k]`` at ``pairs [P]``
+    against ``y [B, n, 3]``."""
     b, p = z.shape[0], pairs.shape[0]
     zz = z[:, None, :].expand(b, p, z.shape[1]).reshape(b * p, -1)
     ls = light_s[pairs].repeat(b, 1)
     vs = view_s[pairs].repeat(b, 1)
     pred = decoder(zz, ls, vs).reshape(b, p, 3)
-    return torch.mean((pred - y[:, pairs]) ** 2)
+    return torch.mean((pred - y[:, pairs]) ** 2, dim=(1, 2))
 
 
 def refine_latents(codec, btf: Btf, latents: np.ndarray, config: RefineConfig | None = None,
@@ -112,6 +121,9 @@ def refine_latents(codec, btf: Btf, latents: np.ndarray, config: RefineConfig | 
         q.requires_grad_(False)
     t0 = time.perf_counter()
     before = after = 0.0
+    kept = 0
+    check = torch.randperm(n, generator=torch.Generator().manual_seed(int(c.seed) + 7919))[
+        :min(int(c.check_pairs), n)].to(device)
     chunks = list(range(0, h * w, int(c.chunk_texels)))
     bar = None
     if progress:
@@ -126,11 +138,18 @@ def refine_latents(codec, btf: Btf, latents: np.ndarray, config: RefineConfig | 
             v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}",
                              clamp_negative=True)
             y = codec.preprocess(v)  # [B, n, 3]
-            z = torch.tensor(out[flat], device=device, requires_grad=True)
-            b0, b1 = _refine_chunk(decoder, z, y, light_s, view_s, c, p, n, ci)
-            before += b0 * len(flat)
-            after += b1 * len(flat)
-            out[flat] = z.detach().cpu().numpy()
+            z0 = torch.tensor(out[flat], device=device)
+            z = z0.clone().requires_grad_(True)
+            _refine_chunk(decoder, z, y, light_s, view_s, c, p, n, ci)
+            with torch.no_grad():
+                e0 = _texel_errors(decoder, z0, y, light_s, view_s, check)
+                e1 = _texel_errors(decoder, z.detach(), y, light_s, view_s, check)
+                better = e1 < e0
+                z_out = torch.where(better[:, None], z.detach(), z0)
+            before += float(e0.sum())
+            after += float(torch.minimum(e0, e1).sum())
+            kept += int(better.sum())
+            out[flat] = z_out.cpu().numpy()
             if bar is not None:
                 bar.update(1)
     finally:
@@ -144,33 +163,23 @@ def refine_latents(codec, btf: Btf, latents: np.ndarray, config: RefineConfig | 
                           f"latents); try a smaller lr than {c.lr}")
     texels = h * w
     report = RefineReport(int(c.steps), texels, p, time.perf_counter() - t0,
-                          1e4 * before / texels, 1e4 * after / texels)
+                          1e4 * before / texels, 1e4 * after / texels, kept / texels)
     return out.reshape(h, w, k), report
 
 
 def _refine_chunk(decoder, z, y, light_s, view_s, c: RefineConfig, p: int, n: int,
-                  chunk: int) -> tuple[float, float]:
-    """``c.steps`` Adam steps on one chunk's latents ``z``; (first loss, final loss)."""
-    g = torch.Generator().manual_seed(int(c.seed) * 1_000_003 + chunk)
+                  chunk: int) -> None:
+    """``c.steps`` Adam steps on one chunk's latents ``z`` (in place)."""
     if c.steps == 0:
-        pairs = torch.randperm(n, generator=g)[:p].to(z.device)
-        with torch.no_grad():
-            loss = float(_chunk_loss(decoder, z, y, light_s, view_s, pairs))
-        return loss, loss
+        return
+    g = torch.Generator().manual_seed(int(c.seed) * 1_000_003 + chunk)
     opt = torch.optim.Adam([z], lr=c.lr)
-    first = last = math.nan
     with torch.enable_grad():
         for step in range(int(c.steps)):
             for group in opt.param_groups:  # cosine decay to 10 % of the rate
                 group["lr"] = c.lr * (0.1 + 0.45 * (1 + math.cos(math.pi * step / c.steps)))
             pairs = torch.randperm(n, generator=g)[:p].to(z.device)
-            loss = _chunk_loss(decoder, z, y, light_s, view_s, pairs)
-            if step == 0:
-                first = float(loss.detach())
+            loss = torch.mean(_texel_errors(decoder, z, y, light_s, view_s, pairs))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-        pairs = torch.randperm(n, generator=g)[:p].to(z.device)
-        with torch.no_grad():
-            last = float(_chunk_loss(decoder, z, y, light_s, view_s, pairs))
-    return first, last

@@ -32,7 +32,7 @@ def test_refinement_lowers_the_error_and_leaves_the_decoder_alone(codec, smooth_
     before, after = _mse_x1e4(codec, smooth_btf, z0), _mse_x1e4(codec, smooth_btf, z1)
     assert after < 0.7 * before, (before, after)
     assert report.texels == 63 and report.steps == 30 and report.pairs_per_step == 64
-    assert report.mse_x1e4_after < report.mse_x1e4_before
+    assert report.mse_x1e4_after < report.mse_x1e4_before and report.kept_fraction > 0.5
     assert report.seconds > 0 and report.to_dict()["seconds_per_1000_texels"] > 0
     assert all(torch.equal(v, state[k]) for k, v in codec.state_dict().items())
     assert all(p.requires_grad for p in codec.decoder.parameters())  # restored
@@ -41,6 +41,12 @@ def test_refinement_lowers_the_error_and_leaves_the_decoder_alone(codec, smooth_
     short = RefineConfig(steps=3, pairs_per_step=16, chunk_texels=32, seed=3)
     assert np.array_equal(refine_latents(codec, smooth_btf, z0, short)[0],
                           refine_latents(codec, smooth_btf, z0, short)[0])
+    # a texel keeps its start where refining made it worse on the check pairs: a rate so
+    # large that every step overshoots keeps (nearly) every start
+    z4, r4 = refine_latents(codec, smooth_btf, z0, RefineConfig(steps=5, lr=50.0, seed=3))
+    assert r4.mse_x1e4_after <= r4.mse_x1e4_before
+    kept = np.all(z4 == z0, axis=-1).mean()
+    assert kept == pytest.approx(1.0 - r4.kept_fraction) and kept > 0.5
     # zero steps: the latents as they were
     z3, r3 = refine_latents(codec, smooth_btf, z0, RefineConfig(steps=0))
     assert np.array_equal(z3, z0) and r3.mse_x1e4_before == r3.mse_x1e4_after

@@ -41,7 +41,7 @@ class Encode:
                               "decoder frozen (0: the encoder's latents as they are)",
                       metavar="STEPS")
     refine_pairs: int = arg(256, help="with --refine: random measured pairs per step")
-    refine_lr: float = arg(0.05, help="with --refine: Adam learning rate on the latents")
+    refine_lr: float = arg(0.01, help="with --refine: Adam learning rate on the latents")
     progress: bool = arg(True, help="show a progress bar")
 
     def main(self) -> int:
