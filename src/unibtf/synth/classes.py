@@ -374,13 +374,13 @@ if tuple(GENERATORS) != ALL_CLASSES:
     raise ImportError(f"unibtf.synth: generators {list(GENERATORS)} do not match ALL_CLASSES")
 
 CLASS_DESCRIPTIONS: dict[str, str] = {
-    "wood": "wood: growth rings with grooved late wood, pores and streaks under varnish",
-    "wallpaper": "wallpaper: an embossed motif printed in two or three inks, sometimes metallic",
-    "stone": "stone: fractal or ridged relief, mottled or speckled, rough, a little subsurface",
-    "leather": "leather: bulging cells between creases under a glossy coat",
-    "felt": "felt: a tangle of fibres, saturated colour, sheen, strong subsurface glow",
-    "carpet": "carpet: jittered tufts with deep gaps (deep self-shadowing), sheen, subsurface",
-    "fabric": "fabric: woven warp and weft (plain, twill or satin), anisotropic highlights",
+    "wood": "growth rings with grooved late wood, pores and streaks under varnish",
+    "wallpaper": "an embossed motif printed in two or three inks, sometimes metallic",
+    "stone": "fractal or ridged relief, mottled or speckled, rough, a little subsurface",
+    "leather": "bulging cells between creases under a glossy coat",
+    "felt": "a tangle of fibres, saturated colour, sheen, strong subsurface glow",
+    "carpet": "jittered tufts with deep gaps (deep self-shadowing), sheen, subsurface",
+    "fabric": "woven warp and weft (plain, twill or satin), anisotropic highlights",
     **NEW_DESCRIPTIONS,
 }
 """One line per class of `ALL_CLASSES`, in its order."""
