@@ -42,11 +42,26 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def isa() -> str:
+    """The CPU's widest x86/ARM vector ISA from /proc/cpuinfo (``avx512f``, ``avx2``, ...)."""
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    return next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "asimd", "neon") if f in flags),
+                "unknown")
+
+
 def machine(threads: int) -> dict:
     """Date, CPU, cores, torch version, threads and load average, for every result."""
     return {
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
         "cpu": cpu_model(),
+        "isa": isa(),
         "cores": len(os.sched_getaffinity(0)),
         "torch": torch.__version__,
         "threads": int(threads),

@@ -113,3 +113,15 @@ def test_sparse_sampling_is_a_seeded_jittered_capture():
     assert abs(np.corrcoef(s.light[:, 2], s.view[:, 2])[0, 1]) < 0.2
     with pytest.raises(SamplingError, match="sparse"):
         Sampling.by_name("dome2")
+
+
+def test_sampling_kind_recognises_standard_sets_under_any_name():
+    from unibtf.sampling import sampling_kind
+
+    r = Sampling.rings81()
+    renamed = Sampling(r.light, r.view, name="image-set")  # what a folder reader calls it
+    assert sampling_kind(renamed) == "rings81" and sampling_kind(renamed.name) == "custom"
+    u = Sampling.ubo2014()
+    assert sampling_kind(Sampling(u.light, u.view, name="x")) == "ubo2014"
+    assert sampling_kind(r.subset(np.arange(6560))) == "custom"  # one pair short
+    assert sampling_kind(Sampling.sparse(40, seed=2)) == "sparse"

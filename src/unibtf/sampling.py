@@ -14,6 +14,7 @@ runs fastest, ``pair = v * n_lights + l``.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass
 from typing import Sequence
@@ -113,15 +114,30 @@ def _ring_directions(rings) -> np.ndarray:
     return directions_from_degrees(thetas, phis)
 
 
-def sampling_kind(name: str) -> str:
-    """The kind of a sampling's name: ``"ubo2014"``, ``"rings81"``, ``"sparse"`` (any
-    ``"sparse{N}"``) or ``"custom"`` (everything else)."""
-    name = str(name)
+def sampling_kind(sampling: "str | Sampling") -> str:
+    """The kind of a sampling or of its name: ``"ubo2014"``, ``"rings81"``, ``"sparse"``
+    (any ``"sparse{N}"``) or ``"custom"`` (everything else). A `Sampling` whose name says
+    nothing (a reader's ``"image-set"``, say) is recognised by its directions: the same
+    pairs as `Sampling.ubo2014` or `Sampling.rings81` are that kind."""
+    name = sampling.name if isinstance(sampling, Sampling) else str(sampling)
     if name in ("ubo2014", "rings81"):
         return name
     if name.startswith("sparse") and name[6:].isdigit():
         return "sparse"
+    if isinstance(sampling, Sampling):
+        fp = sampling.fingerprint()
+        for kind in ("rings81", "ubo2014"):
+            if len(sampling) == _STANDARD_PAIRS[kind] and fp == _standard_fingerprint(kind):
+                return kind
     return "custom"
+
+
+_STANDARD_PAIRS = {"rings81": 81 * 81, "ubo2014": 151 * 151}
+
+
+@functools.lru_cache(maxsize=None)
+def _standard_fingerprint(kind: str) -> str:
+    return Sampling.by_name(kind).fingerprint()
 
 
 def _jittered_hemisphere(count: int, rng: np.random.Generator, max_theta_deg: float

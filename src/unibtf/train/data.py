@@ -92,8 +92,9 @@ class DatabaseEntry:
             if not self.path.exists():
                 raise UnibtfError(f"{self.path}: material {self.name!r} listed in "
                                   f"database.json is missing")
-            with open_btf(self.path) as b:
-                self.sampling = b.sampling.name
+            with open_btf(self.path) as b:  # a standard set under a reader's name: its kind
+                kind = sampling_kind(b.sampling)
+                self.sampling = b.sampling.name if kind in ("custom", "sparse") else kind
         return self.sampling
 
 
@@ -662,7 +663,7 @@ class TrainingSet:
         self._tempdir = None  # a temporary stream cache folder (removed with the last set)
         if recipe.sampling_mix is not None:
             check_sampling_mix(recipe.sampling_mix,
-                               {sampling_kind(g.sampling.name) for g in train.groups},
+                               {sampling_kind(g.sampling) for g in train.groups},
                                "the training set")
 
     # ------------------------------------------------------------ construction
@@ -788,7 +789,7 @@ class TrainingSet:
         (largest remainders), drawn as rounds of fresh texels from the kind's materials
         (as many rounds as it needs, the last one cut short), all interleaved at random."""
         r = self.recipe
-        kind_of_group = [sampling_kind(grp.sampling.name) for grp in self.train.groups]
+        kind_of_group = [sampling_kind(grp.sampling) for grp in self.train.groups]
         by_kind: dict[str, list[int]] = {}
         for i in range(len(self.train)):
             by_kind.setdefault(kind_of_group[self.train.group_of[i]], []).append(i)
