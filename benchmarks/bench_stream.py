@@ -20,6 +20,10 @@ after imports and a warm-up, reset before the set is loaded):
   (``posix_fadvise(DONTNEED)``) before every step, so that each batch's rows are read
   from the device: a set far larger than RAM.
 
+- ``ab``: ``memory`` and ``disk`` in one process, blocks of 10 steps in turn (the order
+  alternating), so that a shared machine's drift divides out: the ratio of their
+  steps/s per pair of blocks (no RSS figure: both sets are held).
+
 Modes run in turn (``--repeats`` rounds, the order rotated per round); steps/s is the
 median of the rounds, the loader's wait (seconds the step waited on the queue after the
 first batch) is summed. ``--json PATH`` writes everything with the machine's
@@ -59,9 +63,11 @@ from unibtf.train.loop import TrainingObjective, make_optimizer, step_inputs
 
 mode = args["mode"]
 rec = recipe("cpu", memory_limit_gb=None if mode == "memory" else args["cap_gb"])
+rec_memory = recipe(rec, memory_limit_gb=None)
 config = model_preset("cpu", 32)
 
 def stepper(tset):
+    torch.manual_seed(0)
     objective = TrainingObjective(UniversalCodec(config, tset.preprocessing))
     params = list(objective.parameters())
     opt = make_optimizer(params, rec)
@@ -88,6 +94,25 @@ reset_peak_rss()
 t0 = time.perf_counter()
 tset = TrainingSet.from_database(args["db"], rec, cache_dir=args["run_dir"])
 load_s = time.perf_counter() - t0
+if mode == "ab":  # memory and disk in one process, blocks of steps in turn
+    other = TrainingSet.from_database(args["db"], rec_memory)
+    runs = {"disk": stepper(tset), "memory": stepper(other)}
+    for name, st in runs.items():
+        for i in range(args["warmup"]):
+            st(i)
+    times = {"disk": [], "memory": []}
+    block = 10
+    for b in range(args["steps"] // block):
+        for name in (("disk", "memory") if b % 2 == 0 else ("memory", "disk")):
+            t = time.perf_counter()
+            for i in range(block):
+                runs[name](args["warmup"] + b * block + i)
+            times[name].append((time.perf_counter() - t) / block)
+    stats = tset.stream_stats()
+    tset.close()
+    print(json.dumps({"mode": mode, "load_s": load_s, "ab_step_s": times, "stream": stats,
+                      "peak_growth_mib": peak_rss_mib() - base, "base_rss_mib": base}))
+    sys.exit(0)
 step = stepper(tset)
 if mode != "memory" and tset.stream is None:
     raise SystemExit(f"the set fits the cap of {args['cap_gb']} GB: nothing streams; "
@@ -178,8 +203,10 @@ def main():
                          "about 5x its float32 values, to be kept)")
     ap.add_argument("--steps", type=int, default=None, help="timed steps a round (default 60)")
     ap.add_argument("--warmup", type=int, default=5, help="untimed steps first")
-    ap.add_argument("--modes", nargs="+", default=["memory", "disk", "disk-cold"],
-                    choices=["memory", "disk", "disk-cold"])
+    ap.add_argument("--modes", nargs="+", default=["memory", "disk", "disk-cold", "ab"],
+                    choices=["memory", "disk", "disk-cold", "ab"],
+                    help="ab: memory and disk in one process, blocks of 10 steps in turn "
+                         "(the machine's drift divided out; no RSS figure)")
     args = ap.parse_args()
     args.repeats = args.repeats or (1 if args.quick else 3)
     args.steps = args.steps or (20 if args.quick else 60)
@@ -200,6 +227,16 @@ def main():
            "cap_gb": args.cap, "steps_per_round": args.steps, "rounds": args.repeats,
            "modes": {}}
     for mode, runs in rounds.items():
+        if mode == "ab":  # per block pair: memory's step time / disk's
+            ratios = [m / d for x in runs for m, d in zip(x["ab_step_s"]["memory"],
+                                                          x["ab_step_s"]["disk"])]
+            res["modes"][mode] = {
+                "disk_over_memory_steps_per_s": stats(ratios),
+                "memory_steps_per_s": stats([1 / t for x in runs
+                                             for t in x["ab_step_s"]["memory"]]),
+                "disk_steps_per_s": stats([1 / t for x in runs for t in x["ab_step_s"]["disk"]]),
+                "stream": [x["stream"] for x in runs]}
+            continue
         rates = [len(x["step_s"]) / sum(x["step_s"]) for x in runs]
         res["modes"][mode] = {
             "steps_per_s": stats(rates),
@@ -214,6 +251,14 @@ def main():
           f"{m['threads']} threads, load {m['load_average_1_5_15']}")
     values_mib = None
     for mode, r in res["modes"].items():
+        if mode == "ab":
+            q = r["disk_over_memory_steps_per_s"]
+            print(f"ab        disk / memory steps/s in one process: {q['median']:.3f} "
+                  f"({q['min']:.3f} .. {q['max']:.3f}) over {len(rounds['ab'])} x "
+                  f"{args.steps // 10} block pairs; memory "
+                  f"{r['memory_steps_per_s']['median']:.2f}, disk "
+                  f"{r['disk_steps_per_s']['median']:.2f} steps/s")
+            continue
         s = r["steps_per_s"]
         waits = [x["steady_wait_s"] for x in r["stream"] if x] or [0.0]
         line = (f"{mode:9s} {s['median']:6.2f} steps/s ({s['min']:.2f} .. {s['max']:.2f}), "

@@ -209,3 +209,29 @@ def test_peak_memory_stays_under_the_cap(tmp_path):
     assert data_mib > 5 * cap_gb * 1e9 / 2**20
     assert stream["growth_mib"] < cap_gb * 1e9 / 2**20, results
     assert memory["growth_mib"] > 0.9 * data_mib, results
+
+
+@pytest.mark.parametrize("flags,expect", [
+    (["--memory-limit", "0"], "memory_limit_gb must be a finite number > 0"),
+    (["--memory-limit", "nan"], "memory_limit_gb must be a finite number > 0"),
+    (["--sampling-mix", "custom=-1"], "must be a finite number >= 0"),
+])
+def test_train_refuses_a_bad_cap_or_mix_in_one_line(tiny_database, tmp_path, capsys, flags,
+                                                    expect):
+    from unibtf.cli import main
+
+    assert main(["train", str(tiny_database), "--run-dir", str(tmp_path / "r"), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and expect in err[0]
+    assert not (tmp_path / "r").exists()
+
+
+def test_the_cli_streams_under_its_memory_limit(two_samplings, tmp_path, capsys):
+    from unibtf.cli import main
+
+    run = tmp_path / "r"
+    assert main(["train", str(two_samplings), "--run-dir", str(run), "--memory-limit", "1e-9",
+                 "--steps", "2", "--batch-size", "8", "--no-progress"]) == 0
+    rec = json.loads((run / "model.json").read_text())["training"]
+    assert rec["stream"]["steps_read"] == 2 and rec["recipe_fields"]["memory_limit_gb"] == 1e-9
+    assert (run / CACHE_NAME).is_file()
