@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 SYSSTAMP:= $(VENV)/.installed-system
 
-.PHONY: demo test test-fast bench install install-test system-deps clean
+.PHONY: demo test test-fast bench install install-test system-deps database database-full clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -49,6 +49,17 @@ test: $(TSTAMP)
 
 test-fast: $(TSTAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The procedural databases (docs/synth.md; resumable: rerun to finish or extend one).
+WORLD ?= data/world
+database: $(STAMP)
+	$(BIN)/unibtf make-database data/db --preview
+
+database-full: $(TSTAMP)
+	$(BIN)/unibtf make-database $(WORLD) --classes all --count 24 --sampling rings81 sparse --preview
+	$(BIN)/unibtf make-database $(WORLD) --classes all --indices 1 2 3 4 5 12 --sampling ubo2014
+	$(BIN)/unibtf make-database $(WORLD) --classes all --indices 1 2 3 4 5 12 --source mitsuba \
+	    --sampling rings81 sparse --preview
 
 bench: $(TSTAMP)
 	$(BIN)/python benchmarks/run_all.py
