@@ -1,11 +1,13 @@
-"""unibtf.synth: procedural BTF materials and the 7 x 12 training / validation database.
+"""unibtf.synth: procedural BTF materials and the training / validation databases.
 
-The stand-in for the Bonn database (SPEC 5): seven classes named as Bonn's, twelve
-seeded materials each (index 12 = validation), each a periodic micro-geometry with
-spatially varying reflectance, rendered at any `Sampling` with parallax,
-self-shadowing, masking, one-bounce interreflection, subsurface blur, anisotropic,
-sheen and sharp coat lobes, HDR values and mild sensor noise. Values are linear
-radiance for unit irradiance (see `unibtf.synth.render`).
+The stand-in for measured databases (docs/synth.md): 19 classes (`ALL_CLASSES`; the
+first seven, `CLASSES`, named as Bonn's), any number of seeded draws per class (every
+12th index = validation), each a periodic micro-geometry with spatially varying
+reflectance, rendered at any `Sampling` by one of two sources: our tensor renderer
+(`render_surface`: parallax, self-shadowing, masking, one-bounce interreflection,
+subsurface blur, anisotropic, sheen, coat, flake and translucency lobes, HDR values,
+mild sensor noise) or Mitsuba 3's path tracer (`unibtf.synth.mitsuba_source`). Values
+are linear radiance for unit irradiance (see `unibtf.synth.render`).
 """
 
 from .classes import ALL_CLASSES, CLASS_DESCRIPTIONS, CLASSES, generate_surface
