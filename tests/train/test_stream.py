@@ -112,6 +112,9 @@ def test_a_run_from_disk_ends_with_the_weights_of_a_run_in_memory(two_samplings,
     c = train(two_samplings, tmp_path / "disk", memory_limit_gb=None, resume=True,
               **{**kw, "steps": 12})
     assert c.training_record["steps"] == 12
+    d = train(two_samplings, tmp_path / "disk", memory_limit_gb=STREAM, resume=True,
+              **{**kw, "steps": 14})  # streaming again: the run's cache is reused
+    assert d.training_record["steps"] == 14 and d.training_record["stream"]["reused"]
 
 
 def test_the_cache_is_reused_until_a_material_changes(two_samplings, tmp_path):
