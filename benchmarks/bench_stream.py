@@ -27,7 +27,7 @@ after imports and a warm-up, reset before the set is loaded):
 Modes run in turn (``--repeats`` rounds, the order rotated per round); steps/s is the
 median of the rounds, the loader's wait (seconds the step waited on the queue after the
 first batch) is summed. ``--json PATH`` writes everything with the machine's
-description and ISA (`timing.machine`, `unibtf.model.native.describe`).
+description and ISA (`timing.machine`, `timing.isa`, `unibtf.model.native.describe`).
 
     .venv/bin/python benchmarks/bench_stream.py [--quick] [--threads 2] [--json out.json]
 """
@@ -43,7 +43,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from timing import common_arguments, machine, stats, write_json
+from timing import common_arguments, isa, machine, stats, write_json
 
 HERE = Path(__file__).resolve().parent
 CLASSES = ("fabric", "leather", "wood", "carpet", "felt", "stone", "wallpaper")
@@ -135,21 +135,11 @@ print(json.dumps({"mode": mode, "load_s": load_s, "step_s": times,
 """
 
 
-def isa() -> str:
-    """The CPU's widest vector ISA (from /proc/cpuinfo) and what the native kernels built."""
-    flags = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
-    widest = next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd")
-                   if f in flags), "unknown")
+def isa_line() -> str:
+    """The CPU's widest vector ISA (`timing.isa`) and what the native kernels built."""
     from unibtf.model.native import describe
 
-    return f"{widest}; {describe()}"
+    return f"{isa()}; {describe()}"
 
 
 def build_database(folder: Path, count: int, texels: int, sampling_name: str) -> Path:
@@ -222,7 +212,7 @@ def main():
             order = args.modes[r % len(args.modes):] + args.modes[:r % len(args.modes)]
             for mode in order:
                 rounds[mode].append(run_mode(mode, db, Path(tmp) / "run", args))
-    res = {"machine": machine(args.threads[0]), "isa": isa(), "database": str(db),
+    res = {"machine": machine(args.threads[0]), "isa": isa_line(), "database": str(db),
            "materials": count, "texels": texels, "sampling": args.sampling,
            "cap_gb": args.cap, "steps_per_round": args.steps, "rounds": args.repeats,
            "modes": {}}
