@@ -72,18 +72,14 @@ class MakeDatabase:
         from ..errors import UnibtfError
         from ..output_paths import check_outputs
 
+        self._check_arguments()
         if self.list_classes:
+            if self.out_dir is not None or self.from_paths:
+                raise UnibtfError("--list-classes prints the classes and exits: give it no "
+                                  "OUT_DIR or --from")
             return self._list_classes()
         if self.out_dir is None:
             raise UnibtfError("give OUT_DIR (or --list-classes)")
-        for name, value, lo, hi in (("texels", self.texels, 4, 4096),
-                                    ("workers", self.workers, 0, 256),
-                                    ("count", self.count, 1, 100000),
-                                    ("spp", self.spp, 1, 1 << 16),
-                                    ("max-texels", self.max_texels, 1, None)):
-            if value < lo or (hi is not None and value > hi):
-                bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
-                raise UnibtfError(f"--{name} must be {bound}, got {value}")
         if not self.from_paths and (self.labels or self.validation or self.copy):
             raise UnibtfError("--labels, --validation and --copy apply to --from PATH...; "
                               "the procedural database has its own classes and split")
@@ -117,6 +113,30 @@ class MakeDatabase:
         if self.preview:
             print(f"contact sheets in {out / 'previews'}")
         return 0
+
+    def _check_arguments(self) -> None:
+        """Every value checked before any work (also with --list-classes)."""
+        from ..errors import UnibtfError
+        from ..sampling import Sampling
+        from ..synth.classes import ALL_CLASSES
+
+        for name, value, lo, hi in (("texels", self.texels, 4, 4096),
+                                    ("workers", self.workers, 0, 256),
+                                    ("count", self.count, 1, 100000),
+                                    ("spp", self.spp, 1, 1 << 16),
+                                    ("max-texels", self.max_texels, 1, None)):
+            if value < lo or (hi is not None and value > hi):
+                bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
+                raise UnibtfError(f"--{name} must be {bound}, got {value}")
+        bad = [i for i in self.indices if i < 1]
+        if bad:
+            raise UnibtfError(f"--indices must be >= 1, got {bad[0]}")
+        unknown = [c for c in self.classes if c not in ("bonn", "all") + ALL_CLASSES]
+        if unknown:
+            raise UnibtfError(f"unknown material class {unknown[0]!r}; choose from bonn, all, "
+                              f"{', '.join(ALL_CLASSES)} (--list-classes describes them)")
+        for name in self.sampling:
+            Sampling.by_name(name)  # an error naming the choices
 
     def _classes(self) -> list[str]:
         from ..synth.classes import ALL_CLASSES, CLASSES
