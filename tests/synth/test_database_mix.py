@@ -111,3 +111,40 @@ def test_cli_rejects_bad_build_arguments(tmp_path, capsys):
     (tmp_path / "c" / "thesis.tex").write_text("x")
     assert "thesis.tex" in error(str(tmp_path / "c"), "--count", "1")
     assert (tmp_path / "c" / "thesis.tex").read_text() == "x"
+
+
+def test_mitsuba_materials_go_through_our_writers_and_resume(tmp_path):
+    from unibtf.render.mitsuba import available
+
+    ok, why = available()
+    if not ok:
+        pytest.skip(f"Mitsuba 3 unavailable: {why}")
+    out = tmp_path / "db"
+    build_database(out, texels=4, classes=["stone"], indices=[12], sources=["mitsuba"],
+                   samplings=["rings81", "ubo2014", "sparse16"], spp=2, progress=False,
+                   workers=1)
+    rows = {e["name"]: e for e in load_database(out)}
+    assert set(rows) == {"stone12-mitsuba", "stone12-mitsuba-ubo2014",
+                         "stone12-mitsuba-sparse16"}
+    assert all(e["source"] == "mitsuba" and e["split"] == "validation" for e in rows.values())
+    formats = {}
+    for name, e in rows.items():
+        with unibtf.open(e["path"]) as b:  # the readers users' files go through
+            formats[name] = unibtf.formats.describe(e["path"])["format"]
+            v = b.to_array()
+            assert b.height == 4 and np.isfinite(v).all() and v.max() > 0
+        record = json.loads((out / f"{name}.material.json").read_text())
+        assert record["source"] == "mitsuba" and record["spp"] == 2
+    assert formats == {"stone12-mitsuba": "utia", "stone12-mitsuba-ubo2014": "ubo2014",
+                       "stone12-mitsuba-sparse16": "container"}
+    stamps = {p: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "database.json"}
+    build_database(out, texels=4, classes=["stone"], indices=[12], sources=["mitsuba"],
+                   samplings=["rings81", "ubo2014", "sparse16"], spp=2, progress=False,
+                   workers=1)
+    assert {p: p.stat().st_mtime_ns for p in out.iterdir() if p.name != "database.json"} == stamps
+    # a record that does not match this draw no longer vouches for its output: re-rendered
+    (out / "stone12-mitsuba-sparse16.material.json").write_text("{}")
+    build_database(out, texels=4, classes=["stone"], indices=[12], sources=["mitsuba"],
+                   samplings=["sparse16"], spp=2, progress=False, workers=1)
+    assert (out / "stone12-mitsuba-sparse16.h5").stat().st_mtime_ns != \
+        stamps[out / "stone12-mitsuba-sparse16.h5"]
