@@ -170,8 +170,48 @@ def calibrate_cpu_per_step(tset, config, overrides: dict, seed: int, scratch: Pa
     return (cpu[2] - cpu[1]) / CALIBRATION_STEPS
 
 
-def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: int) -> dict:
-    """Train ``name`` for ``cpu_minutes`` of calibrated process CPU time (1 thread)."""
+def relative_step_costs(db: Path, names: list[str], seed: int = 0, rounds: int = 3,
+                        steps: int = 30) -> dict[str, float]:
+    """Process CPU seconds per training step of each variant, measured *interleaved* in one
+    process (a warm-up run each, then ``rounds`` rounds of a 10-step and a 10 + ``steps``
+    step run of every variant in turn; per variant the median of the differences), so
+    that the variants share the machine's conditions: a calibration taken at another
+    moment on a shared machine was measured 0.7-1.3x off (module docstring)."""
+    import statistics
+
+    import torch
+
+    from unibtf.train import train
+    from unibtf.train.data import TrainingSet
+    from unibtf.train.recipes import recipe
+
+    torch.set_num_threads(1)
+    quiet = {"validation_interval": 10 ** 9, "final_validation_texels": 1,
+             "checkpoint_minutes": 1e6}
+    tset = TrainingSet.from_database(db, recipe("cpu"), seed)
+    setups = {n: _variant_setup(n) for n in names}
+    scratch = Path("out") / "ablation_relative_cost"
+
+    def run(n, k):
+        config, overrides, _ = setups[n]
+        t0 = time.process_time()
+        train(tset, scratch / n, recipe="cpu", model=config, steps=k, seed=seed,
+              progress=False, **{**overrides, **quiet})
+        return time.process_time() - t0
+
+    for n in names:
+        run(n, 10)
+    diffs: dict[str, list[float]] = {n: [] for n in names}
+    for _ in range(rounds):
+        for n in names:
+            diffs[n].append((run(n, 10 + steps) - run(n, 10)) / steps)
+    return {n: statistics.median(d) for n, d in diffs.items()}
+
+
+def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: int,
+                    steps: int | None = None) -> dict:
+    """Train ``name`` for ``cpu_minutes`` of calibrated process CPU time (1 thread), or for
+    ``steps`` steps where given (set from `relative_step_costs`)."""
     import shutil
 
     import torch
@@ -184,10 +224,13 @@ def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: in
     config, overrides, description = _variant_setup(name)
     rec = recipe("cpu", **overrides)
     tset = TrainingSet.from_database(db, rec, seed)
-    scratch = out / f"{name}_calibration"
-    per_step = calibrate_cpu_per_step(tset, config, overrides, seed, scratch)
-    shutil.rmtree(scratch, ignore_errors=True)
-    steps = int(cpu_minutes * 60.0 / per_step)
+    if steps is None:
+        scratch = out / f"{name}_calibration"
+        per_step = calibrate_cpu_per_step(tset, config, overrides, seed, scratch)
+        shutil.rmtree(scratch, ignore_errors=True)
+        steps = int(cpu_minutes * 60.0 / per_step)
+    else:
+        per_step = cpu_minutes * 60.0 / steps
     t0, w0 = time.process_time(), time.monotonic()
     codec = train(tset, out / name, recipe="cpu", model=config, steps=steps, seed=seed,
                   progress=False, **overrides)
@@ -245,7 +288,7 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
 def report(out: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
-            if p.name != "decoder_speed.json"]
+            if p.name not in ("decoder_speed.json", "step_costs.json")]
     if rows and all(r.get("protocol") == "cpu" for r in rows):
         speed = out / "decoder_speed.json"
         return report_cpu(rows, json.loads(speed.read_text()) if speed.is_file() else None)
@@ -304,6 +347,12 @@ def main(argv=None) -> int:
                         "--minutes of wall clock (module docstring)")
     p.add_argument("--seed", type=int, default=0, help="seed of every run")
     p.add_argument("--report", action="store_true", help="print the table of finished runs")
+    p.add_argument("--steps", type=int, default=None,
+                   help="with --cpu-minutes: train exactly this many steps (the budget's "
+                        "steps from --relative-cost) instead of calibrating")
+    p.add_argument("--relative-cost", nargs="*", metavar="VARIANT",
+                   help="CPU s per step of these variants, interleaved in one process; "
+                        "written to OUT/step_costs.json")
     p.add_argument("--speed", nargs="*", metavar="VARIANT",
                    help="decoder evals per CPU second of these variants (1 thread, torch and "
                         "native paths), written to OUT/decoder_speed.json")
@@ -314,6 +363,11 @@ def main(argv=None) -> int:
             print(f"{k}: {d} {o}")
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.relative_cost:
+        costs = relative_step_costs(a.db, a.relative_cost, a.seed)
+        (a.out / "step_costs.json").write_text(json.dumps(costs, indent=1) + "\n")
+        print(json.dumps(costs))
+        return 0
     if a.speed:
         speeds = decoder_speeds(a.speed)
         (a.out / "decoder_speed.json").write_text(json.dumps(speeds, indent=1) + "\n")
@@ -323,7 +377,7 @@ def main(argv=None) -> int:
         return 0
     if a.variant:
         r = run_variant(a.db, a.out, a.variant, a.minutes, a.seed) if a.cpu_minutes is None \
-            else run_variant_cpu(a.db, a.out, a.variant, a.cpu_minutes, a.seed)
+            else run_variant_cpu(a.db, a.out, a.variant, a.cpu_minutes, a.seed, a.steps)
         print(json.dumps({k: r[k] for k in ("variant", "steps", "validation_mse_x1e4",
                                             "decoder_evals_per_s")}))
     if a.report or not a.variant:
