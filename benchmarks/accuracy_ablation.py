@@ -290,8 +290,9 @@ def report(out: Path) -> str:
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
             if p.name not in ("decoder_speed.json", "step_costs.json")]
     if rows and all(r.get("protocol") == "cpu" for r in rows):
-        speed = out / "decoder_speed.json"
-        return report_cpu(rows, json.loads(speed.read_text()) if speed.is_file() else None)
+        speed, costs = out / "decoder_speed.json", out / "step_costs.json"
+        return report_cpu(rows, json.loads(speed.read_text()) if speed.is_file() else None,
+                          json.loads(costs.read_text()) if costs.is_file() else None)
     order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
@@ -305,27 +306,31 @@ def report(out: Path) -> str:
     return "\n".join(lines)
 
 
-def report_cpu(rows: list[dict], speeds: dict | None = None) -> str:
+def report_cpu(rows: list[dict], speeds: dict | None = None,
+               costs: dict | None = None) -> str:
     """The ``--cpu-minutes`` table: steps, CPU, per-material validation, decoder speed
     (from ``speeds``, `decoder_speeds`' evals per CPU second, where given; else the
-    wall-clock evals/s each run measured after training)."""
+    wall-clock evals/s each run measured after training) and CPU s per step (from
+    ``costs``, `relative_step_costs`, where given; else each run's own)."""
     order = list(VARIANTS) + list(RECIPE_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
     names = list(rows[0]["per_material"])
-    lines = ["| variant | what | CPU s / step | steps | process CPU s | "
+    lines = ["| variant | what | CPU s / step | steps | steps x CPU s / step | "
              + " | ".join(names) + " | **mean** | vs baseline | decoder MACs | "
              "torch-path M evals/s | default-path M evals/s |",
              "|---|---|---:|---:|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---:|"]
     for r in rows:
         rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
         per = " | ".join(f"{r['per_material'][n]:.0f}" for n in names)
+        if (costs or {}).get(r["variant"]) is not None:
+            r = {**r, "cpu_seconds_per_step": costs[r["variant"]]}
         sp = (speeds or {}).get(r["variant"])
         if sp is not None:
             r = {**r, "torch_decoder_evals_per_s": sp["torch"],
                  "decoder_evals_per_s": sp.get("default", sp["torch"])}
         lines.append(f"| {r['variant']} | {r['description']} | {r['cpu_seconds_per_step']:.3f} | "
-                     f"{r['steps']:,} | {r['process_cpu_seconds']:.0f} | {per} | "
+                     f"{r['steps']:,} | {r['steps'] * r['cpu_seconds_per_step']:.0f} | {per} | "
                      f"**{r['validation_mse_x1e4']:.0f}** | {rel} | "
                      f"{r['decoder_macs_per_eval']:,} | "
                      f"{r['torch_decoder_evals_per_s'] / 1e6:.2f} | "
