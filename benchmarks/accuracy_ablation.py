@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import time
 from pathlib import Path
@@ -317,12 +318,18 @@ def report_cpu(rows: list[dict], speeds: dict | None = None,
     base = next((r for r in rows if r["variant"] == "baseline"), None)
     names = list(rows[0]["per_material"])
     lines = ["| variant | what | CPU s / step | steps | steps x CPU s / step | "
-             + " | ".join(names) + " | **mean** | vs baseline | decoder MACs | "
+             + " | ".join(names) + " | **mean** | vs baseline | geometric mean of the "
+             "per-material ratios (better on) | decoder MACs | "
              "torch-path M evals/s | default-path M evals/s |",
-             "|---|---|---:|---:|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---:|"]
+             "|---|---|---:|---:|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
         per = " | ".join(f"{r['per_material'][n]:.0f}" for n in names)
+        geo = ""
+        if base is not None:
+            ratios = [r["per_material"][n] / base["per_material"][n] for n in names]
+            g = math.exp(sum(math.log(x) for x in ratios) / len(ratios))
+            geo = f"{g:.2f}x ({sum(x < 1 for x in ratios)} of {len(ratios)})"
         if (costs or {}).get(r["variant"]) is not None:
             r = {**r, "cpu_seconds_per_step": costs[r["variant"]]}
         sp = (speeds or {}).get(r["variant"])
@@ -331,7 +338,7 @@ def report_cpu(rows: list[dict], speeds: dict | None = None,
                  "decoder_evals_per_s": sp.get("default", sp["torch"])}
         lines.append(f"| {r['variant']} | {r['description']} | {r['cpu_seconds_per_step']:.3f} | "
                      f"{r['steps']:,} | {r['steps'] * r['cpu_seconds_per_step']:.0f} | {per} | "
-                     f"**{r['validation_mse_x1e4']:.0f}** | {rel} | "
+                     f"**{r['validation_mse_x1e4']:.0f}** | {rel} | {geo} | "
                      f"{r['decoder_macs_per_eval']:,} | "
                      f"{r['torch_decoder_evals_per_s'] / 1e6:.2f} | "
                      f"{r['decoder_evals_per_s'] / 1e6:.2f} |")
