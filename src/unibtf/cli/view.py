@@ -94,12 +94,12 @@ class View:
                                                model=self.model, latent_size=self.latent_size,
                                                onnx=False)
             server = start_viewer_server(package, self.port)
-            print(f"serving {package} at {server.url}", flush=True)
-            if self.browser:
-                import webbrowser
+            try:  # from here on Ctrl-C is a clean stop (a test sends it right after the URL)
+                print(f"serving {package} at {server.url}", flush=True)
+                if self.browser:
+                    import webbrowser
 
-                webbrowser.open(server.url)
-            try:
+                    webbrowser.open(server.url)
                 threading.Event().wait()
             except KeyboardInterrupt:
                 print("stopped")
