@@ -33,7 +33,7 @@ import numpy as np
 
 from ..atomic import atomic_write_text
 from ..errors import BtfFormatError, UnibtfError
-from ..sampling import Sampling, sampling_kind
+from ..sampling import Sampling
 from .classes import ALL_CLASSES, CLASSES
 from .material import (DEFAULT_SPP, GENERATOR_VERSION, INDICES, SOURCES, is_validation_index,
                        material_name, material_sampling)
