@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import unibtf
-from unibtf import Sampling, UnibtfError
+from unibtf import Sampling
 from unibtf.cli import main as cli_main
 from unibtf.synth import build_database, load_database
 from unibtf.synth.database import is_database_file, output_file

@@ -678,7 +678,6 @@ def open_btf(path: Path, cosine: str = "as_stored") -> Btf:
 
 def describe(path: Path) -> dict:
     with Ubo2014Btf(path) as b:
-        h = b.header
         total = b.height * b.width
         count = int(max(1, min(64, (64 << 20) // (len(b.sampling) * 12), total)))
         flat = np.unique(np.linspace(0, total - 1, count).astype(np.int64))

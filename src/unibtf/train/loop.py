@@ -292,7 +292,6 @@ def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
 def _train(ctx, database, run_dir, recipe, model, latent_size, minutes, epochs, steps, resume,
            device, seed, progress, out, overrides, init=None, selection=None
            ) -> UniversalCodec:
-    t_wall0 = time.monotonic()
     _check_budget(minutes, epochs, steps, seed)
     _check_device(device)
     rec = make_recipe(recipe, **overrides)
