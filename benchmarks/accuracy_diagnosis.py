@@ -398,7 +398,7 @@ def write_tables(data: dict, path: Path) -> None:
         row("(b) decoder + latents fitted, from shipped", lambda r: r.get("fit_from_shipped", {}).get("mse_x1e4"))
         row("(b) decoder + latents fitted, from scratch", lambda r: r.get("fit_from_scratch", {}).get("mse_x1e4"))
         for q in sorted({int(x) for r in mats.values() for x in r["pca"]}):
-            tag = f" (= total storage of k = 32 at 400 x 400)" if q == q_tot else ""
+            tag = " (= total storage of k = 32 at 400 x 400)" if q == q_tot else ""
             row(f"PCA per material, {q} components{tag}", lambda r, q=q: r["pca"].get(str(q)))
         lines += ["", "Fraction of the encoder-to-PCA-32 gap closed (1 = reaches PCA-32):", "",
                   "| row | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
