@@ -19,9 +19,6 @@ from .errors import BtfFormatError, UnibtfError
 
 __all__ = ["describe_file", "describe_database"]
 
-_PAIRS = {"ubo2014": 22801, "rings81": 6561}
-
-
 def _bytes_on_disk(path: Path) -> int:
     if path.is_dir():
         return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
@@ -29,14 +26,10 @@ def _bytes_on_disk(path: Path) -> int:
 
 
 def _pairs(entry: dict) -> int | None:
-    if "pairs" in entry:
-        return int(entry["pairs"])
-    name = str(entry.get("sampling", ""))
-    if name in _PAIRS:
-        return _PAIRS[name]
-    if name.startswith("sparse") and name[6:].isdigit():
-        return int(name[6:])
-    return None
+    """Pairs per texel of a database entry: recorded, or implied by its sampling's name."""
+    from .sampling import named_pairs
+
+    return int(entry["pairs"]) if "pairs" in entry else named_pairs(entry.get("sampling", ""))
 
 
 def describe_database(folder: str | os.PathLike) -> dict:
@@ -44,6 +37,8 @@ def describe_database(folder: str | os.PathLike) -> dict:
     validation), by source and by sampling, texel grids, stored values and bytes on disk
     (a referenced file counts at its own size)."""
     from collections import Counter
+
+    from .synth.database import entry_source
 
     folder = Path(folder)
     index = folder / "database.json"
@@ -62,8 +57,7 @@ def describe_database(folder: str | os.PathLike) -> dict:
     for r in rows:
         c = str(r.get("class", "?"))
         by_class.setdefault(c, Counter())[str(r.get("split", "?"))] += 1
-        refs = "referenced" in r or r.get("source") == "file"
-        sources[str(r.get("source", "file" if refs else "synth"))] += 1
+        sources[entry_source(r)] += 1
         samplings[str(r.get("sampling", f"{r.get('pairs', '?')} pairs"))] += 1
         h = r.get("height", r.get("texels"))
         w = r.get("width", r.get("texels"))

@@ -34,6 +34,7 @@ __all__ = [
     "SAMPLING_KINDS",
     "SPARSE_MAX_THETA_DEG",
     "sampling_kind",
+    "named_pairs",
 ]
 
 # (theta_deg, count, phi_offset_deg) per ring, SPEC 2b.
@@ -114,25 +115,37 @@ def _ring_directions(rings) -> np.ndarray:
     return directions_from_degrees(thetas, phis)
 
 
+_STANDARD_PAIRS = {"rings81": 81 * 81, "ubo2014": 151 * 151}
+
+
+def _sparse_pairs(name: str) -> int | None:
+    """N of a ``"sparse{N}"`` name; None for any other name."""
+    return int(name[6:]) if name.startswith("sparse") and name[6:].isdigit() else None
+
+
+def named_pairs(name: str) -> int | None:
+    """The pair count of the sampling a name stands for (``"ubo2014"``, ``"rings81"``,
+    ``"sparse{N}"``) without building it; None for any other name."""
+    name = str(name)
+    return _STANDARD_PAIRS[name] if name in _STANDARD_PAIRS else _sparse_pairs(name)
+
+
 def sampling_kind(sampling: "str | Sampling") -> str:
     """The kind of a sampling or of its name: ``"ubo2014"``, ``"rings81"``, ``"sparse"``
     (any ``"sparse{N}"``) or ``"custom"`` (everything else). A `Sampling` whose name says
     nothing (a reader's ``"image-set"``, say) is recognised by its directions: the same
     pairs as `Sampling.ubo2014` or `Sampling.rings81` are that kind."""
     name = sampling.name if isinstance(sampling, Sampling) else str(sampling)
-    if name in ("ubo2014", "rings81"):
+    if name in _STANDARD_PAIRS:
         return name
-    if name.startswith("sparse") and name[6:].isdigit():
+    if _sparse_pairs(name) is not None:
         return "sparse"
     if isinstance(sampling, Sampling):
         fp = sampling.fingerprint()
-        for kind in ("rings81", "ubo2014"):
-            if len(sampling) == _STANDARD_PAIRS[kind] and fp == _standard_fingerprint(kind):
+        for kind, pairs in _STANDARD_PAIRS.items():
+            if len(sampling) == pairs and fp == _standard_fingerprint(kind):
                 return kind
     return "custom"
-
-
-_STANDARD_PAIRS = {"rings81": 81 * 81, "ubo2014": 151 * 151}
 
 
 @functools.lru_cache(maxsize=None)
@@ -288,8 +301,8 @@ class Sampling:
             return builders[name]()
         if name == "sparse":
             return cls.sparse(SPARSE_DEFAULT_PAIRS, seed)
-        if sampling_kind(name) == "sparse":
-            return cls.sparse(int(name[6:]), seed)
+        if _sparse_pairs(name) is not None:
+            return cls.sparse(_sparse_pairs(name), seed)
         raise SamplingError(f"unknown sampling {name!r}; choose one of ubo2014, rings81, "
                             f"sparse or sparseN (N pairs)")
 

@@ -39,12 +39,22 @@ from .material import (DEFAULT_SPP, GENERATOR_VERSION, INDICES, SOURCES, is_vali
                        material_name, material_sampling)
 
 __all__ = ["build_database", "load_database", "write_database_index", "DATABASE_JSON",
-           "is_database_file", "output_file", "DFMF_COMPONENTS"]
+           "is_database_file", "output_file", "entry_source", "DFMF_COMPONENTS"]
 
 DATABASE_JSON = "database.json"
 DFMF_COMPONENTS = 32
 """Components per colour channel of the Mitsuba source's DFMF files (a common Bonn count)."""
 _RECORD = ".material.json"
+
+
+def entry_source(entry: dict) -> str:
+    """What made a database.json entry's material: its ``source``, or for entries of
+    older databases that lack one, ``"file"`` when it carries the keys of `make-database
+    --from` (``referenced`` / ``format``) and ``"synth"`` otherwise."""
+    source = entry.get("source")
+    if source:
+        return str(source)
+    return "file" if "referenced" in entry or "format" in entry else "synth"
 
 
 def output_file(name: str, source: str, sampling: str) -> str:

@@ -45,6 +45,7 @@ import torch
 from ..errors import UnibtfError
 from ..preprocess import DEFAULT_EPS, LogStandardize, check_values
 from ..sampling import Sampling, sampling_kind
+from ..synth.database import entry_source
 from .recipes import TrainRecipe
 
 __all__ = ["DatabaseEntry", "read_database", "select_entries", "MaterialSet", "SamplingGroup",
@@ -117,8 +118,7 @@ def read_database(folder: str | os.PathLike) -> list[DatabaseEntry]:
     for i, it in enumerate(items):
         try:
             limit = it.get("max_texels")
-            source = it.get("source") or ("file" if "referenced" in it or "format" in it
-                                          else "synth")
+            source = entry_source(it)
             sampling = it.get("sampling")
             entries.append(DatabaseEntry(
                 name=str(it["name"]), material_class=str(it.get("class", "")),
