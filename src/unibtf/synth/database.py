@@ -22,7 +22,6 @@ skipped, so a killed build resumes.
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -84,6 +83,12 @@ def _entry(material_class: str, index: int, texels: int, sampling: Sampling,
             "sampling": sampling.name, "source": source}
 
 
+def _has_record(entry: dict) -> bool:
+    """Whether an output is vouched for by a ``.material.json`` record: everything but
+    our own renderer's containers, which carry the draw's metadata themselves."""
+    return not (entry["source"] == "synth" and entry["file"].endswith(".h5"))
+
+
 def _record(entry: dict, sampling: Sampling, spp: int) -> dict:
     r = {k: entry[k] for k in ("name", "class", "index", "split", "texels", "sampling",
                                "source")}
@@ -97,7 +102,7 @@ def _is_valid(out: Path, entry: dict, sampling: Sampling, dtype: np.dtype, spp: 
     path = out / entry["file"]
     if not path.exists():
         return False
-    if entry["file"].endswith(".h5") and entry["source"] == "synth":
+    if not _has_record(entry):
         from ..formats.container import ContainerBtf
 
         try:
@@ -138,7 +143,7 @@ def _write_output(out: Path, entry: dict, btf, dtype: str, spp: int) -> None:
 
             shutil.rmtree(path)  # our own folder of an older draw (never a user's: guarded)
         write_utia_folder(path, btf, image_format="exr")
-    if entry["source"] != "synth" or not entry["file"].endswith(".h5"):
+    if _has_record(entry):
         atomic_write_text(record, json.dumps(_record(entry, btf.sampling, spp), indent=1) + "\n")
 
 
@@ -288,48 +293,11 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = 
     entries = [e for e, _ in jobs]
     write_database_index(out, entries)
     if preview:
+        from .preview import write_class_sheet
+
         for c in classes:
             write_class_sheet(out, c, [e for e in entries if e["class"] == c])
     return [out / e["file"] for e in entries]
-
-
-def write_class_sheet(out: Path, material_class: str, entries: list[dict],
-                      tile_px: int = 64, columns: int = 12) -> Path:
-    """``previews/class-{class}.png``: every listed draw of one class at one pair (light
-    45 deg, view 0 deg; the nearest measured pair), each tone-mapped on its own."""
-    from PIL import Image, ImageDraw
-
-    from ..atomic import atomic_output
-    from ..formats import open as open_btf
-    from ..sampling import directions_from_degrees
-    from .preview import tone_map
-
-    light = directions_from_degrees(45.0, 0.0)
-    view = directions_from_degrees(0.0, 0.0)
-    tiles = []
-    for e in entries:
-        with open_btf(out / e["file"]) as b:
-            img = b.image(b.sampling.nearest_pair(light, view))
-        exposure = 0.5 / max(float(np.mean(img)), 1e-6)
-        tiles.append((e["name"], Image.fromarray(tone_map(img, exposure)).resize(
-            (tile_px, tile_px), Image.NEAREST)))
-    columns = max(1, min(columns, len(tiles)))
-    rows = max(1, math.ceil(len(tiles) / columns))
-    label_h = 12
-    sheet = Image.new("RGB", (columns * (tile_px + 4) + 4, rows * (tile_px + label_h + 4) + 20),
-                      (32, 32, 32))
-    draw = ImageDraw.Draw(sheet)
-    draw.text((4, 3), f"class {material_class}: {len(tiles)} materials, light 45, view 0",
-              fill=(230, 230, 230))
-    for k, (name, tile) in enumerate(tiles):
-        r, c = divmod(k, columns)
-        x0, y0 = 4 + c * (tile_px + 4), 20 + r * (tile_px + label_h + 4)
-        sheet.paste(tile, (x0, y0))
-        draw.text((x0, y0 + tile_px), name[:11], fill=(200, 200, 200))
-    path = out / "previews" / f"class-{material_class}.png"
-    with atomic_output(path) as tmp:
-        sheet.save(tmp, format="PNG")
-    return path
 
 
 def write_database_index(out: Path, entries: list[dict]) -> None:
