@@ -103,10 +103,9 @@ class MakeDatabase:
             return self._from_files()
         from ..synth import build_database
 
-        sources = ["synth", "mitsuba"] if self.source == "all" else [self.source]
         paths = build_database(out, texels=self.texels, samplings=self.sampling,
-                               classes=self._classes(), sources=sources,
-                               indices=self.indices or range(1, self.count + 1),
+                               classes=self._classes(), sources=self._sources(),
+                               indices=self._indices(),
                                preview=self.preview, progress=self.progress,
                                workers=self.workers or None, dtype=self.dtype, spp=self.spp)
         print(f"wrote {len(paths)} materials and {out / 'database.json'}")
@@ -117,8 +116,8 @@ class MakeDatabase:
     def _check_arguments(self) -> None:
         """Every value checked before any work (also with --list-classes)."""
         from ..errors import UnibtfError
-        from ..sampling import Sampling
         from ..synth.classes import ALL_CLASSES
+        from ..synth.database import check_build_arguments
 
         for name, value, lo, hi in (("texels", self.texels, 4, 4096),
                                     ("workers", self.workers, 0, 256),
@@ -128,15 +127,18 @@ class MakeDatabase:
             if value < lo or (hi is not None and value > hi):
                 bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
                 raise UnibtfError(f"--{name} must be {bound}, got {value}")
-        bad = [i for i in self.indices if i < 1]
-        if bad:
-            raise UnibtfError(f"--indices must be >= 1, got {bad[0]}")
         unknown = [c for c in self.classes if c not in ("bonn", "all") + ALL_CLASSES]
         if unknown:
             raise UnibtfError(f"unknown material class {unknown[0]!r}; choose from bonn, all, "
                               f"{', '.join(ALL_CLASSES)} (--list-classes describes them)")
-        for name in self.sampling:
-            Sampling.by_name(name)  # an error naming the choices
+        check_build_arguments(self.texels, self._classes(), self._indices(), self._sources(),
+                              self.sampling, self.spp, self.dtype)
+
+    def _indices(self) -> list[int]:
+        return list(self.indices or range(1, self.count + 1))
+
+    def _sources(self) -> list[str]:
+        return ["synth", "mitsuba"] if self.source == "all" else [self.source]
 
     def _classes(self) -> list[str]:
         from ..synth.classes import ALL_CLASSES, CLASSES

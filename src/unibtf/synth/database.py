@@ -38,7 +38,8 @@ from .material import (DEFAULT_SPP, GENERATOR_VERSION, INDICES, SOURCES, is_vali
                        material_name, material_sampling)
 
 __all__ = ["build_database", "load_database", "write_database_index", "DATABASE_JSON",
-           "is_database_file", "output_file", "entry_source", "DFMF_COMPONENTS"]
+           "is_database_file", "output_file", "entry_source", "check_build_arguments",
+           "DFMF_COMPONENTS"]
 
 DATABASE_JSON = "database.json"
 DFMF_COMPONENTS = 32
@@ -187,6 +188,29 @@ def _samplings(samplings) -> list:
     return out
 
 
+def check_build_arguments(texels: int, classes: Sequence[str], indices: Iterable[int],
+                          sources: Sequence[str], samplings: Sequence[Sampling | str],
+                          spp: int, dtype: str) -> list:
+    """Refuse, with one line, what `build_database` cannot build (before any work);
+    returns the checked samplings (names, or `Sampling` objects as given)."""
+    if int(texels) < 4:
+        raise UnibtfError(f"texels must be at least 4, got {texels}")
+    if np.dtype(dtype) not in (np.dtype(np.float16), np.dtype(np.float32)):
+        raise UnibtfError(f"database dtype must be float16 or float32, got {dtype}")
+    for c in classes:
+        if c not in ALL_CLASSES:
+            raise UnibtfError(f"unknown material class {c!r}; choose from {', '.join(ALL_CLASSES)}")
+    for i in indices:
+        if int(i) < 1:
+            raise UnibtfError(f"material index must be >= 1, got {i}")
+    for src in sources:
+        if src not in SOURCES:
+            raise UnibtfError(f"unknown source {src!r}; choose from {', '.join(SOURCES)}")
+    if int(spp) < 1:
+        raise UnibtfError(f"spp must be >= 1, got {spp}")
+    return _samplings(samplings)
+
+
 def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = None,
                    classes: Sequence[str] = CLASSES, indices: Iterable[int] = INDICES,
                    preview: bool = False, progress: bool = True, workers: int | None = None,
@@ -209,34 +233,17 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = 
     Returns the output paths in (class, index, source, sampling) order.
     """
     out = Path(out_dir)
-    texels = int(texels)
-    if texels < 4:
-        raise UnibtfError(f"texels must be at least 4, got {texels}")
-    dt = np.dtype(dtype)
-    if dt not in (np.dtype(np.float16), np.dtype(np.float32)):
-        raise UnibtfError(f"database dtype must be float16 or float32, got {dtype}")
-    classes = list(classes)
-    for c in classes:
-        if c not in ALL_CLASSES:
-            raise UnibtfError(f"unknown material class {c!r}; choose from {', '.join(ALL_CLASSES)}")
-    indices = [int(i) for i in indices]
-    for i in indices:
-        if i < 1:
-            raise UnibtfError(f"material index must be >= 1, got {i}")
-    sources = list(sources)
-    for src in sources:
-        if src not in SOURCES:
-            raise UnibtfError(f"unknown source {src!r}; choose from {', '.join(SOURCES)}")
-    if int(spp) < 1:
-        raise UnibtfError(f"spp must be >= 1, got {spp}")
+    samplings = [Sampling.rings81() if sampling is None else sampling] if samplings is None \
+        else list(samplings)
+    classes, indices, sources = list(classes), [int(i) for i in indices], list(sources)
+    names = check_build_arguments(texels, classes, indices, sources, samplings, spp, dtype)
+    texels, dt = int(texels), np.dtype(dtype)
     if "mitsuba" in sources:
         from ..render.mitsuba import available
 
         ok, why = available()
         if not ok:
             raise UnibtfError(f"the mitsuba source needs Mitsuba 3 ({why})")
-    names = _samplings([Sampling.rings81() if sampling is None else sampling]
-                       if samplings is None else samplings)
     out.mkdir(parents=True, exist_ok=True)
     jobs = []  # (entry, sampling)
     for c in classes:
