@@ -205,7 +205,7 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
         "texels": int(t_count),
         "pairs": int(n),
         "steps": len(losses),
-        "stopped_by": stopped_by if converge else "steps",
+        "stopped_by": stopped_by,
         "seconds": round(time.perf_counter() - t0, 2),
         "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
     }
