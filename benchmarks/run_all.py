@@ -11,7 +11,7 @@ keeps every raw result (commands, outputs, all figures) it was rendered from.
 
     .venv/bin/python benchmarks/run_all.py            # full run (~10 min on 2 cores)
     .venv/bin/python benchmarks/run_all.py --quick    # short run (~2 min)
-    .venv/bin/python benchmarks/run_all.py --out /tmp/R.md --only gemm decoder
+    .venv/bin/python benchmarks/run_all.py --out out/R.md --only gemm decoder
     .venv/bin/python benchmarks/run_all.py --render-only   # RESULTS.md from RESULTS.json
 """
 
