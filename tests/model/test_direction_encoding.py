@@ -72,7 +72,10 @@ def test_shipped_weights_decode_as_the_plain_definition():
 
 def test_default_config_and_recipe_records_are_unchanged():
     assert "direction_encoding" not in CodecConfig().to_dict()
-    assert "loss" not in recipe("cpu").to_dict()
+    assert "loss" not in recipe("paper").to_dict()  # L1 records read as before ...
+    old_cpu = recipe("cpu", loss="l1").to_dict()
+    assert "loss" not in old_cpu and TrainRecipe.from_dict(old_cpu).loss == "l1"
+    assert recipe("cpu").to_dict()["loss"] == "l2"  # ... and the cpu recipe says its loss
     fourier = _config("fourier", 6)
     d = fourier.to_dict()
     assert (d["direction_encoding"], d["direction_frequencies"]) == ("fourier", 6)

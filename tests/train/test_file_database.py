@@ -177,12 +177,12 @@ def test_init_loads_weights_exactly_first_loss_equals_parent_loss(tiny_database,
     inputs = step_inputs(group, full, torch.device("cpu"))
     pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
     with torch.no_grad():
-        expected = float(TrainingObjective(parent)(*inputs, len(full) * pairs * 3))
-    assert rec["first_step_loss_l1"] == pytest.approx(expected, rel=1e-6)
+        expected = float(TrainingObjective(parent, recipe("finetune").loss)(*inputs, len(full) * pairs * 3))
+    assert rec["first_step_loss"] == pytest.approx(expected, rel=1e-6)
     # and a randomly initialised run of the same settings starts elsewhere
     fresh = train(tiny_database, tmp_path / "fresh", recipe="finetune", model="cpu",
                   latent_size=8, steps=1, seed=3, progress=False)
-    assert abs(fresh.training_record["first_step_loss_l1"] - expected) > 1e-3
+    assert abs(fresh.training_record["first_step_loss"] - expected) > 1e-3
 
 
 def test_init_default_records_the_shipped_parent_in_the_model_card(tiny_database, tmp_path):
@@ -263,7 +263,7 @@ def test_negative_dfmf_reconstructions_are_clamped_not_nan(tmp_path):
         codec = train(tmp_path / "db", tmp_path / "run", recipe="cpu", model="cpu",
                       latent_size=8, steps=3, progress=False)
     t = codec.training_record
-    assert np.isfinite(t["final_train_loss_l1"]) and np.isfinite(t["final_validation_mse_x1e4"])
+    assert np.isfinite(t["final_train_loss"]) and np.isfinite(t["final_validation_mse_x1e4"])
 
 
 def test_a_diverging_run_stops_with_an_error_instead_of_saving_nan(tiny_database, tmp_path):

@@ -205,3 +205,23 @@ def test_a_mix_must_weigh_exactly_the_kinds_present(mixed, tmp_path, capsys):
     assert cli_main(["train", str(mixed), "--run-dir", str(tmp_path / "r"), "--sampling-mix",
                      "custom"]) == 2
     assert "expected KIND=WEIGHT" in capsys.readouterr().err
+
+
+def test_the_recipe_caps_the_texels_each_material_loads(mixed):
+    """max_texels_per_material loads a fixed subset of each material (size 4: 16 texels),
+    the same rows in two loads; entries with their own max_texels keep theirs."""
+    full = TrainingSet.from_database(mixed, recipe("cpu", **FAST), sources=["synth"])
+    capped = TrainingSet.from_database(mixed, recipe("cpu", max_texels_per_material=5,
+                                                     **FAST), sources=["synth"])
+    again = TrainingSet.from_database(mixed, recipe("cpu", max_texels_per_material=5,
+                                                    **FAST), sources=["synth"])
+    assert [full.train.material_rows(i)[2] for i in range(len(full.train))] == [16] * 4
+    assert [capped.train.material_rows(i)[2] for i in range(len(capped.train))] == [5] * 4
+    assert [capped.validation.material_rows(i)[2]
+            for i in range(len(capped.validation))] == [5] * 2
+    for a, b in zip(capped.train.groups, again.train.groups):
+        assert torch.equal(a.values, b.values)
+    assert recipe("cpu", max_texels_per_material=5).to_dict()["max_texels_per_material"] == 5
+    assert "max_texels_per_material" not in recipe("cpu").to_dict()
+    with pytest.raises(UnibtfError, match="max_texels_per_material must be an integer >= 1"):
+        recipe("cpu", max_texels_per_material=0)

@@ -58,7 +58,7 @@ def test_run_dir_holds_model_checkpoint_and_record(tiny_database, tmp_path):
     assert rec["steps"] == 12 and rec["recipe"] == "cpu+overrides"
     assert set(rec["validation_mse_x1e4"]) == {"wood03", "felt03"}
     assert rec["database"] == str(tiny_database.resolve())
-    for key in ("final_train_loss_l1", "final_validation_mse_x1e4", "train_seconds", "date",
+    for key in ("final_train_loss", "final_validation_mse_x1e4", "train_seconds", "date",
                 "hardware", "epochs", "recipe_fields"):
         assert rec[key] is not None, key
     loaded = UniversalCodec.load(run / "model.safetensors")
@@ -82,7 +82,7 @@ def test_resume_equals_uninterrupted_run(tiny_database, tmp_path, name):
     a, b = _params(full), _params(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a), "resume diverged"
     ra, rb = full.training_record, resumed.training_record
-    assert ra["final_train_loss_l1"] == rb["final_train_loss_l1"]
+    assert ra["final_train_loss"] == rb["final_train_loss"]
     assert ra["validation_history"][-1]["l1"] == rb["validation_history"][-1]["l1"]
 
 

@@ -68,6 +68,9 @@ class Train:
     memory_limit: float | None = arg(None, help="RAM cap in GB for the preprocessed values; "
                                                 "above it training streams from disk "
                                                 "(default: the recipe's, 16)")
+    max_texels: int | None = arg(None, help="load at most this many texels of each "
+                                            "material (a fixed random subset) to bound "
+                                            "memory (default: the recipe's, all)")
     progress: bool = arg(True, help="show a progress bar")
 
     def main(self) -> int:
@@ -89,6 +92,8 @@ class Train:
                      if getattr(self, k) is not None}
         if self.memory_limit is not None:
             overrides["memory_limit_gb"] = self.memory_limit
+        if self.max_texels is not None:
+            overrides["max_texels_per_material"] = self.max_texels
         if self.sampling_mix is not None:
             overrides["sampling_mix"] = _parse_mix(self.sampling_mix)
         codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,

@@ -36,7 +36,7 @@ import json
 import math
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -685,6 +685,10 @@ class TrainingSet:
         if not any(e.split == "train" for e in entries):
             raise UnibtfError(f"{where}: no 'train' materials")
         entries = select_entries(entries, sources, classes, samplings, where)
+        cap = recipe.max_texels_per_material
+        if cap is not None:  # the recipe's cap where an entry sets none of its own
+            entries = [replace(e, max_texels=int(cap)) if e.max_texels is None else e
+                       for e in entries]
         train_e = [e for e in entries if e.split == "train"]
         val_e = [e for e in entries if e.split == "validation"]
         if recipe.sampling_mix is not None:  # before any value is read

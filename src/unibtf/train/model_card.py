@@ -65,7 +65,8 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"- steps {t.get('steps')}, epochs {t.get('epochs', 0):.2f}, training time "
                 f"{t.get('train_seconds', 0) / 60:.1f} min, stopped by time budget: "
                 f"{t.get('stopped_by_time_budget')}",
-                f"- final train L1 {t.get('final_train_loss_l1', float('nan')):.4f}, "
+                f"- final train {t.get('loss', 'l1').upper()} "
+                f"{t.get('final_train_loss', t.get('final_train_loss_l1', float('nan'))):.4f}, "
                 f"validation L1 {t.get('final_validation_l1', float('nan')):.4f}, "
                 f"validation MSE x 1e4 {t.get('final_validation_mse_x1e4', float('nan')):.1f} "
                 f"({t.get('validation_texels_per_material')} texels per material)",

@@ -96,8 +96,14 @@ class TrainRecipe:
     must be named (weight 0 leaves it out). None: batches in proportion to the
     materials (unchanged)."""
     loss: str = "l1"
-    """The decoder's loss on preprocessed values: ``"l1"`` (SPEC 3, every named recipe) or
-    ``"l2"`` (squared error, the metric's own; an issue-18 ablation, on the torch pass)."""
+    """The decoder's loss on preprocessed values: ``"l1"`` (SPEC 3: the paper recipe) or
+    ``"l2"`` (squared error, the metric's own: the cpu recipe since issue 18's ablations
+    measured it 0.90x / 0.93x of L1 at equal steps; trains on the torch pass)."""
+    max_texels_per_material: int | None = None
+    """Load at most this many texels of each material (a fixed random subset, a pure
+    function of the material's name), where its database entry sets no ``max_texels``
+    of its own. None: every texel. Bounds the memory of a database with many materials
+    when each epoch draws only ``texels_per_material`` of them anyway."""
 
     def __post_init__(self):
         if self.optimizer not in ("sgd", "adam"):
@@ -136,6 +142,10 @@ class TrainRecipe:
             object.__setattr__(self, "sampling_mix", _check_mix(self.sampling_mix))
         if self.loss not in ("l1", "l2"):
             raise UnibtfError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
+        m = self.max_texels_per_material
+        if m is not None and (isinstance(m, bool) or int(m) != m or int(m) < 1):
+            raise UnibtfError(f"max_texels_per_material must be an integer >= 1 or None, "
+                              f"got {m!r}")
 
     def to_dict(self) -> dict:
         """The fields; ``loss`` only where it is not the default L1 (so that checkpoints and
@@ -143,6 +153,8 @@ class TrainRecipe:
         d = dataclasses.asdict(self)
         if d["loss"] == "l1":
             del d["loss"]
+        if d["max_texels_per_material"] is None:
+            del d["max_texels_per_material"]
         return d
 
     @classmethod
@@ -183,13 +195,13 @@ RECIPES: dict[str, tuple[str, TrainRecipe]] = {
               "1000 epochs, encoder on 20-100 % of all pairs, L1 on all pairs",
               TrainRecipe()),
     "cpu": ("2 CPU cores: Adam 2e-3 + cosine, batch 64 sharing one angular pass over a "
-            "1024-pair pool, loss on 256 random pairs per ABRDF, 300 epochs",
+            "1024-pair pool, squared loss on 256 random pairs per ABRDF, 300 epochs",
             TrainRecipe(optimizer="adam", lr=2e-3, schedule="cosine", warmup_steps=200,
                         lr_floor=0.05, grad_clip=1.0, batch_size=64, texels_per_material=100,
                         epochs=300, encoder_pairs=1024, loss_pairs=256,
                         validation_interval=500, validation_texels=64,
                         validation_pairs=1024, final_validation_texels=128,
-                        checkpoint_minutes=5.0)),
+                        checkpoint_minutes=5.0, loss="l2")),
 }
 RECIPES["finetune"] = (
     "adapt a trained model to new materials (unibtf train --init): the cpu recipe's batch "
