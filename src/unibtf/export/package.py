@@ -1,7 +1,9 @@
 """The material package: one folder that a real-time engine or the web viewer loads.
 
 `export_material` writes it (atomically: the folder appears whole or not at all) and
-`load_material_package` reads it back with every size and checksum verified. Layout
+`load_material_package` reads it back with every size and checksum verified (the reader
+lives in `unibtf.package_io`, a layer below both this exporter and the Mitsuba plugin;
+its names are re-exported here). Layout
 (documented for users in ``docs/viewer.md``)::
 
     package.json              manifest: sizes, layer dims, preprocessing, conventions, files
@@ -29,9 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,8 @@ import numpy as np
 from ..atomic import atomic_output_dir
 from ..errors import UnibtfError
 from ..output_paths import check_replaceable_folder
-from ..preprocess import LogStandardize
+from ..package_io import (PACKAGE_FORMAT, PACKAGE_VERSION, MaterialPackage, ReferenceImage,
+                          load_material_package, pack_latent_layers, unpack_latent_layers)
 from ..sampling import directions_from_degrees
 from .glsl import (WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture,
                    generate_glsl)
@@ -49,8 +50,6 @@ __all__ = ["export_material", "export_material_from", "load_material_package", "
            "PACKAGE_FORMAT", "PACKAGE_VERSION", "DEFAULT_REFERENCE_TARGETS_DEG",
            "pack_latent_layers", "unpack_latent_layers"]
 
-PACKAGE_FORMAT = "unibtf-material-package"
-PACKAGE_VERSION = 1
 
 DEFAULT_REFERENCE_TARGETS_DEG = (
     # (theta_light, phi_light, theta_view, phi_view): the nearest measured pair is taken
@@ -68,84 +67,6 @@ LOOKUP_CONVENTION = ("u along columns (column 0 = smallest u), v along rows with
                      "at the top (largest v); texel centres at ((j + 0.5) / W, "
                      "1 - (i + 0.5) / H); bilinear; repeat wrap "
                      "(unibtf.render.texture.lookup_bilinear)")
-
-
-@dataclass
-class ReferenceImage:
-    """One image of the original BTF at a measured pair (distant light and view)."""
-
-    light: np.ndarray  # (3,) unit vector, material frame
-    view: np.ndarray   # (3,)
-    image: np.ndarray  # (H, W, 3) float32 linear RGB, row 0 = top
-    pair_index: int = -1
-
-
-@dataclass
-class MaterialPackage:
-    """A loaded material package (see the module docstring for the files)."""
-
-    path: Path
-    manifest: dict
-    latents: np.ndarray       # (H, W, k) float32 (from latents_f32.bin)
-    latents_f16: np.ndarray   # (H, W, k) float16 (from latents_f16.bin)
-    layers: list              # [(weight [out, in] float32, bias [out] float32), ...]
-    preprocessing: LogStandardize
-    references: list = field(default_factory=list)  # [ReferenceImage]
-
-    @property
-    def name(self) -> str:
-        return self.manifest["name"]
-
-    @property
-    def latent_size(self) -> int:
-        return int(self.manifest["latent_size"])
-
-    def build_decoder(self):
-        """A torch `unibtf.model.decoder.Decoder` holding the package's weights."""
-        import torch
-
-        from ..model.decoder import Decoder
-
-        hidden = self.layers[0][0].shape[0]
-        dec = Decoder(self.latent_size, hidden, len(self.layers) - 1)
-        with torch.no_grad():
-            for lin, (w, b) in zip(dec.linear_layers(), self.layers):
-                if tuple(lin.weight.shape) != w.shape:
-                    raise UnibtfError(f"{self.path}: decoder layers {[w.shape for w, _ in self.layers]}"
-                                      " are not a unibtf decoder (equal hidden widths)")
-                lin.weight.copy_(torch.from_numpy(w))
-                lin.bias.copy_(torch.from_numpy(b))
-        return dec.eval()
-
-    def decode(self, latents: np.ndarray, light: np.ndarray, view: np.ndarray) -> np.ndarray:
-        """latents (N, k), light/view (N, 3) unit vectors -> (N, 3) linear RGB, float32
-        (plain numpy forward pass of the package's weights)."""
-        light = np.asarray(light, np.float32)
-        view = np.asarray(view, np.float32)
-        x = np.concatenate([np.asarray(latents, np.float32),
-                            light[:, :2] / (1 + light[:, 2:3]),
-                            view[:, :2] / (1 + view[:, 2:3])], axis=1)  # [N, k + 4]
-        for n, (w, b) in enumerate(self.layers):
-            x = x @ w.T + b
-            if n < len(self.layers) - 1:
-                x = np.maximum(x, 0)
-        return self.preprocessing.inverse(x.astype(np.float32))
-
-
-# ----------------------------------------------------------------------------- layout
-def pack_latent_layers(latents: np.ndarray) -> np.ndarray:
-    """(H, W, k) -> [L, H, W, 4] float32 with L = ceil(k / 4), zero padded."""
-    h, w, k = latents.shape
-    n_layers = (k + 3) // 4
-    padded = np.zeros((h, w, n_layers * 4), np.float32)
-    padded[..., :k] = latents
-    return np.ascontiguousarray(padded.reshape(h, w, n_layers, 4).transpose(2, 0, 1, 3))
-
-
-def unpack_latent_layers(layers: np.ndarray, k: int) -> np.ndarray:
-    """[L, H, W, 4] -> (H, W, k)."""
-    n_layers, h, w, _ = layers.shape
-    return np.ascontiguousarray(layers.transpose(1, 2, 0, 3).reshape(h, w, n_layers * 4)[..., :k])
 
 
 def _tone_map_png(rgb: np.ndarray, path: Path) -> None:
@@ -317,140 +238,6 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
         }
         (tmp / "package.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return out_dir
-
-
-# ----------------------------------------------------------------------------- read
-def _read_manifest(path: Path) -> dict:
-    mpath = path / "package.json"
-    if not mpath.is_file():
-        raise UnibtfError(f"{path}: not a material package (no package.json)")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UnibtfError(f"{mpath}: not valid JSON ({e})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != PACKAGE_FORMAT:
-        raise UnibtfError(f"{mpath}: not a {PACKAGE_FORMAT} manifest")
-    if manifest.get("version") != PACKAGE_VERSION:
-        raise UnibtfError(f"{mpath}: package version {manifest.get('version')} is not "
-                          f"supported (this unibtf reads version {PACKAGE_VERSION})")
-    for key in ("name", "latent_size", "height", "width", "latent_layers", "layers",
-                "preprocessing", "files"):
-        if key not in manifest:
-            raise UnibtfError(f"{mpath}: missing key {key!r}")
-    return manifest
-
-
-def _read_floats(path: Path, rel: str, manifest: dict, count: int, dtype: str) -> np.ndarray:
-    if not isinstance(rel, str) or not rel or Path(rel).is_absolute() \
-            or ".." in Path(rel).parts or "\\" in rel:
-        raise UnibtfError(f"{path / 'package.json'}: file name {rel!r} is not a relative path "
-                          "inside the package")
-    p = path / rel
-    if not p.is_file():
-        raise UnibtfError(f"{p}: file listed in the package is missing")
-    expect = count * np.dtype(dtype).itemsize
-    if p.stat().st_size != expect:  # before reading: a damaged manifest allocates nothing
-        raise UnibtfError(f"{p}: {p.stat().st_size} bytes, expected {expect} (truncated or "
-                          "corrupted)")
-    data = p.read_bytes()
-    if len(data) != expect:
-        raise UnibtfError(f"{p}: {len(data)} bytes, expected {expect} (truncated or corrupted)")
-    entry = manifest["files"].get(rel, {})
-    want = entry.get("sha256") if isinstance(entry, dict) else None
-    if want and hashlib.sha256(data).hexdigest() != want:
-        raise UnibtfError(f"{p}: checksum mismatch (corrupted)")
-    return np.frombuffer(data, dtype=dtype)
-
-
-def _count(value, what: str, mpath: Path, low: int = 1) -> int:
-    """A manifest's integer field, at least ``low``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise UnibtfError(f"{mpath}: {what} must be an integer >= {low}, got {value!r:.40}")
-    return value
-
-
-def _finite(v) -> bool:
-    """Whether a JSON value is a finite number (not a bool, not an int past float range)."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return False
-    try:
-        return math.isfinite(v)
-    except OverflowError:
-        return False
-
-
-def _check_manifest_fields(m: dict, mpath: Path) -> None:
-    """Types and ranges of the fields `load_material_package` reads (a damaged manifest
-    is an error naming it, never a TypeError or an allocation of what it claims)."""
-    for key in ("height", "width", "latent_size", "latent_layers"):
-        _count(m[key], key, mpath)
-    if not isinstance(m["files"], dict) or not isinstance(m["preprocessing"], dict):
-        raise UnibtfError(f"{mpath}: 'files' and 'preprocessing' must be objects")
-    if not isinstance(m["layers"], list) or not m["layers"]:
-        raise UnibtfError(f"{mpath}: 'layers' must be a non-empty list")
-    for i, layer in enumerate(m["layers"]):
-        if not isinstance(layer, dict):
-            raise UnibtfError(f"{mpath}: layers[{i}] must be an object")
-        for key, low in (("in", 1), ("out", 1), ("weight_offset", 0), ("bias_offset", 0)):
-            _count(layer.get(key), f"layers[{i}].{key}", mpath, low)
-    refs = m.get("references", [])
-    if not isinstance(refs, list) or not all(isinstance(r, dict) for r in refs):
-        raise UnibtfError(f"{mpath}: 'references' must be a list of objects")
-    for i, r in enumerate(refs):
-        for key in ("light", "view"):
-            v = r.get(key)
-            if not isinstance(v, list) or len(v) != 3 or not all(_finite(c) for c in v):
-                raise UnibtfError(f"{mpath}: references[{i}].{key} must be 3 finite numbers")
-        if not isinstance(r.get("pair_index", -1), int):
-            raise UnibtfError(f"{mpath}: references[{i}].pair_index must be an integer")
-    p = m["preprocessing"]
-    for key in ("eps", "mu", "sigma"):
-        v = p.get(key)
-        if not _finite(v):
-            raise UnibtfError(f"{mpath}: preprocessing.{key} must be a finite number, got "
-                              f"{v!r:.40}")
-
-
-def load_material_package(path: str | os.PathLike) -> MaterialPackage:
-    """Read a package folder written by `export_material`; sizes and checksums checked."""
-    path = Path(path)
-    m = _read_manifest(path)
-    _check_manifest_fields(m, path / "package.json")
-    h, w, k, n_layers = (int(m[key]) for key in ("height", "width", "latent_size", "latent_layers"))
-    if n_layers != (k + 3) // 4:
-        raise UnibtfError(f"{path / 'package.json'}: {n_layers} latent layers for k = {k}")
-    count = n_layers * h * w * 4
-    f32 = _read_floats(path, "latents_f32.bin", m, count, "<f4").reshape(n_layers, h, w, 4)
-    f16 = _read_floats(path, "latents_f16.bin", m, count, "<f2").reshape(n_layers, h, w, 4)
-    n_weights = sum(l["in"] * l["out"] + l["out"] for l in m["layers"])
-    blob = _read_floats(path, "decoder.bin", m, n_weights, "<f4")
-    layers = []
-    for i, l in enumerate(m["layers"]):
-        wo, bo = int(l["weight_offset"]), int(l["bias_offset"])
-        if wo + l["in"] * l["out"] > len(blob) or bo + l["out"] > len(blob) \
-                or (i and l["in"] != m["layers"][i - 1]["out"]):
-            raise UnibtfError(f"{path / 'package.json'}: layers[{i}] does not fit decoder.bin "
-                              f"({len(blob)} floats) or its previous layer")
-        layers.append((blob[wo:wo + l["in"] * l["out"]].reshape(l["out"], l["in"]).copy(),
-                       blob[bo:bo + l["out"]].copy()))
-    if layers[0][0].shape[1] != k + 4 or layers[-1][0].shape[0] != 3:
-        raise UnibtfError(f"{path / 'package.json'}: decoder layers do not take k + 4 = {k + 4} "
-                          "inputs to 3 outputs")
-    p = m["preprocessing"]
-    try:
-        pre = LogStandardize(eps=float(p["eps"]), mu=float(p["mu"]), sigma=float(p["sigma"]))
-    except UnibtfError as e:
-        raise UnibtfError(f"{path / 'package.json'}: preprocessing: {e}") from None
-    refs = []
-    for r in m.get("references", []):
-        img = _read_floats(path, r.get("file"), m, h * w * 3, "<f4").reshape(h, w, 3)
-        refs.append(ReferenceImage(np.array(r["light"]), np.array(r["view"]), img.copy(),
-                                   int(r.get("pair_index", -1))))
-    from ..latent_io import check_latent_values
-
-    lat32 = check_latent_values(unpack_latent_layers(f32, k), path / "latents_f32.bin")
-    lat16 = check_latent_values(unpack_latent_layers(f16, k), path / "latents_f16.bin")
-    return MaterialPackage(path, m, lat32, lat16, layers, pre, refs)
 
 
 # ----------------------------------------------------------------------------- inputs

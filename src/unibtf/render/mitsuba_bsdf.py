@@ -78,8 +78,9 @@ class NeuralBtfBSDF(mi.BSDF):
 
     - ``latents``: the latent maps, a ``mi.TensorXf`` (H, W, k), or a path (``.npy``,
       ``.exr``). Row 0 is the top of the map (largest v), as everywhere in unibtf.
-    - ``material``: path of a material package folder (`unibtf.export.package`): latents
-      and decoder together (an explicit ``latents`` overrides the package's).
+    - ``material``: path of a material package folder (written by `unibtf.export.package`,
+      read by `unibtf.package_io`): latents and decoder together (an explicit ``latents``
+      overrides the package's).
     - the decoder: either ``model`` (path of a codec ``.safetensors``/``.json``) or the
       tensors of `decoder_properties` (``decoder_layers``, ``decoder_layer_{i}``
       = [weight^T; bias] (in + 1, out), ``pre_eps``, ``pre_mu``, ``pre_sigma``).
@@ -138,7 +139,7 @@ class NeuralBtfBSDF(mi.BSDF):
     # ----------------------------------------------------------------- set-up
     def _load_decoder(self, props):
         if ("material" in props):
-            from ..export.package import load_material_package
+            from ..package_io import load_material_package
 
             package = load_material_package(props.get("material"))
             for k, v in _layer_properties(package.layers, package.preprocessing).items():
