@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["UnibtfError", "BtfFormatError", "SamplingError", "check_known_keys"]
+__all__ = ["UnibtfError", "BtfFormatError", "SamplingError", "ParameterError",
+           "check_known_keys"]
 
 
 class UnibtfError(Exception):
@@ -20,6 +21,26 @@ class UnibtfError(Exception):
 
 class SamplingError(UnibtfError, ValueError):
     """Directions that are not unit vectors of the upper hemisphere, or mismatched arrays."""
+
+
+class ParameterError(UnibtfError):
+    """An error about one parameter of a library call, worded so that a front end can
+    name the parameter its own way (the CLI: by its flag).
+
+    ``message`` holds `NAME` where the parameter's name goes: ``str(e)`` names it as the
+    library spells it (``parameter``), ``e.naming("--lr")`` as the caller does.
+    """
+
+    NAME = "{param}"
+
+    def __init__(self, parameter: str, message: str):
+        self.parameter = parameter
+        self.message = message
+        super().__init__(self.naming(parameter))
+
+    def naming(self, name: str) -> str:
+        """The message with the parameter called ``name``."""
+        return self.message.replace(self.NAME, name)
 
 
 class BtfFormatError(UnibtfError, ValueError):
