@@ -67,11 +67,18 @@ def run(name: str, quick: bool, tmp: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(HERE) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=HERE.parent)
     res = {"command": shown, "seconds": time.perf_counter() - t0, "rc": p.returncode,
-           "stdout": p.stdout.strip(), "stderr": p.stderr.strip()[-2000:]}
+           "stdout": _unrooted(p.stdout.strip(), tmp),
+           "stderr": _unrooted(p.stderr.strip(), tmp)[-2000:]}
     if has_json and p.returncode == 0 and out_json.exists():
         res["data"] = json.loads(out_json.read_text())
     sys.stderr.write(p.stdout)
     return res
+
+
+def _unrooted(text: str, tmp: Path) -> str:
+    """A script's output as RESULTS.json keeps it: paths in the checkout relative to it, files in
+    this run's temporary folder by their names (the scripts record their own commands so)."""
+    return text.replace(f"{HERE.parent}{os.sep}", "").replace(f"{tmp}{os.sep}", "")
 
 
 def _machine_line(m: dict) -> str:

@@ -25,6 +25,7 @@ from typing import Callable
 import torch
 
 from unibtf.atomic import atomic_write_text
+from unibtf.record_paths import portable_command
 
 ROOFLINE_SIZE = 2048
 """Side of the square fp32 matrices of the roofline GEMM."""
@@ -66,7 +67,8 @@ def machine(threads: int) -> dict:
         "torch": torch.__version__,
         "threads": int(threads),
         "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
-        "command": " ".join([Path(sys.executable).name] + sys.argv),
+        "command": portable_command([Path(sys.executable).name] + sys.argv,
+                                    base=Path(__file__).resolve().parents[1]),
     }
 
 

@@ -2,7 +2,8 @@
 
 The server's root holds ``viewer/`` (a link to the repository's viewer folder) and the
 packages each test writes under ``packages/``. Tests skip with the reason where
-/usr/bin/chromium or playwright is missing (``make test`` installs both).
+chromium (looked up on PATH by `find_chromium`) or playwright is missing (``make test``
+installs both).
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from unibtf.export.screenshot import CHROMIUM_ARGS
+from unibtf.errors import UnibtfError
+from unibtf.export.screenshot import CHROMIUM_ARGS, find_chromium
 
-CHROMIUM = Path("/usr/bin/chromium")
 VIEWER_DIR = Path(__file__).resolve().parents[2] / "viewer"
 
 
@@ -43,15 +44,16 @@ def served_root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser(tmp_path_factory):
-    if not CHROMIUM.is_file():
-        pytest.skip("/usr/bin/chromium is absent (Debian package `chromium`; `make test` "
-                    "installs it)")
+    try:
+        chromium = find_chromium()
+    except UnibtfError as e:
+        pytest.skip(f"{e} (`make test` installs it)")
     sync_api = pytest.importorskip("playwright.sync_api",
                                    reason="playwright is not installed (pip install playwright)")
     profile = tmp_path_factory.mktemp("chromium-profile")
     with sync_api.sync_playwright() as pw:
         ctx = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=str(CHROMIUM), headless=True,
+            str(profile), executable_path=chromium, headless=True,
             args=list(CHROMIUM_ARGS), viewport={"width": 900, "height": 600})
         yield ctx
         ctx.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -19,23 +20,40 @@ from ..atomic import atomic_output
 from ..errors import UnibtfError
 from .viewer_server import start_viewer_server
 
-__all__ = ["screenshot_viewer", "CHROMIUM_ARGS"]
+__all__ = ["screenshot_viewer", "find_chromium", "CHROMIUM_ARGS", "CHROMIUM_NAMES"]
 
 CHROMIUM_ARGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                  "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync")
-"""Flags that run Debian chromium headless as root (shared/RENDERING.md)."""
+"""Flags that run Debian chromium headless as root (no sandbox, no GPU, no network chatter)."""
+
+CHROMIUM_NAMES = ("chromium", "chromium-browser")
+"""Program names looked up on PATH, in order (Debian's package installs ``chromium``)."""
+
+
+def find_chromium() -> str:
+    """The chromium executable on PATH (``$UNIBTF_CHROMIUM`` names another); raises if none."""
+    named = os.environ.get("UNIBTF_CHROMIUM")
+    for name in ((named,) if named else CHROMIUM_NAMES):
+        found = shutil.which(name)
+        if found:
+            return found
+    raise UnibtfError(f"{named or ' / '.join(CHROMIUM_NAMES)}: chromium is not on PATH "
+                      f"(apt-get install chromium, or set UNIBTF_CHROMIUM to its path)")
 
 
 def screenshot_viewer(package_dir: str | os.PathLike, out_png: str | os.PathLike,
                       size: tuple[int, int] = (1000, 640), query: str = "",
-                      chromium: str = "/usr/bin/chromium", timeout_s: float = 300) -> dict:
+                      chromium: str | None = None, timeout_s: float = 300) -> dict:
     """Save a PNG of the viewer on ``package_dir``; returns the page's ``viewerState``.
 
-    ``query``: extra URL parameters (``shape=0&tiling=3&light=40,30&ab=1``).
+    ``query``: extra URL parameters (``shape=0&tiling=3&light=40,30&ab=1``); ``chromium``:
+    the browser's executable (default: `find_chromium`).
     """
-    if not Path(chromium).is_file():
-        raise UnibtfError(f"{chromium}: chromium is not installed (apt-get install chromium)")
+    if chromium is None:
+        chromium = find_chromium()
+    elif not Path(chromium).is_file():
+        raise UnibtfError(f"{chromium}: chromium is not installed there (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
 
     server = start_viewer_server(package_dir)

@@ -3,7 +3,9 @@
 `write_model_card` reads the training records that `UniversalCodec.save` stored in each
 model's JSON (command, data, recipe, steps, time, hardware, per-material validation
 MSE x 1e4) and writes them as one markdown page, so that shipped weights never travel
-without their measured validation figures and the command that produced them.
+without their measured validation figures and the command that produced them. Paths and
+command lines go through `unibtf.record_paths`, so a card never names the machine a
+record was made on (an absolute database path prints as ``data/db``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import os
 from pathlib import Path
 
 from ..atomic import atomic_write_text
+from ..record_paths import portable_command, portable_path
 
 __all__ = ["write_model_card", "model_card_markdown"]
 
@@ -38,7 +41,8 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
     materials = sorted(set().union(*names)) if names else []
     # summary table
     out += ["## Validation (held-out materials, never seen in training)", "",
-            "MSE x 10^4 on preprocessed values at all measured pairs (SPEC 2), "
+            "MSE x 10^4 on preprocessed values at all measured pairs (docs/conventions.md, "
+            "Reported errors), "
             "on the fixed random validation texels given per model.", ""]
     header = ["model", "k", "steps", "epochs", "train min", *materials, "mean"]
     out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -58,8 +62,8 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"- preprocessing: `{json.dumps(r['preprocessing'])}`",
                 f"- recipe: `{t.get('recipe', '')}` "
                 f"(`{json.dumps(t.get('recipe_fields', {}))}`)",
-                f"- data: `{t.get('database', '')}` (train split; validation = index 12 of "
-                f"each class)",
+                f"- data: `{portable_path(t.get('database', ''))}` (train split; validation = "
+                f"index 12 of each class)",
                 *([f"- trained on: {_selection_line(t['selection'])}"]
                   if t.get("selection") else []),
                 f"- steps {t.get('steps')}, epochs {t.get('epochs', 0):.2f}, training time "
@@ -71,12 +75,13 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"validation MSE x 1e4 {t.get('final_validation_mse_x1e4', float('nan')):.1f} "
                 f"({t.get('validation_texels_per_material')} texels per material)",
                 f"- date {t.get('date', '')}, hardware: {t.get('hardware', '')}",
-                *([f"- parent model (--init): {t['parent'].get('model')} "
-                   f"({t['parent'].get('steps')} steps on `{t['parent'].get('database')}`, "
+                *([f"- parent model (--init): {portable_path(t['parent'].get('model') or '')} "
+                   f"({t['parent'].get('steps')} steps on "
+                   f"`{portable_path(t['parent'].get('database') or '')}`, "
                    f"validation MSE x 1e4 "
                    f"{t['parent'].get('final_validation_mse_x1e4')})"]
                   if t.get("parent") else []),
-                f"- command: `{t.get('command', '')}`", ""]
+                f"- command: `{portable_command(t.get('command', ''))}`", ""]
     return "\n".join(out)
 
 
