@@ -4,16 +4,10 @@ Because all materials share one latent space and the decoder is smooth, a filter
 latent map decodes to (approximately) the filtered appearance, so a latent material
 mipmaps like a colour texture (paper, Sec. 6 and Fig. 9).
 
-- `build_pyramid(latents, filter)`: level 0 is the map itself; level l + 1 halves each
-  side (``max(1, s // 2)``). ``box``: area averaging over an exact partition of the
-  finer level (2 x 2 boxes for even sides). ``gaussian``: a circular (repeat-wrapped)
-  Gaussian blur, sigma = 1 texel of the finer level, normalised, then the same area
-  averaging. Both are separable linear maps whose columns sum to the size ratio, so
-  the mean of every channel is preserved exactly.
-- `mip_level(footprint, n_levels)`: the continuous level ``log2(footprint)`` for a
-  pixel footprint measured in finest-level texels, clamped to the pyramid;
-  `lookup_trilinear` blends the bilinear lookups (`unibtf.render.texture`) of the two
-  nearest levels.
+- `build_pyramid`, `filter_matrix`, `mip_level`, `lookup_trilinear` (the pyramid and
+  its lookup; re-exported here) live in `unibtf.render.texture` beside the bilinear
+  lookup, because the renderers sample them: this module builds on them, never the
+  other way round.
 - `compare_filtering(codec, latents, light, view)`: per level, decode(filter(latent))
   against filter(decode(latent)), with errors (`MipLevelError`), and
   `write_mip_figure` draws it (rows = levels).
@@ -25,85 +19,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..errors import UnibtfError
-from ..render.texture import lookup_bilinear
+from ..render.texture import FILTERS, build_pyramid, filter_matrix, lookup_trilinear, mip_level
 
 __all__ = ["FILTERS", "build_pyramid", "filter_matrix", "mip_level", "lookup_trilinear",
            "MipLevelError", "compare_filtering", "write_mip_figure", "default_mip_pairs",
            "write_mip_report"]
-
-FILTERS = ("box", "gaussian")
-
-
-def _area_matrix(size: int, out: int) -> np.ndarray:
-    """(out, size) row-averaging matrix over an exact partition of [0, size)."""
-    edges = np.arange(out + 1) * (size / out)
-    lo = np.maximum(edges[:-1, None], np.arange(size)[None, :])
-    hi = np.minimum(edges[1:, None], np.arange(size)[None, :] + 1)
-    overlap = np.clip(hi - lo, 0, None)  # (out, size)
-    return overlap / overlap.sum(axis=1, keepdims=True)
-
-
-def _gaussian_matrix(size: int, sigma: float = 1.0) -> np.ndarray:
-    """(size, size) circulant, normalised Gaussian blur with repeat wrap."""
-    d = np.arange(size)[:, None] - np.arange(size)[None, :]
-    d = np.minimum(np.mod(d, size), np.mod(-d, size)).astype(np.float64)
-    g = np.exp(-0.5 * (d / sigma) ** 2)
-    return g / g.sum(axis=1, keepdims=True)
-
-
-def filter_matrix(size: int, filter: str = "box") -> np.ndarray:
-    """The 1-D (next size, size) matrix taking one pyramid level to the next."""
-    if filter not in FILTERS:
-        raise UnibtfError(f"unknown mip filter {filter!r}; choose one of {FILTERS}")
-    out = max(1, size // 2)
-    a = _area_matrix(size, out)
-    return a if filter == "box" else a @ _gaussian_matrix(size)
-
-
-def _downsample(img: np.ndarray, filter: str) -> np.ndarray:
-    """(H, W, c) -> (H', W', c) with the separable level filter."""
-    my = filter_matrix(img.shape[0], filter)  # (H', H)
-    mx = filter_matrix(img.shape[1], filter)  # (W', W)
-    out = np.einsum("ah,hwc->awc", my, img.astype(np.float64))
-    return np.einsum("bw,awc->abc", mx, out)
-
-
-def build_pyramid(latents, filter: str = "box", levels: int | None = None) -> list[np.ndarray]:
-    """Latent maps (H, W, k) -> [level 0 (H, W, k), level 1 (H/2, W/2, k), ...] float32,
-    down to 1 x 1 (or ``levels`` levels)."""
-    lat = np.asarray(latents)
-    if lat.ndim != 3:
-        raise UnibtfError(f"latent maps must be (H, W, k), got {lat.shape}")
-    out = [lat.astype(np.float32)]
-    cur = lat.astype(np.float64)
-    while (levels is None or len(out) < levels) and max(cur.shape[:2]) > 1:
-        cur = _downsample(cur, filter)
-        out.append(cur.astype(np.float32))
-    return out
-
-
-def mip_level(footprint, n_levels: int) -> np.ndarray:
-    """Pixel footprint in finest-level texels (N,) -> continuous level in [0, n_levels - 1]."""
-    f = np.maximum(np.asarray(footprint, dtype=np.float64), 1.0)
-    return np.clip(np.log2(f), 0.0, n_levels - 1)
-
-
-def lookup_trilinear(pyramid: list[np.ndarray], u, v, level) -> np.ndarray:
-    """Bilinear lookups in the two levels around ``level`` (N,), blended -> (N, k)."""
-    u, v, level = (np.asarray(a, dtype=np.float64) for a in (u, v, level))
-    k = pyramid[0].shape[2]
-    out = np.zeros((u.shape[0], k), dtype=np.float32)
-    lo = np.floor(level).astype(np.int64)
-    frac = (level - lo).astype(np.float32)
-    for lv in np.unique(lo):  # a loop over levels, not pixels
-        sel = lo == lv
-        z = lookup_bilinear(pyramid[lv], u[sel], v[sel])
-        f = frac[sel][:, None]
-        if lv + 1 < len(pyramid):
-            z = z * (1 - f) + lookup_bilinear(pyramid[lv + 1], u[sel], v[sel]) * f
-        out[sel] = z
-    return out
 
 
 @dataclass

@@ -5,7 +5,7 @@
 each hit gets its uv (times the tiling) and its local frame (z = normal, x = texture u,
 y = bitangent), the light and view directions go into that frame, latents are looked
 up bilinearly (`lookup_bilinear`; with ``mip=True`` trilinearly from the latent pyramid
-of `unibtf.latent.mipmap`, the level chosen from the pixel footprint measured with ray
+of `unibtf.render.texture`, the level chosen from the pixel footprint measured with ray
 differentials), decoded in batches, and scaled by ``I / r^2`` (point light) or ``E``
 (directional light). The light cosine is inside the BTF value (scene.py), so nothing
 else multiplies it. Pixels whose light or view lies below the local horizon are 0
@@ -31,7 +31,7 @@ import torch
 
 from ..errors import UnibtfError
 from .scene import SceneSpec
-from .texture import lookup_bilinear
+from .texture import build_pyramid, lookup_bilinear, lookup_trilinear, mip_level
 
 __all__ = ["SurfaceHits", "intersect_scene", "shade_directions", "render_point_light",
            "render_btf_reference", "REFERENCE_NEIGHBOURS"]
@@ -205,8 +205,6 @@ def render_point_light(codec, latents, scene: SceneSpec, mip: bool = True,
     u = hits.uv[lit, 0] * scene.tiling[0]
     v = hits.uv[lit, 1] * scene.tiling[1]
     if mip:
-        from ..latent.mipmap import build_pyramid, lookup_trilinear, mip_level
-
         levels = pyramid if pyramid is not None else build_pyramid(lat, filter=mip_filter)
         foot = _texel_footprint(hits, scene.tiling, lat.shape[0], lat.shape[1])[lit]
         z = lookup_trilinear(levels, u, v, mip_level(foot, len(levels)))  # (N', k)
