@@ -5,7 +5,8 @@ Owns the scene building (`build_scene_dict`: a `SceneSpec` -> a dict for
 `unibtf.render.scene`), the render entry point (`render_scene`, path integrator,
 wavefront mode, several passes for large images), image output (`write_render`: EXR +
 PNG), the full-BTF side of the paper's Fig. 5 (`render_btf_nearest`, `fig5_sheet`) and
-the check whether the ``llvm_ad_rgb`` variant loads (`available`). The BSDF itself is
+the check whether the ``llvm_ad_rgb`` variant loads (`available`, re-exported from
+`unibtf.mitsuba_runtime`). The BSDF itself is
 `unibtf.render.mitsuba_bsdf` (plugin ``unibtf``).
 
 Uses the ``llvm_ad_rgb`` variant (CPU; Debian ``libllvm19``). Importing this module does
@@ -14,7 +15,6 @@ not import Mitsuba; the first call that needs it does.
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 import tempfile
@@ -24,32 +24,16 @@ import numpy as np
 
 from ..atomic import atomic_output
 from ..errors import UnibtfError
+from ..mitsuba_runtime import VARIANT, available
 from .scene import SceneSpec
 
 __all__ = ["available", "build_scene_dict", "render_scene", "write_render", "plane_obj",
            "cylinder_obj", "render_btf_nearest", "fig5_sheet", "nearest_pairs",
            "scene_hits", "VARIANT"]
 
-VARIANT = "llvm_ad_rgb"
 MAX_LANES_PER_PASS = 1 << 19
 """Wavefront mode keeps a hidden-width activation per lane (about 0.4 GB per million
 lanes): larger renders are split into passes of fewer samples per pixel."""
-
-
-@functools.lru_cache(maxsize=1)
-def available() -> tuple[bool, str]:
-    """Whether Mitsuba's ``llvm_ad_rgb`` variant loads here, and why not."""
-    try:
-        import mitsuba as mi
-    except Exception as e:  # ImportError, or a broken binary
-        return False, f"mitsuba is not installed ({e}); pip install 'unibtf[mitsuba]'"
-    try:
-        mi.set_variant(VARIANT)
-        mi.Float(1.0) + 1.0  # forces the LLVM backend to initialise
-    except Exception as e:
-        return False, (f"mitsuba variant {VARIANT} does not load ({e}); it needs LLVM "
-                       "(Debian: apt-get install libllvm19)")
-    return True, f"mitsuba {mi.__version__}, variant {VARIANT}"
 
 
 def _mitsuba():

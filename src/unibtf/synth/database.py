@@ -239,7 +239,7 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = 
     names = check_build_arguments(texels, classes, indices, sources, samplings, spp, dtype)
     texels, dt = int(texels), np.dtype(dtype)
     if "mitsuba" in sources:
-        from ..render.mitsuba import available
+        from ..mitsuba_runtime import available
 
         ok, why = available()
         if not ok:

@@ -90,7 +90,7 @@ _BLACK = 1e-6
 
 
 def _mitsuba():
-    from ..render.mitsuba import available
+    from ..mitsuba_runtime import available
 
     ok, why = available()
     if not ok:
