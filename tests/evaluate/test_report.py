@@ -113,3 +113,30 @@ def test_refined_rows_score_below_the_encoder_rows(tmp_path, two_materials, rand
     assert by["Universal (8) + refine 15"]["family"] == "universal_refined"
     assert by["Universal (8) + refine 15"]["mse_x1e4"] < by["Universal (8)"]["mse_x1e4"]
     assert by["Universal (8) + refine 15"]["seconds"] > by["Universal (8)"]["seconds"]
+
+
+def test_a_rerun_reuses_the_custom_networks_fit_until_the_file_changes(
+        tmp_path, two_materials, random_codecs):
+    paths = [write_container(tmp_path / f"{m.name}.h5", m) for m in two_materials[:1]]
+    cfg = replace(_config(), pca_budgets=(), fig7_percents=(), write_latent_maps=False)
+    first = evaluate_materials(paths, random_codecs, tmp_path / "ev", cfg, log=lambda s: None)
+    cached = sorted(p.name for p in (tmp_path / "ev" / "custom_cache").iterdir())
+    assert cached == ["alpha12.h5.custom.json", "alpha12.h5.custom.safetensors"]
+    again = evaluate_materials(paths, random_codecs, tmp_path / "ev", cfg, log=lambda s: None)
+    row = [x for x in first.records if x["family"] == "custom"][0]
+    row2 = [x for x in again.records if x["family"] == "custom"][0]
+    assert row2["mse_x1e4"] == row["mse_x1e4"]  # the same net and latents, not a refit
+    summary = json.loads(again.paths["json"].read_text())
+    assert summary["custom_network_training"]["alpha12"]["cached"] is True
+    # another budget is another fit; so is a changed file
+    cfg6 = replace(cfg, custom=replace(cfg.custom, steps=6))
+    third = evaluate_materials(paths, random_codecs, tmp_path / "ev", cfg6, log=lambda s: None)
+    rec = json.loads(third.paths["json"].read_text())["custom_network_training"]["alpha12"]
+    assert "cached" not in rec and rec["steps"] == 6
+    import os
+
+    st = os.stat(paths[0])
+    os.utime(paths[0], ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    fourth = evaluate_materials(paths, random_codecs, tmp_path / "ev", cfg6, log=lambda s: None)
+    assert "cached" not in json.loads(fourth.paths["json"].read_text())[
+        "custom_network_training"]["alpha12"]

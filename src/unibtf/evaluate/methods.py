@@ -4,7 +4,9 @@ reconstructs any texels at any of its measured pairs in the table's preprocessed
 - `UniversalMethod`: a trained `UniversalCodec` (the material is unseen): `encode_btf`
   from all pairs, `decode_at_pairs`; with a `RefineConfig`, the latents are then refined
   against the material with the decoder frozen (`unibtf.refine`, ``encode --refine``).
-- `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material.
+- `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material (with a
+  ``cache_dir``, a trained network and its latents are kept there and reused by a rerun
+  on the same file with the same settings: the slowest row is trained once).
 - `PcaMethod`: per-material PCA at a budget (``per_texel``, ``total`` or ``total400``,
   `unibtf.baselines.pca.BUDGETS`); the PCA rows
   of one material share one fit (`MaterialPca`: q_max components; coefficient j does not
@@ -16,7 +18,10 @@ All of them return ``y [B, n', 3]`` in the *reference* preprocessing of the tabl
 
 from __future__ import annotations
 
+import json
+import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -114,14 +119,74 @@ class CustomNetworkMethod:
             out[flat] = self.net.encode_preprocessed(y).numpy()
         return out
 
-    def prepare(self, btf: Btf, **_) -> None:
+    def _cache_key(self, btf: Btf, path) -> dict | None:
+        """What a cached fit must match: the material file (name, size, mtime) and every
+        setting that shapes the fit; None for a material without a file."""
+        if path is None or not Path(path).is_file():
+            return None
+        st = os.stat(path)
+        return {"format": 1, "file": Path(path).name, "size": st.st_size,
+                "mtime_ns": st.st_mtime_ns, "config": self.config.to_dict(),
+                "preprocessing": self.reference.to_dict(), "pairs": len(btf.sampling),
+                "texels": btf.height * btf.width}
+
+    def _load_cached(self, base: Path, key: dict) -> bool:
+        from safetensors.torch import load_file
+
+        meta, weights = Path(f"{base}.json"), Path(f"{base}.safetensors")
+        if not (meta.is_file() and weights.is_file()):
+            return False
+        try:
+            saved = json.loads(meta.read_text())
+            if saved.get("key") != key:
+                return False
+            tensors = load_file(str(weights))
+        except (OSError, ValueError, json.JSONDecodeError):
+            return False  # an unreadable cache entry is refitted, not trusted
+        from ..baselines.custom_network import CustomNetwork
+
+        net = CustomNetwork(key["pairs"], self.config)
+        state = {k[len("net."):]: v for k, v in tensors.items() if k.startswith("net.")}
+        try:
+            net.load_state_dict(state)
+        except RuntimeError:
+            return False
+        self.net = net.eval()
+        self.latents = tensors["latents"].numpy()
+        self.record = {**saved["record"], "cached": True}
+        self.seconds = dict(saved["seconds"])
+        return True
+
+    def _save_cached(self, base: Path, key: dict) -> None:
+        from safetensors.torch import save_file
+
+        from ..atomic import atomic_write_text
+
+        base.parent.mkdir(parents=True, exist_ok=True)
+        tensors = {f"net.{k}": v.detach().contiguous() for k, v in self.net.state_dict().items()}
+        tensors["latents"] = torch.from_numpy(np.ascontiguousarray(self.latents))
+        tmp = Path(f"{base}.safetensors.tmp")
+        save_file(tensors, str(tmp))
+        os.replace(tmp, Path(f"{base}.safetensors"))
+        atomic_write_text(Path(f"{base}.json"), json.dumps(
+            {"key": key, "record": self.record, "seconds": self.seconds}, indent=1) + "\n")
+
+    def prepare(self, btf: Btf, cache_dir=None, source_path=None, **_) -> None:
+        """Train on ``btf`` and encode every texel, or reuse ``cache_dir``'s fit of it
+        (only for a material read from the file ``source_path``)."""
+        self._sampling = btf.sampling
+        key = self._cache_key(btf, source_path) if cache_dir is not None else None
+        base = None if key is None else Path(cache_dir) / f"{Path(source_path).name}.custom"
+        if base is not None and self._load_cached(base, key):
+            return
         t0 = time.perf_counter()
         self.net, self.record = train_custom_network(btf, self.reference, self.config,
                                                      progress=self.progress)
         t1 = time.perf_counter()
         self.latents = self._encode_all(btf)
         self.seconds = {"train": t1 - t0, "encode": time.perf_counter() - t1}
-        self._sampling = btf.sampling
+        if base is not None:
+            self._save_cached(base, key)
 
     @torch.inference_mode()
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:

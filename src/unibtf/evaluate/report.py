@@ -15,7 +15,10 @@
 
 Outputs in ``out_dir``: ``table1.md``, ``table1.csv``, ``fig7.png``, ``fig7.csv``,
 ``comparison.png``, ``latents/{material}_k{k}.exr`` (universal, k = `fig7_latent_size`)
-and ``evaluation.json`` (configuration, timings, training records, every number).
+and ``evaluation.json`` (configuration, timings, training records, every number);
+``custom_cache/`` keeps each material file's trained custom network (keyed by the file's
+size and mtime and every setting of the fit), so a rerun into the same folder, e.g.
+with new universal weights, trains it only for what changed.
 """
 
 from __future__ import annotations
@@ -255,7 +258,8 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
             q_max = max([q for q in qs if q is not None] + [0])
             pca = MaterialPca(btf, reference, q_max, config.pca_fit_texels, config.seed)
         for m in methods:
-            m.prepare(btf, pca=pca)
+            m.prepare(btf, pca=pca, cache_dir=out / "custom_cache",
+                      source_path=None if isinstance(spec, Btf) else spec)
         if isinstance(methods[0], CustomNetworkMethod):
             trainings[name] = methods[0].record
         # score every method chunk by chunk against the ground truth
