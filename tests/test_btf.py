@@ -42,3 +42,21 @@ def test_out_of_range_texel_is_an_error(random_btf):
 def test_to_array_refuses_huge(random_btf):
     with pytest.raises(UnibtfError, match="GiB decoded"):
         random_btf.to_array(max_bytes=100)
+
+
+def test_read_flat_at_all_or_some_pairs_and_checks_indices(random_btf):
+    v = random_btf.values.reshape(30, -1, 3)
+    flat = np.array([29, 0, 7, 7])
+    np.testing.assert_array_equal(random_btf.read_flat(flat), v[flat])
+    pairs = np.array([5, 0, 3])
+    got = random_btf.read_flat(flat, pairs)
+    assert got.shape == (4, 3, 3) and got.dtype == np.float32
+    np.testing.assert_array_equal(got, v[flat][:, pairs])
+    assert not random_btf.factorised and random_btf.log_factors() is None
+    with pytest.raises(UnibtfError, match=r"flat texel index out of range \[0, 30\)"):
+        random_btf.read_flat([30])
+    with pytest.raises(UnibtfError, match=r"pair index out of range"):
+        random_btf.read_flat([0], [len(random_btf.sampling)])
+    # a crop reads through its parent's grid
+    c = random_btf.crop(1, 2, 3, 2)
+    np.testing.assert_array_equal(c.read_flat([0, 5], [1]), random_btf.values[[1, 3], [2, 3]][:, [1]])

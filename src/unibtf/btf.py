@@ -2,9 +2,18 @@
 
 A BTF is an H x W grid of texels; each texel holds one linear-RGB value per (light,
 view) pair of its `Sampling`. Access is lazy: a Bonn material is 400 x 400 x 22,801 x 3
-float32 = 44 GB, so nothing here loads the whole thing unless asked. Subclasses supply
-``_read_flat(flat)`` (texels by flat index ``y * W + x``, returning ``(N, n, 3)``) and
-may override ``_read_image(i)`` when a format stores images rather than texels.
+float32 = 44 GB, so nothing here loads the whole thing unless asked.
+
+Reading: `Btf.read_flat(flat, pairs=None)` gives the texels at flat indices
+``y * W + x`` (the order of a chunked pass over the grid), ``texels(ys, xs)`` the same
+by (y, x), ``image(i)`` one pair for every texel.
+
+Readers subclass `Btf` and supply the hook ``_read_flat(flat)`` (``(N, n, 3)``); they may
+override ``_read_image(i)`` when a format stores images rather than texels, and
+``_read_pairs(flat, pairs)`` with ``factorised = True`` when a subset of pairs costs less
+than whole ABRDFs (a factorised file). A reader whose stored factors are linear in the
+log domain offers them through ``log_factors()`` (a `LogFactors`), for encoding in the
+compressed domain (`unibtf.encode.encode_log_factors`).
 
 Row 0 is the top of the image (largest v), column 0 the smallest u (SPEC 2).
 """
@@ -12,14 +21,14 @@ Row 0 is the top of the image (largest v), column 0 the smallest u (SPEC 2).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
 from .errors import UnibtfError
 from .sampling import Sampling
 
-__all__ = ["Btf", "ArrayBtf", "CropBtf", "BtfMetadata", "TexelChunk"]
+__all__ = ["Btf", "ArrayBtf", "CropBtf", "BtfMetadata", "TexelChunk", "LogFactors"]
 
 
 @dataclass
@@ -59,12 +68,62 @@ class TexelChunk:
     values: np.ndarray  # (N, n, 3) float32
 
 
+@dataclass
+class LogFactors:
+    """A per-channel factorisation in the log domain: for channel c, texel b, pair i,
+    ``log(x[b, i, c] + eps) = sum_j U[c][i, j] * SxV[c][b, j]``.
+
+    ``U[c]``: ``(n, nc_c)``, rows in sampling order. ``SxV[c]``: ``(H * W, nc_c)``, rows in
+    our flat texel order ``y * W + x`` (row 0 at the top, SPEC 2), or with ``flip_rows``
+    in UBO2014 file order ``(H - 1 - y) * W + x``; any array-like that takes an index
+    array (a numpy memmap) works, so large files stream.
+    """
+
+    U: Sequence[np.ndarray]
+    SxV: Sequence
+    eps: float
+    height: int
+    width: int
+    sampling: Sampling
+    name: str = ""
+    flip_rows: bool = False
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if len(self.U) != 3 or len(self.SxV) != 3:
+            raise UnibtfError("log factors need one (U, SxV) pair per RGB channel")
+        n, hw = len(self.sampling), self.height * self.width
+        for c in range(3):
+            u, s = self.U[c], self.SxV[c]
+            if u.shape[0] != n or s.shape[0] != hw or u.shape[1] != s.shape[1]:
+                raise UnibtfError(
+                    f"{self.name or 'factors'}: channel {c} has U {tuple(u.shape)} and SxV "
+                    f"{tuple(s.shape)}; expected ({n}, nc) and ({hw}, nc)")
+
+    def rows(self, flat: np.ndarray) -> np.ndarray:
+        """SxV rows of texels at flat indices ``flat`` (``y * W + x``)."""
+        flat = np.asarray(flat, dtype=np.int64)
+        if not self.flip_rows:
+            return flat
+        return (self.height - 1 - flat // self.width) * self.width + flat % self.width
+
+    def log_values(self, flat: np.ndarray) -> np.ndarray:
+        """``log(x + eps)`` of texels ``flat``: ``(N, n, 3)`` float64 (the reference)."""
+        rows = self.rows(flat)
+        return np.stack([np.asarray(self.SxV[c][rows], dtype=np.float64)
+                         @ np.asarray(self.U[c], dtype=np.float64).T for c in range(3)], axis=-1)
+
+
 class Btf:
     """Lazy access to an H x W x n x 3 linear-RGB BTF.
 
     Subclasses call ``super().__init__(height, width, sampling, metadata)`` and
-    implement ``_read_flat``.
+    implement ``_read_flat`` (module docstring).
     """
+
+    factorised: bool = False
+    """True when the data are stored as factors, so that `read_flat` with ``pairs``
+    computes only those pairs (O(nc x len(pairs)) per texel instead of a whole ABRDF)."""
 
     def __init__(self, height: int, width: int, sampling: Sampling,
                  metadata: BtfMetadata | None = None):
@@ -79,6 +138,15 @@ class Btf:
     def _read_flat(self, flat: np.ndarray) -> np.ndarray:
         """Texels at flat indices ``flat`` (any order, may repeat) -> ``(N, n, 3)`` float32."""
         raise NotImplementedError
+
+    def _read_pairs(self, flat: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+        """Texels ``flat`` at pair indices ``pairs`` only -> ``(N, len(pairs), 3)``; the
+        default reads whole ABRDFs and indexes them."""
+        return np.asarray(self._read_flat(flat), dtype=np.float32)[:, pairs]
+
+    def log_factors(self) -> "LogFactors | None":
+        """The log-domain factors of a factorised BTF (`LogFactors`), or None (default)."""
+        return None
 
     def _read_image(self, i: int) -> np.ndarray:
         """Pair ``i`` for every texel -> ``(H, W, 3)``; default goes through texel rows."""
@@ -143,6 +211,22 @@ class Btf:
             raise UnibtfError(f"pair index {i} out of range for {n} pairs")
         return np.asarray(self._read_image(int(i) % n), dtype=np.float32)
 
+    def read_flat(self, flat, pairs=None) -> np.ndarray:
+        """Texels at flat indices ``flat`` (``y * W + x``; any order, may repeat), at every
+        pair or only at pair indices ``pairs``: ``(N, n, 3)`` / ``(N, len(pairs), 3)``
+        float32, linear RGB, in sampling order."""
+        flat = np.asarray(flat, dtype=np.int64).reshape(-1)
+        if flat.size and (flat.min() < 0 or flat.max() >= self.height * self.width):
+            raise UnibtfError(f"flat texel index out of range [0, {self.height * self.width}) "
+                              f"for a {self.height} x {self.width} BTF")
+        if pairs is None:
+            return np.asarray(self._read_flat(flat), dtype=np.float32)
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1)
+        n = len(self.sampling)
+        if pairs.size and (pairs.min() < 0 or pairs.max() >= n):
+            raise UnibtfError(f"pair index out of range [0, {n})")
+        return np.asarray(self._read_pairs(flat, pairs), dtype=np.float32)
+
     def iter_chunks(self, chunk_texels: int = 4096) -> Iterator[TexelChunk]:
         """All texels in row-major runs of at most ``chunk_texels``."""
         total = self.height * self.width
@@ -150,14 +234,6 @@ class Btf:
             flat = np.arange(start, min(total, start + chunk_texels), dtype=np.int64)
             yield TexelChunk(flat, flat // self.width, flat % self.width,
                              np.asarray(self._read_flat(flat), dtype=np.float32))
-
-    def random_texels(self, count: int, rng: np.random.Generator | int | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``count`` texels drawn uniformly without replacement: (ys, xs, values)."""
-        rng = np.random.default_rng(rng)
-        total = self.height * self.width
-        flat = np.sort(rng.choice(total, size=min(count, total), replace=False))
-        return flat // self.width, flat % self.width, self._read_flat(flat)
 
     def crop(self, y0: int, x0: int, height: int, width: int) -> "Btf":
         """A lazy view of the texels ``[y0:y0+height, x0:x0+width]``."""

@@ -28,13 +28,12 @@ layer split into a latent part and a direction part, each computed once).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .btf import Btf
+from .btf import Btf, LogFactors
 from .errors import UnibtfError
 from .preprocess import check_values
 from .sampling import Sampling, stereographic
@@ -59,19 +58,6 @@ def _progress(iterable, total, desc, enabled, unit="chunk"):
 def default_chunk_texels(n_pairs: int, budget_bytes: int = 64 << 20) -> int:
     """Texels per chunk so that one chunk's float32 values stay near ``budget_bytes``."""
     return int(max(16, min(16384, budget_bytes // max(1, n_pairs * 3 * 4))))
-
-
-def _read_chunk(btf: Btf, flat: np.ndarray, pairs: np.ndarray | None) -> np.ndarray:
-    """Values of texels ``flat`` at ``pairs`` (all when None): ``(N, n', 3)``.
-
-    A factorised UBO2014 file reads only those pairs from its factors; other readers
-    read whole ABRDFs, which are then indexed.
-    """
-    if pairs is None:
-        return np.asarray(btf._read_flat(flat), dtype=np.float32)
-    if _ubo2014_btf(btf) is not None:
-        return _read_factorised_pairs(btf, flat, pairs)
-    return np.asarray(btf._read_flat(flat), dtype=np.float32)[:, pairs]
 
 
 @torch.inference_mode()
@@ -101,7 +87,7 @@ def encode_btf(codec, btf: Btf, chunk_texels: int | None = None, pairs=None,
     starts = range(0, total_texels, chunk_texels)
     for start in _progress(starts, len(starts), f"encode {btf.name or 'btf'}", progress):
         flat = np.arange(start, min(total_texels, start + chunk_texels), dtype=np.int64)
-        vals = _read_chunk(btf, flat, idx)  # [B, n, 3]
+        vals = btf.read_flat(flat, idx)  # [B, n, 3]; a factorised file reads only idx
         v = torch.tensor(vals, dtype=torch.float32, device=device)  # own copy: log in place
         v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}",
                          clamp_negative=clamp_negative)
@@ -111,96 +97,20 @@ def encode_btf(codec, btf: Btf, chunk_texels: int | None = None, pairs=None,
 
 
 # ----------------------------------------------------------- compressed domain
-@dataclass
-class LogFactors:
-    """A per-channel factorisation in the log domain: for channel c, texel b, pair i,
-    ``log(x[b, i, c] + eps) = sum_j U[c][i, j] * SxV[c][b, j]``.
-
-    ``U[c]``: ``(n, nc_c)``, rows in sampling order. ``SxV[c]``: ``(H * W, nc_c)``, rows in
-    our flat texel order ``y * W + x`` (row 0 at the top, SPEC 2), or with ``flip_rows``
-    in UBO2014 file order ``(H - 1 - y) * W + x``; any array-like that takes an index
-    array (a numpy memmap) works, so large files stream.
-    """
-
-    U: Sequence[np.ndarray]
-    SxV: Sequence
-    eps: float
-    height: int
-    width: int
-    sampling: Sampling
-    name: str = ""
-    flip_rows: bool = False
-    extra: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        if len(self.U) != 3 or len(self.SxV) != 3:
-            raise UnibtfError("log factors need one (U, SxV) pair per RGB channel")
-        n, hw = len(self.sampling), self.height * self.width
-        for c in range(3):
-            u, s = self.U[c], self.SxV[c]
-            if u.shape[0] != n or s.shape[0] != hw or u.shape[1] != s.shape[1]:
-                raise UnibtfError(
-                    f"{self.name or 'factors'}: channel {c} has U {tuple(u.shape)} and SxV "
-                    f"{tuple(s.shape)}; expected ({n}, nc) and ({hw}, nc)")
-
-    def rows(self, flat: np.ndarray) -> np.ndarray:
-        """SxV rows of texels at flat indices ``flat`` (``y * W + x``)."""
-        flat = np.asarray(flat, dtype=np.int64)
-        if not self.flip_rows:
-            return flat
-        return (self.height - 1 - flat // self.width) * self.width + flat % self.width
-
-    def log_values(self, flat: np.ndarray) -> np.ndarray:
-        """``log(x + eps)`` of texels ``flat``: ``(N, n, 3)`` float64 (the reference)."""
-        rows = self.rows(flat)
-        return np.stack([np.asarray(self.SxV[c][rows], dtype=np.float64)
-                         @ np.asarray(self.U[c], dtype=np.float64).T for c in range(3)], axis=-1)
-
-
-def _ubo2014_btf(btf):
-    from .formats.ubo2014 import Ubo2014Btf
-
-    return btf if isinstance(btf, Ubo2014Btf) else None
-
-
 def log_factors_of(btf) -> LogFactors | None:
-    """The log-domain factors of a factorised BTF, or None when it has none.
+    """The log-domain factors of a factorised BTF (its ``log_factors()``, a `LogFactors`),
+    or None when it has none.
 
-    UBO2014 files (`unibtf.formats.ubo2014.Ubo2014Btf`) qualify when their stored
-    channels are ``log(x + eps)`` of linear RGB: a DFMF written with our log-domain
-    marker (colour model 0), DFMF colour model 12, or an FMF with its dynamic-range
-    flag, read with ``cosine="as_stored"``. Linear RGB (colour model 0) and colour
-    model 11 do not: ``log R = c0 + log(1 + 1.13983 c2)`` is not linear in the factors.
-    Any other BTF may offer a ``log_factors()`` method returning a `LogFactors`.
+    UBO2014 files (`unibtf.formats.ubo2014.Ubo2014Btf.log_factors`) qualify when their
+    stored channels are ``log(x + eps)`` of linear RGB; any other BTF may offer a
+    ``log_factors()`` method.
     """
-    ubo = _ubo2014_btf(btf)
-    if ubo is None:
-        fn = getattr(btf, "log_factors", None)
-        return fn() if callable(fn) else None
-    f = ubo.factors()
-    rescaled = (ubo.cosine == "remove" and ubo.cosine_flag) or \
-        (ubo.cosine == "include" and not ubo.cosine_flag)  # x * cos: not log-linear
-    if not f.factor_log_domain or f.colour_model not in (0, 12) or rescaled:
-        return None
-    return LogFactors(U=[ch.U for ch in f.channels], SxV=[ch.SxV for ch in f.channels],
-                      eps=float(f.log_domain_eps), height=f.height, width=f.width,
-                      sampling=ubo.sampling, name=ubo.name, flip_rows=True)
+    fn = getattr(btf, "log_factors", None)
+    return fn() if callable(fn) else None
 
 
 def _is_factorised(btf) -> bool:
-    return _ubo2014_btf(btf) is not None or log_factors_of(btf) is not None
-
-
-def _read_factorised_pairs(ubo, flat: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """Values of a UBO2014 file's texels ``flat`` at ``pairs`` only, from its factors:
-    O(nc x len(pairs)) per texel instead of O(nc x n)."""
-    f = ubo.factors()
-    cols = f.texel_column(flat // ubo.width, flat % ubo.width)
-    stored = np.empty((flat.size, pairs.size, 3), np.float64)
-    for c, ch in enumerate(f.channels):
-        stored[:, :, c] = np.asarray(ch.SxV[cols], np.float64) @ np.asarray(ch.U[pairs],
-                                                                            np.float64).T
-    return np.asarray(f.decode_channels(stored, pairs), dtype=np.float32)
+    return bool(getattr(btf, "factorised", False)) or log_factors_of(btf) is not None
 
 
 @torch.inference_mode()

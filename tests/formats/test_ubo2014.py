@@ -140,6 +140,11 @@ def test_texels_from_factors_equal_full_images_and_raw_factors(tmp_path, samplin
         np.testing.assert_allclose(decode_model11(stored), tex, rtol=1e-5, atol=1e-6)
         assert isinstance(f.channels[0].SxV, np.memmap) or isinstance(f.channels[0].SxV.base,
                                                                        np.ndarray)
+        # only some pairs, computed from the factors, agree with the whole ABRDFs
+        assert b.factorised and b.log_factors() is None  # colour model 11: not log-linear
+        pairs = np.array([len(b.sampling) - 1, 0, 4])
+        flat = ys * W + xs
+        np.testing.assert_allclose(b.read_flat(flat, pairs), tex[:, pairs], rtol=1e-5, atol=1e-6)
 
 
 def test_log_domain_dfmf_marked_and_restored(tmp_path, sampling):

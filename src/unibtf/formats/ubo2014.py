@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..btf import Btf, BtfMetadata
+from ..btf import Btf, BtfMetadata, LogFactors
 from ..errors import BtfFormatError, SamplingError
 from ..sampling import Sampling
 
@@ -483,6 +483,9 @@ class Ubo2014Factors:
 class Ubo2014Btf(Btf):
     """A lazy, memory-mapped `Btf` over a UBO2014 ``.btf`` file (see the module docstring).
 
+    Factorised: ``read_flat(flat, pairs)`` computes only those pairs from the factors,
+    and `log_factors` offers them for encoding in the compressed domain.
+
     Parameters
     ----------
     path: the file.
@@ -490,6 +493,8 @@ class Ubo2014Btf(Btf):
         cos(theta_light), clamped at 1e-3, when the file's cosine flag is set) or
         ``"include"`` (multiply by cos(theta_light) when the flag is not set).
     """
+
+    factorised = True
 
     def __init__(self, path: str | os.PathLike, cosine: str = "as_stored"):
         path = Path(path)
@@ -562,6 +567,22 @@ class Ubo2014Btf(Btf):
             colour_transform=h.colour_transform, factor_log_domain=h.log_domain_eps is not None,
             log_domain_eps=h.log_domain_eps, height=h.height, width=h.width,
             n_lights=h.n_lights, n_views=h.n_views, decode_channels=self.decode_channels)
+
+    def log_factors(self) -> LogFactors | None:
+        """The factors as a `LogFactors` when the stored channels are ``log(x + eps)`` of
+        linear RGB: a DFMF written with our log-domain marker (colour model 0), DFMF
+        colour model 12, or an FMF with its dynamic-range flag, read with
+        ``cosine="as_stored"`` (or a cosine option that changes nothing). Otherwise None:
+        linear RGB (colour model 0) and colour model 11 are not linear in the factors
+        (``log R = c0 + log(1 + 1.13983 c2)``), nor is ``x * cos``."""
+        f = self.factors()
+        rescaled = (self.cosine == "remove" and self.cosine_flag) or \
+            (self.cosine == "include" and not self.cosine_flag)  # x * cos: not log-linear
+        if not f.factor_log_domain or f.colour_model not in (0, 12) or rescaled:
+            return None
+        return LogFactors(U=[ch.U for ch in f.channels], SxV=[ch.SxV for ch in f.channels],
+                          eps=float(f.log_domain_eps), height=f.height, width=f.width,
+                          sampling=self.sampling, name=self.name, flip_rows=True)
 
     # ------------------------------------------------------------- decoding
     def _pair_factors(self) -> list[np.ndarray]:
@@ -641,6 +662,17 @@ class Ubo2014Btf(Btf):
                                                 "is not finite (overflow in exp of the colour model?)")
             out[s0:s0 + cols.size] = rgb
         return out
+
+    def _read_pairs(self, flat, pairs):
+        """Texels ``flat`` at ``pairs`` only, from the factors: O(nc x len(pairs)) per
+        texel instead of O(nc x n)."""
+        f = self.factors()
+        cols = f.texel_column(flat // self.width, flat % self.width)
+        stored = np.empty((flat.size, pairs.size, 3), np.float64)
+        for c, ch in enumerate(f.channels):
+            stored[:, :, c] = np.asarray(ch.SxV[cols], np.float64) @ np.asarray(ch.U[pairs],
+                                                                                np.float64).T
+        return np.asarray(f.decode_channels(stored, pairs), dtype=np.float32)
 
     def _read_image(self, i):
         uts = self._pair_factors()
