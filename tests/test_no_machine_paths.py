@@ -56,7 +56,8 @@ def _tracked_text_files() -> list[Path]:
 def test_the_scan_finds_machine_paths_and_spares_relative_ones():
     home = "/" + "home/ana/data/db"
     assert [n for n, _ in machine_paths(f"ok data/db\nunibtf train {home}\n")] == [2]
-    assert machine_paths("#!" + "/usr" + "/bin/env bash\n~/.cache/unibtf and runs/k32/tmp/x\n") == []
+    shebang = "#!" + "/usr" + "/bin/env bash"
+    assert machine_paths(f"{shebang}\n~/.cache/unibtf and runs/k32/tmp/x\n") == []
     assert machine_paths("python " + "/usr/bin" + "/python3 x.py") != []
     assert machine_paths("see /proc/cpuinfo, docs/img/x.png, http://h/tmp/x") == []
 

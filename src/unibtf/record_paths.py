@@ -4,10 +4,11 @@ Training records, model cards and benchmark results travel (in the wheel, in the
 repository), so what they name must mean the same on another machine. `portable_path`
 turns a path into one relative to the working directory when it lies inside it, into its
 bare name when it lies in the temporary folder, and otherwise into its last two parts
-(``/srv/x/data/db`` -> ``data/db``). `portable_command` does that to every path-like word
-of a command line and reduces the program (``.venv/bin/unibtf``, an absolute python) to
-its name, so ``/w/.venv/bin/unibtf train /srv/data/db --run-dir=/srv/runs/k32`` is
-recorded as ``unibtf train data/db --run-dir=runs/k32``.
+(``SOMEWHERE/data/db`` -> ``data/db``). `portable_command` does that to every absolute
+word of a command line and reduces the program (``.venv/bin/unibtf``, an absolute
+python) to its name: ``CHECKOUT/.venv/bin/unibtf train SOMEWHERE/data/db
+--run-dir=CHECKOUT/runs/k32`` (absolute paths all) is recorded as
+``unibtf train data/db --run-dir=runs/k32``.
 """
 
 from __future__ import annotations
