@@ -2,7 +2,7 @@
 
 One network, trained once on many materials, projects any texel's measurements (any
 count, order and directions) to a short latent vector; a small decoder turns latent +
-light + view into RGB. This module is the public API (SPEC section 8); every name in
+light + view into RGB. This module is the public API (docs/api.md); every name in
 ``__all__`` is a contract.
 """
 
