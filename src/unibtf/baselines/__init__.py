@@ -1,4 +1,4 @@
-"""unibtf.baselines: the comparison methods of SPEC 4.
+"""unibtf.baselines: the comparison methods of docs/method.md, Baselines.
 
 `pca`: per-material PCA in the preprocessed space at two storage budgets;
 `custom_network`: the per-material autoencoder of Rainer et al. 2019 (latent 8).
