@@ -1,12 +1,12 @@
 """Writers of factorised Bonn UBO2014 ``.btf`` files (DFMF, and FMF for fixtures).
 
 `write_dfmf` turns a `Btf` (or an ``(H, W, n, 3)`` array plus its `Sampling`) into a
-``!DFMF08FCR`` file that `ubo2014.Ubo2014Btf` (and the layout of SPEC 2b) reads:
+``!DFMF08FCR`` file that `ubo2014.Ubo2014Btf` (and the layout of docs/formats.md) reads:
 per stored channel a truncated SVD ``A = U S V^T`` of the ``(n pairs) x (W H texels)``
 matrix, stored as S, U and SxV = V S in half, float or double.
 
 - Colour model 0 stores R, G, B; colour model 11 stores (log(Y + 1e-5), U / (Y + 1e-5),
-  V / (Y + 1e-5)) of the YUV transform whose inverse is SPEC 2b's YUV -> RGB matrix.
+  V / (Y + 1e-5)) of the YUV transform whose inverse is docs/formats.md's YUV -> RGB matrix.
 - ``log_domain_eps=eps`` (colour model 0 only) factorises log(x + eps) instead of x and
   marks the file with ``<unibtf dynamic_range="log" eps="..."/>`` in the XML block
   (DFMF has no dynamic-range flag); the reader sees the marker and returns linear values.
