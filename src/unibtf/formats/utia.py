@@ -1,6 +1,6 @@
 """Reader of UTIA-style BTF image folders: one image per (light, view) pair.
 
-Names (SPEC 2b): ``tl{theta_l:03d}_pl{phi_l:03d}_tv{theta_v:03d}_pv{phi_v:03d}.{png,exr}``
+Names (docs/formats.md): ``tl{theta_l:03d}_pl{phi_l:03d}_tv{theta_v:03d}_pv{phi_v:03d}.{png,exr}``
 in integer degrees, either all in one folder or in one subfolder per view named
 ``tv{theta_v:03d}_pv{phi_v:03d}/`` (inside which a file may carry the full name or only
 ``tl{..}_pl{..}.png``; a full name that contradicts its folder is an error). PNG is
