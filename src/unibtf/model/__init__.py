@@ -1,4 +1,4 @@
-"""The universal model (SPEC 3): angular MLP, mean pooling, encoder head, decoder.
+"""The universal model (docs/method.md): angular MLP, mean pooling, encoder head, decoder.
 
 `UniversalCodec` bundles them with the preprocessing; `presets` names the `paper` and
 `cpu` configurations.
