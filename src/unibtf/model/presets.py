@@ -1,4 +1,4 @@
-"""Named model configurations: ``paper`` (SPEC 3, unchanged) and ``cpu``.
+"""Named model configurations: ``paper`` (docs/method.md, unchanged) and ``cpu``.
 
 Each preset is a `CodecConfig` with a one-line description. Training recipes (batch,
 optimiser, epochs, samples per step) live in `unibtf.train.recipes`.
