@@ -1,9 +1,9 @@
-"""LogStandardize: the invertible value transform of SPEC 2, saved with a model.
+"""LogStandardize: the invertible value transform of docs/conventions.md, saved with a model.
 
 ``y = (log(x + eps) - mu) / sigma`` and its inverse ``x = exp(y * sigma + mu) - eps``.
 The statistics are one scalar mu and one scalar sigma shared by the three channels,
 computed once over the training database and never re-fit per material. Scalar, not
-per channel, because training permutes the RGB channels of every ABRDF (SPEC 3): with
+per channel, because training permutes the RGB channels of every ABRDF (docs/method.md): with
 per-channel statistics a permuted input would no longer be in the model's input space,
 and the codec would learn a hue bias.
 
