@@ -1,6 +1,6 @@
 """Sampling: the ordered list of (light, view) direction pairs of a BTF.
 
-Owns the direction conventions of SPEC 2: unit vectors in the material's local frame
+Owns the direction conventions of docs/conventions.md: unit vectors in the material's local frame
 (z = surface normal, x = the texture's u axis), conversion from (theta, phi) in
 degrees, the stereographic parametrisation ``s(d) = (d.x, d.y) / (1 + d.z)`` used as
 network input and its inverse, the two standard measurement setups (Bonn Dome 1 with
@@ -37,7 +37,7 @@ __all__ = [
     "named_pairs",
 ]
 
-# (theta_deg, count, phi_offset_deg) per ring, SPEC 2b.
+# (theta_deg, count, phi_offset_deg) per ring, docs/conventions.md, Samplings.
 DOME1_RINGS: tuple[tuple[float, int, float], ...] = (
     (0.0, 1, 0.0),
     (11.0, 6, 15.0),
@@ -264,7 +264,7 @@ class Sampling:
 
     @classmethod
     def ubo2014(cls) -> "Sampling":
-        """Bonn UBO2014 Dome 1: 151 lights x 151 views = 22,801 pairs (SPEC 2b)."""
+        """Bonn UBO2014 Dome 1: 151 lights x 151 views = 22,801 pairs (docs/conventions.md)."""
         d = _ring_directions(DOME1_RINGS)
         return cls.product(d, d, name="ubo2014")
 
