@@ -4,7 +4,7 @@ Everything here is a function of continuous tile coordinates (u, v) in [0, 1), s
 pattern drawn with a given random generator is the same at every resolution, and
 everything is periodic on the tile (integer lattice frequencies only), so materials tile
 seamlessly and ray marching may wrap around. Grids are ``[row, col]`` arrays with row 0
-at the top (largest v), column 0 at the smallest u (SPEC 2).
+at the top (largest v), column 0 at the smallest u (docs/conventions.md).
 
 Also owns the grid operations on such fields: normals from heights, periodic Gaussian
 blur (FFT), and bilinear sampling with wrap-around (torch, used by the renderer).
