@@ -1,7 +1,7 @@
 """MicroSurface: one procedural material's micro-geometry and reflectance parameters.
 
 A MicroSurface is a periodic height field on the unit tile plus per-pixel reflectance
-maps, all sampled on an ``R x R`` grid (row 0 = top = largest v, SPEC 2), and a few
+maps, all sampled on an ``R x R`` grid (row 0 = top = largest v, docs/conventions.md), and a few
 per-material scalars. The renderer (`unibtf.synth.render`) turns it into a BTF.
 
 Reflectance model, per shading point (the point where the view ray hits the height
