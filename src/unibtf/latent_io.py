@@ -1,7 +1,7 @@
 """Latent maps on disk: multi-channel OpenEXR, .npy and .safetensors, written atomically.
 
 A latent map is an ``(H, W, k)`` float32 array (one latent vector per texel, row 0 at
-the top, SPEC 2). Three file kinds, chosen by the suffix:
+the top, docs/conventions.md). Three file kinds, chosen by the suffix:
 
 - ``.exr``: one scanline OpenEXR image with k FLOAT channels named ``latent.000`` ..
   ``latent.{k-1:03d}`` (zero-padded, so that the sorted channel order, the order
