@@ -1,6 +1,6 @@
 """Input builders shared by the format tests (imported by name: no conftest clash).
 
-`build_raw_dfmf` writes the UBO2014 layout straight from SPEC 2b with `struct`, sharing
+`build_raw_dfmf` writes the UBO2014 layout straight from docs/formats.md with `struct`, sharing
 no code with `unibtf.formats.dfmf_writer`, so that reader and writer cannot agree on a
 mistake. `make_utia_folder` writes a UTIA image folder of random images.
 """
