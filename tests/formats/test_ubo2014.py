@@ -36,7 +36,7 @@ def low_rank_channels(n, rng, lo=0.2, hi=1.0):
 
 
 def decode_model11(c):
-    """Independent SPEC 2b colour model 11 decoding (float64)."""
+    """Independent colour model 11 decoding (docs/formats.md) (float64)."""
     y = np.exp(c[..., 0]) - LOG_EPS
     yuv = np.stack([y, c[..., 1] * (y + LOG_EPS), c[..., 2] * (y + LOG_EPS)], axis=-1)
     return yuv @ YUV_TO_RGB.T
