@@ -1,4 +1,4 @@
-"""The universal model (SPEC 3): invariances, shapes, gradients, pooling vs reference,
+"""The universal model (docs/method.md): invariances, shapes, gradients, pooling vs reference,
 save/load."""
 
 from __future__ import annotations
