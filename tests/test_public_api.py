@@ -1,4 +1,4 @@
-"""SPEC section 8, called exactly as written: the public names keep working, also after
+"""docs/api.md, called exactly as written: the public names keep working, also after
 every CLI module (and so every submodule) has been imported."""
 
 import numpy as np
