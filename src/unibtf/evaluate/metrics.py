@@ -1,8 +1,8 @@
-"""Error metrics of the evaluation (SPEC 2 "Reported errors").
+"""Error metrics of the evaluation (docs/conventions.md, Reported errors).
 
 - **MSE x 10^4 on preprocessed values at the measured pairs**: the paper's Table 1
   metric, ``1e4 * mean((y_pred - y_true)^2)`` over texels x pairs x RGB, with ``y`` the
-  model's SPEC 2 transform ``(log(x + eps) - mu) / sigma`` (one reference preprocessing
+  model's transform ``(log(x + eps) - mu) / sigma`` (one reference preprocessing
   for every method of a table, so the numbers compare).
 - **Linear-RGB PSNR**: ``10 log10(peak^2 / MSE_linear)`` with **peak = the 99.9th
   percentile of the material's ground-truth linear values** (over the evaluated texels,
