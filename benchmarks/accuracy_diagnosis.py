@@ -130,7 +130,7 @@ def run_materials(args) -> None:
         if len(flat) != total:
             raise SystemExit(f"{path}: {total} texels; this diagnosis scores every texel "
                              f"and expects at most {eval_config.max_eval_texels}")
-        v_all = np.clip(np.asarray(btf._read_flat(np.arange(total)), np.float32), 0.0, None)
+        v_all = np.clip(np.asarray(btf.read_flat(np.arange(total)), np.float32), 0.0, None)
         y_all = torch.from_numpy(reference.forward(v_all).astype(np.float32))  # [T, n, 3]
         inputs = torch.from_numpy(btf.sampling.network_inputs())  # [n, 4]
         p_idx = np.arange(len(btf.sampling)) if pairs is None else pairs
@@ -252,7 +252,7 @@ def run_floors(args) -> None:
                 continue
             flat, pairs = _eval_subset(btf, EvaluationConfig(), mi)
             total = btf.height * btf.width
-            v_all = np.clip(np.asarray(btf._read_flat(np.arange(total)), np.float32), 0.0, None)
+            v_all = np.clip(np.asarray(btf.read_flat(np.arange(total)), np.float32), 0.0, None)
             y_all = torch.from_numpy(pre.forward(v_all).astype(np.float32))  # [T, n, 3]
             inputs = torch.from_numpy(btf.sampling.network_inputs())  # [n, 4]
             p_idx = np.arange(len(btf.sampling)) if pairs is None else pairs

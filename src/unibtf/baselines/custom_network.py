@@ -144,7 +144,7 @@ def material_training_values(btf: Btf, preprocessing, max_texels: int | None = N
         flat = np.arange(total)
     else:
         flat = np.sort(np.random.default_rng(seed).choice(total, max_texels, replace=False))
-    values = np.asarray(btf._read_flat(flat), dtype=np.float32)
+    values = np.asarray(btf.read_flat(flat), dtype=np.float32)
     return flat, preprocessing.forward(np.clip(values, 0.0, None)).astype(np.float32)
 
 

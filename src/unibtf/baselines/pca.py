@@ -125,6 +125,6 @@ def fit_material_pca(btf: Btf, preprocessing, components: int, fit_texels: int |
         flat = np.arange(total)
     else:
         flat = np.sort(np.random.default_rng(seed).choice(total, fit_texels, replace=False))
-    values = np.asarray(btf._read_flat(flat), dtype=np.float32)  # [T, n, 3]
+    values = np.asarray(btf.read_flat(flat), dtype=np.float32)  # [T, n, 3]
     y = preprocessing.forward(np.clip(values, 0.0, None)).reshape(len(flat), -1)
     return fit_pca(y, components)

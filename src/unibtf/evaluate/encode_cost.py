@@ -36,7 +36,7 @@ def _score(codec, latents: np.ndarray, btf: Btf) -> float:
     total, sq = 0, 0.0
     for s0 in range(0, z.shape[0], 64):
         flat = np.arange(s0, min(z.shape[0], s0 + 64))
-        y_true = codec.preprocess(np.clip(btf._read_flat(flat), 0, None))
+        y_true = codec.preprocess(np.clip(btf.read_flat(flat), 0, None))
         y = decode_at_pairs(codec.decoder, z[flat], ls, vs).numpy()
         sq += float(np.sum((y.astype(np.float64) - y_true) ** 2))
         total += y.size

@@ -114,7 +114,7 @@ class CustomNetworkMethod:
         step = min(1024, default_chunk_texels(len(btf.sampling)))
         for s in range(0, total, step):
             flat = np.arange(s, min(total, s + step))
-            v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)
+            v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
             y = torch.from_numpy(self.reference.forward(v).astype(np.float32))
             out[flat] = self.net.encode_preprocessed(y).numpy()
         return out
@@ -206,7 +206,7 @@ class MaterialPca:
         step = min(1024, default_chunk_texels(len(btf.sampling)))
         for s in range(0, total, step):
             flat = np.arange(s, min(total, s + step))
-            v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)
+            v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
             self.coeffs[flat] = self.model.project(reference.forward(v).reshape(len(flat), -1))
         self.seconds = time.perf_counter() - t0
         self.dims = self.model.mean.size

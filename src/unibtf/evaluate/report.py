@@ -161,7 +161,7 @@ def _eval_subset(btf: Btf, config: EvaluationConfig, salt: int):
 
 
 def _ground_truth(btf: Btf, flat, pairs, reference):
-    v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)  # [B, n, 3]
+    v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)  # [B, n, 3]
     if pairs is not None:
         v = v[:, pairs]
     return v, reference.forward(v).astype(np.float32)
@@ -171,7 +171,7 @@ def _fig7(codec, btf: Btf, reference, config: EvaluationConfig, salt: int, eval_
           eval_pairs) -> list[dict]:
     rng = np.random.default_rng([config.seed, salt, 7])
     flat = np.sort(rng.choice(eval_flat, min(config.fig7_texels, len(eval_flat)), replace=False))
-    v = np.clip(np.asarray(btf._read_flat(flat), np.float32), 0.0, None)  # [T, n, 3]
+    v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)  # [T, n, 3]
     s = btf.sampling
     score_pairs = np.arange(len(s)) if eval_pairs is None else eval_pairs
     y_true = reference.forward(v[:, score_pairs])

@@ -234,7 +234,7 @@ def open_btf(path: Path) -> Btf:
 def describe(path: Path) -> dict:
     with ContainerBtf(path) as b:
         v = b._values
-        sample = b._read_flat(np.unique(np.linspace(0, b.height * b.width - 1, 64).astype(int)))
+        sample = b.read_flat(np.unique(np.linspace(0, b.height * b.width - 1, 64).astype(int)))
         return {
             "variant": f"unibtf container v{VERSION} ({v.dtype}, chunks {v.chunks}, "
                        f"compression {v.compression})",

@@ -713,7 +713,7 @@ def describe(path: Path) -> dict:
         total = b.height * b.width
         count = int(max(1, min(64, (64 << 20) // (len(b.sampling) * 12), total)))
         flat = np.unique(np.linspace(0, total - 1, count).astype(np.int64))
-        sample = b._read_flat(flat)
+        sample = b.read_flat(flat)
         facts = {
             "variant": b.metadata.extra["variant"],
             "texels": f"{b.height} x {b.width}",
