@@ -21,10 +21,10 @@ from unibtf.train.model_card import model_card_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 
-# Folders of one machine's file system: a path that starts with one of them names that machine
-# (or its temporary files). Spelled in parts so that this file does not match itself.
-_ROOTS = ("work", "home", "root", "tmp", "mnt", "srv", "opt", "Users", "usr" + "/bin",
-          "usr" + "/local")
+# Folders where a machine keeps its checkouts, users, temporary files and tools: a path that
+# starts with one of them names that machine. (Tests may invent paths elsewhere, as under
+# /srv or /opt, to exercise path handling.) Spelled in parts so this file does not match itself.
+_ROOTS = ("work", "home", "root", "tmp", "mnt", "Users", "usr" + "/bin", "usr" + "/local")
 MACHINE_PATH = re.compile(r"(?<![\w.~$/-])/(?:" + "|".join(_ROOTS) + r")/")
 
 ALLOWED = (
@@ -121,3 +121,15 @@ def test_chromium_is_found_on_path_or_named_in_the_error(tmp_path, monkeypatch):
     monkeypatch.setenv("UNIBTF_CHROMIUM", "my-chrome")
     with pytest.raises(UnibtfError, match=r"^my-chrome: chromium is not on PATH"):
         find_chromium()
+
+
+def test_benchmark_records_name_their_script_relative_to_the_checkout(monkeypatch, tmp_path):
+    import sys
+
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    import timing
+
+    out = tmp_path / "scratch" / "gemm.json"
+    monkeypatch.setattr(sys, "argv", [str(REPO / "benchmarks" / "bench_gemm.py"),
+                                      "--json", str(out)])
+    assert timing.machine(1)["command"].endswith(" benchmarks/bench_gemm.py --json gemm.json")
