@@ -35,6 +35,7 @@ import torch
 
 from .btf import Btf, LogFactors
 from .errors import UnibtfError
+from .model.codec import load_codec  # re-exported: the one loader of a codec by path or k
 from .preprocess import check_values
 from .sampling import Sampling, stereographic
 
@@ -270,14 +271,6 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
 
 
 # ------------------------------------------------------------- file level (CLI)
-def load_codec(model=None, latent_size: int = 32):
-    """A codec from a model file, or the shipped weights of ``latent_size``
-    (`unibtf.model.codec.load_codec`)."""
-    from .model.codec import load_codec as load
-
-    return load(model, latent_size)
-
-
 def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",
                 subset_fraction: float = SUBSET_FRACTION, seed: int = 0,
                 chunk_texels: int | None = None, progress: bool = False, refine=None):

@@ -2,8 +2,8 @@
 procedural material named ``synth:CLASS:INDEX[:TEXELS]`` (built in memory at the
 rings81 sampling), and which codec decodes them.
 
-`load_codec(model, latent_size)`: a model path, or the shipped default
-(``load_default_codec``) when ``model`` is None / ``"default"``.
+`load_codec(model, latent_size)` (re-exported from `unibtf.model.codec`): a model path,
+or the shipped default (``load_default_codec``) when ``model`` is None / ``"default"``.
 `load_material(spec, codec)`: -> `MaterialSource` (latents, the BTF when there is one
 for reference renders, a name and a class).
 """
@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UnibtfError
+from ..model.codec import load_codec
 
 __all__ = ["MaterialSource", "load_codec", "load_material", "is_latent_file", "read_latent_file",
            "write_latent_file"]
@@ -62,14 +63,6 @@ def write_latent_file(path, latents, meta: dict | None = None) -> Path:
             np.save(fh, np.asarray(latents, dtype=np.float32))
         return Path(path)
     return write_latents(path, latents, meta)
-
-
-def load_codec(model=None, latent_size: int = 32):
-    """A codec from ``model`` (a .safetensors/.json path or a folder), or the shipped one
-    (`unibtf.model.codec.load_codec`)."""
-    from ..model.codec import load_codec as load
-
-    return load(model, latent_size)
 
 
 def _synth_material(spec: str):
