@@ -316,18 +316,27 @@ def _sampling_from(spec) -> Sampling:
 
 def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_deg=(0.0, 0.0),
                 texel=None, sampling=None, exposure: float = 1.0):
-    """Decode a latent-map file: an image at one (light, view) (``texel`` None) or the
-    ABRDF of ``texel = (y, x)`` at every pair of ``sampling``. Returns (path, description)."""
+    """Decode a latent-map file or a material package folder (its latents in any storage
+    format, decoded by its own decoder unless ``model`` is given): an image at one
+    (light, view) (``texel`` None) or the ABRDF of ``texel = (y, x)`` at every pair of
+    ``sampling``. Returns (path, description)."""
     from pathlib import Path
 
     from .atomic import atomic_write_text
     from .latent_io import read_latents, write_rgb_image
     from .sampling import degrees_from_directions, directions_from_degrees
 
-    lat, meta = read_latents(latents_path)
-    if model is None and meta.get("model") and Path(meta["model"]).is_file():
-        model = meta["model"]
-    codec = load_codec(model, lat.shape[2])
+    if (Path(latents_path) / "package.json").is_file():  # a material package (unibtf export)
+        from .package_io import load_material_package
+
+        pkg = load_material_package(latents_path)
+        lat, meta = pkg.latents, {"sampling": (pkg.manifest.get("source_btf") or {}).get("sampling")}
+        codec = pkg.build_codec() if model is None else load_codec(model, lat.shape[2])
+    else:
+        lat, meta = read_latents(latents_path)
+        if model is None and meta.get("model") and Path(meta["model"]).is_file():
+            model = meta["model"]
+        codec = load_codec(model, lat.shape[2])
     if codec.latent_size != lat.shape[2]:
         raise UnibtfError(f"{latents_path}: latent maps have k = {lat.shape[2]} but the model "
                           f"has k = {codec.latent_size}")

@@ -45,11 +45,22 @@ class MaterialPackage:
 
     path: Path
     manifest: dict
-    latents: np.ndarray       # (H, W, k) float32 (from latents_f32.bin)
-    latents_f16: np.ndarray   # (H, W, k) float16 (from latents_f16.bin)
+    latents: np.ndarray       # (H, W, k) float32, decoded from the package's latent format
     layers: list              # [(weight [out, in] float32, bias [out] float32), ...]
     preprocessing: LogStandardize
     references: list = field(default_factory=list)  # [ReferenceImage]
+
+    @property
+    def latents_f16(self) -> np.ndarray:
+        """The latents rounded to half floats, (H, W, k) float16."""
+        return self.latents.astype(np.float16)
+
+    @property
+    def latent_format(self) -> str:
+        """The storage format of the latents (`unibtf.export.latent_formats`); packages
+        written before formats existed hold float32 (and a float16 copy)."""
+        record = self.manifest.get("latent_format")
+        return record["name"] if isinstance(record, dict) else "float32"
 
     @property
     def name(self) -> str:
@@ -75,6 +86,32 @@ class MaterialPackage:
                 lin.weight.copy_(torch.from_numpy(w))
                 lin.bias.copy_(torch.from_numpy(b))
         return dec.eval()
+
+    def build_codec(self):
+        """A `unibtf.UniversalCodec` that decodes like the package: its architecture from
+        the manifest's codec config, the package's decoder weights and preprocessing. Its
+        encoder is freshly initialised (a package ships no encoder): use it to decode only."""
+        from .model.codec import CodecConfig, UniversalCodec
+
+        mpath = self.path / "package.json"
+        record = self.manifest.get("codec")
+        config = record.get("config") if isinstance(record, dict) else None
+        cfg = (CodecConfig.from_dict(config, f"{mpath} codec.config") if config is not None
+               else CodecConfig(latent_size=self.latent_size,
+                                decoder_hidden=int(self.layers[0][0].shape[0]),
+                                decoder_layers=len(self.layers) - 1))
+        if cfg.latent_size != self.latent_size or cfg.direction_encoding != "stereographic":
+            raise UnibtfError(f"{mpath}: codec.config (k = {cfg.latent_size}, "
+                              f"{cfg.direction_encoding}) does not describe the package's "
+                              f"stereographic decoder of k = {self.latent_size}")
+        codec = UniversalCodec(cfg).eval()
+        src = self.build_decoder().state_dict()
+        dst = codec.decoder.state_dict()
+        if [v.shape for v in src.values()] != [v.shape for v in dst.values()]:
+            raise UnibtfError(f"{mpath}: the decoder layers do not match codec.config")
+        codec.decoder.load_state_dict(dict(zip(dst.keys(), src.values())))
+        codec.preprocessing = self.preprocessing
+        return codec
 
     def decode(self, latents: np.ndarray, light: np.ndarray, view: np.ndarray) -> np.ndarray:
         """latents (N, k), light/view (N, 3) unit vectors -> (N, 3) linear RGB, float32
@@ -207,9 +244,7 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
     h, w, k, n_layers = (int(m[key]) for key in ("height", "width", "latent_size", "latent_layers"))
     if n_layers != (k + 3) // 4:
         raise UnibtfError(f"{path / 'package.json'}: {n_layers} latent layers for k = {k}")
-    count = n_layers * h * w * 4
-    f32 = _read_floats(path, "latents_f32.bin", m, count, "<f4").reshape(n_layers, h, w, 4)
-    f16 = _read_floats(path, "latents_f16.bin", m, count, "<f2").reshape(n_layers, h, w, 4)
+    latents, latent_file = _read_latents(path, m, h, w, k)
     n_weights = sum(l["in"] * l["out"] + l["out"] for l in m["layers"])
     blob = _read_floats(path, "decoder.bin", m, n_weights, "<f4")
     layers = []
@@ -234,6 +269,33 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
         img = _read_floats(path, r.get("file"), m, h * w * 3, "<f4").reshape(h, w, 3)
         refs.append(ReferenceImage(np.array(r["light"]), np.array(r["view"]), img.copy(),
                                    int(r.get("pair_index", -1))))
-    lat32 = check_latent_values(unpack_latent_layers(f32, k), path / "latents_f32.bin")
-    lat16 = check_latent_values(unpack_latent_layers(f16, k), path / "latents_f16.bin")
-    return MaterialPackage(path, m, lat32, lat16, layers, pre, refs)
+    latents = check_latent_values(latents, path / latent_file)
+    return MaterialPackage(path, m, latents, layers, pre, refs)
+
+
+def _read_latents(path: Path, m: dict, h: int, w: int, k: int) -> tuple[np.ndarray, str]:
+    """The package's latent maps (H, W, k) float32 and the file they came from: the file
+    of its ``latent_format`` record, or latents_f32.bin in a package without one."""
+    from .export.latent_formats import decode_latents, latent_format
+
+    record = m.get("latent_format")
+    if record is None:  # written before latent formats: float32 layers (and a half copy)
+        count = (k + 3) // 4 * h * w * 4
+        f32 = _read_floats(path, "latents_f32.bin", m, count, "<f4")
+        return unpack_latent_layers(f32.reshape(-1, h, w, 4), k), "latents_f32.bin"
+    mpath = path / "package.json"
+    if not isinstance(record, dict):
+        raise UnibtfError(f"{mpath}: 'latent_format' must be an object")
+    try:
+        fmt = latent_format(record.get("name"))
+    except UnibtfError as e:
+        raise UnibtfError(f"{mpath}: latent_format: {e}") from None
+    if record.get("file") != fmt.file:
+        raise UnibtfError(f"{mpath}: latent_format.file must be {fmt.file!r} for {fmt.name}, "
+                          f"got {record.get('file')!r:.60}")
+    if (record.get("height"), record.get("width"), record.get("latent_size")) != (h, w, k):
+        raise UnibtfError(f"{mpath}: latent_format sizes do not match the package's "
+                          f"{h} x {w} x {k}")
+    total = fmt.total_bytes(h, w, k)
+    data = _read_floats(path, fmt.file, m, total, "u1").tobytes()
+    return decode_latents(data, record, path / fmt.file), fmt.file

@@ -45,8 +45,9 @@ def test_package_round_trip(tmp_path, codec8, latents8, random_btf):
         np.testing.assert_allclose(ref.light, btf.sampling.light[i])
         np.testing.assert_allclose(ref.view, btf.sampling.view[i])
     files = json.loads((out / "package.json").read_text())["files"]
-    assert {"latents_f32.bin", "latents_f16.bin", "decoder.bin", "decoder.glsl",
+    assert {"latents_f32.bin", "decoder.bin", "decoder.glsl",
             "preview.png", "decoder_texture_f32.bin"} <= set(files)
+    assert pkg.latent_format == "float32" and "latents_f16.bin" not in files  # one format
 
 
 def test_latent_layers_are_rgba_row_zero_at_top(tmp_path, codec8):
@@ -98,7 +99,7 @@ def test_weight_texture_layout_reproduces_decoder(k, codec_factory):
     ("truncate_decoder", "decoder.bin"),
     ("bad_json", "not valid JSON"),
     ("flip_latent_byte", "checksum"),
-    ("missing_f16", "latents_f16.bin"),
+    ("missing_latents", r"latents_f32\.bin: file listed in the package is missing"),
 ])
 def test_corrupted_package_is_an_error_naming_the_file(tmp_path, codec8, latents8, damage, message):
     out = export_material(codec8, latents8, tmp_path / "pkg", onnx=False)
@@ -112,7 +113,7 @@ def test_corrupted_package_is_an_error_naming_the_file(tmp_path, codec8, latents
         data[10] ^= 0xFF
         (out / "latents_f32.bin").write_bytes(bytes(data))
     else:
-        (out / "latents_f16.bin").unlink()
+        (out / "latents_f32.bin").unlink()
     with pytest.raises(UnibtfError, match=message):
         load_material_package(out)
 

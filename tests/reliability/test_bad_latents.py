@@ -192,6 +192,8 @@ def test_package_with_nan_latents_is_refused_on_load(tmp_path):
 
     manifest = json.loads((pkg / "package.json").read_text())
     manifest["files"]["latents_f32.bin"]["sha256"] = hashlib.sha256(raw).hexdigest()
+    layer0 = manifest["latent_format"]["layers"][0]  # and so does its layer's record
+    layer0["sha256"] = hashlib.sha256(raw[:layer0["bytes"]]).hexdigest()
     (pkg / "package.json").write_text(json.dumps(manifest))
     with pytest.raises(UnibtfError, match=r"latents_f32\.bin: latent maps hold nan"):
         load_material_package(pkg)

@@ -10,7 +10,8 @@ from .command import arg, command
 
 @command("decode")
 class Decode:
-    """Decode latent maps with the universal model's decoder.
+    """Decode latent maps with the universal model's decoder, or a material package
+    (unibtf export, any --latents format) with the package's own decoder.
 
     Image: --light THETA PHI and --view THETA PHI in degrees -> an H x W image (.exr
     linear float, .png sRGB after --exposure, or .npy). ABRDF: --texel Y X -> that
@@ -19,13 +20,16 @@ class Decode:
     as .npy (n x 3) or .csv (theta/phi of light and view, then R, G, B).
 
     Examples: unibtf decode fabric12.exr --light 45 0 --view 30 90 -o render.png
+              unibtf decode out/fabric12_bc7/ --light 45 0 --view 30 90 -o bc7.png
               unibtf decode fabric12.exr --texel 3 5 -o abrdf.csv
     """
 
-    latents: Path = arg(help="latent-map file (.exr, .npy, .safetensors)", positional=True)
+    latents: Path = arg(help="latent-map file (.exr, .npy, .safetensors) or a material "
+                             "package folder", positional=True)
     output: Path = arg(help="image or ABRDF file to write", short="-o")
-    model: Path | None = arg(None, help="universal model; default: the model recorded in the "
-                                        "latent file, else the shipped weights of its k")
+    model: Path | None = arg(None, help="universal model; default: the package's decoder, the "
+                                        "model recorded in the latent file, else the shipped "
+                                        "weights of its k")
     light: list[float] = arg([45.0, 0.0], help="light direction: theta phi in degrees",
                              metavar="DEG")
     view: list[float] = arg([0.0, 0.0], help="view direction: theta phi in degrees",

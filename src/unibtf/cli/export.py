@@ -9,7 +9,7 @@ from .command import arg, command
 
 @command("export")
 class Export:
-    """Write a material package: latent maps (float16 and float32, k/4 RGBA layers),
+    """Write a material package: latent maps (k/4 RGBA layers in one --latents format),
     decoder weights (decoder.bin + package.json), the decoder as ONNX and as GLSL, a
     preview PNG and, for a BTF input, reference images for the viewer's A/B split.
 
@@ -18,7 +18,13 @@ class Export:
     not be, contain or lie inside the input; an existing package is replaced only with
     --force, and nothing that is not a package of ours ever is.
 
+    --latents picks the storage: float32 (16 bytes a texel per 4 channels), float16 (8),
+    uint8 (4: 8 bits a channel, per-channel affine range from the 0.1 / 99.9 percentiles,
+    stored), uint4 (2) or bc7 (1: BC7 blocks of the 8-bit layers, sampled natively by GPUs
+    with BPTC). `unibtf info PKG` prints the sizes and the compression ratio.
+
     Example: unibtf export data/db/fabric12.h5 -o out/fabric12_pkg
+    Example: unibtf export data/db/fabric12.h5 -o out/fabric12_bc7 --latents bc7
     Example: unibtf export fabric12_latents.exr --model runs/cpu/model.safetensors -o pkg/
     """
 
@@ -30,6 +36,8 @@ class Export:
     latent_size: int | None = arg(None, help="latent size of the shipped model (default: the "
                                              "latent file's k, else 32)")
     name: str | None = arg(None, help="material name in the package (default: from the input)")
+    latents: str = arg("float32", help="latent storage format",
+                       choices=["float32", "float16", "uint8", "uint4", "bc7"])
     onnx: bool = arg(True, help="also write decoder.onnx (checked with onnxruntime)")
     progress: bool = arg(True, help="show a progress bar while encoding")
     force: bool = arg(False, help="replace an existing package folder written by unibtf export "
@@ -42,6 +50,7 @@ class Export:
         check_outputs([self.output], [self.material, self.model])  # then: the package rule
         out = export_material_from(self.material, self.output, model=self.model,
                                    latent_size=self.latent_size, name=self.name,
-                                   onnx=self.onnx, progress=self.progress, replace=self.force)
+                                   onnx=self.onnx, progress=self.progress, replace=self.force,
+                                   latent_format=self.latents)
         print(f"wrote material package {out}")
         return 0

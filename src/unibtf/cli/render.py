@@ -9,17 +9,19 @@ from .command import arg, command
 
 @command("render")
 class Render:
-    """Render latent maps (or a BTF, encoded on the fly) on a plane or a cylinder, lit by a
+    """Render latent maps, a material package folder (unibtf export, any latent format,
+    decoded by its own decoder) or a BTF (encoded on the fly) on a plane or a cylinder, lit by a
     point or directional light, with the builtin renderer or Mitsuba 3. PNG output is
     tone-mapped sRGB, EXR linear. --compare puts the same scene rendered from the original
     BTF (nearest measured pairs, blended) on the right; --animate N moves the light on a
     circle and writes N frames plus a GIF.
 
     Example: unibtf render synth:fabric:12 --shape cylinder --tiling 2 --compare -o fabric.png
+    Example: unibtf render out/fabric12_bc7/ --shape cylinder -o bc7.png
     """
 
-    input: str = arg(help="latent maps (.exr/.npy/.safetensors), a BTF file or folder, or "
-                          "synth:CLASS:INDEX[:TEXELS]", positional=True, metavar="LATENTS_OR_BTF")
+    input: str = arg(help="latent maps (.exr/.npy/.safetensors), a material package folder, a "
+                          "BTF file or folder, or synth:CLASS:INDEX[:TEXELS]", positional=True, metavar="LATENTS_OR_BTF")
     output: Path = arg(Path("render.png"), help="output .png / .exr (.gif with --animate)",
                        short="-o")
     model: str = arg("default", help="model .safetensors, or 'default' for the shipped one")
@@ -58,16 +60,31 @@ class Render:
                               self.light_direction or None,
                               None if self.intensity < 0 else self.intensity)
         codec = None
-        if not self.reference:
+        package = None
+        if (Path(self.input) / "package.json").is_file():  # a material package
+            from ..errors import UnibtfError
+            from ..package_io import load_material_package
+
+            if self.reference or self.compare:
+                raise UnibtfError(f"{self.input}: a material package holds no BTF to compare "
+                                  "with (--compare / --reference need a BTF input)")
+            package = load_material_package(self.input)
+            codec = (package.build_codec() if self.model == "default"
+                     else load_codec(self.model, package.latent_size))
+        elif not self.reference:
             k = self.latent_size
             if is_latent_file(self.input):
                 from ..latent.source import read_latent_file
 
                 k = read_latent_file(self.input)[0].shape[2]
             codec = load_codec(self.model, k)
-        src = load_material(self.input, codec, encode=not self.reference,
-                            progress=self.progress)
-        res = render_material_files(self.output, scene, codec, src.latents, src.btf,
+        if package is not None:
+            latents, btf = package.latents, None
+        else:
+            src = load_material(self.input, codec, encode=not self.reference,
+                                progress=self.progress)
+            latents, btf = src.latents, src.btf
+        res = render_material_files(self.output, scene, codec, latents, btf,
                                     engine=self.engine, mip=self.mip, compare=self.compare,
                                     reference_only=self.reference, animate=self.animate,
                                     exposure_stops=None if math.isnan(self.exposure)

@@ -7,8 +7,10 @@ its names are re-exported here). Layout
 (documented for users in ``docs/viewer.md``)::
 
     package.json              manifest: sizes, layer dims, preprocessing, conventions, files
-    latents_f32.bin           latent maps, float32: L = ceil(k/4) RGBA layers of H x W
-    latents_f16.bin           the same as IEEE half floats
+    latents_FMT.bin           latent maps: L = ceil(k/4) RGBA layers of H x W in one storage
+                              format (latents_f32 / _f16 / _u8 / _u4 / _bc7.bin,
+                              `unibtf.export.latent_formats`; package.json's latent_format
+                              records it with per-layer ranges, byte counts and checksums)
     decoder.bin               decoder weights, float32, per layer W[out][in] row-major, then b[out]
     decoder_texture_f32.bin   the same weights packed for the GLSL (RGBA32F, see export/glsl.py)
     decoder.glsl              GLSL ES 3.0 lookup + decoder functions (export/glsl.py)
@@ -25,6 +27,8 @@ is listed in that manifest (`package_foreign_reason`), and only with ``replace=T
 Latent layout: array [L][H][W][4] little-endian, latent channel c in layer c // 4,
 component c % 4 (zero padded when k is not a multiple of 4); row 0 is the top of the
 texture (largest v), the lookup convention of `unibtf.render.texture.lookup_bilinear`.
+Packages written before latent formats existed hold latents_f32.bin and latents_f16.bin
+and no latent_format record; the reader takes them as float32.
 """
 
 from __future__ import annotations
@@ -42,13 +46,15 @@ from ..output_paths import check_replaceable_folder
 from ..package_io import (PACKAGE_FORMAT, PACKAGE_VERSION, MaterialPackage, ReferenceImage,
                           load_material_package, pack_latent_layers, unpack_latent_layers)
 from ..sampling import directions_from_degrees
+from .latent_formats import DEFAULT_LATENT_FORMAT, decode_latents, encode_latents
+from .latent_formats import latent_format as get_latent_format
 from .glsl import (WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture,
                    generate_glsl)
 
 __all__ = ["export_material", "export_material_from", "load_material_package", "MaterialPackage",
            "ReferenceImage", "package_foreign_reason", "check_package_target",
            "PACKAGE_FORMAT", "PACKAGE_VERSION", "DEFAULT_REFERENCE_TARGETS_DEG",
-           "pack_latent_layers", "unpack_latent_layers"]
+           "pack_latent_layers", "unpack_latent_layers", "describe_package"]
 
 
 DEFAULT_REFERENCE_TARGETS_DEG = (
@@ -130,18 +136,21 @@ def check_package_target(out_dir: str | os.PathLike, replace: bool = False) -> N
 
 def export_material(codec, latents, out_dir, reference_btf=None, name: str | None = None,
                     reference_pairs=None, onnx: bool = True, progress: bool = False,
-                    replace: bool = False) -> Path:
+                    replace: bool = False, latent_format: str = DEFAULT_LATENT_FORMAT) -> Path:
     """Write a material package for ``latents`` (H, W, k) decoded by ``codec``.
 
     ``reference_btf``: the original BTF (same H x W) whose images at ``reference_pairs``
     (pair indices; default: nearest to `DEFAULT_REFERENCE_TARGETS_DEG`) are stored for
     the viewer's A/B split. ``onnx=False`` skips decoder.onnx. ``replace``: replace an
     existing package of ours (never any other folder, `check_package_target`).
-    Returns the folder.
+    ``latent_format``: how the latents are stored (`unibtf.export.latent_formats`: float32,
+    float16, uint8, uint4, bc7); the preview is decoded from the stored (quantised)
+    latents. Returns the folder.
     """
-    from ..encode import decode_latents
+    from ..encode import decode_latents as decode_maps
 
     check_package_target(out_dir, replace)
+    fmt = get_latent_format(latent_format)
 
     latents = np.asarray(latents, dtype=np.float32)
     k = codec.latent_size
@@ -156,9 +165,9 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
     pre = codec.preprocessing
 
     with atomic_output_dir(out_dir) as tmp:
-        packed = pack_latent_layers(latents)  # [L, H, W, 4]
-        (tmp / "latents_f32.bin").write_bytes(packed.astype("<f4").tobytes())
-        (tmp / "latents_f16.bin").write_bytes(packed.astype("<f2").tobytes())
+        data, latent_record = encode_latents(latents, fmt.name)
+        (tmp / fmt.file).write_bytes(data)
+        latents = decode_latents(data, latent_record, fmt.file)  # what a reader gets
 
         layer_records, blob, offset = [], [], 0
         for n, (wt, b) in enumerate(layers):
@@ -178,7 +187,7 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             export_onnx(codec, tmp / "decoder.onnx")
 
         pl = directions_from_degrees(*PREVIEW_LIGHT_DEG)
-        preview = decode_latents(codec, latents, pl, np.array([0.0, 0.0, 1.0]))  # (H, W, 3)
+        preview = decode_maps(codec, latents, pl, np.array([0.0, 0.0, 1.0]))  # (H, W, 3)
         _tone_map_png(preview, tmp / "preview.png")
         # an exposure that maps the preview's 99th percentile to 0.8 (the viewer's start)
         p99 = float(np.percentile(preview, 99))
@@ -215,7 +224,8 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             "latent_size": k,
             "height": h,
             "width": w,
-            "latent_layers": int(packed.shape[0]),
+            "latent_layers": (k + 3) // 4,
+            "latent_format": latent_record,
             "latent_layout": "[layer][row][col][rgba] little-endian; channel c -> layer c//4, "
                              "component c%4; zero padded; row 0 = top (largest v)",
             "lookup": LOOKUP_CONVENTION,
@@ -232,6 +242,10 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
                         "view_deg": [0.0, 0.0]},
             "display": {"exposure_ev": round(exposure_ev, 2)},
             "references": references,
+            "source_btf": None if reference_btf is None else {
+                "pairs": len(reference_btf.sampling),
+                "sampling": getattr(reference_btf.sampling, "name", None),
+                "raw_float16_bytes": h * w * len(reference_btf.sampling) * 3 * 2},
             "codec": {"source": str(getattr(codec, "source_path", "")) or None,
                       "config": codec.config.to_dict()},
             "files": files,
@@ -243,14 +257,16 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
 # ----------------------------------------------------------------------------- inputs
 def export_material_from(material, out_dir, model=None, latent_size: int | None = None,
                          name: str | None = None, onnx: bool = True,
-                         progress: bool = True, replace: bool = False) -> Path:
+                         progress: bool = True, replace: bool = False,
+                         latent_format: str = DEFAULT_LATENT_FORMAT) -> Path:
     """`export_material` for what the CLI accepts: a latent-map file (.npy / .exr /
     .safetensors, `unibtf.latent_io`) or a BTF (anything `unibtf.open` reads; encoded with
     the model, and its images at a few measured pairs kept as references).
 
     ``model``: a saved codec path, or None / ``"default"`` for the shipped codec
     (`load_codec`) with ``latent_size`` (default: the latent file's k, else 32).
-    ``replace``: as in `export_material`; checked, like the inputs, before any work.
+    ``replace``, ``latent_format``: as in `export_material`; checked, like the inputs,
+    before any work.
     """
     from ..latent_io import LATENT_SUFFIXES, read_latents
     from ..model.codec import load_codec
@@ -259,6 +275,7 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     material = Path(material)
     check_outputs([out_dir], [material, model])
     check_package_target(out_dir, replace)
+    get_latent_format(latent_format)
 
     if material.suffix.lower() in LATENT_SUFFIXES and material.is_file():
         latents, meta = read_latents(material)
@@ -268,7 +285,7 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
                               f"model's {codec.latent_size}")
         return export_material(codec, latents, out_dir, None,
                                name or meta.get("name") or material.stem, onnx=onnx,
-                               replace=replace)
+                               replace=replace, latent_format=latent_format)
     from ..encode import encode_btf
     from ..formats import open as open_btf
 
@@ -276,4 +293,39 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     codec = load_codec(model, latent_size or 32)
     latents = encode_btf(codec, btf, progress=progress)
     return export_material(codec, latents, out_dir, btf, name or btf.name or material.stem,
-                           onnx=onnx, replace=replace)
+                           onnx=onnx, replace=replace, latent_format=latent_format)
+
+
+# ----------------------------------------------------------------------------- describe
+def describe_package(path: str | os.PathLike) -> dict:
+    """What ``unibtf info PKG`` prints: the package loaded (every size and checksum
+    checked), its latent format, bytes per texel, byte counts and the compression ratio
+    against the raw float16 BTF of the same texels and pairs (when the package was
+    exported from a BTF, which records its pair count)."""
+    pkg = load_material_package(path)
+    m = pkg.manifest
+    h, w, k = int(m["height"]), int(m["width"]), pkg.latent_size
+    files = m["files"]
+    fmt = get_latent_format(pkg.latent_format)
+    latent_files = [fmt.file] if "latent_format" in m else \
+        [f for f in ("latents_f32.bin", "latents_f16.bin") if f in files]
+    latent_bytes = sum(int(files[f]["bytes"]) for f in latent_files)
+    decoder_bytes = int(files["decoder.bin"]["bytes"])
+    total = sum(int(r["bytes"]) for r in files.values())
+    info = {"package": str(pkg.path), "name": pkg.name, "texels": f"{h} x {w}",
+            "latent_size": k, "latent_format": f"{fmt.name} ({fmt.description})",
+            "latent_bytes_per_texel": latent_bytes / (h * w),
+            "latent_bits_per_texel": 8 * latent_bytes / (h * w),
+            "latent_bytes": latent_bytes, "decoder_bytes": decoder_bytes,
+            "total_bytes": total, "files": len(files)}
+    src = m.get("source_btf")
+    if isinstance(src, dict) and isinstance(src.get("raw_float16_bytes"), int):
+        raw = src["raw_float16_bytes"]
+        info["raw_float16_btf_bytes"] = f"{raw} ({h} x {w} texels x {src.get('pairs')} pairs x 3)"
+        info["compression_ratio"] = (f"{raw / (latent_bytes + decoder_bytes):.1f} : 1 (raw float16 "
+                                     f"BTF / latents + decoder.bin); {raw / latent_bytes:.1f} : 1 "
+                                     "latents alone")
+    else:
+        info["compression_ratio"] = ("unknown: the package was exported from latent maps and "
+                                     "records no BTF (export a BTF to have it)")
+    return info
