@@ -90,3 +90,12 @@ def test_readme_keeps_table_1_in_one_block():
     block = text[start:].split("\n\n")
     assert "unibtf evaluate --db data/db" in block[0]
     assert block[1].startswith("| Method |") and block[1].count("\n| ") >= 5
+
+
+def test_every_public_name_is_on_the_api_page():
+    """docs/api.md names everything ``import unibtf`` exports (``__all__``)."""
+    import unibtf
+
+    page = (REPO / "docs" / "api.md").read_text()
+    missing = [n for n in unibtf.__all__ if not re.search(rf"\b{re.escape(n)}\b", page)]
+    assert missing == []
