@@ -50,7 +50,8 @@ def test_fused_loss_and_gradients_equal_autograd(b, l, chunk, workers, native, m
     threads = torch.get_num_threads()
     loss, fused = _loss_and_grads(decoder_l1_loss, decoder, *batch, chunk=chunk,
                                   workers=workers, native=native)
-    assert "Fused" in type(loss.grad_fn).__name__ if loss.grad_fn else True
+    assert any(name in type(loss.grad_fn).__name__ for name in ("Fused", "unibtf_decoder_loss")) \
+        if loss.grad_fn else True
     assert torch.get_num_threads() == threads
     torch.testing.assert_close(loss, ref_loss, rtol=1e-6, atol=0)
     for g, r in zip(fused, ref):

@@ -1,5 +1,7 @@
-"""The native kernels: their GEMM equals torch's at every tile shape, the build is
-cached per source, and without a compiler the package reports why and keeps working."""
+"""The native kernels: their GEMM equals torch's at every tile shape, every compiled
+instruction-set variant this CPU runs decodes and trains like the reference (and the
+others are reported unavailable), a forced variant the CPU lacks is refused, and without
+a compiler the package reports why and keeps working."""
 
 import os
 import subprocess
@@ -9,11 +11,26 @@ import pytest
 import torch
 
 import unibtf.model.native as native_module
+from unibtf.errors import UnibtfError
 
 
 @pytest.fixture
 def kernels(native_kernels):
     return native_kernels
+
+
+@pytest.fixture(params=["generic", "avx2", "avx512"])
+def variant(request, native_kernels):
+    """Each compiled variant in turn (skipped where this CPU cannot run it), restored
+    after the test."""
+    variants = native_kernels.variants()
+    if request.param not in variants:
+        pytest.skip(f"{request.param} is not compiled on this machine type")
+    if not variants[request.param]:
+        pytest.skip(f"this CPU cannot run the {request.param} variant")
+    before = native_module.select_isa(request.param)
+    yield request.param
+    native_module.select_isa(before)
 
 
 @pytest.mark.parametrize("rows", [1, 5, 6, 7, 13, 100])
@@ -51,23 +68,12 @@ def test_decode_rejects_mismatched_shapes(kernels):
         kernels.decode(weights, z, lv, lv, out, 64)
     with pytest.raises(ValueError, match="float32 CPU"):
         kernels.decode(weights, z[:, :8].double(), lv, lv, out, 64)
+    with pytest.raises(ValueError, match="k = 8 decoder"):  # the operator checks too
+        torch.ops.unibtf.decode(z, lv, lv, weights.weights_t, weights.biases, weights.kin,
+                                3, 64, 1)
 
 
-def test_build_is_cached_per_source(kernels, tmp_path, monkeypatch):
-    monkeypatch.setenv("UNIBTF_CACHE_DIR", str(tmp_path))
-    cc = native_module._compiler()
-    first = native_module._build(cc)
-    mtime = first.stat().st_mtime_ns
-    assert native_module._build(cc) == first and first.stat().st_mtime_ns == mtime
-    changed = tmp_path / "native_mlp.c"
-    changed.write_text(native_module.SOURCE.read_text() + "\n/* changed */\n")
-    monkeypatch.setattr(native_module, "SOURCE", changed)
-    second = native_module._build(cc)
-    assert second != first and second.is_file()
-    assert not list(tmp_path.glob("*.tmp"))  # no half-written builds left
-
-
-@pytest.mark.parametrize("env,reason", [({"CC": "/nonexistent/cc"}, "no C compiler"),
+@pytest.mark.parametrize("env,reason", [({"CXX": "/nonexistent/c++"}, "no C++ compiler"),
                                         ({"UNIBTF_NATIVE": "0"}, "disabled by UNIBTF_NATIVE")])
 def test_without_native_kernels_the_decoder_still_decodes(tmp_path, env, reason):
     script = (
@@ -86,7 +92,7 @@ def test_without_native_kernels_the_decoder_still_decodes(tmp_path, env, reason)
     none, rest = r.stdout.strip().split(" ", 1)
     assert none == "True" and reason in rest
     assert float(rest.rsplit(" ", 1)[1]) < 1e-5
-    assert not list(tmp_path.glob("*.so"))
+    assert not list(tmp_path.rglob("*.so"))
 
 
 def test_fma_peak_loop_runs(kernels):
@@ -113,39 +119,75 @@ def test_gemm_transposed_long_inner_accumulating(kernels, m, k, n, threads):
         kernels.gemm(a_t.T, b[:, :n - 1], out[:, :n - 1].contiguous())
 
 
-@pytest.mark.skipif(__import__("platform").machine() != "x86_64", reason="x86 flags")
-@pytest.mark.parametrize("flags,width", [("-mno-avx512f", 8),
-                                         ("-mno-avx512f -mno-avx2 -mno-fma", 4)])
-def test_narrower_vector_builds_decode_and_train_like_the_reference(native_kernels,
-                                                                    tmp_path, flags, width):
-    """The AVX2 (8 lanes) and generic (4 lanes) kernels, built here with the wider
-    instructions switched off, on the decoder's inference, its training pass and a GEMM."""
-    script = (
-        "import torch\n"
-        "from unibtf.model import UniversalCodec, model_preset\n"
-        "from unibtf.model.native import native_kernels\n"
-        "from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss\n"
-        "k = native_kernels()\n"
-        "torch.manual_seed(0)\n"
-        "d = UniversalCodec(model_preset('cpu', 8)).train().decoder\n"
-        "z, l = torch.randn(4100, 8), torch.rand(4100, 2)\n"
-        "with torch.inference_mode():\n"
-        "    e1 = (d._forward_fast(z, l, l, native=True) - d._forward_reference(z, l, l)).abs().max()\n"
-        "zb = torch.randn(6, 8, requires_grad=True)\n"
-        "lb, tb = torch.rand(6, 300, 2), torch.randn(6, 300, 3)\n"
-        "grads = []\n"
-        "for fn in (lambda: decoder_l1_loss(d, zb, lb, lb, tb, 1.0, chunk=128, native=True),\n"
-        "           lambda: reference_decoder_l1_loss(d, zb, lb, lb, tb, 1.0)):\n"
-        "    d.zero_grad(); zb.grad = None; fn().backward()\n"
-        "    grads.append([zb.grad.clone()] + [p.grad.clone() for p in d.parameters()])\n"
-        "e2 = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(*grads))\n"
-        "a, b = torch.randn(50, 700), torch.randn(700, 2 * k.vector_width)\n"
-        "e3 = (k.gemm(a, b, torch.empty(50, 2 * k.vector_width), threads=2) - a @ b).abs().max()\n"
-        "print(k.vector_width, float(e1), e2, float(e3))\n")
-    env = {**os.environ, "UNIBTF_CACHE_DIR": str(tmp_path), "UNIBTF_NATIVE_CFLAGS": flags}
+@pytest.mark.skipif(__import__("platform").machine() != "x86_64", reason="x86 variants")
+def test_every_variant_is_compiled_and_the_best_one_runs(kernels):
+    variants = kernels.variants()
+    assert list(variants) == ["generic", "avx2", "avx512"]
+    assert variants["generic"]
+    flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
+    assert variants["avx2"] == (" avx2" in flags and " fma" in flags)
+    assert variants["avx512"] == (" avx512f" in flags)
+    best = "avx512" if variants["avx512"] else "avx2" if variants["avx2"] else "generic"
+    if not os.environ.get(native_module.ISA_ENV):
+        assert kernels.isa == best
+    assert kernels.isa in native_module.describe()
+    for name, runs in variants.items():
+        if not runs:
+            assert f"{name} unavailable on this CPU" in native_module.describe()
+            with pytest.raises(UnibtfError, match=f"cannot run the {name}"):
+                native_module.select_isa(name)
+    with pytest.raises(UnibtfError, match="no native kernel variant 'sse9'"):
+        native_module.select_isa("sse9")
+
+
+def test_each_variant_decodes_and_trains_like_the_reference(variant, kernels):
+    """The decoder's inference (NaN rows included), its training pass (L1 and squared)
+    and a GEMM, on every variant this CPU runs."""
+    from unibtf.model import UniversalCodec, model_preset
+    from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss
+
+    width = {"generic": 4, "avx2": 8, "avx512": 16}[variant]
+    assert kernels.isa == variant and kernels.vector_width == width
+    torch.manual_seed(0)
+    d = UniversalCodec(model_preset("cpu", 8)).train().decoder
+    z, l = torch.randn(4100, 8), torch.rand(4100, 2)
+    z[7, 3] = float("nan")
+    with torch.inference_mode():
+        fast = d._forward_fast(z, l, l, native=True)
+        ref = d._forward_reference(z, l, l)
+    assert torch.isnan(fast[7]).all() and torch.isfinite(fast[8:]).all()
+    torch.testing.assert_close(fast, ref, rtol=1e-5, atol=1e-5, equal_nan=True)
+    zb = torch.randn(6, 8, requires_grad=True)
+    lb, tb = torch.rand(6, 300, 2), torch.randn(6, 300, 3)
+    for loss in ("l1", "l2"):
+        grads = []
+        for fn in (lambda: decoder_l1_loss(d, zb, lb, lb, tb, 5.0, chunk=128, workers=2,
+                                           native=True, loss=loss),
+                   lambda: reference_decoder_l1_loss(d, zb, lb, lb, tb, 5.0, loss)):
+            d.zero_grad()
+            zb.grad = None
+            fn().backward()
+            grads.append([zb.grad.clone()] + [p.grad.clone() for p in d.parameters()])
+        for a, b in zip(*grads):
+            assert float((a - b).abs().max()) <= 1e-5 * float(b.abs().max())
+    a, b = torch.randn(50, 700), torch.randn(700, 2 * width)
+    out = kernels.gemm(a, b, torch.empty(50, 2 * width), threads=2)
+    torch.testing.assert_close(out, a @ b, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.skipif(__import__("platform").machine() != "x86_64", reason="x86 variants")
+def test_a_forced_variant_the_cpu_lacks_is_refused(kernels, tmp_path):
+    missing = [v for v, runs in kernels.variants().items() if not runs]
+    forced = missing[0] if missing else "sse9"
+    script = ("from unibtf.model.native import describe, native_kernels\n"
+              "print(describe())\n"
+              "native_kernels()\n")
+    env = {**os.environ, native_module.ISA_ENV: forced}
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                       env=env, timeout=180)
-    assert r.returncode == 0, r.stderr
-    vw, e1, e2, e3 = r.stdout.split()
-    assert int(vw) == width
-    assert float(e1) < 1e-5 and float(e2) < 1e-5 and float(e3) < 1e-3
+                       env=env, timeout=120)
+    assert r.returncode != 0
+    assert f"UNIBTF_NATIVE_ISA={forced}" in r.stdout and "UnibtfError" in r.stderr
+    env[native_module.ISA_ENV] = "generic"
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0 and "generic variant (4-lane" in r.stdout, r.stderr

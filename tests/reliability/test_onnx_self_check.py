@@ -85,8 +85,8 @@ def test_export_refuses_a_graph_that_differs_and_writes_nothing(tmp_path, codec3
 
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="x86 compiler flags")
 def test_avx2_native_build_passes_the_check(tmp_path, native_kernels):
-    """On CPUs with AVX-512 the kernels above are the 16-lane build: build the 8-lane
-    AVX2 one (where the fixed bound failed) and run the check on it."""
+    """On CPUs with AVX-512 the kernels above are the 16-lane variant: force the 8-lane
+    AVX2 one (UNIBTF_NATIVE_ISA; where the fixed bound failed) and run the check on it."""
     if native_kernels.vector_width == 8:
         pytest.skip("the loaded native kernels are the AVX2 build: covered above")
     script = ("import torch\n"
@@ -96,8 +96,7 @@ def test_avx2_native_build_passes_the_check(tmp_path, native_kernels):
               "c = load_default_codec(32)\n"
               f"p = export_onnx(c, {str(tmp_path / 'd.onnx')!r})\n"
               "print(native_kernels().vector_width, check_onnx(c, p, n=1000, seed=3))\n")
-    env = {**os.environ, "UNIBTF_CACHE_DIR": str(tmp_path), "UNIBTF_NATIVE_CFLAGS": "-mno-avx512f",
-           "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "UNIBTF_NATIVE_ISA": "avx2", "OMP_NUM_THREADS": "1"}
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                        env=env, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -25,7 +25,7 @@ Implementations of one function:
     kernel on one of torch's OpenMP threads, `NATIVE_CHUNK` rows at a time, all layers
     of a chunk in that core's L2 (measured 1.17-1.35x the torch path below at 1
     thread, 1.25-1.6x at 2: benchmarks/README.md);
-  - otherwise (``native=False``, another device, no C compiler): rows in cache-sized
+  - otherwise (``native=False``, another device, no C++ compiler): rows in cache-sized
     chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
     in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
     (106 -> 112: MKL's fp32 GEMM runs about 1.5x faster on 16-aligned widths), the
@@ -213,11 +213,11 @@ class Decoder(nn.Module):
         mods.append(nn.Linear(dims[-1], 3))
         self.net = nn.Sequential(*mods)
         self._fast_cache: tuple | None = None  # (parameter snapshot, padded weights)
-        self._native_cache: tuple | None = None  # (those padded weights, kernel weights)
+        self._native_cache: tuple | None = None  # (those padded weights, width, kernel weights)
 
     def __getstate__(self):
-        """Copies and pickles leave the weight caches behind (the native one holds raw
-        pointers into the padded tensors); they are rebuilt on first use."""
+        """Copies and pickles leave the weight caches behind (the native one refers to the
+        padded tensors); they are rebuilt on first use."""
         state = dict(super().__getstate__())
         state["_fast_cache"] = state["_native_cache"] = None
         return state
@@ -312,12 +312,15 @@ class Decoder(nn.Module):
         the native decoder reads them (which take s(light), s(view) only)."""
         require_stereographic(self, "the native decoder kernels")
         weights = self._fast_weights()
-        if self._native_cache is not None and self._native_cache[0] is weights:
-            return self._native_cache[1]
+        kernels = native_kernels()
+        width = kernels.vector_width if kernels is not None else None
+        if self._native_cache is not None and self._native_cache[0] is weights \
+                and self._native_cache[1] == width:
+            return self._native_cache[2]
         layers = [(wt, b, kin) for wt, b, _, kin in self.native_layers(weights)]
         outputs = weights[-1][0].shape[0]
-        native = DecoderKernelWeights.from_layers(layers, self.latent_size, outputs)
-        self._native_cache = (weights, native)
+        native = DecoderKernelWeights.from_layers(layers, self.latent_size, outputs, width)
+        self._native_cache = (weights, width, native)
         return native
 
     def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
@@ -376,6 +379,7 @@ class Decoder(nn.Module):
         if kernels.openmp:
             kernels.decode(weights, latents, light_s, view_s, out, chunk, threads=parts)
             return
+        # Python threads, each running the kernels in its own thread (the GIL released)
         run_parts_in_pool(lambda a, b: kernels.decode(weights, latents[a:b], light_s[a:b],
                                                       view_s[a:b], out[a:b], chunk),
                           split_bounds(n, parts))

@@ -9,11 +9,12 @@ autograd runs the 5-layer MLP forward over all B x L rows, stores every activati
 together, a few ABRDFs at a time, on activations that stay in cache. Two
 implementations of the pass:
 
-- native (the default on the CPU where `unibtf.model.native` loads):
-  ``unibtf_decoder_l1_train`` in C, one ABRDF's rows (`NATIVE_TRAIN_CHUNK`) at a time
-  per thread, forward storing each activation in L2, then the L1 sign gradient and the
-  backward through the same buffers; the ABRDFs split over torch's OpenMP threads, each
-  with its own gradient sums, added in thread order;
+- native (the default on the CPU where `unibtf.model.native` loads): the torch operator
+  ``unibtf::decoder_loss`` (C++), one ABRDF's rows (`NATIVE_TRAIN_CHUNK`) at a time per
+  thread, forward storing each activation in L2, then the loss gradient (L1's sign or
+  the square's 2 d) and the backward through the same buffers; the ABRDFs split over
+  torch's intra-op threads, each with its own gradient sums, added in part order; its
+  gradients reach autograd through the operator's registered backward;
 - torch (``native=False``, or without the native kernels): per chunk of `TRAIN_CHUNK`
   rows, forward through the zero-padded weights of `Decoder._fast_weights` (106 -> 112,
   exact zeros; `relu_layers`, oneDNN's linear with the ReLU fused), the L1 loss and its
@@ -33,15 +34,16 @@ broadcast onto the rows' 4-input part; no [rows, k + 4] input is assembled (meas
 gradients follow: the latent gradient is (row sums of dH1 per ABRDF) @ W1z, dW1z is
 z^T @ (those row sums), dW1lv is [s(l), s(v)]^T @ dH1.
 
-The gradients are computed in the forward and handed to autograd by a custom
-``Function`` whose backward scales them by the incoming gradient, so the encoder, the
+The gradients are computed in the forward and handed to autograd (the torch pass: by a
+custom ``Function``; the native one: by the operator's registered formula), whose
+backward scales them by the incoming gradient, so the encoder, the
 angular MLP, DDP's hooks and the optimiser see ordinary ``.grad`` values. Same loss and
 gradients as autograd through `Decoder._forward_reference` to float rounding (tested).
 Other devices, dtypes, tracing and double backward use the reference.
 
+Both passes take the L1 and the squared loss (``loss="l2"``, the ``cpu`` recipe's).
 Decoders whose directions enter through another encoding than the stereographic one
-(`unibtf.model.decoder.DIRECTION_ENCODINGS`), and the squared loss (``loss="l2"``, an
-issue-18 ablation), take the torch pass: the encoding's features are computed once for
+(`unibtf.model.decoder.DIRECTION_ENCODINGS`) take the torch pass: the encoding's features are computed once for
 all rows and stand in for [s(l), s(v)] in the first layer's direction part.
 
 Chunk sizes: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk, both passes).
@@ -52,9 +54,9 @@ from __future__ import annotations
 import torch
 
 from ..errors import UnibtfError
-from .decoder import Decoder, _padded, hidden_buffers, relu_layers, require_stereographic
+from .decoder import Decoder, hidden_buffers, relu_layers, require_stereographic
 from .native import NativeKernels, native_kernels, native_unavailable_reason
-from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
+from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["decoder_l1_loss", "TRAIN_CHUNK", "NATIVE_TRAIN_CHUNK"]
 
@@ -95,15 +97,17 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     if not _fused_applies(decoder, latents, light_s, view_s, targets):
         return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
                                          normaliser, loss)
-    plain = decoder.direction_encoding == "stereographic" and loss == "l1"
-    if native and not plain:  # the native pass: stereographic inputs and L1 only
+    plain = decoder.direction_encoding == "stereographic"
+    if native and not plain:  # the native pass: stereographic inputs only
         require_stereographic(decoder, "the native training pass")
-        raise UnibtfError(f"the native training pass takes only the L1 loss, not {loss!r}")
     kernels = native_kernels() if native is not False and plain else None
     if native and kernels is None:
         raise RuntimeError(f"native decoder kernels unavailable: {native_unavailable_reason()}")
+    if kernels is not None:
+        return _native_loss(kernels, decoder, latents, light_s, view_s, targets, normaliser,
+                            chunk, workers, loss)
     return _FusedDecoderL1.apply(decoder, latents, light_s, view_s, targets,
-                                 float(normaliser), chunk, workers, kernels, loss, *params)
+                                 float(normaliser), chunk, workers, loss, *params)
 
 
 def reference_decoder_l1_loss(decoder: Decoder, latents, light_s, view_s, targets,
@@ -135,13 +139,9 @@ def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
 class _FusedDecoderL1(torch.autograd.Function):
     @staticmethod
     def forward(ctx, decoder, latents, light_s, view_s, targets, normaliser, chunk, workers,
-                kernels, kind, *params):
-        if kernels is not None:
-            loss, grads = _native_loss_and_gradients(kernels, decoder, latents.detach(),
-                                                     light_s, view_s, targets, chunk, workers)
-        else:
-            loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
-                                              targets, chunk, workers, kind)
+                kind, *params):
+        loss, grads = _loss_and_gradients(decoder, latents.detach(), light_s, view_s,
+                                          targets, chunk, workers, kind)
         scale = 1.0 / normaliser
         for g in grads:
             g.mul_(scale)
@@ -152,7 +152,7 @@ class _FusedDecoderL1(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_loss):
         g_latents, *g_params = ctx.saved_tensors
-        return (None, g_latents * grad_loss, None, None, None, None, None, None, None, None,
+        return (None, g_latents * grad_loss, None, None, None, None, None, None, None,
                 *[g * grad_loss for g in g_params])
 
 
@@ -188,47 +188,19 @@ def _loss_and_gradients(decoder: Decoder, latents, light_s, view_s, targets, chu
     return loss, grads
 
 
-def _native_loss_and_gradients(kernels: NativeKernels, decoder: Decoder, latents, light_s,
-                               view_s, targets, chunk, workers):
-    """`_loss_and_gradients` through the native fused pass: the ABRDFs split into one
-    contiguous part per worker thread (OpenMP, or Python threads where the kernels were
-    built without it), each with its own gradient sums, added in a fixed order."""
+def _native_loss(kernels: NativeKernels, decoder: Decoder, latents, light_s, view_s, targets,
+                 normaliser: float, chunk, workers, loss: str) -> torch.Tensor:
+    """The loss through the native operator ``unibtf::decoder_loss`` (its gradients come
+    with its registered autograd formula): the ABRDFs split into one contiguous part per
+    worker thread, each with its own gradient sums, added in a fixed order."""
     b, l = targets.shape[:2]
-    k = latents.shape[1]
     lin = decoder.linear_layers()
-    weights = decoder._fast_weights(cached=False)  # padded copies of this step's weights
-    layers = decoder.native_layers(weights)
-    w1 = weights[0][2]  # [h', k + 4]
-    w1z = w1.new_zeros((w1.shape[0], _padded(k)))
-    w1z[:, :k] = w1[:, :k]
     chunk = int(chunk or NATIVE_TRAIN_CHUNK)
     workers = torch.get_num_threads() if workers is None else max(1, int(workers))
-    per = max(1, chunk // l)
-    parts = max(1, min(workers, b // per))
-    latents, light_s, view_s, targets = (t.contiguous() for t in (latents, light_s, view_s,
-                                                                  targets))
-
-    def part(a: int, e: int, threads: int = 1):
-        grads = [(torch.zeros_like(wt), torch.zeros_like(bias)) for wt, bias, _, _ in layers]
-        g_lat = latents.new_zeros((e - a, k))
-        loss = kernels.decoder_l1_train(layers, w1z, latents[a:e], light_s[a:e], view_s[a:e],
-                                        targets[a:e], grads, g_lat, chunk, threads)
-        return loss, g_lat, grads
-
-    if kernels.openmp:  # the parts on the OpenMP runtime's threads, summed in C
-        results = [part(0, b, parts)]
-    else:
-        results = run_parts_in_pool(part, split_bounds(b, parts))
-    acc = results[0][2]
-    for r in results[1:]:
-        for (dw, db), (dw2, db2) in zip(acc, r[2]):
-            dw.add_(dw2)
-            db.add_(db2)
-    grads = [torch.cat([r[1] for r in results])]  # [B, k]
-    for layer, (dw, db) in zip(lin, acc):
-        out_f, in_f = layer.weight.shape
-        grads += [dw[:in_f, :out_f].T.contiguous(), db[:out_f].contiguous()]
-    return sum(r[0] for r in results), grads
+    parts = max(1, min(workers, b // max(1, chunk // l)))
+    return kernels.decoder_loss(latents, light_s, view_s, targets,
+                                [layer.weight for layer in lin], [layer.bias for layer in lin],
+                                normaliser, loss, chunk, parts)
 
 
 def _rows_pass(weights, latents, dirs, targets, chunk, kind="l1"):
