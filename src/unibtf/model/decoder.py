@@ -172,6 +172,21 @@ def _relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
     return torch.addmm(b, h, wt, out=out).relu_()
 
 
+def _nan_where_inputs_are(out: torch.Tensor, *inputs: torch.Tensor) -> torch.Tensor:
+    """``out`` [N, c] with NaN in every row where an input [N, *] has a NaN, as the
+    reference gives: oneDNN's fused ReLU maps NaN to 0 (the native kernels' ReLU and
+    ``relu_`` keep it). One sum per input finds that there is none (measured < 1 % of
+    the decode: `benchmarks/bench_decoder.py`); only then are the rows looked for."""
+    if not _relu_linear_allocates(out.device) or \
+            not any(bool(torch.isnan(t.sum())) for t in inputs if t.numel()):
+        return out
+    bad = torch.zeros(out.shape[0], dtype=torch.bool, device=out.device)
+    for t in inputs:
+        bad |= torch.isnan(t).flatten(1).any(dim=1)
+    out[bad] = float("nan")
+    return out
+
+
 def hidden_buffers(hidden: list[tuple[torch.Tensor, ...]], rows: int,
                    device: torch.device) -> list[torch.Tensor | None]:
     """Per padded hidden layer a preallocated [rows, h'] output for `relu_layers`, or None
@@ -360,12 +375,12 @@ class Decoder(nn.Module):
         workers = 1 if workers is None else int(workers)
         if latents.device.type != "cpu" or workers <= 1 or n < 2 * workers * chunk:
             self._fast_rows(latents, light_s, view_s, out, chunk)
-            return out
+            return _nan_where_inputs_are(out, latents, light_s, view_s)
         weights = self._fast_weights()  # built once, before the threads share it
         run_row_parts(lambda a, b: self._fast_rows(latents[a:b], light_s[a:b], view_s[a:b],
                                                    out[a:b], chunk, weights),
                       split_bounds(n, workers))
-        return out
+        return _nan_where_inputs_are(out, latents, light_s, view_s)
 
     def _forward_native(self, kernels: NativeKernels, latents: torch.Tensor,
                         light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor,
