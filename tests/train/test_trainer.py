@@ -57,7 +57,7 @@ def test_run_dir_holds_model_checkpoint_and_record(tiny_database, tmp_path):
     rec = json.loads((run / "model.json").read_text())["training"]
     assert rec["steps"] == 12 and rec["recipe"] == "cpu+overrides"
     assert set(rec["validation_mse_x1e4"]) == {"wood03", "felt03"}
-    assert rec["database"] == str(tiny_database.resolve())
+    assert rec["database"] == tiny_database.name  # outside the working directory: its name
     for key in ("final_train_loss", "final_validation_mse_x1e4", "train_seconds", "date",
                 "hardware", "epochs", "recipe_fields"):
         assert rec[key] is not None, key
@@ -84,6 +84,33 @@ def test_resume_equals_uninterrupted_run(tiny_database, tmp_path, name):
     ra, rb = full.training_record, resumed.training_record
     assert ra["final_train_loss"] == rb["final_train_loss"]
     assert ra["validation_history"][-1]["l1"] == rb["validation_history"][-1]["l1"]
+
+
+def test_the_record_keeps_paths_without_this_machine(tiny_database, tmp_path, monkeypatch):
+    """The database relative to the working directory (inside it), the program by name."""
+    monkeypatch.chdir(tiny_database.parent.parent)
+    monkeypatch.setattr(sys, "argv", ["/opt/env/bin/unibtf", "train", "db0/db", "--steps", "2"])
+    codec = train(tiny_database, tmp_path / "run", recipe="cpu", model=SMALL, steps=2,
+                  progress=False, **FAST)
+    rec = codec.training_record
+    assert rec["database"] == tiny_database.relative_to(tiny_database.parent.parent).as_posix()
+    assert not rec["database"].startswith("/")
+    assert rec["command"] == "unibtf train db0/db --steps 2"
+    saved = json.loads((tmp_path / "run" / "model.json").read_text())["training"]
+    assert saved["database"] == rec["database"] and saved["command"] == rec["command"]
+
+
+def test_recorded_paths_and_commands(tmp_path, monkeypatch):
+    from unibtf.train.trainer import recorded_command, recorded_path
+
+    monkeypatch.chdir(tmp_path)
+    assert recorded_path(tmp_path / "data" / "db") == "data/db"
+    assert recorded_path(tmp_path) == "."
+    assert recorded_path("/srv/elsewhere/big_db") == "big_db"
+    assert recorded_path("data/db") == "data/db" and recorded_path("<in-memory>") == "<in-memory>"
+    assert recorded_command(["/x/.venv/bin/python", "-m", "unibtf.cli", "train", "/d"]) == \
+        "python -m unibtf.cli train /d"
+    assert recorded_command([]) == ""
 
 
 def test_resume_refuses_other_settings(tiny_database, tmp_path):
