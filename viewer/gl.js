@@ -63,20 +63,50 @@ function nearestClamp(gl, target) {
   gl.texParameteri(target, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
 }
 
-/** The latent maps as a 2-D array texture of L RGBA layers (row 0 = first row = top).
- *  precision "f32" -> RGBA32F, "f16" -> RGBA16F from the package's half floats. */
+/** The latent maps as a 2-D array texture of L RGBA layers (row 0 = first row = top),
+ *  in the package's latent format: float32 -> RGBA32F (precision "f16": RGBA16F),
+ *  float16 -> RGBA16F, uint8 / uint4 -> RGBA8 UNORM (4-bit codes widened as q * 17),
+ *  bc7 -> BPTC blocks uploaded as they are (EXT_texture_compression_bptc). The quantised
+ *  formats' ranges are folded into the weights (package.js foldLatentRanges). */
 export function createLatentTexture(gl, pkg, precision) {
   const { width: W, height: H, latent_layers: L } = pkg.manifest;
+  const { format, data } = pkg.latents;
   const tex = gl.createTexture();
   gl.bindTexture(gl.TEXTURE_2D_ARRAY, tex);
   gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-  if (precision === "f16") {
+  if (format === "float32") {
+    const values = new Float32Array(data.buffer, data.byteOffset, data.byteLength / 4);
+    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, precision === "f16" ? gl.RGBA16F : gl.RGBA32F,
+      W, H, L, 0, gl.RGBA, gl.FLOAT, values);
+  } else if (format === "float16") {
     gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA16F, W, H, L, 0, gl.RGBA, gl.HALF_FLOAT,
-      pkg.latentsF16);
+      new Uint16Array(data.buffer, data.byteOffset, data.byteLength / 2));
+  } else if (format === "uint8") {
+    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA8, W, H, L, 0, gl.RGBA, gl.UNSIGNED_BYTE, data);
+  } else if (format === "uint4") {
+    const codes = new Uint8Array(data.length * 2);
+    for (let j = 0; j < data.length; j++) {
+      codes[2 * j] = (data[j] & 15) * 17;
+      codes[2 * j + 1] = (data[j] >> 4) * 17;
+    }
+    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA8, W, H, L, 0, gl.RGBA, gl.UNSIGNED_BYTE, codes);
+  } else if (format === "bc7") {
+    const ext = gl.getExtension("EXT_texture_compression_bptc");
+    if (!ext) {
+      throw new GLError("this browser's WebGL2 lacks EXT_texture_compression_bptc, which a bc7 " +
+        "package needs (export it with --latents uint8 for such GPUs)");
+    }
+    if (W % 4 || H % 4) {
+      throw new GLError(`a bc7 package of ${W} x ${H} texels: WebGL2 takes BPTC textures only ` +
+        "in whole 4 x 4 blocks (export it with --latents uint8)");
+    }
+    gl.compressedTexImage3D(gl.TEXTURE_2D_ARRAY, 0, ext.COMPRESSED_RGBA_BPTC_UNORM_EXT, W, H, L, 0,
+      data);
   } else {
-    gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA32F, W, H, L, 0, gl.RGBA, gl.FLOAT,
-      pkg.latentsF32);
+    throw new GLError(`latent format ${format} is not supported by this viewer`);
   }
+  const err = gl.getError();
+  if (err !== gl.NO_ERROR) throw new GLError(`uploading the ${format} latent maps failed (GL error ${err})`);
   nearestClamp(gl, gl.TEXTURE_2D_ARRAY); // the shader filters by hand with texelFetch
   return tex;
 }

@@ -100,10 +100,92 @@ function floats(bytes) {
   return new Float32Array(bytes.buffer, bytes.byteOffset, bytes.byteLength / 4);
 }
 
+/** The latent storage formats (unibtf/export/latent_formats.py): file, steps per channel
+ *  (null: floating point) and bytes of one RGBA layer of W x H texels. */
+export const LATENT_FORMATS = {
+  float32: { file: "latents_f32.bin", steps: null, layerBytes: (W, H) => W * H * 16 },
+  float16: { file: "latents_f16.bin", steps: null, layerBytes: (W, H) => W * H * 8 },
+  uint8: { file: "latents_u8.bin", steps: 255, layerBytes: (W, H) => W * H * 4 },
+  uint4: { file: "latents_u4.bin", steps: 15, layerBytes: (W, H) => W * H * 2 },
+  bc7: { file: "latents_bc7.bin", steps: 255,
+    layerBytes: (W, H) => Math.ceil(W / 4) * Math.ceil(H / 4) * 16 },
+};
+
+function finiteList(v, n) {
+  return Array.isArray(v) && v.length === n && v.every((c) => typeof c === "number" && Number.isFinite(c));
+}
+
+/** The latent file of a package, its layers checked against the latent_format record:
+ *  {format, data: Uint8Array of the whole file, layerBytes, lo, scale (Float32Array [4L])}. */
+async function loadLatents(source, manifest) {
+  const { height: H, width: W, latent_layers: L } = manifest;
+  const record = manifest.latent_format;
+  if (record === undefined) { // a package written before latent formats: float32 layers
+    const data = await getChecked(source, manifest, "latents_f32.bin", L * H * W * 16);
+    return { format: "float32", data, layerBytes: H * W * 16, lo: null, scale: null };
+  }
+  const fmt = record && LATENT_FORMATS[record.name];
+  if (!fmt) throw new PackageError(`package.json: unknown latent format "${record && record.name}"`);
+  if (record.file !== fmt.file) {
+    throw new PackageError(`package.json: latent_format.file must be ${fmt.file} for ${record.name}`);
+  }
+  const layerBytes = fmt.layerBytes(W, H);
+  const data = await getChecked(source, manifest, fmt.file, L * layerBytes);
+  if (!Array.isArray(record.layers) || record.layers.length !== L) {
+    throw new PackageError(`package.json: latent_format must list ${L} layers`);
+  }
+  const lo = fmt.steps ? new Float32Array(4 * L) : null;
+  const scale = fmt.steps ? new Float32Array(4 * L) : null;
+  for (let i = 0; i < L; i++) {
+    const r = record.layers[i];
+    const where = `${fmt.file}: layer ${i} of ${L} (${record.name})`;
+    if (!r || r.offset !== i * layerBytes || r.bytes !== layerBytes) {
+      throw new PackageError(`${where}: record does not place it at byte ${i * layerBytes} with ${layerBytes} bytes`);
+    }
+    if (r.sha256) {
+      const got = await sha256Hex(data.subarray(i * layerBytes, (i + 1) * layerBytes));
+      if (got !== null && got !== r.sha256) throw new PackageError(`${where}: checksum mismatch (corrupted)`);
+    }
+    if (fmt.steps) {
+      if (!finiteList(r.lo, 4) || !finiteList(r.scale, 4)) {
+        throw new PackageError(`${where}: 'lo' and 'scale' must be 4 finite numbers each`);
+      }
+      lo.set(r.lo, 4 * i);
+      scale.set(r.scale, 4 * i);
+    }
+  }
+  return { format: record.name, data, layerBytes, lo, scale };
+}
+
+/** The weight texture with the affine ranges of quantised latents folded into the first
+ *  layer: the shader sees UNORM values v = q / steps, and W z + b with z = lo + v * scale
+ *  * steps equals (W diag(scale * steps)) v + (b + W lo). Layout of unibtf/export/glsl.py:
+ *  block (o, i) = 4 texels, texel r holding W[4o + r][4i .. 4i + 3]; bias after the blocks. */
+export function foldLatentRanges(weights, manifest, latents) {
+  if (!latents.lo) return weights;
+  const steps = LATENT_FORMATS[latents.format].steps;
+  const info = manifest.decoder_texture.layers[0];
+  const out = new Float32Array(weights);
+  const blocksIn = info.in_padded / 4;
+  const nLatent = 4 * manifest.latent_layers;
+  for (let row = 0; row < info.out_padded; row++) {
+    const o = row >> 2, r = row & 3;
+    let shift = 0;
+    for (let c = 0; c < nLatent; c++) {
+      const t = 4 * (info.weight_texel + (o * blocksIn + (c >> 2)) * 4 + r) + (c & 3);
+      shift += weights[t] * latents.lo[c];
+      out[t] = weights[t] * (latents.scale[c] * steps);
+    }
+    out[4 * (info.bias_texel + o) + r] = weights[4 * (info.bias_texel + o) + r] + shift;
+  }
+  return out;
+}
+
 /**
  * Load and validate a package. Returns
- * {label, manifest, latentsF32: Float32Array [L][H][W][4], latentsF16: Uint16Array,
- *  weights: Float32Array (RGBA32F texture data), glsl: string,
+ * {label, manifest, latents: {format, data: the latent file's bytes ([L] layers of
+ *  layerBytes), layerBytes, lo, scale}, weights: Float32Array (RGBA32F texture data, the
+ *  latent ranges folded in for quantised formats), glsl: string,
  *  references: [{light, view, image: Float32Array [H][W][3], pairIndex}]}.
  */
 export async function loadPackage(source) {
@@ -127,10 +209,8 @@ export async function loadPackage(source) {
   if (!(H > 0 && W > 0 && k > 0 && L === Math.ceil(k / 4))) {
     throw new PackageError(`package.json: bad sizes (H ${H}, W ${W}, k ${k}, layers ${L})`);
   }
-  const texels = L * H * W * 4;
-  const [f32, f16, tex, glslBytes, dec] = await Promise.all([
-    getChecked(source, manifest, "latents_f32.bin", texels * 4),
-    getChecked(source, manifest, "latents_f16.bin", texels * 2),
+  const [latents, tex, glslBytes, dec] = await Promise.all([
+    loadLatents(source, manifest),
     getChecked(source, manifest, manifest.decoder_texture.file,
       manifest.decoder_texture.width * manifest.decoder_texture.height * 16),
     getChecked(source, manifest, "decoder.glsl"),
@@ -146,9 +226,8 @@ export async function loadPackage(source) {
   return {
     label: source.label,
     manifest,
-    latentsF32: floats(f32),
-    latentsF16: new Uint16Array(f16.buffer, f16.byteOffset, f16.byteLength / 2),
-    weights: floats(tex),
+    latents,
+    weights: foldLatentRanges(floats(tex), manifest, latents),
     glsl: new TextDecoder().decode(glslBytes),
     references,
   };
