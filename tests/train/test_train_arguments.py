@@ -59,3 +59,31 @@ def test_make_database_refuses_a_folder_of_other_files(tmp_path, capsys):
     assert "not a unibtf database" in err and str(mine) in err
     assert (mine / "wood01.h5").read_bytes() == b"not ours"
     assert "holiday.jpg" in err
+
+
+def test_an_unknown_validation_name_is_the_parameter_in_the_library_and_the_flag_in_the_cli(
+        tmp_path, capsys):
+    import numpy as np
+
+    from unibtf.btf import ArrayBtf, BtfMetadata
+    from unibtf.errors import ParameterError
+    from unibtf.formats.container import write_container
+    from unibtf.train.file_database import build_file_database
+
+    from train_fixtures import tiny_sampling
+
+    src = tmp_path / "scans"
+    src.mkdir()
+    s = tiny_sampling()
+    for name in ("wool01", "wool02"):
+        values = np.full((2, 2, len(s), 3), 0.25, np.float32)
+        write_container(src / f"{name}.h5", ArrayBtf(values, s, BtfMetadata(name=name)))
+    with pytest.raises(ParameterError) as e:
+        build_file_database(tmp_path / "db", [src], validation=["wool09"])
+    assert e.value.parameter == "validation"
+    assert str(e.value) == "validation names no given material: ['wool09']"
+    assert main(["make-database", str(tmp_path / "db2"), "--from", str(src),
+                 "--validation", "wool09"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("--validation names no given material: ['wool09']")
+    assert not (tmp_path / "db2" / "database.json").exists()

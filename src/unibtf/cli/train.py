@@ -1,13 +1,117 @@
-"""``unibtf train DATABASE``: train the universal codec on a database folder."""
+"""``unibtf train DATABASE``: train the universal codec on a database folder.
+
+Besides the run's own flags, every field of `unibtf.train.recipes.TrainRecipe` is a
+flag (``--field-name``), derived from the dataclass: its type gives the flag's type, its
+docstring the help, and its default is the chosen ``--recipe``'s value (`RECIPE_FLAGS`).
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from pathlib import Path
 
-from .command import arg, command
+from ..train.recipes import RECIPES, TrainRecipe
+from .command import _unwrap_optional, arg, command, field_docs, flag
+
+__all__ = ["Train", "RECIPE_FLAGS", "RecipesOwn"]
+
+
+class RecipesOwn:
+    """The default of a recipe flag: the chosen recipe's value (``values`` lists them)."""
+
+    def __init__(self, values: str = ""):
+        self.values = values
+
+    def __repr__(self) -> str:
+        return f"the recipe's: {self.values}" if self.values else "the recipe's"
+
+    __str__ = __repr__
+
+_SET_BY_RUN_FLAGS = {"epochs": "epochs"}
+"""Recipe fields that a flag of the run itself sets: ``--epochs`` is the run's epoch
+target (default: the recipe's ``epochs``), not a change of the recipe."""
+
+_ALIASES = {"memory_limit_gb": ("--memory-limit",), "max_texels_per_material": ("--max-texels",)}
+"""Older spellings of recipe flags, kept working."""
+
+_METAVARS = {"sampling_mix": "KIND=WEIGHT", "memory_limit_gb": "GB"}
+
+RECIPE_GROUP = "recipe fields (default: the chosen --recipe's value; 'none' unsets an optional one)"
+
+
+def _number_or_none(kind):
+    def parse(text: str):
+        return None if text.strip().lower() == "none" else kind(text)
+
+    parse.__name__ = f"{kind.__name__} or none"  # argparse's "invalid ... value" names it
+    return parse
+
+
+def _shown(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, tuple):
+        return " ".join(f"{k}={w:g}" for k, w in value)
+    return str(value)
+
+
+def _help_text(doc: str) -> str:
+    """A field docstring as one help paragraph: reST quoting dropped, ``%`` escaped."""
+    text = " ".join(doc.split())
+    text = text.replace("``", "").replace("`", "")
+    return text.replace("%", "%%")
+
+
+def _per_recipe(name: str) -> str:
+    values = {r: _shown(getattr(rec, name)) for r, (_, rec) in RECIPES.items()}
+    if len(set(values.values())) == 1:
+        return f"{next(iter(values.values()))} in all"
+    return ", ".join(f"{r} {v}" for r, v in values.items())
+
+
+def _recipe_field_flags() -> dict[str, tuple[object, dataclasses.Field]]:
+    """Per recipe field with a flag of its own: (the flag's annotation, its `arg`)."""
+    hints = typing.get_type_hints(TrainRecipe)
+    docs = field_docs(TrainRecipe)
+    out = {}
+    for f in dataclasses.fields(TrainRecipe):
+        if f.name in _SET_BY_RUN_FLAGS:
+            continue
+        tp, optional = _unwrap_optional(hints[f.name])
+        parse = None
+        if typing.get_origin(tp) is tuple:  # (KIND, WEIGHT) pairs: KIND=WEIGHT words
+            annotation = list[str]
+        elif tp is bool:
+            annotation = bool
+        else:
+            annotation = tp
+            parse = _number_or_none(tp) if optional else None
+        out[f.name] = (annotation, arg(RecipesOwn(_per_recipe(f.name)),
+                                       help=_help_text(docs.get(f.name, f.name)),
+                                       group=RECIPE_GROUP,
+                                       aliases=_ALIASES.get(f.name, ()), parse=parse,
+                                       metavar=_METAVARS.get(f.name)))
+    return out
+
+
+def _with_recipe_flags(cls):
+    """Add a field (flag) per `TrainRecipe` field to the command class ``cls``."""
+    for name, (annotation, field) in _recipe_field_flags().items():
+        if name in cls.__dict__.get("__annotations__", {}):
+            raise TypeError(f"unibtf train: the recipe field {name!r} collides with a flag "
+                            f"of the run")
+        cls.__annotations__[name] = annotation
+        setattr(cls, name, field)
+    return cls
 
 
 @command("train")
+@_with_recipe_flags
 class Train:
     """Train the universal codec on a database folder (database.json + one .h5 per
     material): the train split trains, the validation split is validated every
@@ -16,6 +120,9 @@ class Train:
     (+ .json with the training record). Recipes: paper (SPEC 3 exactly: SGD 0.2, batch
     10, loss on all pairs) and cpu (economies for 2 CPU cores). Under
     'torchrun --nproc_per_node N' it trains with DistributedDataParallel.
+
+    Every field of the recipe is a flag of its own (the recipe fields below, e.g.
+    --batch-size, --lr, --loss-pairs): it replaces the chosen recipe's value.
 
     --init default|PATH starts from trained weights (the shipped model of --latent-size,
     or a saved model) with their configuration and preprocessing instead of a random
@@ -37,23 +144,23 @@ class Train:
 
     database: Path = arg(help="database folder holding database.json", positional=True)
     run_dir: Path = arg(Path("runs/train"), help="folder for checkpoint.pt, tb/ and model.safetensors")
-    recipe: str = arg("cpu", help="training recipe", choices=["paper", "cpu", "finetune"])
+    recipe: str = arg("cpu", help="training recipe: "
+                                  + "; ".join(f"{name}: {desc}" for name, (desc, _) in
+                                              RECIPES.items()).replace("%", "%%"),
+                      choices=list(RECIPES))
     model: str = arg("cpu", help="model configuration (ignored with --init)",
                      choices=["paper", "cpu"])
     init: str | None = arg(None, help="start from these weights: 'default' (the shipped "
                                       "model of --latent-size) or a saved model's path")
     latent_size: int = arg(32, help="latent size k (8, 16, 32, 64, 128)")
     minutes: float | None = arg(None, help="stop cleanly after this many minutes of training")
-    epochs: int | None = arg(None, help="epochs to train (default: the recipe's)")
+    epochs: int | None = arg(None, help=f"epochs to train (default: "
+                                        f"{RecipesOwn(_per_recipe('epochs'))})")
     steps: int | None = arg(None, help="steps to train (overrides --epochs)")
     resume: bool = arg(False, help="continue exactly from RUN_DIR/checkpoint.pt")
     device: str = arg("cpu", help="torch device: cpu or cuda")
     seed: int = arg(0, help="random seed (initialisation and data)")
     out: Path | None = arg(None, help="also save the final model here (.safetensors + .json)")
-    batch_size: int | None = arg(None, help="override the recipe's batch size")
-    lr: float | None = arg(None, help="override the recipe's learning rate")
-    validation_interval: int | None = arg(None, help="override: validate every this many steps")
-    checkpoint_minutes: float | None = arg(None, help="override: checkpoint every this many minutes")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
     sources: list[str] | None = arg(None, help="train on these sources only: synth, "
                                                "mitsuba, file (default: all)")
@@ -62,21 +169,24 @@ class Train:
     samplings: list[str] | None = arg(None, help="train on these samplings only, by name or "
                                                  "kind: rings81, ubo2014, sparse, sparse300 "
                                                  "(default: all)")
-    sampling_mix: list[str] | None = arg(None, help="share of each epoch's batches per "
-                                                    "sampling kind, as KIND=WEIGHT (e.g. "
-                                                    "rings81=3 sparse=1); default: by materials")
-    memory_limit: float | None = arg(None, help="RAM cap in GB for the preprocessed values; "
-                                                "above it training streams from disk "
-                                                "(default: the recipe's, 16)")
-    max_texels: int | None = arg(None, help="load at most this many texels of each "
-                                            "material (a fixed random subset) to bound "
-                                            "memory (default: the recipe's, all)")
     progress: bool = arg(True, help="show a progress bar")
+
+    def recipe_overrides(self) -> dict:
+        """The recipe fields given as flags, as `unibtf.train.recipe` takes them."""
+        out = {}
+        for name in RECIPE_FLAGS:
+            value = getattr(self, name)
+            if isinstance(value, RecipesOwn):
+                continue
+            if name == "sampling_mix":
+                value = None if [v.lower() for v in value] == ["none"] else _parse_mix(value)
+            out[name] = value
+        return out
 
     def main(self) -> int:
         import torch
 
-        from ..errors import UnibtfError
+        from ..errors import ParameterError, UnibtfError
         from ..output_paths import check_outputs
         from ..train import train
 
@@ -87,21 +197,16 @@ class Train:
             if not 1 <= self.threads <= 1024:
                 raise UnibtfError(f"--threads must be 1 .. 1024, got {self.threads}")
             torch.set_num_threads(self.threads)
-        overrides = {k: getattr(self, k) for k in
-                     ("batch_size", "lr", "validation_interval", "checkpoint_minutes")
-                     if getattr(self, k) is not None}
-        if self.memory_limit is not None:
-            overrides["memory_limit_gb"] = self.memory_limit
-        if self.max_texels is not None:
-            overrides["max_texels_per_material"] = self.max_texels
-        if self.sampling_mix is not None:
-            overrides["sampling_mix"] = _parse_mix(self.sampling_mix)
-        codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
-                      latent_size=self.latent_size, minutes=self.minutes, epochs=self.epochs,
-                      steps=self.steps, resume=self.resume, device=self.device, seed=self.seed,
-                      progress=self.progress, out=self.out, init=self.init,
-                      sources=self.sources, classes=self.classes, samplings=self.samplings,
-                      **overrides)
+        overrides = self.recipe_overrides()
+        try:
+            codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
+                          latent_size=self.latent_size, minutes=self.minutes,
+                          epochs=self.epochs, steps=self.steps, resume=self.resume,
+                          device=self.device, seed=self.seed, progress=self.progress,
+                          out=self.out, init=self.init, sources=self.sources,
+                          classes=self.classes, samplings=self.samplings, **overrides)
+        except ParameterError as e:  # the library names its parameter; we name the flag
+            raise UnibtfError(e.naming(flag_of_parameter(e.parameter))) from None
         import os
 
         if int(os.environ.get("RANK", "0")) == 0:
@@ -115,6 +220,20 @@ class Train:
                 print(f"validation MSE x1e4: {rec['final_validation_mse_x1e4']:.3f} "
                       f"({rec['steps']} steps, {rec['train_seconds']:.0f} s)")
         return 0
+
+
+RECIPE_FLAGS: dict[str, str] = {
+    f.name: flag(f.name) for f in dataclasses.fields(TrainRecipe)
+    if f.name not in _SET_BY_RUN_FLAGS}
+"""Recipe field -> its flag (``--epochs`` aside: the run's own flag sets the epochs)."""
+
+
+def flag_of_parameter(name: str) -> str:
+    """The flag of `unibtf.train.train`'s parameter or recipe field ``name`` (the name
+    itself when no flag sets it)."""
+    if name in _SET_BY_RUN_FLAGS or name in {f.name for f in dataclasses.fields(Train)}:
+        return flag(name)
+    return name
 
 
 def _parse_mix(items: list[str]) -> tuple[tuple[str, float], ...]:

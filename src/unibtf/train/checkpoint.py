@@ -11,7 +11,7 @@ resume with different settings is refused with a clear message.
 
 Everything in it is a tensor or a plain value (dict, list, tuple, str, int, float, bool,
 None), so it is read with ``torch.load(..., weights_only=True)``: a crafted file in a
-run folder cannot run code on ``--resume``. The numpy and python RNG states are stored
+run folder cannot run code on a resume. The numpy and python RNG states are stored
 as int64 tensors plus plain numbers (`rng_states`). Version 1 checkpoints (older
 unibtf) pickled the numpy state as an ``ndarray``; they are read with exactly the
 numpy array-rebuilding globals allowed (`_LEGACY_NUMPY_GLOBALS`, which build arrays
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_output
-from ..errors import UnibtfError
+from ..errors import ParameterError, UnibtfError
 
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "REQUIRED_KEYS", "save_checkpoint",
            "load_checkpoint", "rng_states", "restore_rng_states"]
@@ -121,10 +121,10 @@ def _safe_load(path: Path):
         unsafe = _unsafe_globals(path)
         if not set(unsafe) <= _LEGACY_NUMPY_NAMES:
             bad = [g for g in unsafe if g not in _LEGACY_NUMPY_NAMES]
-            raise UnibtfError(
-                f"{path}: refusing to load: its pickle asks for {', '.join(bad)}, which could "
-                f"run code (a unibtf checkpoint holds only tensors and plain values); delete "
-                f"it and start without --resume") from None
+            raise ParameterError(
+                "resume", f"{path}: refusing to load: its pickle asks for {', '.join(bad)}, "
+                f"which could run code (a unibtf checkpoint holds only tensors and plain "
+                f"values); delete it and start without {ParameterError.NAME}") from None
     except Exception as e:  # noqa: BLE001 - truncated or foreign file
         raise UnibtfError(f"{path}: cannot read checkpoint ({_first_line(e)})") from None
     try:
@@ -139,7 +139,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     (errors name the file)."""
     path = Path(path)
     if not path.is_file():
-        raise UnibtfError(f"{path}: no checkpoint to resume from (start without --resume)")
+        raise ParameterError("resume", f"{path}: no checkpoint to resume from (start without "
+                                       f"{ParameterError.NAME})")
     state = _safe_load(path)
     if not isinstance(state, dict) or state.get("format") != "unibtf-train-checkpoint":
         raise UnibtfError(f"{path}: not a unibtf training checkpoint")

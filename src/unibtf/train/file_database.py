@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from ..errors import BtfFormatError, UnibtfError
+from ..errors import BtfFormatError, ParameterError, UnibtfError
 
 __all__ = ["FileMaterial", "collect_materials", "read_labels", "build_file_database",
            "DEFAULT_MAX_TEXELS", "class_from_name"]
@@ -197,7 +197,8 @@ def build_file_database(out_dir: str | os.PathLike, paths: Sequence[str | os.Pat
                           f"{sorted(names)[:8]})")
     val = None if validation is None else set(validation)
     if val is not None and val - names:
-        raise UnibtfError(f"--validation names no given material: {sorted(val - names)[:5]}")
+        raise ParameterError("validation", f"{ParameterError.NAME} names no given material: "
+                                           f"{sorted(val - names)[:5]}")
     for m in materials:
         if m.name in label_map:
             m.material_class = label_map[m.name][0]
