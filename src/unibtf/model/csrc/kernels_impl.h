@@ -34,7 +34,9 @@ typedef int32_t vi __attribute__((vector_size(VW * 4)));
 
 inline vf load(const float *p) { return *(const vf_unaligned *)p; }
 inline void store(float *p, vf v) { *(vf_unaligned *)p = v; }
-inline vf broadcast(float x) { return vf{} + x; }
+/* x in every lane: `x - vf{}` folds to a plain broadcast (a load-port vbroadcastss);
+ * `vf{} + x` would not (0 + -0 is +0), costing an add on each use */
+inline vf broadcast(float x) { return x - vf{}; }
 /* max(x, 0) that keeps NaN: clears the lanes that compare below zero only */
 inline vf relu(vf v) { return (vf)((vi)v & ~(vi)(v < vf{})); }
 
