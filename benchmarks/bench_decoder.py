@@ -8,7 +8,8 @@ torch implementation (``native=False``) and the plain reference
 with the 2048^2 fp32 GEMM roofline. Ratio = 2 x macs_per_eval x evals/s / roofline
 FLOP/s. ``--sweep`` also times both implementations at several chunk sizes (how
 `NATIVE_CHUNK` and `FAST_CHUNK` were chosen); ``--compile`` times ``torch.compile`` of
-the reference (compile time and steady rate).
+the reference (compile time and steady rate). The native kernels' instruction-set
+variant is printed and recorded (``UNIBTF_NATIVE_ISA=generic|avx2|avx512`` forces one).
 
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
 """
@@ -24,7 +25,7 @@ from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, r
     stats, write_json
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
-from unibtf.model.native import native_unavailable_reason
+from unibtf.model.native import native_kernels, native_unavailable_reason
 
 BATCH = 65536
 SWEEP = (1024, 2048, 4096, 8192, 16384)
@@ -72,6 +73,7 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
     res = {"machine": machine(threads), "batch": BATCH, "macs_per_eval": dec.macs_per_eval(),
            "fast_chunk": FAST_CHUNK, "native_chunk": NATIVE_CHUNK,
            "native": native_unavailable_reason() or "loaded",
+           "native_isa": None if native_kernels() is None else native_kernels().isa,
            "roofline": roofline.describe(), "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
            "kernels": {}}
     for name, t in times.seconds.items():
@@ -98,7 +100,8 @@ def main():
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        print(f"roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; batch {BATCH}, "
+        print(f"native kernels: {r['native_isa'] or r['native']}; roofline "
+              f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; batch {BATCH}, "
               f"{r['macs_per_eval']} MACs/eval; fast vs reference max |diff| "
               f"{r['max_abs_diff_fast_vs_reference']:.2e}")
         for name, k in r["kernels"].items():

@@ -2,7 +2,7 @@
 
 Roofline: two 2048 x 2048 fp32 matrices through the fastest of torch's GEMM backends
 (`timing.Roofline`: MKL's ``torch.mm`` and oneDNN's matmul, both timed here). Beside it,
-the cores' register-only FMA rate (the native kernels' FMA loop, one OpenMP thread per
+the cores' register-only FMA rate (the native kernels' FMA loop, one intra-op thread per
 core), a cross-check that the roofline runs at the FMA rate.
 Decoder shapes: the cpu preset decoder's layers (36 -> 106, 106 -> 106, 106 -> 3) on
 65,536 rows and on one torch fast-path chunk of `unibtf.model.decoder.FAST_CHUNK` rows,
@@ -48,7 +48,7 @@ def shape_kernels(rows: int) -> dict[str, tuple]:
 def native_shape_kernels(rows: int, threads: int) -> dict[str, tuple]:
     """name -> (callable, flops) for the native GEMM at the decoder's shapes (real input
     widths, outputs padded to 112 / 16): ``rows`` rows per thread, split over ``threads``
-    OpenMP threads (as the native decoder runs its row parts)."""
+    intra-op threads (as the native decoder runs its row parts)."""
     kernels = native_kernels()
     if kernels is None:
         return {}
@@ -71,9 +71,10 @@ def native_shape_kernels(rows: int, threads: int) -> dict[str, tuple]:
 
 
 def fma_peak(threads: int, repeats: int) -> dict | None:
-    """The cores' register-only fp32 FMA rate: the native FMA loop in ``threads`` OpenMP
-    threads at once (torch's own runtime, so no pool competes with its spinning
-    workers), min/median/max over repeats."""
+    """The cores' register-only fp32 FMA rate: the native FMA loop (operator
+    ``unibtf::fma_peak``, the running variant's vector width) in ``threads`` of torch's
+    intra-op threads at once (no second pool competes with its spinning workers),
+    min/median/max over repeats."""
     kernels = native_kernels()
     if kernels is None:
         return None
@@ -101,6 +102,7 @@ def measure(threads: int, repeats: int, quick: bool) -> dict:
     res = {"machine": machine(threads), "roofline": roof.describe(),
            "roofline_flops": stats(times.all_roofline()),
            "fma_peak_flops": fma_peak(threads, repeats),
+           "native_isa": None if native_kernels() is None else native_kernels().isa,
            "native": native_unavailable_reason() or "loaded",
            "shapes": {name: rate_stats(t, kernels[name][1]) for name, t in times.seconds.items()}}
     for name, s in res["shapes"].items():
@@ -121,7 +123,7 @@ def main():
         print(f"roofline ({r['roofline']['backend']} 2048^2 fp32): "
               f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}")
         if r["fma_peak_flops"]:
-            print(f"register-only FMA loop, {m['threads']} thread(s): "
+            print(f"register-only FMA loop ({r['native_isa']}), {m['threads']} thread(s): "
                   f"{fmt_rate(r['fma_peak_flops'], 'GFLOP/s', 1e9, 1)}")
         for name, s in r["shapes"].items():
             print(f"  {name:32s} {fmt_rate(s, 'GFLOP/s', 1e9, 1)}  "

@@ -4,8 +4,10 @@ and the speed-up over a naive step that runs the angular MLP once per texel.
 Data: two procedural materials (`unibtf.synth.make_material`, 16 x 16 texels) at
 rings81 (6,561 pairs) or UBO2014 (22,801 pairs), in an in-memory `MaterialSet`; model
 preset ``cpu`` + recipe ``cpu`` (batch 64, a 1024-pair encoder pool, 256 loss pairs
-per ABRDF, Adam, gradient clipping). One step = `TrainingSet.batch` + `step_inputs` +
-`TrainingObjective` forward + backward + clip + Adam step, exactly as `unibtf.train.loop`.
+per ABRDF, the recipe's loss (squared), Adam, gradient clipping). One step =
+`TrainingSet.batch` + `step_inputs` + `TrainingObjective` forward + backward + clip +
+Adam step, exactly as `unibtf.train.loop`. The native kernels' variant
+(``UNIBTF_NATIVE_ISA`` forces one) is printed and recorded.
 
 FLOPs of a step: 3 x (forward FLOPs) for forward + backward, forward = 2 x MACs of the
 angular MLP on the P pool pairs, the pooling GEMMs (B x P x 3 x m), the encoder head
@@ -38,7 +40,7 @@ from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, r
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder_training import NATIVE_TRAIN_CHUNK, TRAIN_CHUNK, decoder_l1_loss, \
     reference_decoder_l1_loss
-from unibtf.model.native import native_unavailable_reason
+from unibtf.model.native import native_kernels, native_unavailable_reason
 from unibtf.synth import make_material
 from unibtf.train.data import MaterialSet, TrainingSet
 from unibtf.train.loop import TrainingObjective, make_optimizer, step_inputs
@@ -52,6 +54,12 @@ def training_set(n: int, rec) -> TrainingSet:
     btfs = [make_material(c, 1, texels=16, sampling=s) for c in ("fabric", "leather")]
     materials, pre = MaterialSet.from_btfs(btfs, None)  # returns (set, fitted statistics)
     return TrainingSet(materials, pre, rec, seed=0)
+
+
+def native_isa() -> str | None:
+    """The native kernels' instruction-set variant (None without them)."""
+    k = native_kernels()
+    return None if k is None else k.isa
 
 
 def step_flops(codec: UniversalCodec, b: int, p: int, l: int, nominal: bool = False) -> float:
@@ -86,21 +94,21 @@ class AutogradDecoderObjective(TrainingObjective):
 
     def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
         return reference_decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
-                                         normaliser)
+                                         normaliser, self.loss)
 
 
 class ChunkedObjective(TrainingObjective):
     """The shipped objective with another chunk size or implementation (``native``) of the
     fused decoder pass."""
 
-    def __init__(self, codec, chunk, native=None):
-        super().__init__(codec)
+    def __init__(self, codec, chunk, native=None, loss="l1"):
+        super().__init__(codec, loss)
         self.chunk = chunk
         self.native = native
 
     def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
         return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets, normaliser,
-                               chunk=self.chunk, native=self.native)
+                               chunk=self.chunk, native=self.native, loss=self.loss)
 
 
 def make_step(objective, tset, rec, counter):
@@ -137,20 +145,21 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
         return c
 
     native = native_unavailable_reason() is None
-    steps = {"step": make_step(TrainingObjective(codec()), tset, rec, [0]),
-             "autograd": make_step(AutogradDecoderObjective(codec()), tset, rec, [0])}
+    loss = rec.loss  # the recipe's (cpu: the squared loss)
+    steps = {"step": make_step(TrainingObjective(codec(), loss), tset, rec, [0]),
+             "autograd": make_step(AutogradDecoderObjective(codec(), loss), tset, rec, [0])}
     if native:
-        steps["torch fused pass"] = make_step(ChunkedObjective(codec(), None, False), tset,
-                                              rec, [0])
+        steps["torch fused pass"] = make_step(ChunkedObjective(codec(), None, False, loss),
+                                              tset, rec, [0])
     if sweep:
         if native:
             for chunk in (256, 512, 1024, 2048):
                 steps[f"native chunk {chunk}"] = make_step(
-                    ChunkedObjective(codec(), chunk, True), tset, rec, [0])
+                    ChunkedObjective(codec(), chunk, True, loss), tset, rec, [0])
         for chunk in (1024, 2048, 4096, 8192):
-            steps[f"torch chunk {chunk}"] = make_step(ChunkedObjective(codec(), chunk, False),
-                                                      tset, rec, [0])
-    naive = make_step(NaiveObjective(codec()), tset, rec, [0])
+            steps[f"torch chunk {chunk}"] = make_step(
+                ChunkedObjective(codec(), chunk, False, loss), tset, rec, [0])
+    naive = make_step(NaiveObjective(codec(), loss), tset, rec, [0])
     b, p, l = rec.batch_size, rec.encoder_pairs, rec.loss_pairs
     shape = codec()
     flops = step_flops(shape, b, p, l)
@@ -163,7 +172,8 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
            "loss_pairs": l, "flops_per_step": flops,
            "nominal_flops_per_step": step_flops(shape, b, p, l, nominal=True),
            "roofline": roof.describe(), "roofline_flops": roof_all,
-           "native": native_unavailable_reason() or "loaded",
+           "native": native_unavailable_reason() or "loaded", "native_isa": native_isa(),
+           "loss": loss,
            "train_chunk": NATIVE_TRAIN_CHUNK if native else TRAIN_CHUNK,
            "torch_train_chunk": TRAIN_CHUNK}
     for run in (times, naive_times):
@@ -199,7 +209,8 @@ def main():
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
         print(f"n = {r['samples']}: roofline {fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; "
-              f"{r['flops_per_step'] / 1e9:.2f} GFLOP/step")
+              f"{r['flops_per_step'] / 1e9:.2f} GFLOP/step; loss {r['loss']}; native "
+              f"{r['native_isa'] or r['native']}")
         for name in [k for k in r if k in ("step", "autograd", "torch fused pass")
                      or "chunk " in k]:
             s = r[name]
