@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .errors import UnibtfError
+from .errors import ParameterError, UnibtfError
 
 __all__ = ["run_demo", "DemoResult", "DEFAULT_MATERIAL", "DEMO_LATENT_SIZES"]
 
@@ -61,9 +61,9 @@ def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLi
     from .model.codec import load_default_codecs
 
     if not 1 <= int(texels) <= 4096:
-        raise UnibtfError(f"--texels must be 1 .. 4096, got {texels}")
+        raise ParameterError("texels", f"{ParameterError.NAME} must be 1 .. 4096, got {texels}")
     if eval_pairs is not None and int(eval_pairs) < 1:
-        raise UnibtfError(f"--eval-pairs must be >= 1, got {eval_pairs}")
+        raise ParameterError("eval_pairs", f"{ParameterError.NAME} must be >= 1, got {eval_pairs}")
     t0 = time.perf_counter()
     if codecs is None:
         codecs = load_default_codecs(latent_sizes, log)

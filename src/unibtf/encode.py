@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from .btf import Btf, LogFactors
-from .errors import UnibtfError
+from .errors import ParameterError, UnibtfError
 from .model.codec import load_codec  # re-exported: the one loader of a codec by path or k
 from .preprocess import check_values
 from .sampling import Sampling, stereographic
@@ -187,8 +187,8 @@ def encode_material(codec, btf: Btf, mode: str = "auto", subset_fraction: float 
     t0 = time.perf_counter()
     if mode == "compressed" or (mode == "auto" and fits):
         if factors is None:
-            raise UnibtfError(f"{btf.name or 'the BTF'} has no log-domain factors; "
-                              "use --mode full or subset")
+            raise ParameterError("mode", f"{btf.name or 'the BTF'} has no log-domain factors; "
+                                 f"use {ParameterError.NAME} full or subset")
         lat = encode_log_factors(codec, factors, progress=progress)
         reason = f"log-domain factors with the model's eps ({factors.eps:g})"
         return lat, EncodeReport("compressed", n, n, time.perf_counter() - t0, reason)
@@ -342,10 +342,10 @@ def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_de
                           f"has k = {codec.latent_size}")
     output = Path(output)
     if texel is None:
-        for name, d in (("light", light_deg), ("view", view_deg)):
+        for name, d in (("light_deg", light_deg), ("view_deg", view_deg)):
             if len(d) != 2 or not 0.0 <= float(d[0]) <= 90.0:
-                raise UnibtfError(f"--{name} takes THETA PHI in degrees with 0 <= theta <= 90, "
-                                  f"got {list(d)}")
+                raise ParameterError(name, f"{ParameterError.NAME} takes THETA PHI in degrees "
+                                           f"with 0 <= theta <= 90, got {list(d)}")
         light = directions_from_degrees(*map(float, light_deg))
         view = directions_from_degrees(*map(float, view_deg))
         rgb = decode_latents(codec, lat, light, view)
@@ -353,13 +353,14 @@ def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_de
         return output, (f"a {lat.shape[0]} x {lat.shape[1]} image at light {list(light_deg)}, "
                         f"view {list(view_deg)} (degrees)")
     if len(texel) != 2:
-        raise UnibtfError(f"--texel takes Y X, got {list(texel)}")
+        raise ParameterError("texel", f"{ParameterError.NAME} takes Y X, got {list(texel)}")
     y, x = int(texel[0]), int(texel[1])
     if not (0 <= y < lat.shape[0] and 0 <= x < lat.shape[1]):
         raise UnibtfError(f"texel ({y}, {x}) outside the {lat.shape[0]} x {lat.shape[1]} maps")
     spec = sampling or meta.get("sampling")
     if not spec:
-        raise UnibtfError(f"{latents_path} records no sampling; pass --sampling")
+        raise ParameterError("sampling", f"{latents_path} records no sampling; pass "
+                                         f"{ParameterError.NAME}")
     s = _sampling_from(spec)
     abrdf = decode_abrdf(codec, lat[y, x], s)  # [n, 3]
     if output.suffix.lower() == ".npy":

@@ -10,6 +10,8 @@ one line instead of a traceback.
 from __future__ import annotations
 
 import os
+import re
+from typing import Callable
 
 __all__ = ["UnibtfError", "BtfFormatError", "SamplingError", "ParameterError",
            "check_known_keys"]
@@ -28,19 +30,34 @@ class ParameterError(UnibtfError):
     name the parameter its own way (the CLI: by its flag).
 
     ``message`` holds `NAME` where the parameter's name goes: ``str(e)`` names it as the
-    library spells it (``parameter``), ``e.naming("--lr")`` as the caller does.
+    library spells it (``parameter``), ``e.naming("--lr")`` as the caller does. A message
+    that names further parameters writes ``ParameterError.name_of("other")`` for each;
+    ``e.naming(flag, other=flag_of)`` names those through the callable ``flag_of``
+    (`parameters` lists them all, the main one first). ``spelled`` is how ``str(e)``
+    writes the main one when not by its bare name (``spelled="replace=True"``).
     """
 
     NAME = "{param}"
+    _OTHER = re.compile(r"\{param:(\w+)\}")
 
-    def __init__(self, parameter: str, message: str):
+    def __init__(self, parameter: str, message: str, spelled: str | None = None):
         self.parameter = parameter
         self.message = message
-        super().__init__(self.naming(parameter))
+        self.parameters = (parameter, *(m for m in self._OTHER.findall(message)
+                                        if m != parameter))
+        super().__init__(self.naming(spelled or parameter))
 
-    def naming(self, name: str) -> str:
-        """The message with the parameter called ``name``."""
-        return self.message.replace(self.NAME, name)
+    @staticmethod
+    def name_of(parameter: str) -> str:
+        """The placeholder of a further parameter ``parameter`` in a message."""
+        return "{param:%s}" % parameter
+
+    def naming(self, name: str, other: Callable[[str], str] | None = None) -> str:
+        """The message with the parameter called ``name`` (and each further parameter
+        ``p`` called ``other(p)``; by default as the library spells it)."""
+        text = self._OTHER.sub(lambda m: other(m.group(1)) if other else m.group(1),
+                               self.message)
+        return text.replace(self.NAME, name)
 
 
 class BtfFormatError(UnibtfError, ValueError):

@@ -22,7 +22,7 @@ import os
 from pathlib import Path
 from typing import Callable, Iterable
 
-from .errors import UnibtfError
+from .errors import ParameterError, UnibtfError
 
 __all__ = ["check_outputs", "check_replaceable_folder"]
 
@@ -71,12 +71,13 @@ def check_outputs(outputs: Iterable[PathLike | None], inputs: Iterable[PathLike 
 
 def check_replaceable_folder(path: PathLike, foreign_reason: Callable[[Path], str | None],
                              replace: bool, what: str = "material package",
-                             how: str = "pass --force") -> None:
+                             parameter: str = "replace") -> None:
     """Raise `UnibtfError` unless the folder output ``path`` may be written (rule 2).
 
     ``foreign_reason(path)`` returns None for a folder of ours, else why it is not;
-    ``replace`` is the user's consent to replace one of ours (``how`` says how to give
-    it). Missing paths and empty folders pass.
+    ``replace`` is the user's consent to replace one of ours, given to the caller as its
+    ``parameter`` (the `ParameterError` without it names that; the CLI names its flag).
+    Missing paths and empty folders pass.
     """
     path = Path(path)
     if not os.path.lexists(path):
@@ -93,4 +94,6 @@ def check_replaceable_folder(path: PathLike, foreign_reason: Callable[[Path], st
         raise UnibtfError(f"{path}: exists and is not a {what} written by unibtf ({why}); it "
                           "is never replaced: choose another output or remove it yourself")
     if not replace:
-        raise UnibtfError(f"{path}: a {what} exists there; {how} to replace it")
+        raise ParameterError(parameter, f"{path}: a {what} exists there; pass "
+                                        f"{ParameterError.NAME} to replace it",
+                             spelled=f"{parameter}=True")

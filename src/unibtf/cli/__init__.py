@@ -5,6 +5,11 @@ module discovers them, builds the argparse tree and turns deliberate errors
 (`UnibtfError`) and the operating system's (missing files, read-only file systems, a
 parent that is a file, an output that is a folder: any `OSError`) into one-line
 messages, ``unibtf CMD: error: PATH: what``, instead of tracebacks.
+
+The library names its own parameters in its errors (`ParameterError`); here each is
+re-worded with the command's flag for it (`parameter_flag`): the flag of the field of
+the same name, or the one a command maps it to in its ``parameter_flags`` class
+attribute (library parameter -> flag, for a field named otherwise).
 """
 
 from __future__ import annotations
@@ -15,10 +20,10 @@ import importlib
 import pkgutil
 import sys
 
-from ..errors import UnibtfError
-from .command import COMMANDS, add_to_parser, description
+from ..errors import ParameterError, UnibtfError
+from .command import COMMANDS, add_to_parser, description, flag
 
-__all__ = ["main", "build_parser", "os_error_line"]
+__all__ = ["main", "build_parser", "os_error_line", "parameter_flag"]
 
 _NOT_COMMANDS = {"command", "__main__"}
 
@@ -69,6 +74,21 @@ def os_error_line(e: OSError) -> str:
     return f"{path}: {what}"
 
 
+def parameter_flag(cls, parameter: str) -> str:
+    """How the command ``cls`` spells the library parameter ``parameter``: its
+    ``parameter_flags`` entry, the flag (or, when positional, the metavar) of the field
+    of that name, or else the library's name itself."""
+    mapped = getattr(cls, "parameter_flags", {}).get(parameter)
+    if mapped:
+        return mapped
+    for f in dataclasses.fields(cls):
+        if f.name == parameter:
+            if f.metadata.get("positional"):
+                return f.metadata.get("metavar") or f.name
+            return flag(f.name)
+    return parameter
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     ns = parser.parse_args(argv)
@@ -79,6 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     kwargs = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)}
     try:
         result = cls(**kwargs).main()
+    except ParameterError as e:  # the library names its parameter; the flag replaces it
+        line = e.naming(parameter_flag(cls, e.parameter), lambda p: parameter_flag(cls, p))
+        print(f"unibtf {cls.command_name}: error: {line}", file=sys.stderr)
+        return 2
     except UnibtfError as e:
         print(f"unibtf {cls.command_name}: error: {e}", file=sys.stderr)
         return 2

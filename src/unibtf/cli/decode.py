@@ -24,6 +24,9 @@ class Decode:
               unibtf decode fabric12.exr --texel 3 5 -o abrdf.csv
     """
 
+    parameter_flags = {"light_deg": "--light", "view_deg": "--view"}
+    """decode_file's parameters named otherwise here (its errors name them)."""
+
     latents: Path = arg(help="latent-map file (.exr, .npy, .safetensors) or a material "
                              "package folder", positional=True)
     output: Path = arg(help="image or ABRDF file to write", short="-o")

@@ -22,6 +22,9 @@ class Evaluate:
     Example: unibtf evaluate --db data/db -o eval_out
     """
 
+    parameter_flags = {"refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
+    """run_evaluation_command's parameters named otherwise here (its errors name them)."""
+
     btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",
                            positional=True)
     db: Path | None = arg(None, help="database folder: evaluate its validation split")

@@ -28,6 +28,9 @@ class Export:
     Example: unibtf export fabric12_latents.exr --model runs/cpu/model.safetensors -o pkg/
     """
 
+    parameter_flags = {"replace": "--force"}
+    """export_material_from's parameters named otherwise here (its errors name them)."""
+
     material: Path = arg(help="latent-map file (.npy/.exr/.safetensors) or BTF file/folder",
                          positional=True)
     output: Path = arg(help="package folder to write: new, empty, or (with --force) a package "

@@ -20,6 +20,9 @@ class Render:
     Example: unibtf render out/fabric12_bc7/ --shape cylinder -o bc7.png
     """
 
+    parameter_flags = {"reference_only": "--reference"}
+    """render_material_files' parameters named otherwise here (its errors name them)."""
+
     input: str = arg(help="latent maps (.exr/.npy/.safetensors), a material package folder, a "
                           "BTF file or folder, or synth:CLASS:INDEX[:TEXELS]", positional=True, metavar="LATENTS_OR_BTF")
     output: Path = arg(Path("render.png"), help="output .png / .exr (.gif with --animate)",

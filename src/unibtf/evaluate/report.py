@@ -38,7 +38,7 @@ from ..baselines.custom_network import CustomNetworkConfig
 from ..baselines.pca import BUDGETS
 from ..btf import Btf
 from ..encode import decode_at_pairs
-from ..errors import UnibtfError
+from ..errors import ParameterError, UnibtfError
 from ..latent_io import write_latents
 from ..sampling import directions_from_degrees, stereographic
 from .figures import write_comparison_sheet, write_fig7
@@ -370,27 +370,30 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
     limits = {"threads": (threads, 1, 1024), "synth_texels": (synth_texels, 1, 4096),
               "custom_steps": (custom_steps, 0, 10 ** 7), "eval_pairs": (eval_pairs, 1, None),
               "max_texels": (max_texels, 1, None), "fig7_texels": (fig7_texels, 1, None),
-              "refine": (refine_steps, 0, 10 ** 5)}
+              "refine_steps": (refine_steps, 0, 10 ** 5)}
     for name, (value, lo, hi) in limits.items():
         if value is not None and not (lo <= int(value) and (hi is None or int(value) <= hi)):
             bound = f"{lo} .. {hi}" if hi is not None else f">= {lo}"
-            raise UnibtfError(f"--{name.replace('_', '-')} must be {bound}, got {value}")
+            raise ParameterError(name, f"{ParameterError.NAME} must be {bound}, got {value}")
     bad_k = [k for k in latent_sizes if int(k) < 1]
     if bad_k:
-        raise UnibtfError(f"--latent-sizes must be positive, got {bad_k}")
+        raise ParameterError("latent_sizes", f"{ParameterError.NAME} must be positive, got {bad_k}")
     if threads:
         torch.set_num_threads(int(threads))
     sources = sum(bool(x) for x in (list(btfs), db, synth))
     if sources != 1:
-        raise UnibtfError("name the materials one way: BTF files, --db DIR (its validation "
-                          "split) or --synth (the 7 held-out procedural materials)")
+        raise ParameterError("db", f"name the materials one way: BTF files, {ParameterError.NAME} "
+                             "DIR (its validation split) or "
+                             f"{ParameterError.name_of('synth')} (the 7 held-out procedural "
+                             "materials)")
     if models:
         codecs = [UniversalCodec.load(m) for m in models]
     else:
         codecs = load_default_codecs(latent_sizes, log)
     if not codecs:
-        raise UnibtfError("no universal codec to evaluate: the shipped weights of k = "
-                          + ", ".join(map(str, latent_sizes)) + " are missing; pass --model FILE")
+        raise ParameterError("models", "no universal codec to evaluate: the shipped weights of "
+                             f"k = {', '.join(map(str, latent_sizes))} are missing; pass "
+                             f"{ParameterError.NAME} FILE")
     if btfs:
         materials = list(btfs)
     elif db:

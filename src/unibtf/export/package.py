@@ -130,8 +130,7 @@ def package_foreign_reason(path: str | os.PathLike) -> str | None:
 def check_package_target(out_dir: str | os.PathLike, replace: bool = False) -> None:
     """Raise `UnibtfError` unless ``out_dir`` is missing, an empty folder, or (with
     ``replace``) a package of ours: nothing else is ever replaced."""
-    check_replaceable_folder(out_dir, package_foreign_reason, replace, "material package",
-                             "pass --force (replace=True)")
+    check_replaceable_folder(out_dir, package_foreign_reason, replace, "material package")
 
 
 def export_material(codec, latents, out_dir, reference_btf=None, name: str | None = None,

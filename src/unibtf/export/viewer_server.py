@@ -22,7 +22,7 @@ import threading
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
-from ..errors import UnibtfError
+from ..errors import ParameterError, UnibtfError
 
 __all__ = ["viewer_static_dir", "start_viewer_server", "ViewerServer"]
 
@@ -123,8 +123,8 @@ def start_viewer_server(package_dir: str | os.PathLike, port: int = 0) -> Viewer
     try:
         httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
     except OSError as e:
-        raise UnibtfError(f"cannot listen on 127.0.0.1:{port} ({e.strerror}); pick another "
-                          "--port") from None
+        raise ParameterError("port", f"cannot listen on 127.0.0.1:{port} ({e.strerror}); pick "
+                                     f"another {ParameterError.NAME}") from None
     thread = threading.Thread(target=httpd.serve_forever, name="unibtf-view", daemon=True)
     thread.start()
     return ViewerServer(httpd, thread)

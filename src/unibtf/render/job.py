@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UnibtfError
+from ..errors import ParameterError, UnibtfError
 from .scene import CameraSpec, LightSpec, SceneSpec
 
 __all__ = ["default_scene", "render_material_files", "RenderOutputs", "relative_rmse"]
@@ -92,11 +92,11 @@ def _renderer(engine: str, codec, latents, mip: bool, spp: int, seed: int):
         try:
             from . import mitsuba as mitsuba_engine
         except ImportError as e:
-            raise UnibtfError(f"--engine mitsuba: the Mitsuba renderer is not installed ({e})") \
-                from None
+            raise ParameterError("engine", f"{ParameterError.NAME} mitsuba: the Mitsuba renderer "
+                                           f"is not installed ({e})") from None
         ok, reason = mitsuba_engine.available()
         if not ok:
-            raise UnibtfError(f"--engine mitsuba is unavailable: {reason}")
+            raise ParameterError("engine", f"{ParameterError.NAME} mitsuba is unavailable: {reason}")
         return lambda sc: mitsuba_engine.render_scene(codec, latents, sc, spp=spp, seed=seed,
                                                       max_depth=2)
     raise UnibtfError(f"engine must be 'builtin' or 'mitsuba', got {engine!r}")
@@ -122,8 +122,9 @@ def render_material_files(out: str | Path, scene: SceneSpec, codec=None, latents
         check_latent_values(np.asarray(latents))
     exposure = None if exposure_stops is None else 2.0 ** exposure_stops
     if compare and reference_only:
-        raise UnibtfError("--compare (neural | measured) and --reference (measured only) "
-                          "exclude each other; choose one")
+        raise ParameterError("compare", f"{ParameterError.NAME} (neural | measured) and "
+                             f"{ParameterError.name_of('reference_only')} (measured only) "
+                             "exclude each other; choose one")
     if (compare or reference_only) and btf is None:
         raise UnibtfError("a reference render needs a BTF input (not a latent-map file)")
     if reference_only:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import UnibtfError
+from ..errors import ParameterError, UnibtfError
 from .scene import SceneSpec
 from .texture import build_pyramid, lookup_bilinear, lookup_trilinear, mip_level
 
@@ -120,8 +120,8 @@ def _neighbour_rays(origins, dirs, axis):
 def intersect_scene(scene: SceneSpec) -> SurfaceHits:
     """Intersect the camera rays of ``scene`` with its shape (plane or cylinder)."""
     if scene.shape not in _DPDU:
-        raise UnibtfError(f"the builtin renderer draws 'plane' and 'cylinder'; shape "
-                          f"{scene.shape!r} needs --engine mitsuba")
+        raise ParameterError("engine", f"the builtin renderer draws 'plane' and 'cylinder'; "
+                             f"shape {scene.shape!r} needs {ParameterError.NAME} mitsuba")
     origins, dirs = scene.camera_rays()  # (H, W, 3) each
     hit_fn = _intersect_plane if scene.shape == "plane" else _intersect_cylinder
     t = hit_fn(origins, dirs)  # (H, W)
