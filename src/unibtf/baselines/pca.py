@@ -55,10 +55,6 @@ class PcaModel:
         """Coefficients ``(N, q)`` -> ``(N, D)``."""
         return self.mean + np.asarray(coeffs, dtype=np.float64) @ self.basis
 
-    def storage_floats(self, texels: int) -> int:
-        """Floats stored for ``texels`` texels: coefficients + basis + mean."""
-        return texels * self.components + self.basis.size + self.mean.size
-
 
 def fit_pca(y: np.ndarray, components: int, gram_dtype=None) -> PcaModel:
     """PCA of ``y`` ``(T, D)`` keeping ``components`` directions (fewer if rank allows).
