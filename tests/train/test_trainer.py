@@ -16,7 +16,7 @@ import torch
 from unibtf.cli import main as cli_main
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig, UniversalCodec
-from unibtf.train import load_checkpoint, train
+from unibtf.train import Trainer, load_checkpoint, train
 
 SMALL = CodecConfig(latent_size=8, angular_width=16, angular_hidden=32, angular_layers=2,
                     encoder_hidden=32, decoder_hidden=24, decoder_layers=2)
@@ -64,7 +64,37 @@ def test_run_dir_holds_model_checkpoint_and_record(tiny_database, tmp_path):
     loaded = UniversalCodec.load(run / "model.safetensors")
     for k, v in codec.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v)
-    assert load_checkpoint(run / "checkpoint.pt")["step"] == 12
+    ck = load_checkpoint(run / "checkpoint.pt")
+    assert ck["step"] == 12 and set(ck) == CHECKPOINT_KEYS  # the format resumes rely on
+
+
+CHECKPOINT_KEYS = {
+    "format", "version", "rng", "model", "optimizer", "scheduler", "step", "epoch",
+    "batch_in_epoch", "steps_per_epoch", "train_seconds", "history", "loss_ema",
+    "horizon_fixed", "planned_steps", "recipe", "recipe_name", "config", "model_name",
+    "preprocessing", "seed", "database", "parent", "selection"}
+"""The keys of checkpoint.pt; a run resumes from any checkpoint with them (also one
+written by an older unibtf), so they change only with CHECKPOINT_VERSION."""
+
+
+def test_the_trainer_object_steps_saves_and_resumes_like_train(tiny_database, tmp_path):
+    """Trainer's phases by hand (setup, 4 steps, save), then a resumed Trainer.run to 10
+    steps: the weights of train(steps=10) in one go."""
+    kw = dict(recipe="cpu", model=SMALL, progress=False, seed=2, schedule="constant", **FAST)
+    whole = train(tiny_database, tmp_path / "a", steps=10, **kw)
+    t = Trainer(tiny_database, tmp_path / "b", steps=10, **kw)
+    t.setup()
+    losses = [t.step() for _ in range(4)]
+    assert t.global_step == 4 and all(0 < v < 10 for v in losses), losses
+    assert t.loss_ema != losses[-1] and t.first_loss == losses[0]
+    assert t.save() == tmp_path / "b" / "checkpoint.pt"
+    t.writer.close()
+    ck = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    assert ck["step"] == 4 and ck["planned_steps"] == 10 and set(ck) == CHECKPOINT_KEYS
+    resumed = Trainer(tiny_database, tmp_path / "b", steps=10, resume=True, **kw).run()
+    a, b = _params(whole), _params(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a), "resume diverged"
+    assert resumed.training_record["final_train_loss"] == whole.training_record["final_train_loss"]
 
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])
@@ -110,6 +140,8 @@ def test_recorded_paths_and_commands(tmp_path, monkeypatch):
     assert recorded_path("data/db") == "data/db" and recorded_path("<in-memory>") == "<in-memory>"
     assert recorded_command(["/x/.venv/bin/python", "-m", "unibtf.cli", "train", "/d"]) == \
         "python -m unibtf.cli train /d"
+    assert recorded_command(["/x/site-packages/unibtf/cli/__main__.py", "train", "db"],
+                            "unibtf.cli") == "python -m unibtf.cli train db"
     assert recorded_command([]) == ""
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .command import arg, command, flag
+from .command import arg, command
 
 
 @command("make-database")
@@ -163,15 +163,11 @@ class MakeDatabase:
         return 0
 
     def _from_files(self) -> int:
-        from ..errors import ParameterError, UnibtfError
         from ..train.file_database import build_file_database
 
-        try:
-            entries = build_file_database(self.out_dir, self.from_paths, labels=self.labels,
-                                          validation=self.validation or None, copy=self.copy,
-                                          max_texels=self.max_texels, progress=self.progress)
-        except ParameterError as e:  # the library names its parameter; we name the flag
-            raise UnibtfError(e.naming(flag(e.parameter))) from None
+        entries = build_file_database(self.out_dir, self.from_paths, labels=self.labels,
+                                      validation=self.validation or None, copy=self.copy,
+                                      max_texels=self.max_texels, progress=self.progress)
         for e in entries:
             how = "copied" if not e["referenced"] else f"referenced, {e['max_texels']} texels"
             print(f"{e['name']}: class {e['class']}, {e['split']}, {e['height']} x "

@@ -186,7 +186,7 @@ class Train:
     def main(self) -> int:
         import torch
 
-        from ..errors import ParameterError, UnibtfError
+        from ..errors import UnibtfError
         from ..output_paths import check_outputs
         from ..train import train
 
@@ -197,16 +197,13 @@ class Train:
             if not 1 <= self.threads <= 1024:
                 raise UnibtfError(f"--threads must be 1 .. 1024, got {self.threads}")
             torch.set_num_threads(self.threads)
-        overrides = self.recipe_overrides()
-        try:
-            codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
-                          latent_size=self.latent_size, minutes=self.minutes,
-                          epochs=self.epochs, steps=self.steps, resume=self.resume,
-                          device=self.device, seed=self.seed, progress=self.progress,
-                          out=self.out, init=self.init, sources=self.sources,
-                          classes=self.classes, samplings=self.samplings, **overrides)
-        except ParameterError as e:  # the library names its parameter; we name the flag
-            raise UnibtfError(e.naming(flag_of_parameter(e.parameter))) from None
+        # a ParameterError (e.g. lr, resume) is worded with our flag by unibtf.cli.main
+        codec = train(self.database, self.run_dir, recipe=self.recipe, model=self.model,
+                      latent_size=self.latent_size, minutes=self.minutes, epochs=self.epochs,
+                      steps=self.steps, resume=self.resume, device=self.device, seed=self.seed,
+                      progress=self.progress, out=self.out, init=self.init,
+                      sources=self.sources, classes=self.classes, samplings=self.samplings,
+                      **self.recipe_overrides())
         import os
 
         if int(os.environ.get("RANK", "0")) == 0:
@@ -226,14 +223,6 @@ RECIPE_FLAGS: dict[str, str] = {
     f.name: flag(f.name) for f in dataclasses.fields(TrainRecipe)
     if f.name not in _SET_BY_RUN_FLAGS}
 """Recipe field -> its flag (``--epochs`` aside: the run's own flag sets the epochs)."""
-
-
-def flag_of_parameter(name: str) -> str:
-    """The flag of `unibtf.train.train`'s parameter or recipe field ``name`` (the name
-    itself when no flag sets it)."""
-    if name in _SET_BY_RUN_FLAGS or name in {f.name for f in dataclasses.fields(Train)}:
-        return flag(name)
-    return name
 
 
 def _parse_mix(items: list[str]) -> tuple[tuple[str, float], ...]:

@@ -297,16 +297,8 @@ class Trainer:
         reaches the weights. Fixes the cosine horizon of a time-budgeted run after
         `PROBE_STEPS` timed steps, and writes the step's scalars."""
         t0 = time.monotonic()
-        tset, ctx, spe = self.tset, self.ctx, self.steps_per_epoch
-        epoch, index = divmod(self.global_step, spe)
-        full = tset.batch(self.global_step, epoch, index)
-        group, local = tset.batch_values(self.global_step, full)  # streaming: the batch's rows
-        batch = local.share(ctx.rank, ctx.world_size)
-        inputs = step_inputs(group, batch, self.dev)
-        l_pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
-        normaliser = len(full) * l_pairs * 3 / ctx.world_size
-        loss = self.wrapped(*inputs, normaliser)
-        if ctx.any(not bool(torch.isfinite(loss.detach())), self.dev):
+        loss, global_size, local_size = self._batch_loss()
+        if self.ctx.any(not bool(torch.isfinite(loss.detach())), self.dev):
             # never train on (and save) NaN weights: stop, keeping the last checkpoint
             raise ParameterError("lr", (
                 f"step {self.global_step + 1}: the training loss is {float(loss.detach())} "
@@ -320,14 +312,33 @@ class Trainer:
         self.optimizer.step()
         self.scheduler.step()
         self.global_step += 1
+        loss_value = float(loss.detach()) * (global_size / max(1, local_size)) / \
+            self.ctx.world_size if local_size else 0.0
+        self._account(loss_value, global_size / max(time.monotonic() - t0, 1e-9))
+        return loss_value
+
+    def _batch_loss(self) -> tuple[torch.Tensor, int, int]:
+        """The loss of this rank's share of the step's global batch, normalised by the
+        global element count (so that DDP's average is the whole batch's gradient);
+        with the global and the local batch size."""
+        tset, ctx = self.tset, self.ctx
+        epoch, index = divmod(self.global_step, self.steps_per_epoch)
+        full = tset.batch(self.global_step, epoch, index)
+        group, local = tset.batch_values(self.global_step, full)  # streaming: the batch's rows
+        batch = local.share(ctx.rank, ctx.world_size)
+        inputs = step_inputs(group, batch, self.dev)
+        l_pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
+        normaliser = len(full) * l_pairs * 3 / ctx.world_size
+        return self.wrapped(*inputs, normaliser), len(full), len(batch)
+
+    def _account(self, loss_value: float, rate: float) -> None:
+        """After a step: the loss average, the first loss, the pace (ABRDFs/s), the
+        training time, the budgeted horizon once probed, and the step's scalars."""
         step = self.global_step
-        loss_value = float(loss.detach()) * (len(full) / max(1, len(batch))) / ctx.world_size \
-            if len(batch) else 0.0
         self.loss_ema = loss_value if self.loss_ema is None else \
             0.98 * self.loss_ema + 0.02 * loss_value
         if step == 1:
             self.first_loss = loss_value
-        rate = len(full) / max(time.monotonic() - t0, 1e-9)
         self._rate_ema = rate if self._rate_ema is None else 0.95 * self._rate_ema + 0.05 * rate
         self.train_seconds = self._seconds_at_loop + (time.monotonic() - self._t_loop)
         if self.horizon_pending and step == min(PROBE_STEPS, self.max_steps):
@@ -338,7 +349,6 @@ class Trainer:
             self.writer.add_scalar("train/loss", loss_value, step)
             self.writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], step)
             self.writer.add_scalar("train/abrdfs_per_s", rate, step)
-        return loss_value
 
     def _fix_horizon(self) -> None:
         """The cosine schedule's last step for a time budget: the steps the remaining
@@ -487,7 +497,7 @@ class Trainer:
             "validation_history": self.history,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "hardware": _hardware(self.dev, self.ctx.world_size),
-            "command": recorded_command(sys.argv),
+            "command": recorded_command(sys.argv, _main_package()),
         }
 
     def _report(self, mean: dict[str, float]) -> None:
@@ -519,12 +529,22 @@ def recorded_path(path: str | os.PathLike) -> str:
         return p.name or text
 
 
-def recorded_command(argv: list[str]) -> str:
+def recorded_command(argv: list[str], module: str | None = None) -> str:
     """The command line as a training record keeps it: the program (``argv[0]``) by its
-    name, the arguments as given."""
+    name, or ``python -m MODULE`` for a package run with ``-m`` (``argv[0]`` is then its
+    ``__main__.py``; ``module`` names the package), the arguments as given."""
     if not argv:
         return ""
-    return " ".join([os.path.basename(argv[0]) or argv[0], *argv[1:]])
+    program = os.path.basename(argv[0]) or argv[0]
+    if program == "__main__.py" and module:
+        program = f"python -m {module}"
+    return " ".join([program, *argv[1:]])
+
+
+def _main_package() -> str | None:
+    """The package this process runs as ``python -m PACKAGE`` (None otherwise)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    return getattr(spec, "parent", None) or None
 
 
 def _mean_metrics(per_material: dict) -> dict[str, float]:
