@@ -130,16 +130,13 @@ def test_the_record_keeps_paths_without_this_machine(tiny_database, tmp_path, mo
     assert saved["database"] == rec["database"] and saved["command"] == rec["command"]
 
 
-def test_recorded_paths_and_commands(tmp_path, monkeypatch):
-    from unibtf.train.trainer import recorded_command, recorded_path
+def test_recorded_commands_name_programs_and_packages(tmp_path, monkeypatch):
+    from unibtf.train.trainer import recorded_command
 
     monkeypatch.chdir(tmp_path)
-    assert recorded_path(tmp_path / "data" / "db") == "data/db"
-    assert recorded_path(tmp_path) == "."
-    assert recorded_path("/srv/elsewhere/big_db") == "big_db"
-    assert recorded_path("data/db") == "data/db" and recorded_path("<in-memory>") == "<in-memory>"
-    assert recorded_command(["/x/.venv/bin/python", "-m", "unibtf.cli", "train", "/d"]) == \
-        "python -m unibtf.cli train /d"
+    assert recorded_command([str(tmp_path / ".venv" / "bin" / "unibtf"), "train",
+                             str(tmp_path / "data" / "db"), "--steps", "3"]) == \
+        "unibtf train data/db --steps 3"
     assert recorded_command(["/x/site-packages/unibtf/cli/__main__.py", "train", "db"],
                             "unibtf.cli") == "python -m unibtf.cli train db"
     assert recorded_command([]) == ""

@@ -31,6 +31,7 @@ from ..errors import ParameterError, UnibtfError
 from ..model.codec import CodecConfig, UniversalCodec, load_codec
 from ..model.presets import model_preset
 from ..preprocess import LogStandardize
+from ..record_paths import portable_command, portable_path
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, restore_rng_states, save_checkpoint
 from .data import TrainingSet
 from .distributed import DistributedContext
@@ -472,15 +473,16 @@ class Trainer:
     def training_record(self, final: dict[str, dict[str, float]]) -> dict:
         """The record saved with the model: recipe, model, data, the run's counts and
         losses, the validation history and the final per-material validation ``final``,
-        when and where it ran, and the command (paths as `recorded_path` writes them)."""
+        when and where it ran, and the command (paths as `unibtf.record_paths` writes
+        them: relative to the working directory, else by name)."""
         mean = _mean_metrics(final)
         step, spe = self.global_step, self.steps_per_epoch
         stream = self.tset.stream_stats()
         if stream is not None and stream.get("cache"):
-            stream = {**stream, "cache": recorded_path(stream["cache"])}
+            stream = {**stream, "cache": portable_path(stream["cache"])}
         return {
             "recipe": self.recipe_name, "recipe_fields": self.recipe.to_dict(),
-            "model": self.model_name, "database": recorded_path(self.database_label),
+            "model": self.model_name, "database": portable_path(self.database_label),
             "seed": self.seed, "steps": step, "epochs": step / spe, "steps_per_epoch": spe,
             "train_seconds": round(self.train_seconds, 1),
             "stopped_by_time_budget": self.stopped_by_time,
@@ -515,30 +517,15 @@ class Trainer:
             print(msg, file=sys.stderr)
 
 
-def recorded_path(path: str | os.PathLike) -> str:
-    """A path as a training record keeps it: relative to the working directory when it
-    lies inside it, else its last part (the folder's or file's name); a label that is
-    not an absolute path (``<in-memory>``, a relative path) is kept as it is."""
-    text = os.fspath(path)
-    if not os.path.isabs(text):
-        return text
-    p = Path(os.path.normpath(text))
-    try:
-        return p.relative_to(Path.cwd().resolve()).as_posix() or "."
-    except ValueError:
-        return p.name or text
-
-
 def recorded_command(argv: list[str], module: str | None = None) -> str:
-    """The command line as a training record keeps it: the program (``argv[0]``) by its
-    name, or ``python -m MODULE`` for a package run with ``-m`` (``argv[0]`` is then its
-    ``__main__.py``; ``module`` names the package), the arguments as given."""
-    if not argv:
-        return ""
-    program = os.path.basename(argv[0]) or argv[0]
-    if program == "__main__.py" and module:
-        program = f"python -m {module}"
-    return " ".join([program, *argv[1:]])
+    """The command line as a training record keeps it (`portable_command`: the program by
+    its name, path arguments without this machine's folders); a package run with
+    ``python -m`` (``argv[0]`` is its ``__main__.py``; ``module`` names the package) as
+    ``python -m MODULE``."""
+    words = list(argv)
+    if words and os.path.basename(words[0]) == "__main__.py" and module:
+        words[:1] = ["python", "-m", module]
+    return portable_command(words)
 
 
 def _main_package() -> str | None:
