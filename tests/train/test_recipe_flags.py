@@ -189,3 +189,15 @@ def test_other_commands_keep_their_flags():
         assert helps["count"] == "how many (default: 3)" and helps["flag_on"] == "a switch"
     finally:
         command_module.COMMANDS.pop("_probe_only")
+
+
+def test_building_the_flags_imports_no_torch():
+    """The recipe flags read unibtf.train.recipes; unibtf.train loads its other names on
+    first use, so `unibtf --help` stays as quick as before."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from unibtf.cli import build_parser; build_parser(); "
+            "import unibtf.train as t; assert 'torch' not in sys.modules, 'torch loaded'; "
+            "t.Trainer; assert 'torch' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
