@@ -19,7 +19,14 @@ class Evaluate:
     Materials: BTF files, or --db DIR (its validation split), or --synth (the 7 held-out
     procedural materials generated on the fly).
 
+    --rate-distortion measures instead error against bits per texel (rate_distortion.csv
+    and .png): the universal model at each k in every latent storage format (float32,
+    float16, uint8, uint4, bc7) beside per-material PCA (float16 and 8-bit coefficients)
+    and DFMF files of our UBO2014 writer; it honours --model / --latent-sizes,
+    --eval-pairs (default 128), --max-texels (default 1024) and --threads.
+
     Example: unibtf evaluate --db data/db -o eval_out
+    Example: unibtf evaluate --db data/db --rate-distortion --threads 1 -o rd_out
     """
 
     parameter_flags = {"refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
@@ -48,12 +55,16 @@ class Evaluate:
                       metavar="STEPS")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
     progress: bool = arg(False, help="show per-training progress bars")
+    rate_distortion: bool = arg(False, help="measure error against bits per texel of every "
+                                            "latent format, PCA and DFMF instead of Table 1")
 
     def main(self) -> int:
         from ..evaluate.report import run_evaluation_command
         from ..output_paths import check_outputs
 
         check_outputs([self.output], [*self.btfs, self.db, *self.model])
+        if self.rate_distortion:
+            return self._rate_distortion()
         result = run_evaluation_command(
             btfs=self.btfs, db=self.db, synth=self.synth, synth_texels=self.synth_texels,
             models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,
@@ -64,5 +75,18 @@ class Evaluate:
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():
+            print(f"  {key}: {path}")
+        return 0
+
+    def _rate_distortion(self) -> int:
+        from ..evaluate.rate_distortion import run_rate_distortion_command, summary_table
+
+        result = run_rate_distortion_command(
+            btfs=self.btfs, db=self.db, synth=self.synth, synth_texels=self.synth_texels,
+            models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,
+            eval_pairs=self.eval_pairs, max_texels=self.max_texels, threads=self.threads)
+        print(summary_table(result["means"]))
+        print(f"rate-distortion in {result['seconds']:.0f} s")
+        for key, path in result["paths"].items():
             print(f"  {key}: {path}")
         return 0
