@@ -55,9 +55,10 @@ def _conflict(out: PathLike, inp: PathLike) -> str | None:
 
 
 def check_outputs(outputs: Iterable[PathLike | None], inputs: Iterable[PathLike | None],
-                  flag: str = "-o") -> None:
+                  flag: str | None = None) -> None:
     """Raise `UnibtfError` when an output is, contains or lies inside an input (rule 1
-    of the module docstring). ``flag`` names the option in the message."""
+    of the module docstring). ``flag``: how the caller names the output in the message
+    (a CLI: its option, e.g. ``DST``); default "output"."""
     ins = [i for i in inputs if i is not None and str(i) != "" and os.path.lexists(os.fspath(i))]
     for out in outputs:
         if out is None or str(out) == "":
@@ -66,7 +67,7 @@ def check_outputs(outputs: Iterable[PathLike | None], inputs: Iterable[PathLike 
             why = _conflict(out, inp)
             if why:
                 raise UnibtfError(f"{out}: the output {why}; writing it would destroy what is "
-                                  f"read; choose another {flag}")
+                                  f"read; choose another {flag or 'output'}")
 
 
 def check_replaceable_folder(path: PathLike, foreign_reason: Callable[[Path], str | None],
