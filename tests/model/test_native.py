@@ -191,3 +191,33 @@ def test_a_forced_variant_the_cpu_lacks_is_refused(kernels, tmp_path):
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                        env=env, timeout=120)
     assert r.returncode == 0 and "generic variant (4-lane" in r.stdout, r.stderr
+
+
+@pytest.mark.slow
+def test_the_build_goes_to_the_cache_dir_and_is_reused(tmp_path, native_kernels,
+                                                       monkeypatch):
+    """A fresh cache builds the operators there (as `make install` does, through
+    `describe()`), past the lock file a killed build left; a second process loads that
+    build without compiling again."""
+    script = ("from unibtf.model.native import build_directory, describe\n"
+              "print(describe())\n"
+              "print(build_directory())\n")
+    env = {**os.environ, "UNIBTF_CACHE_DIR": str(tmp_path)}
+    env.pop(native_module.ISA_ENV, None)
+    monkeypatch.setenv("UNIBTF_CACHE_DIR", str(tmp_path))
+    stale = native_module.build_directory() / "lock"  # cpp_extension's, from a killed build
+    stale.parent.mkdir(parents=True)
+    stale.touch()
+    runs = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           env=env, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+        runs.append(r.stdout.splitlines())
+        lib = next(tmp_path.rglob("unibtf_native.so"))
+        runs[-1].append(lib.stat().st_mtime_ns)
+    (first, where, built), (again, where2, reused) = runs
+    assert first.startswith("native kernels: ") and f"{native_kernels.isa} variant" in first
+    assert first == again and where == where2 and where.startswith(str(tmp_path))
+    assert built == reused  # not rebuilt
+    assert not stale.exists()

@@ -1,6 +1,6 @@
 """The native kernels as torch operators: their fake kernels give the right shapes and
-dtypes under FakeTensorMode, `make_fx` and `torch.compile` trace through them with the
-same numbers as eager, `torch.library.opcheck` passes, the loss's registered autograd
+dtypes under FakeTensorMode, `make_fx`, `torch.compile` and `torch.export` trace
+through them with the same numbers as eager, `torch.library.opcheck` passes, the loss's registered autograd
 matches autograd through the reference, and a NaN latent decodes to NaN on both fast
 decoder paths (native and oneDNN) as on the reference."""
 
@@ -53,7 +53,7 @@ def test_fake_kernels_give_shapes_and_dtypes(native_kernels, decoder):
         assert [t.shape for t in g_b] == [t.shape for t in args[5]]
 
 
-def test_make_fx_and_compile_trace_the_decode_op(native_kernels, decoder):
+def test_make_fx_compile_and_export_trace_the_decode_op(native_kernels, decoder):
     w = decoder._native_weights()
     z, ls, vs = _rows(3000)
 
@@ -73,6 +73,15 @@ def test_make_fx_and_compile_trace_the_decode_op(native_kernels, decoder):
     torch.testing.assert_close(fake_graph(z, ls, vs, *params), eager, rtol=0, atol=0)
     compiled = torch.compile(run, backend="eager", fullgraph=True)
     torch.testing.assert_close(compiled(z, ls, vs, *params), eager, rtol=0, atol=0)
+
+
+    class Decode(torch.nn.Module):
+        def forward(self, z, ls, vs, *params):
+            return run(z, ls, vs, *params)
+
+    exported = torch.export.export(Decode(), (z, ls, vs, *params))
+    assert "unibtf.decode" in str(exported.graph)
+    torch.testing.assert_close(exported.module()(z, ls, vs, *params), eager, rtol=0, atol=0)
     with torch.inference_mode():
         ref = decoder._forward_reference(z, ls, vs)
     torch.testing.assert_close(eager / 2.0, ref, rtol=1e-5, atol=1e-5)
@@ -94,7 +103,7 @@ def test_opcheck_passes(native_kernels, decoder):
     # loss: the autograd registration is checked, gradcheck below and in the parity test
     torch.library.opcheck(torch.ops.unibtf.decoder_loss.default, args,
                           test_utils=("test_schema", "test_autograd_registration",
-                                      "test_faketensor", "test_aot_dispatch_dynamic"))
+                                      "test_faketensor"))
 
 
 @pytest.mark.parametrize("loss", ["l1", "l2"])

@@ -35,6 +35,7 @@ moves the cache (default ``~/.cache/unibtf``); ``CXX`` picks the compiler.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import platform
 import shutil
@@ -48,11 +49,17 @@ import torch
 
 from ..errors import UnibtfError
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: no lock across processes
+    fcntl = None
+
 __all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
            "native_unavailable_reason", "describe", "select_isa", "ISA_ENV"]
 
 CSRC = Path(__file__).with_name("csrc")
 SOURCES = ("ops.cpp", "kernels_generic.cpp", "kernels_avx2.cpp", "kernels_avx512.cpp")
+HEADERS = ("kernels.h", "kernels_impl.h")
 CFLAGS = ("-O3", "-ffp-contract=fast")
 NAME = "unibtf_native"
 ISA_ENV = "UNIBTF_NATIVE_ISA"
@@ -98,19 +105,57 @@ def _ninja_on_path():
         os.environ["PATH"] = old
 
 
-def _build() -> Path:
-    """Compile the operators into `build_directory` (reused while sources and flags are
-    unchanged); returns the shared library. Raises RuntimeError / OSError."""
-    from torch.utils import cpp_extension
+def _build_key() -> str:
+    """What a build depends on: the sources, the flags, torch and the compiler."""
+    parts = [(CSRC / s).read_bytes() for s in SOURCES + HEADERS]
+    parts += [" ".join(CFLAGS).encode(), torch.__version__.encode(),
+              str(_compiler()).encode()]
+    return hashlib.sha256(b"\0".join(parts)).hexdigest()
 
+
+@contextlib.contextmanager
+def _exclusive(path: Path):
+    """An exclusive lock on ``path`` across processes, released when this process ends
+    (flock), unlike cpp_extension's own lock file, which a build killed midway leaves
+    behind for every later process to wait on."""
+    with open(path, "a") as f:
+        if fcntl is not None:
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            if fcntl is not None:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _build() -> Path:
+    """The operators' shared library in `build_directory`: the build there when its key
+    (`_build_key`) matches, else compiled now (one process at a time; cpp_extension
+    recompiles only what changed). Raises RuntimeError / OSError."""
     out = build_directory()
     out.mkdir(parents=True, exist_ok=True)
-    with _ninja_on_path():
-        if not cpp_extension.is_ninja_available():
-            raise RuntimeError("ninja not found (pip install ninja)")
-        path = cpp_extension.load(name=NAME, sources=[str(CSRC / s) for s in SOURCES],
-                                  extra_cflags=list(CFLAGS), build_directory=str(out),
-                                  is_python_module=False, verbose=False)
+    lib, stamp, key = out / f"{NAME}.so", out / f"{NAME}.key", _build_key()
+
+    def current() -> bool:
+        return lib.is_file() and stamp.is_file() and stamp.read_text() == key
+
+    if current():
+        return lib
+    from torch.utils import cpp_extension
+
+    with _exclusive(out / f"{NAME}.flock"):
+        if current():  # another process built it while this one waited
+            return lib
+        (out / "lock").unlink(missing_ok=True)  # cpp_extension's, left by a killed build
+        with _ninja_on_path():
+            if not cpp_extension.is_ninja_available():
+                raise RuntimeError("ninja not found (pip install ninja)")
+            path = cpp_extension.load(name=NAME, sources=[str(CSRC / s) for s in SOURCES],
+                                      extra_cflags=list(CFLAGS), build_directory=str(out),
+                                      is_python_module=False, verbose=False)
+        tmp = stamp.with_suffix(".key.tmp")
+        tmp.write_text(key)
+        os.replace(tmp, stamp)
     return Path(path)
 
 

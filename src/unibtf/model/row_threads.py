@@ -3,8 +3,9 @@
 The one place that splits rows over Python threads. Two uses:
 
 - `run_parts_in_pool`: kernels that release the GIL and start no threads of their own
-  (the native kernels, `unibtf.model.native`, where they were built without OpenMP):
-  the first range in the calling thread, the others on a persistent pool.
+  (the native decoder operator called with one thread per part, where a caller sets
+  `NativeKernels.openmp` False; the operators split their own rows otherwise): the
+  first range in the calling thread, the others on a persistent pool.
 - `run_row_parts`: single-threaded torch kernels (torch releases the GIL inside
   kernels), as an alternative to torch's OpenMP intra-op threads: the decoder's torch
   inference path and its fused training loss take it with ``workers`` > 1. It is not
