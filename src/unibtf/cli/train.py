@@ -28,7 +28,8 @@ class RecipesOwn:
 
     __str__ = __repr__
 
-_SET_BY_RUN_FLAGS = {"epochs": "epochs"}
+
+_SET_BY_RUN_FLAGS = frozenset({"epochs"})
 """Recipe fields that a flag of the run itself sets: ``--epochs`` is the run's epoch
 target (default: the recipe's ``epochs``), not a change of the recipe."""
 
@@ -37,7 +38,8 @@ _ALIASES = {"memory_limit_gb": ("--memory-limit",), "max_texels_per_material": (
 
 _METAVARS = {"sampling_mix": "KIND=WEIGHT", "memory_limit_gb": "GB"}
 
-RECIPE_GROUP = "recipe fields (default: the chosen --recipe's value; 'none' unsets an optional one)"
+RECIPE_GROUP = ("recipe fields (default: the chosen --recipe's value; 'none' unsets an "
+                "optional one)")
 
 
 def _number_or_none(kind):
@@ -143,7 +145,8 @@ class Train:
     """
 
     database: Path = arg(help="database folder holding database.json", positional=True)
-    run_dir: Path = arg(Path("runs/train"), help="folder for checkpoint.pt, tb/ and model.safetensors")
+    run_dir: Path = arg(Path("runs/train"),
+                        help="folder for checkpoint.pt, tb/ and model.safetensors")
     recipe: str = arg("cpu", help="training recipe: "
                                   + "; ".join(f"{name}: {desc}" for name, (desc, _) in
                                               RECIPES.items()).replace("%", "%%"),
