@@ -330,7 +330,8 @@ def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_de
         from .package_io import load_material_package
 
         pkg = load_material_package(latents_path)
-        lat, meta = pkg.latents, {"sampling": (pkg.manifest.get("source_btf") or {}).get("sampling")}
+        source = pkg.manifest.get("source_btf") or {}
+        lat, meta = pkg.latents, {"sampling": source.get("sampling")}
         codec = pkg.build_codec() if model is None else load_codec(model, lat.shape[2])
     else:
         lat, meta = read_latents(latents_path)

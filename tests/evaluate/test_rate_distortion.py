@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import json
 
-import numpy as np
 import pytest
 
 from unibtf.cli import main

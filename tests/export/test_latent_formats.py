@@ -49,7 +49,8 @@ def test_affine_formats_within_half_a_step(name, steps):
     assert (err <= step / 2 * (1 + 1e-4) + 1e-7).all()
     assert err.max() > step.max() / 10  # really quantised
     np.testing.assert_array_equal(got[..., 5], 0.25)
-    assert got[0, 0, 2] == pytest.approx(float(hi[2]), abs=float(step[2]) / 2)  # the outlier: clamped
+    # the outlier: clamped
+    assert got[0, 0, 2] == pytest.approx(float(hi[2]), abs=float(step[2]) / 2)
     # the ranges stored are those of the data's percentiles, layer by layer
     rec = meta["layers"][0]
     np.testing.assert_allclose(rec["lo"], lo[:4], rtol=1e-6)

@@ -119,7 +119,8 @@ def test_cli_export_info_decode_render(tmp_path, random_btf, codec8, capsys):
     decoder = (pkg / "decoder.bin").stat().st_size
     assert "latent_format: uint8" in text and "latent_bytes_per_texel: 8.0" in text
     assert f"latent_bytes: {6 * 5 * 8}\n" in text
-    total = sum(p.stat().st_size for p in pkg.rglob("*") if p.is_file() and p.name != "package.json")
+    total = sum(p.stat().st_size for p in pkg.rglob("*")
+                if p.is_file() and p.name != "package.json")
     assert f"total_bytes: {total}\n" in text
     assert f"compression_ratio: {raw / (240 + decoder):.1f} : 1" in text
     assert f"{raw / 240:.1f} : 1 latents alone" in text

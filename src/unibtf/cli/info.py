@@ -23,7 +23,8 @@ class Info:
 
     path: Path = arg(help="BTF file or folder (container .h5, UBO2014 .btf, UBO2003 zip, "
                           "UTIA folder), a codec (.safetensors/.json), latent maps "
-                          "(.exr/.npy/.safetensors), a database folder or a material package folder", positional=True)
+                          "(.exr/.npy/.safetensors), a database folder or a material "
+                          "package folder", positional=True)
     json: bool = arg(False, help="print JSON instead of text")
 
     def main(self) -> int:

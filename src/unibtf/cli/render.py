@@ -24,7 +24,8 @@ class Render:
     """render_material_files' parameters named otherwise here (its errors name them)."""
 
     input: str = arg(help="latent maps (.exr/.npy/.safetensors), a material package folder, a "
-                          "BTF file or folder, or synth:CLASS:INDEX[:TEXELS]", positional=True, metavar="LATENTS_OR_BTF")
+                          "BTF file or folder, or synth:CLASS:INDEX[:TEXELS]", positional=True,
+                     metavar="LATENTS_OR_BTF")
     output: Path = arg(Path("render.png"), help="output .png / .exr (.gif with --animate)",
                        short="-o")
     model: str = arg("default", help="model .safetensors, or 'default' for the shipped one")

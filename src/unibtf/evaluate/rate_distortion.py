@@ -42,7 +42,8 @@ from ..errors import UnibtfError
 from ..export.latent_formats import LATENT_FORMATS, decode_latents, encode_latents
 from .metrics import mse_x1e4, psnr_db, psnr_peak
 
-__all__ = ["RateDistortionConfig", "rate_distortion", "run_rate_distortion_command", "summary_table",
+__all__ = ["RateDistortionConfig", "rate_distortion", "run_rate_distortion_command",
+           "summary_table",
            "BONN_DFMF_COMPONENTS", "CSV_COLUMNS", "REFERENCE_TEXELS"]
 
 REFERENCE_TEXELS = 400 * 400
@@ -285,7 +286,8 @@ def rate_distortion(materials: Sequence, codecs: dict, out_dir: str | os.PathLik
 
 def summary_table(means: list[dict]) -> str:
     """The mean rows as a Markdown table (what the CLI prints)."""
-    lines = ["| method | format | size | bits/texel | + per material (400^2) | MSE x 1e4 | PSNR dB |",
+    lines = ["| method | format | size | bits/texel | + per material (400^2) | MSE x 1e4 "
+             "| PSNR dB |",
              "|---|---|---:|---:|---:|---:|---:|"]
     for r in sorted(means, key=lambda r: (r["method"], r["format"], r["size"])):
         lines.append(f"| {r['method']} | {r['format']} | {r['size']} | {r['bits_per_texel']:.1f} "

@@ -119,7 +119,8 @@ def _from_layers(layers: np.ndarray, k: int) -> np.ndarray:
 
 
 def channel_ranges(latents: np.ndarray,
-                   percentiles: tuple[float, float] = RANGE_PERCENTILES) -> tuple[np.ndarray, np.ndarray]:
+                   percentiles: tuple[float, float] = RANGE_PERCENTILES
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel (lo, hi) float32 arrays of (H, W, k) latents: the given percentiles
     over the texels (lo <= hi; equal for a constant channel)."""
     flat = np.asarray(latents, np.float64).reshape(-1, latents.shape[-1])
