@@ -66,6 +66,7 @@ ISA_ENV = "UNIBTF_NATIVE_ISA"
 
 _lock = threading.Lock()
 _state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None, "error": str
+_registered = False  # the fake kernels and the autograd formula (once per process)
 
 
 def _cache_dir() -> Path:
@@ -160,7 +161,12 @@ def _build() -> Path:
 
 
 def _register_python_parts() -> None:
-    """The ops' fake kernels (shapes and dtypes only) and the loss's autograd formula."""
+    """The ops' fake kernels (shapes and dtypes only) and the loss's autograd formula
+    (once per process: a second load of the library registers nothing new)."""
+    global _registered
+    if _registered:
+        return
+    _registered = True
     lib = torch.library
 
     @lib.register_fake("unibtf::gemm")
