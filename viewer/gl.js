@@ -1,6 +1,8 @@
 // WebGL2 plumbing shared by the viewer and the parity page: programs, float textures
 // and framebuffers for a loaded material package.
 
+import { decodeBC7 } from "./bc7.js";
+
 export class GLError extends Error {
   constructor(message) {
     super(message);
@@ -66,9 +68,11 @@ function nearestClamp(gl, target) {
 /** The latent maps as a 2-D array texture of L RGBA layers (row 0 = first row = top),
  *  in the package's latent format: float32 -> RGBA32F (precision "f16": RGBA16F),
  *  float16 -> RGBA16F, uint8 / uint4 -> RGBA8 UNORM (4-bit codes widened as q * 17),
- *  bc7 -> BPTC blocks uploaded as they are (EXT_texture_compression_bptc). The quantised
- *  formats' ranges are folded into the weights (package.js foldLatentRanges). */
-export function createLatentTexture(gl, pkg, precision) {
+ *  bc7 -> BPTC blocks uploaded as they are (EXT_texture_compression_bptc), else (no such
+ *  extension, a grid not in whole 4 x 4 blocks, or options.bc7 === "js") decoded here
+ *  (bc7.js) to RGBA8. The quantised formats' ranges are folded into the weights
+ *  (package.js foldLatentRanges). Sets pkg.latentUpload to what was uploaded. */
+export function createLatentTexture(gl, pkg, precision, options = {}) {
   const { width: W, height: H, latent_layers: L } = pkg.manifest;
   const { format, data } = pkg.latents;
   const tex = gl.createTexture();
@@ -92,16 +96,21 @@ export function createLatentTexture(gl, pkg, precision) {
     gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA8, W, H, L, 0, gl.RGBA, gl.UNSIGNED_BYTE, codes);
   } else if (format === "bc7") {
     const ext = gl.getExtension("EXT_texture_compression_bptc");
-    if (!ext) {
-      throw new GLError("this browser's WebGL2 lacks EXT_texture_compression_bptc, which a bc7 " +
-        "package needs (export it with --latents uint8 for such GPUs)");
+    if (ext && W % 4 === 0 && H % 4 === 0 && options.bc7 !== "js") {
+      gl.compressedTexImage3D(gl.TEXTURE_2D_ARRAY, 0, ext.COMPRESSED_RGBA_BPTC_UNORM_EXT, W, H, L,
+        0, data);
+      pkg.latentUpload = "bptc";
+    } else { // decoded on load: one RGBA8 layer after the other
+      const { layerBytes } = pkg.latents;
+      const texels = new Uint8Array(L * H * W * 4);
+      for (let l = 0; l < L; l++) {
+        texels.set(decodeBC7(data.subarray(l * layerBytes, (l + 1) * layerBytes), W, H),
+          l * H * W * 4);
+      }
+      gl.texImage3D(gl.TEXTURE_2D_ARRAY, 0, gl.RGBA8, W, H, L, 0, gl.RGBA, gl.UNSIGNED_BYTE,
+        texels);
+      pkg.latentUpload = "bc7 decoded in JS to RGBA8";
     }
-    if (W % 4 || H % 4) {
-      throw new GLError(`a bc7 package of ${W} x ${H} texels: WebGL2 takes BPTC textures only ` +
-        "in whole 4 x 4 blocks (export it with --latents uint8)");
-    }
-    gl.compressedTexImage3D(gl.TEXTURE_2D_ARRAY, 0, ext.COMPRESSED_RGBA_BPTC_UNORM_EXT, W, H, L, 0,
-      data);
   } else {
     throw new GLError(`latent format ${format} is not supported by this viewer`);
   }

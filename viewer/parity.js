@@ -2,9 +2,10 @@
 //
 // URL parameters: pkg (package folder URL), inputs (URL of float32 [n][12]: u, v, 0, 0,
 // light xyz, 0, view xyz, 0), width (framebuffer width; n must be a multiple),
-// precision (f32 | f16 latents), output (rgb | pre). Result: window.parity =
-// {done, error, width, height, data: base64 of float32 RGBA rows, row 0 = bottom =
-// inputs 0 .. width-1}.
+// precision (f32 | f16 latents), output (rgb | pre), bc7 (js: decode a bc7 package's
+// blocks in JavaScript even where the GPU takes BPTC). Result: window.parity =
+// {done, error, width, height, upload (how the latents went to the GPU), data: base64 of
+// float32 RGBA rows, row 0 = bottom = inputs 0 .. width-1}.
 
 import { loadPackage, urlSource } from "./package.js";
 import {
@@ -37,7 +38,8 @@ async function run() {
   const canvas = document.getElementById("canvas");
   const gl = createContext(canvas);
   const prog = createProgram(gl, FULLSCREEN_VS, parityShader(pkg.glsl), "parity");
-  const latents = createLatentTexture(gl, pkg, q.get("precision") || "f32");
+  const latents = createLatentTexture(gl, pkg, q.get("precision") || "f32",
+    { bc7: q.get("bc7") });
   const weights = createWeightTexture(gl, pkg);
   const inputTex = createFloatTexture(gl, 3 * width, height, 4, inputs);
   const target = createTarget(gl, width, height, "RGBA32F");
@@ -55,7 +57,7 @@ async function run() {
   gl.readPixels(0, 0, width, height, gl.RGBA, gl.FLOAT, out);
   const ms = performance.now() - t0;
   window.parity = {
-    done: true, error: null, width, height, ms,
+    done: true, error: null, width, height, ms, upload: pkg.latentUpload || pkg.latents.format,
     data: toBase64(new Uint8Array(out.buffer)),
   };
   document.getElementById("status").textContent = `done: ${n} decodes in ${ms.toFixed(1)} ms`;

@@ -1,9 +1,10 @@
 """The viewer's GLSL decoder on packages of every latent format (viewer/parity.html in
 headless chromium): float32 / float16 as float textures, uint8 / uint4 as RGBA8 UNORM and
-bc7 as BPTC blocks sampled by the GPU (EXT_texture_compression_bptc), each quantised
-format's ranges folded into the first layer's weights (package.js). Each must decode the
-package's own (dequantised) latents like torch, and stay within its format's bound of
-the float32 latents' image.
+bc7 as BPTC blocks sampled by the GPU (EXT_texture_compression_bptc) or decoded on load
+by viewer/bc7.js (forced here with bc7=js; automatic without the extension or for a grid
+not in whole 4 x 4 blocks), each quantised format's ranges folded into the first layer's
+weights (package.js). Each must decode the package's own (dequantised) latents like
+torch, and stay within its format's bound of the float32 latents' image.
 
 Metric as test_parity.py: max over pixels and channels of |shader - torch| /
 max(1, |torch|) on linear RGB.
@@ -74,28 +75,32 @@ def format_case(served_root):
     return root, base, codec, latents, uv, light, view, ref
 
 
-def _run(page, base, name):
+def _run(page, base, name, extra=""):
     page.goto(f"{base}viewer/parity.html?pkg=../packages/fmt_{name}/&inputs=../packages/"
-              f"formats_inputs.bin&width={WIDTH}&precision=f32")
+              f"formats_inputs.bin&width={WIDTH}&precision=f32{extra}")
     page.wait_for_function("window.parity && window.parity.done", timeout=60_000)
     result = page.evaluate("window.parity")
     assert result["error"] is None, result["error"]
     assert page.console_errors == []
+    page.upload = result["upload"]
     return np.frombuffer(base64.b64decode(result["data"]), np.float32).reshape(N, 4)[:, :3]
 
 
-@pytest.mark.parametrize("name", ["float32", "float16", "uint8", "uint4", "bc7"])
-def test_glsl_decodes_each_format(page, format_case, name):
+@pytest.mark.parametrize("name,extra,upload", [
+    ("float32", "", "float32"), ("float16", "", "float16"), ("uint8", "", "uint8"),
+    ("uint4", "", "uint4"), ("bc7", "", "bptc"), ("bc7", "&bc7=js", "bc7 decoded in JS to RGBA8")])
+def test_glsl_decodes_each_format(page, format_case, name, extra, upload):
     root, base, codec, latents, uv, light, view, ref = format_case
     out = export_material(codec, latents, root / "packages" / f"fmt_{name}", onnx=False,
-                          latent_format=name)
+                          latent_format=name, replace=True)
     pkg = load_material_package(out)
     z = lookup_bilinear(pkg.latents, uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64))
     want = codec.decode(z, light, view)
-    got = _run(page, base, name)
+    got = _run(page, base, name, extra)
+    assert page.upload == upload
     err = float(np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want))))
     rmse = float(np.sqrt(((got - ref) ** 2).mean()) / np.sqrt((ref ** 2).mean()))
-    print(f"\n{name}: GLSL vs torch on its latents {err:.2e}; vs the float32 image rel. RMSE "
+    print(f"\n{name} ({upload}): GLSL vs torch on its latents {err:.2e}; vs the float32 image rel. RMSE "
           f"{rmse:.2e}")
     assert err <= SAME_LATENTS_BOUND[name]
     assert rmse <= IMAGE_RMSE_BOUND[name]
@@ -103,13 +108,16 @@ def test_glsl_decodes_each_format(page, format_case, name):
         assert rmse > 1e-6  # the format's rounding really reached the image
 
 
-def test_bc7_grid_not_in_whole_blocks_is_a_clear_error(page, format_case):
-    root, base = format_case[:2]
-    export_material(format_case[2], format_case[3][:10, :14], root / "packages" / "fmt_odd",
-                    onnx=False, latent_format="bc7")
-    page.goto(f"{base}viewer/index.html?pkg=../packages/fmt_odd/&res=64x64")
-    page.wait_for_function("window.viewerState.error !== null", timeout=30_000)
-    assert "bc7 package of 14 x 10 texels" in page.inner_text("#error")
+def test_bc7_grid_not_in_whole_blocks_decodes_in_js(page, format_case):
+    root, base, codec, latents, uv, light, view, _ = format_case
+    out = export_material(codec, latents[:10, :14], root / "packages" / "fmt_odd", onnx=False,
+                          latent_format="bc7")  # WebGL2 takes no 14 x 10 BPTC texture
+    pkg = load_material_package(out)
+    z = lookup_bilinear(pkg.latents, uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64))
+    want = codec.decode(z, light, view)
+    got = _run(page, base, "odd")
+    assert page.upload == "bc7 decoded in JS to RGBA8"
+    assert float(np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want)))) <= 2e-5
 
 
 def test_damaged_bc7_layer_is_named_in_the_viewer(page, format_case):
@@ -122,3 +130,32 @@ def test_damaged_bc7_layer_is_named_in_the_viewer(page, format_case):
     page.goto(f"{base}viewer/index.html?pkg=../packages/fmt_bad/&res=64x64")
     page.wait_for_function("window.viewerState.error !== null", timeout=30_000)
     assert "latents_bc7.bin: layer 1 of 2 (bc7): checksum mismatch" in page.inner_text("#error")
+
+
+def test_js_bc7_decoder_is_bit_exact(page, served_root):
+    """viewer/bc7.js against texture2ddecoder on random blocks: every mode (0 .. 7 and the
+    reserved one), partitions, rotations and index selections, on a grid of 18 x 14
+    texels (partial blocks cropped)."""
+    import texture2ddecoder
+
+    root, base = served_root
+    rng = np.random.default_rng(11)
+    blocks = rng.integers(0, 256, (64 * 64, 16), dtype=np.uint8)  # 256 x 256 texels
+    blocks[:9, 0] = 1 << np.arange(9) % 8  # a block of each mode up front, reserved = 0
+    blocks[8, 0] = 0
+    want = np.frombuffer(texture2ddecoder.decode_bc7(blocks.tobytes(), 256, 256), np.uint8
+                         ).reshape(256, 256, 4)[..., [2, 1, 0, 3]]
+    small = blocks[:20].tobytes()  # 5 x 4 blocks = 20 x 16 texels, cropped to 18 x 14
+    want_small = np.frombuffer(texture2ddecoder.decode_bc7(small, 20, 16), np.uint8
+                               ).reshape(16, 20, 4)[:14, :18][..., [2, 1, 0, 3]]
+    page.goto(f"{base}viewer/parity.html?pkg=none")  # any page of the served origin
+    got = page.evaluate("""async ([a, b]) => {
+        const { decodeBC7 } = await import("./bc7.js");
+        const bytes = (s) => Uint8Array.from(atob(s), (c) => c.charCodeAt(0));
+        const b64 = (u) => btoa(Array.from(u, (c) => String.fromCharCode(c)).join(""));
+        return [b64(decodeBC7(bytes(a), 256, 256)), b64(decodeBC7(bytes(b), 18, 14))];
+    }""", [base64.b64encode(blocks.tobytes()).decode(), base64.b64encode(small).decode()])
+    big = np.frombuffer(base64.b64decode(got[0]), np.uint8).reshape(256, 256, 4)
+    np.testing.assert_array_equal(big, want)
+    np.testing.assert_array_equal(
+        np.frombuffer(base64.b64decode(got[1]), np.uint8).reshape(14, 18, 4), want_small)
