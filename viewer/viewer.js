@@ -115,7 +115,8 @@ function installMaterial(pkg) {
     weights: createWeightTexture(gl, pkg),
     dummyRef: createFloatTexture(gl, 1, 1, 3, new Float32Array(3)),
   };
-  $("pkg-name").textContent = `${pkg.manifest.name}: ${W} x ${H} texels, k = ${pkg.manifest.latent_size}`;
+  $("pkg-name").textContent = `${pkg.manifest.name}: ${W} x ${H} texels, k = ${pkg.manifest.latent_size}, ` +
+    `${pkg.latents.format} latents${pkg.latentUpload ? ` (${pkg.latentUpload})` : ""}`;
   const select = $("ref-pair");
   select.innerHTML = "";
   pkg.references.forEach((r, i) => {

@@ -159,3 +159,17 @@ def test_js_bc7_decoder_is_bit_exact(page, served_root):
     np.testing.assert_array_equal(big, want)
     np.testing.assert_array_equal(
         np.frombuffer(base64.b64decode(got[1]), np.uint8).reshape(14, 18, 4), want_small)
+
+
+@pytest.mark.parametrize("name", ["uint4", "bc7"])
+def test_viewer_page_renders_a_quantised_package(page, format_case, name):
+    root, base, codec, latents = format_case[:4]
+    export_material(codec, latents, root / "packages" / f"view_{name}", onnx=False,
+                    latent_format=name)
+    page.goto(f"{base}viewer/index.html?pkg=../packages/view_{name}/&res=64x64")
+    page.wait_for_function("window.viewerState.loaded || window.viewerState.error !== null",
+                           timeout=60_000)
+    assert page.evaluate("window.viewerState.error") is None
+    label = page.inner_text("#pkg-name")
+    assert f"{name} latents" in label and ("(bptc)" in label) == (name == "bc7")
+    assert page.console_errors == []
