@@ -140,3 +140,23 @@ def test_a_rerun_reuses_the_custom_networks_fit_until_the_file_changes(
     fourth = evaluate_materials(paths, random_codecs, tmp_path / "ev", cfg6, log=lambda s: None)
     assert "cached" not in json.loads(fourth.paths["json"].read_text())[
         "custom_network_training"]["alpha12"]
+
+
+def test_the_table1_metric_is_fixed_whatever_the_weights(tmp_path, two_materials, random_codecs):
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING
+
+    cfg = replace(_config(), include_custom=False, pca_budgets=("per_texel",), fig7_percents=(),
+                  write_latent_maps=False, metric="table1")
+    r = evaluate_materials(two_materials[:1], random_codecs, tmp_path / "a", cfg,
+                           log=lambda s: None)
+    saved = json.loads(r.paths["json"].read_text())["reference_preprocessing"]
+    assert saved == TABLE1_PREPROCESSING.to_dict()
+    assert random_codecs[1].preprocessing.to_dict() != saved
+    own = evaluate_materials(two_materials[:1], random_codecs, tmp_path / "b",
+                             replace(cfg, metric="model"), log=lambda s: None)
+    a = {x["method"]: x["mse_x1e4"] for x in r.records}
+    b = {x["method"]: x["mse_x1e4"] for x in own.records}
+    assert a.keys() == b.keys() and all(abs(a[m] - b[m]) > 1e-6 * b[m] for m in a)
+    with pytest.raises(Exception, match="metric must be one of model, table1"):
+        evaluate_materials(two_materials[:1], random_codecs, tmp_path / "c",
+                           replace(cfg, metric="psnr"), log=lambda s: None)

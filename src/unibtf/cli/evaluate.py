@@ -53,6 +53,10 @@ class Evaluate:
     refine: int = arg(0, help="also score the encoder's latents refined this many steps "
                               "against each material (encode --refine), a row per k",
                       metavar="STEPS")
+    metric: str = arg("model", help="the preprocessing the MSE is measured in: 'model' (the "
+                                    "k = 32 codec's own) or 'table1' (README Table 1's fixed "
+                                    "space, comparable across weights)",
+                      choices=["model", "table1"])
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
     progress: bool = arg(False, help="show per-training progress bars")
     rate_distortion: bool = arg(False, help="measure error against bits per texel of every "
@@ -71,7 +75,7 @@ class Evaluate:
             quick=self.quick, custom=self.custom, custom_steps=self.custom_steps,
             eval_pairs=self.eval_pairs, max_texels=self.max_texels,
             fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress,
-            refine_steps=self.refine)
+            refine_steps=self.refine, metric=self.metric)
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():

@@ -40,6 +40,7 @@ from ..btf import Btf
 from ..encode import decode_at_pairs
 from ..errors import ParameterError, UnibtfError
 from ..latent_io import write_latents
+from ..preprocess import LogStandardize
 from ..sampling import directions_from_degrees, stereographic
 from .figures import write_comparison_sheet, write_fig7
 from .methods import CustomNetworkMethod, MaterialPca, PcaMethod, UniversalMethod, same_preprocessing
@@ -47,7 +48,8 @@ from .metrics import ErrorAccumulator, per_texel_mse_x1e4, psnr_db, psnr_peak
 from .tables import write_tables
 
 __all__ = ["EvaluationConfig", "EvaluationResult", "evaluate_materials", "quick_config",
-           "held_out_materials", "open_material", "run_evaluation_command"]
+           "held_out_materials", "open_material", "run_evaluation_command",
+           "TABLE1_PREPROCESSING"]
 
 
 @dataclass
@@ -83,6 +85,10 @@ class EvaluationConfig:
     sheet_view_deg: tuple[float, float] = (45.0, 0.0)
     """(theta, phi) of its view: azimuth 0, elevation 45."""
     write_latent_maps: bool = True
+    metric: str = "model"
+    """The preprocessing the table's MSE is measured in: ``"model"`` (the codec of
+    `fig7_latent_size`'s own) or ``"table1"`` (`TABLE1_PREPROCESSING`, fixed: the first
+    shipped model's, so that tables of different weights measure in the same space)."""
     refine_steps: int = 0
     """With > 0: a row per latent size for the encoder's latents refined this many steps
     against each material, decoder frozen (`unibtf.refine`, default pairs and rate)."""
@@ -220,7 +226,10 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
     for c in codecs.values():
         c.eval()
     main_codec = _pick_codec(codecs, config.fig7_latent_size)
-    reference = main_codec.preprocessing
+    if config.metric not in METRICS:
+        raise ParameterError("metric", f"{ParameterError.NAME} must be one of "
+                             f"{', '.join(METRICS)}, got {config.metric!r}")
+    reference = TABLE1_PREPROCESSING if config.metric == "table1" else main_codec.preprocessing
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -354,6 +363,12 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
     return EvaluationResult(records, fig7, names, paths, seconds)
 
 
+TABLE1_PREPROCESSING = LogStandardize(eps=1e-3, mu=-3.7926282604030375, sigma=1.149902452712819)
+"""README Table 1's metric space (``--metric table1``): log(x + 1e-3) standardised with the
+statistics of the first shipped weights' training set (data/db), kept fixed so that a
+table of new weights is measured in the space of the old one."""
+METRICS = ("model", "table1")
+
 HELD_OUT_CLASSES = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "fabric")
 
 
@@ -362,7 +377,7 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
                            quick: bool = False, custom: bool = True, custom_steps=None,
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
                            progress: bool = False, log: Callable[[str], None] = print,
-                           refine_steps=None) -> EvaluationResult:
+                           refine_steps=None, metric: str | None = None) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
@@ -418,4 +433,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
         config = replace(config, fig7_texels=int(fig7_texels))
     if refine_steps:
         config = replace(config, refine_steps=int(refine_steps))
+    if metric is not None:
+        config = replace(config, metric=str(metric))
     return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)
