@@ -21,16 +21,18 @@ Implementations of one function:
   other than float32);
 - `Decoder._forward_fast` (inference, float32), in one of two ways:
   - on the CPU, where the native kernels build (`unibtf.model.native`, the default):
-    the rows split into one contiguous part per intra-op thread, each decoded by the C
-    kernel on one of torch's OpenMP threads, `NATIVE_CHUNK` rows at a time, all layers
-    of a chunk in that core's L2 (measured 1.17-1.35x the torch path below at 1
-    thread, 1.25-1.6x at 2: benchmarks/README.md);
+    the rows split into one contiguous part per intra-op thread, each decoded by the
+    operator ``unibtf::decode`` (C++) on one of torch's intra-op threads, `NATIVE_CHUNK`
+    rows at a time, all layers of a chunk in that core's L2 (AVX2 EPYC, 1 thread: 0.92
+    of the roofline against the torch path's 0.69, `benchmarks/bench_decoder.py`); a
+    NaN input gives NaN (its ReLU keeps NaN, as torch's does);
   - otherwise (``native=False``, another device, no C++ compiler): rows in cache-sized
     chunks through oneDNN's fused linear + ReLU (or ``torch.addmm(..., out=)`` +
     in-place ``relu_``), with the hidden widths zero-padded to a multiple of `PAD_TO`
     (106 -> 112: MKL's fp32 GEMM runs about 1.5x faster on 16-aligned widths), the
     3-wide output layer as ``W @ h^T``; optionally split over Python threads running
-    single-threaded kernels (`row_threads`).
+    single-threaded kernels (`row_threads`). oneDNN's fused ReLU maps NaN to 0, so the
+    rows with a NaN input are set to NaN afterwards (`_nan_where_inputs_are`).
 
   Both pad the hidden widths with zero columns, which add exact zeros, so the results
   equal the reference to float rounding. The padded weight copies are cached and
