@@ -1,8 +1,8 @@
 """The native kernels as torch operators: their fake kernels give the right shapes and
 dtypes under FakeTensorMode, `make_fx`, `torch.compile` and `torch.export` trace
-through them with the same numbers as eager, `torch.library.opcheck` passes, the loss's registered autograd
-matches autograd through the reference, and a NaN latent decodes to NaN on both fast
-decoder paths (native and oneDNN) as on the reference."""
+through them with the same numbers as eager, `torch.library.opcheck` passes, the loss's
+registered autograd matches autograd through the reference, and a NaN latent decodes to
+NaN on both fast decoder paths (native and oneDNN) as on the reference."""
 
 import pytest
 import torch
@@ -119,7 +119,8 @@ def test_the_registered_autograd_equals_the_reference(native_kernels, loss):
         z.grad = None
         value = fn()
         (3.0 * value).backward()
-        results.append([value.detach(), z.grad.clone()] + [p.grad.clone() for p in dec.parameters()])
+        results.append([value.detach(), z.grad.clone()]
+                       + [p.grad.clone() for p in dec.parameters()])
     native_loss = decoder_l1_loss(dec, z, ls, vs, t, 11.0, native=True, loss=loss)
     assert "unibtf_decoder_loss" in type(native_loss.grad_fn).__name__
     for a, b in zip(*results):

@@ -43,8 +43,9 @@ Other devices, dtypes, tracing and double backward use the reference.
 
 Both passes take the L1 and the squared loss (``loss="l2"``, the ``cpu`` recipe's).
 Decoders whose directions enter through another encoding than the stereographic one
-(`unibtf.model.decoder.DIRECTION_ENCODINGS`) take the torch pass: the encoding's features are computed once for
-all rows and stand in for [s(l), s(v)] in the first layer's direction part.
+(`unibtf.model.decoder.DIRECTION_ENCODINGS`) take the torch pass: the encoding's
+features are computed once for all rows and stand in for [s(l), s(v)] in the first
+layer's direction part.
 
 Chunk sizes: ``benchmarks/bench_train_step.py --sweep`` (rows per chunk, both passes).
 """

@@ -170,8 +170,8 @@ at::Tensor decode(const at::Tensor &latents, const at::Tensor &light_s, const at
                           (int64_t)in_features.size() == layers,
                       "decode: ", layers, " weights, ", biases.size(), " biases, ",
                       in_features.size(), " input widths: expected 1..", kMaxLayers, " of each");
-    TORCH_CHECK_VALUE(in_features[0] == k + 4, "decode: latents ", z.sizes(), " do not match a k = ",
-                      in_features[0] - 4, " decoder");
+    TORCH_CHECK_VALUE(in_features[0] == k + 4, "decode: latents ", z.sizes(),
+                      " do not match a k = ", in_features[0] - 4, " decoder");
     DecodeArgs d{};
     d.n = n; d.k = (int)k; d.nlayers = (int)layers; d.chunk = chunk;
     int64_t prev = k + 4;
@@ -223,8 +223,8 @@ decoder_loss(const at::Tensor &latents, const at::Tensor &light_s, const at::Ten
     check_f32(light_s, "decoder_loss: light_s", 3);
     check_f32(view_s, "decoder_loss: view_s", 3);
     check_f32(targets, "decoder_loss: targets", 3);
-    TORCH_CHECK_VALUE(loss == "l1" || loss == "l2", "decoder_loss: loss must be 'l1' or 'l2', got '",
-                      loss, "'");
+    TORCH_CHECK_VALUE(loss == "l1" || loss == "l2",
+                      "decoder_loss: loss must be 'l1' or 'l2', got '", loss, "'");
     at::Tensor z = latents.contiguous(), ls = light_s.contiguous(), vs = view_s.contiguous(),
                tg = targets.contiguous();
     int64_t nb = tg.size(0), L = tg.size(1), k = z.size(1), layers = (int64_t)weights.size();
@@ -271,8 +271,8 @@ decoder_loss(const at::Tensor &latents, const at::Tensor &light_s, const at::Ten
         prev_out = out;
     }
     int64_t nout = weights[layers - 1].size(0);
-    TORCH_CHECK_VALUE(tg.size(2) == nout, "decoder_loss: targets ", tg.sizes(), " for a decoder of ",
-                      nout, " outputs");
+    TORCH_CHECK_VALUE(tg.size(2) == nout, "decoder_loss: targets ", tg.sizes(),
+                      " for a decoder of ", nout, " outputs");
     int64_t kpad = round_up(k, vw);
     at::Tensor w1z = at::zeros({weights[0].size(0), kpad}, weights[0].options());
     w1z.narrow(1, 0, k).copy_(weights[0].narrow(1, 0, k));
@@ -354,7 +354,8 @@ TORCH_LIBRARY(unibtf, m) {
     m.def("gemm_into(Tensor(a!) out, Tensor a, Tensor b, Tensor? bias=None, bool relu=False, "
           "bool accumulate=False, int threads=1) -> ()");
     m.def("decode(Tensor latents, Tensor light_s, Tensor view_s, Tensor[] weights_t, "
-          "Tensor[] biases, int[] in_features, int outputs, int chunk=512, int threads=1) -> Tensor");
+          "Tensor[] biases, int[] in_features, int outputs, int chunk=512, int threads=1) "
+          "-> Tensor");
     m.def("decoder_loss(Tensor latents, Tensor light_s, Tensor view_s, Tensor targets, "
           "Tensor[] weights, Tensor[] biases, float normaliser, str loss, int chunk, int threads) "
           "-> (Tensor, Tensor, Tensor[], Tensor[])");  /* no defaults: autograd's input spec */
