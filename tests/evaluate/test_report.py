@@ -22,7 +22,7 @@ def _config():
 def test_evaluation_table_has_every_row_and_column(tmp_path, two_materials, random_codecs):
     r = evaluate_materials(two_materials, random_codecs, tmp_path, _config(), log=lambda s: None)
     expected_rows = ["Custom network [RJGW19] (8)", "Universal (8)", "Universal (32)",
-                     "PCA per-texel storage (8)", "PCA per-texel storage (32)",
+                     "Per-pair mean (the material's mean ABRDF)", "PCA per-texel storage (8)", "PCA per-texel storage (32)",
                      "PCA total storage (8)", "PCA total storage (32)",
                      "PCA total storage at 400 x 400 (8)", "PCA total storage at 400 x 400 (32)"]
     assert list(dict.fromkeys(x["method"] for x in r.records)) == expected_rows
@@ -47,6 +47,11 @@ def test_evaluation_table_has_every_row_and_column(tmp_path, two_materials, rand
     assert by[("PCA total storage at 400 x 400 (8)", "alpha12")]["components"] == 7
     # the caption states the custom network's training (here a 5-step budget)
     assert "alpha12 5 steps" in md and "(budget, not converged)" in md
+    # the per-pair mean is PCA without a component: no PCA row is worse than it
+    mean = by[("Per-pair mean (the material's mean ABRDF)", "alpha12")]
+    assert mean["components"] == 0 and mean["floats_per_texel"] == 0
+    assert all(x["mse_x1e4"] <= mean["mse_x1e4"] + 1e-9 for x in r.records
+               if x["family"].startswith("pca") and x["mse_x1e4"] is not None)
     # per-texel PCA keeps more components than total storage, so it is at least as good
     assert by[("PCA per-texel storage (32)", "alpha12")]["mse_x1e4"] <= \
         by[("PCA total storage (32)", "alpha12")]["mse_x1e4"] + 1e-9

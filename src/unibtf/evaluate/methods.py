@@ -7,6 +7,7 @@ reconstructs any texels at any of its measured pairs in the table's preprocessed
 - `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material (with a
   ``cache_dir``, a trained network and its latents are kept there and reused by a rerun
   on the same file with the same settings: the slowest row is trained once).
+- `MeanAbrdfMethod`: the per-pair mean (the material's mean ABRDF at every texel).
 - `PcaMethod`: per-material PCA at a budget (``per_texel``, ``total`` or ``total400``,
   `unibtf.baselines.pca.BUDGETS`); the PCA rows
   of one material share one fit (`MaterialPca`: q_max components; coefficient j does not
@@ -32,7 +33,7 @@ from ..btf import Btf
 from ..encode import decode_at_pairs, default_chunk_texels, encode_btf
 from ..sampling import stereographic
 
-__all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MaterialPca",
+__all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMethod", "MaterialPca",
            "same_preprocessing"]
 
 
@@ -252,3 +253,25 @@ class PcaMethod:
         y = m.mean[cols] + self.pca.coeffs[flat, :q] @ m.basis[:q][:, cols]
         return y.reshape(len(flat), -1 if pairs is None else len(pairs), 3).astype(np.float32) \
             if pairs is not None else y.reshape(len(flat), n, 3).astype(np.float32)
+
+
+class MeanAbrdfMethod(PcaMethod):
+    """The per-pair-mean predictor: every texel gets the material's mean ABRDF (PCA with no
+    component, 0 floats per texel): the floor any codec must clear by far."""
+
+    family = "mean_abrdf"
+
+    def __init__(self):
+        self.budget, self.latent_size = "mean", 0
+        self.label = "Per-pair mean (the material's mean ABRDF)"
+        self.floats_per_texel = 0.0
+        self.components: int | None = 0
+        self.seconds: dict = {}
+
+    def components_needed(self, texels: int, dims: int) -> int:
+        return 0
+
+    def prepare(self, btf: Btf, pca: MaterialPca | None = None, **_) -> None:
+        self.pca = pca
+        self.components = 0
+        self.seconds = {"fit_shared": pca.seconds}

@@ -43,7 +43,8 @@ from ..latent_io import write_latents
 from ..preprocess import LogStandardize
 from ..sampling import directions_from_degrees, stereographic
 from .figures import write_comparison_sheet, write_fig7
-from .methods import CustomNetworkMethod, MaterialPca, PcaMethod, UniversalMethod, same_preprocessing
+from .methods import (CustomNetworkMethod, MaterialPca, MeanAbrdfMethod, PcaMethod,
+                      UniversalMethod, same_preprocessing)
 from .metrics import ErrorAccumulator, per_texel_mse_x1e4, psnr_db, psnr_peak
 from .tables import write_tables
 
@@ -259,6 +260,8 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
             refine = RefineConfig(steps=int(config.refine_steps), seed=config.seed)
             methods += [UniversalMethod(c, reference, refine) for c in codecs.values()]
         pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
+        if pca_rows:
+            pca_rows.insert(0, MeanAbrdfMethod())
         methods += pca_rows
         pca = None
         if pca_rows:
