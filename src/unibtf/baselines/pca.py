@@ -1,4 +1,4 @@
-"""Per-material PCA of the ABRDF matrix in the preprocessed space (SPEC 4 baseline).
+"""Per-material PCA of the ABRDF matrix in the preprocessed space (docs/method.md, Baselines).
 
 A material's ABRDFs form a ``T x D`` matrix (texels x (n pairs x 3 channels)), in the
 same preprocessed space the universal model works in. PCA keeps the mean and the q
