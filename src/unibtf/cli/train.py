@@ -119,7 +119,7 @@ class Train:
     material): the train split trains, the validation split is validated every
     --validation-interval steps. Writes RUN_DIR/checkpoint.pt (atomically, every few
     minutes and at the end), RUN_DIR/tb (TensorBoard) and RUN_DIR/model.safetensors
-    (+ .json with the training record). Recipes: paper (SPEC 3 exactly: SGD 0.2, batch
+    (+ .json with the training record). Recipes: paper (the paper's, docs/method.md: SGD 0.2, batch
     10, loss on all pairs) and cpu (economies for 2 CPU cores). Under
     'torchrun --nproc_per_node N' it trains with DistributedDataParallel.
 
