@@ -1,6 +1,6 @@
 """Whole materials to latent maps and back, streaming: `encode_btf`, `decode_latents`.
 
-Encoding (SPEC 3, "efficiency is part of the method"): the angular MLP depends only on
+Encoding (docs/method.md, Encoding cheaply): the angular MLP depends only on
 the directions, so `encode_btf` evaluates it once per material (one pass over the
 pairs the encoder sees), then streams texels through pooling and the encoder head in
 chunks: peak memory depends on the chunk size, never on H x W.
