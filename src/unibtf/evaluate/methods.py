@@ -215,7 +215,7 @@ class MaterialPca:
 
 
 class PcaMethod:
-    """Per-material PCA at latent size k under one storage budget (SPEC 4)."""
+    """Per-material PCA at latent size k under one storage budget (docs/method.md, Baselines)."""
 
     family = "pca"
 
