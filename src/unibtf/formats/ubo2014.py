@@ -1,11 +1,11 @@
-"""Reader of Bonn UBO2014 ``.btf`` files (DFMF and FMF variants, SPEC 2b).
+"""Reader of Bonn UBO2014 ``.btf`` files (DFMF and FMF variants, docs/formats.md).
 
 Our own numpy reader, memory-mapped, little-endian. Every size field is checked against
 the file length *before* anything is allocated or mapped as an array, so a header that
 claims 2^32 texels raises `BtfFormatError` at once; the file must end exactly where the
 last factor ends. Errors name the file, the byte offset and what was expected.
 
-Layout (SPEC 2b; offsets relative to the file start):
+Layout (docs/formats.md, The UBO2014 layout; offsets relative to the file start):
 
 - signature ``!DFMF08FC``, ``!FMF12FCE`` or ``!FMF06FC``, optionally followed by ``R``
   (a rotation block follows the texel size);
