@@ -5,7 +5,7 @@ can do, since two per-material codecs have unrelated latent spaces.
 Maps of different sizes are brought to the first map's size by repeat-tiling the
 second (latent maps tile like textures); a mask image is converted to grey, resized
 (bilinear) to the latent grid and scaled to [0, 1] (row 0 of the image = row 0 of
-the map, SPEC 2 orientation).
+the map, docs/conventions.md orientation).
 """
 
 from __future__ import annotations
