@@ -33,7 +33,7 @@ class MipLevelError:
     level: int
     size: tuple[int, int]
     mse_preprocessed_e4: float
-    """MSE x 1e4 in the model's preprocessed space (SPEC 2 metric)."""
+    """MSE x 1e4 in the model's preprocessed space (docs/conventions.md, Reported errors)."""
     rel_rmse: float
     """Linear-RGB RMSE divided by the mean of filter(decode(latent))."""
     psnr_db: float
