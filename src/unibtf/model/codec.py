@@ -1,6 +1,6 @@
 """UniversalCodec: the whole universal model plus its preprocessing, saved as one unit.
 
-Owns the public encode/decode calls of SPEC 8 (numpy or torch in, the same kind out,
+Owns the public encode/decode calls of docs/api.md (numpy or torch in, the same kind out,
 linear RGB on the outside, preprocessed values inside), the shared-angular-weights
 encode (the angular MLP runs once per distinct direction pair, not per texel), and the
 on-disk format: ``NAME.safetensors`` (weights) beside ``NAME.json`` (format, config,
@@ -39,7 +39,7 @@ CODEC_VERSION = 1
 
 @dataclass(frozen=True)
 class CodecConfig:
-    """Architecture of a universal codec (SPEC 3)."""
+    """Architecture of a universal codec (docs/method.md, Model)."""
 
     latent_size: int = 32
     """k: floats per texel in the latent maps (8, 16, 32, 64, 128 all work)."""
@@ -199,7 +199,7 @@ class UniversalCodec(nn.Module):
         return next(self.parameters()).device
 
     def preprocess(self, values):
-        """Linear RGB -> the model's value space (SPEC 2 transform)."""
+        """Linear RGB -> the model's value space (docs/conventions.md, Preprocessing)."""
         return self.preprocessing.forward(values)
 
     def postprocess(self, y):
@@ -240,7 +240,7 @@ class UniversalCodec(nn.Module):
         view = _as_tensor(view, device)
         return torch.cat([stereographic(light), stereographic(view)], dim=-1)
 
-    # ------------------------------------------------------ public (SPEC 8)
+    # -------------------------------------------------- public (docs/api.md)
     @torch.inference_mode()
     def encode(self, values, light, view, chunk_texels: int = 1024,
                clamp_negative: bool = True):
