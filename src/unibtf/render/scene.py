@@ -3,7 +3,7 @@
 Conventions (world space, right-handed, z up):
 
 - ``plane``: the square [-1, 1] x [-1, 1] at z = 0, normal +z, u = (x + 1) / 2 along +x,
-  v = (y + 1) / 2 along +y (tangent +x = texture u, SPEC 2 local frame).
+  v = (y + 1) / 2 along +y (tangent +x = texture u, docs/conventions.md local frame).
 - ``cylinder``: radius 1 around the world y axis, y in [-1, 1]; u = phi / (2 pi) with
   phi measured from +z towards +x (so u increases to the right when seen from +z),
   v = (y + 1) / 2; local frame: normal radial, tangent = d(position)/du, bitangent +y.
