@@ -1,4 +1,4 @@
-"""Training the universal codec (SPEC 3): recipes, the training set, the trainer,
+"""Training the universal codec (docs/method.md): recipes, the training set, the trainer,
 checkpoints and DDP scale-out.
 
 ``unibtf.train.train(database, run_dir, recipe="cpu", model="cpu", ...)`` is the entry
