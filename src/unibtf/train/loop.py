@@ -1,7 +1,7 @@
 """The training step's parts: its inputs, the objective, the optimiser, the schedule and
 the validation metric (the run around them is `unibtf.train.trainer.Trainer`).
 
-One step (SPEC 3): the step's global batch comes from `TrainingSet.batch` (a pure
+One step (docs/method.md, Training): the step's global batch comes from `TrainingSet.batch` (a pure
 function of seed and step); the angular MLP runs *once* over the step's encoder pairs
 (all n pairs for ``paper``, a shared random pool for ``cpu``) and its weights are
 shared by every ABRDF of the batch; each ABRDF's random 20..100 % subset is a mask in
@@ -10,7 +10,7 @@ shared by every ABRDF of the batch; each ABRDF's random 20..100 % subset is a ma
 preprocessed values, after one random RGB permutation per ABRDF applied to input and
 target alike. `step_inputs` gathers a batch's tensors, `TrainingObjective` is the module
 DDP wraps, `make_optimizer` and `LearningRateSchedule` are the recipe's optimiser and
-rate, and `validate` is the validation metric (L1 and the SPEC 2 metric MSE x 1e4 on
+rate, and `validate` is the validation metric (L1 and the docs/conventions.md metric MSE x 1e4 on
 preprocessed values at measured pairs).
 """
 
