@@ -3,7 +3,7 @@
 A `TrainRecipe` is independent of the model's size (that is `unibtf.model.presets`).
 Three named recipes live in `RECIPES`, each with a one-line description:
 
-- ``paper``: SPEC 3 exactly (Rainer et al. 2020): plain SGD at lr 0.2, 10 ABRDFs a
+- ``paper``: the paper's recipe exactly (docs/method.md, Training): plain SGD at lr 0.2, 10 ABRDFs a
   batch, 100 fresh texels from every training material each epoch, 1000 epochs, L1 on
   preprocessed values, per ABRDF a random 20..100 % subset of its samples for the
   encoder with the loss on all of them, per ABRDF one random RGB permutation. The
@@ -96,7 +96,7 @@ class TrainRecipe:
     must be named (weight 0 leaves it out). None: batches in proportion to the
     materials (unchanged)."""
     loss: str = "l1"
-    """The decoder's loss on preprocessed values: ``"l1"`` (SPEC 3: the paper recipe) or
+    """The decoder's loss on preprocessed values: ``"l1"`` (the paper recipe) or
     ``"l2"`` (squared error, the metric's own: the cpu recipe since issue 18's ablations
     measured it 0.90x / 0.93x of L1 at equal steps; trains on the torch pass)."""
     max_texels_per_material: int | None = None
@@ -191,7 +191,7 @@ def _check_mix(mix) -> tuple[tuple[str, float], ...]:
 
 
 RECIPES: dict[str, tuple[str, TrainRecipe]] = {
-    "paper": ("Rainer et al. 2020 / SPEC 3: SGD lr 0.2, batch 10, 100 texels/material/epoch, "
+    "paper": ("Rainer et al. 2020: SGD lr 0.2, batch 10, 100 texels/material/epoch, "
               "1000 epochs, encoder on 20-100 % of all pairs, L1 on all pairs",
               TrainRecipe()),
     "cpu": ("2 CPU cores: Adam 2e-3 + cosine, batch 64 sharing one angular pass over a "
