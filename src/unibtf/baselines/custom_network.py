@@ -1,4 +1,5 @@
-"""The custom network of Rainer et al. 2019 (docs/method.md, Baselines): one autoencoder per material.
+"""The custom network of Rainer et al. 2019 (a baseline: docs/method.md): one autoencoder
+per material.
 
 Encoder: the texel's ABRDF in the material's *fixed* pair order, as a 1-D signal with
 3 channels (RGB, preprocessed), through 1-D convolutions with ReLU and max-pooling,
