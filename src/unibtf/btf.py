@@ -15,7 +15,8 @@ than whole ABRDFs (a factorised file). A reader whose stored factors are linear 
 log domain offers them through ``log_factors()`` (a `LogFactors`), for encoding in the
 compressed domain (`unibtf.encode.encode_log_factors`).
 
-Row 0 is the top of the image (largest v), column 0 the smallest u (docs/conventions.md, Texel grid).
+Row 0 is the top of the image (largest v), column 0 the smallest u
+(docs/conventions.md, Texel grid).
 """
 
 from __future__ import annotations
@@ -74,8 +75,8 @@ class LogFactors:
     ``log(x[b, i, c] + eps) = sum_j U[c][i, j] * SxV[c][b, j]``.
 
     ``U[c]``: ``(n, nc_c)``, rows in sampling order. ``SxV[c]``: ``(H * W, nc_c)``, rows in
-    our flat texel order ``y * W + x`` (row 0 at the top: docs/conventions.md), or with ``flip_rows``
-    in UBO2014 file order ``(H - 1 - y) * W + x``; any array-like that takes an index
+    our flat texel order ``y * W + x`` (row 0 at the top, docs/conventions.md), or with
+    ``flip_rows`` in UBO2014 file order ``(H - 1 - y) * W + x``; any array-like that takes an index
     array (a numpy memmap) works, so large files stream.
     """
 
