@@ -1,8 +1,8 @@
 """The error types of unibtf.
 
-`BtfFormatError` is the one error raised for bad input files (docs/conventions.md, Bad input): it always names
-the file and, where it applies, the byte offset or the image, and says what was
-expected. `UnibtfError` is the base for every other error the library raises on
+`BtfFormatError` is the one error raised for bad input files (docs/conventions.md, Bad
+input): it always names the file and, where it applies, the byte offset or the image,
+and says what was expected. `UnibtfError` is the base for every other error the library raises on
 purpose (bad arguments, incompatible models), so that the CLI can print any of them as
 one line instead of a traceback.
 """
