@@ -1,5 +1,5 @@
 """What each encode path costs: time, and the error of the subset fast path against the
-full encode (docs/method.md, Encoding cheaply: its cost against the full encode is reported).
+full encode (docs/method.md, Encoding cheaply: that cost is measured and reported).
 
 `measure_encode_paths(codec, btf, workdir)` writes the material as three UBO2014 files
 (linear-RGB DFMF colour model 0, colour model 11, and a log-domain DFMF with the
