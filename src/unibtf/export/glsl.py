@@ -18,8 +18,9 @@ unibtf_weights``, built by `decoder_weight_texture`: every layer is padded to mu
 of 4 (zeros: the padded activations stay exactly 0 through ReLU) and stored as 4 x 4
 blocks, one block = 4 consecutive texels, texel r of block (o, i) holding
 ``W[4o + r, 4i : 4i + 4]``; then ``out / 4`` texels of bias. Texel t lies at
-``(t % width, t / width)``. 37.8k weights do not fit in uniforms portably (RENDERING.md),
-a texture does.
+``(t % width, t / width)``. 37.8k weights do not fit in uniforms portably (WebGL2
+guarantees 224 vec4 uniforms, and 16 KB per uniform block, less than a layer), a texture
+does.
 """
 
 from __future__ import annotations
