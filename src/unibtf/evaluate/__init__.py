@@ -6,8 +6,14 @@ the whole job behind ``unibtf evaluate``.
 """
 
 from .metrics import ErrorAccumulator, mse_x1e4, psnr_db, psnr_peak
-from .report import (EvaluationConfig, EvaluationResult, evaluate_materials, held_out_materials,
-                     open_material, quick_config)
+from .report import (
+    EvaluationConfig,
+    EvaluationResult,
+    evaluate_materials,
+    held_out_materials,
+    open_material,
+    quick_config,
+)
 
 __all__ = ["ErrorAccumulator", "mse_x1e4", "psnr_db", "psnr_peak", "EvaluationConfig",
            "EvaluationResult", "evaluate_materials", "held_out_materials", "open_material",

@@ -29,10 +29,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
+from ..encode import decode_at_pairs
 from ..errors import UnibtfError
 from ..model.decoder import Decoder
 from ..model.decoder_training import decoder_l1_loss
-from ..encode import decode_at_pairs
 
 __all__ = ["FitConfig", "FitResult", "fit_material", "score_latents", "error_breakdown",
            "VALUE_LEVELS"]

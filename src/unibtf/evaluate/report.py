@@ -43,8 +43,14 @@ from ..latent_io import write_latents
 from ..preprocess import LogStandardize
 from ..sampling import directions_from_degrees, stereographic
 from .figures import write_comparison_sheet, write_fig7
-from .methods import (CustomNetworkMethod, MaterialPca, MeanAbrdfMethod, PcaMethod,
-                      UniversalMethod, same_preprocessing)
+from .methods import (
+    CustomNetworkMethod,
+    MaterialPca,
+    MeanAbrdfMethod,
+    PcaMethod,
+    UniversalMethod,
+    same_preprocessing,
+)
 from .metrics import ErrorAccumulator, per_texel_mse_x1e4, psnr_db, psnr_peak
 from .tables import write_tables
 
