@@ -103,8 +103,12 @@ def run_materials(args) -> None:
     from unibtf.evaluate.diagnosis import FitConfig, error_breakdown, fit_material, score_latents
     from unibtf.evaluate.methods import MaterialPca, PcaMethod
     from unibtf.evaluate.metrics import mse_x1e4
-    from unibtf.evaluate.report import (EvaluationConfig, _eval_subset, held_out_materials,
-                                        open_material)
+    from unibtf.evaluate.report import (
+        EvaluationConfig,
+        _eval_subset,
+        held_out_materials,
+        open_material,
+    )
     from unibtf.model.codec import UniversalCodec
     from unibtf.synth import load_database
 
@@ -227,8 +231,12 @@ def run_floors(args) -> None:
     """Part (e): per model of --floor-models and material, encoder-only and fitted MSE."""
     from unibtf import encode_btf
     from unibtf.evaluate.diagnosis import FitConfig, fit_material, score_latents
-    from unibtf.evaluate.report import EvaluationConfig, _eval_subset, held_out_materials, \
-        open_material
+    from unibtf.evaluate.report import (
+        EvaluationConfig,
+        _eval_subset,
+        held_out_materials,
+        open_material,
+    )
     from unibtf.model.codec import UniversalCodec
 
     out = Path(args.out)

@@ -21,8 +21,16 @@ import time
 
 import torch
 
-from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
-    stats, write_json
+from timing import (
+    Roofline,
+    common_arguments,
+    fmt_rate,
+    interleaved,
+    machine,
+    rate_stats,
+    stats,
+    write_json,
+)
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
 from unibtf.model.native import native_kernels, native_unavailable_reason

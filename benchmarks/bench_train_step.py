@@ -35,11 +35,23 @@ import argparse
 import torch
 
 import unibtf
-from timing import Roofline, common_arguments, fmt_rate, interleaved, machine, rate_stats, \
-    stats, write_json
+from timing import (
+    Roofline,
+    common_arguments,
+    fmt_rate,
+    interleaved,
+    machine,
+    rate_stats,
+    stats,
+    write_json,
+)
 from unibtf.model import UniversalCodec, model_preset
-from unibtf.model.decoder_training import NATIVE_TRAIN_CHUNK, TRAIN_CHUNK, decoder_l1_loss, \
-    reference_decoder_l1_loss
+from unibtf.model.decoder_training import (
+    NATIVE_TRAIN_CHUNK,
+    TRAIN_CHUNK,
+    decoder_l1_loss,
+    reference_decoder_l1_loss,
+)
 from unibtf.model.native import native_kernels, native_unavailable_reason
 from unibtf.synth import make_material
 from unibtf.train.data import MaterialSet, TrainingSet

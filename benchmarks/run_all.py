@@ -31,7 +31,6 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from timing import cpu_model, fmt_rate  # noqa: E402
-
 from unibtf.atomic import atomic_write_text  # noqa: E402
 
 DECODER_TARGET, TRAIN_TARGET = 0.8, 0.5

@@ -31,7 +31,8 @@ def native_kernels():
     build fails the test); without one the test is skipped."""
     import shutil
 
-    from unibtf.model.native import native_kernels as load, native_unavailable_reason
+    from unibtf.model.native import native_kernels as load
+    from unibtf.model.native import native_unavailable_reason
 
     k = load()
     if k is None:

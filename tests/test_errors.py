@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from unibtf import UniversalCodec, UnibtfError
+from unibtf import UnibtfError, UniversalCodec
 from unibtf.model import model_preset
 from unibtf.train.recipes import TrainRecipe, recipe
 

@@ -278,9 +278,10 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
     against the material's values (``refine``: a `unibtf.refine.RefineConfig`), write the
     latent maps to ``output`` with their metadata; atomic. Returns (output path,
     `EncodeReport`); the refinement's report is ``report.refine``."""
+    from pathlib import Path
+
     from .formats import open as open_btf
     from .latent_io import LATENT_SUFFIXES, write_latents
-    from pathlib import Path
 
     output = Path(output)
     if output.suffix.lower() not in LATENT_SUFFIXES:

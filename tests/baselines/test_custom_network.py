@@ -5,8 +5,12 @@ import pytest
 import torch
 
 import unibtf
-from unibtf.baselines.custom_network import (CustomNetwork, CustomNetworkConfig,
-                                             material_training_values, train_custom_network)
+from unibtf.baselines.custom_network import (
+    CustomNetwork,
+    CustomNetworkConfig,
+    material_training_values,
+    train_custom_network,
+)
 from unibtf.preprocess import LogStandardize
 
 

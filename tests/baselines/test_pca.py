@@ -1,8 +1,12 @@
 import numpy as np
 import pytest
 
-from unibtf.baselines.pca import (components_for_budget, fit_material_pca, fit_pca,
-                                  total_storage_components)
+from unibtf.baselines.pca import (
+    components_for_budget,
+    fit_material_pca,
+    fit_pca,
+    total_storage_components,
+)
 from unibtf.preprocess import LogStandardize
 
 

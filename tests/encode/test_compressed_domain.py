@@ -7,7 +7,13 @@ import pytest
 import torch
 
 import unibtf
-from unibtf.encode import LogFactors, encode_btf, encode_log_factors, encode_material, log_factors_of
+from unibtf.encode import (
+    LogFactors,
+    encode_btf,
+    encode_log_factors,
+    encode_material,
+    log_factors_of,
+)
 from unibtf.formats.dfmf_writer import write_dfmf, write_fmf
 from unibtf.model import model_preset
 from unibtf.preprocess import LogStandardize

@@ -3,8 +3,14 @@ import pytest
 import torch
 
 import unibtf
-from unibtf.encode import (_reference_decode_at_pairs, decode_abrdf, decode_at_pairs,
-                           decode_latents, encode_btf, encode_material)
+from unibtf.encode import (
+    _reference_decode_at_pairs,
+    decode_abrdf,
+    decode_at_pairs,
+    decode_latents,
+    encode_btf,
+    encode_material,
+)
 
 
 @pytest.mark.parametrize("chunk", [None, 7, 1])

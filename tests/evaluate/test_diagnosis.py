@@ -7,8 +7,13 @@ import pytest
 import torch
 
 from unibtf.errors import UnibtfError
-from unibtf.evaluate.diagnosis import (FitConfig, FitResult, error_breakdown, fit_material,
-                                       score_latents)
+from unibtf.evaluate.diagnosis import (
+    FitConfig,
+    FitResult,
+    error_breakdown,
+    fit_material,
+    score_latents,
+)
 from unibtf.evaluate.metrics import mse_x1e4
 from unibtf.model.codec import CodecConfig, UniversalCodec
 

@@ -3,8 +3,13 @@ import math
 import numpy as np
 import pytest
 
-from unibtf.evaluate.metrics import (ErrorAccumulator, mse_x1e4, per_texel_mse_x1e4, psnr_db,
-                                     psnr_peak)
+from unibtf.evaluate.metrics import (
+    ErrorAccumulator,
+    mse_x1e4,
+    per_texel_mse_x1e4,
+    psnr_db,
+    psnr_peak,
+)
 
 
 def test_mse_and_psnr_closed_forms():

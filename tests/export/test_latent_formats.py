@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 
 from unibtf.errors import UnibtfError
-from unibtf.export.latent_formats import (LATENT_FORMATS, channel_ranges, decode_latents,
-                                          encode_latents, latent_format)
+from unibtf.export.latent_formats import (
+    LATENT_FORMATS,
+    channel_ranges,
+    decode_latents,
+    encode_latents,
+    latent_format,
+)
 
 BC7_RMSE_BOUND = 0.07
 """BC7 (etcpak) on `fixed_map`: RMSE 0.0585 of each channel's range, measured; bound 0.07."""

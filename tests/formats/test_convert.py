@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from format_fixtures import make_utia_folder
 
 import unibtf
 from unibtf import Sampling, UnibtfError
@@ -11,8 +12,6 @@ from unibtf.cli import main
 from unibtf.formats.convert import convert_btf
 from unibtf.formats.dfmf_writer import write_dfmf
 from unibtf.sampling import directions_from_degrees
-
-from format_fixtures import make_utia_folder
 
 
 @pytest.fixture

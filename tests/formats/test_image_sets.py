@@ -7,6 +7,17 @@ import zipfile
 
 import numpy as np
 import pytest
+from format_fixtures import (
+    LIGHTS,
+    VIEWS,
+    H,
+    W,
+    exr_write,
+    make_utia_folder,
+    pairs,
+    png_bytes,
+    srgb8,
+)
 from PIL import Image
 
 import unibtf
@@ -15,8 +26,6 @@ from unibtf.formats.image_set import ImageSetBtf
 from unibtf.formats.images import write_rgbe
 from unibtf.formats.ubo2003 import parse_member_name
 from unibtf.sampling import directions_from_degrees
-
-from format_fixtures import H, LIGHTS, VIEWS, W, exr_write, make_utia_folder, pairs, png_bytes, srgb8
 
 
 def test_member_names_parse_angles_from_the_end():

@@ -11,8 +11,15 @@ import pytest
 from PIL import Image
 
 from unibtf import BtfFormatError
-from unibtf.formats.images import (check_finite, decode_image, image_size, linear_to_srgb,
-                                   read_rgbe, srgb_to_linear, write_rgbe)
+from unibtf.formats.images import (
+    check_finite,
+    decode_image,
+    image_size,
+    linear_to_srgb,
+    read_rgbe,
+    srgb_to_linear,
+    write_rgbe,
+)
 
 
 def srgb_reference(c):

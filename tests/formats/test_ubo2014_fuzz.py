@@ -12,13 +12,12 @@ import time
 
 import numpy as np
 import pytest
+from format_fixtures import build_raw_dfmf
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from unibtf import BtfFormatError
 from unibtf.formats.ubo2014 import Ubo2014Btf, parse_header
-
-from format_fixtures import build_raw_dfmf
 
 
 def _valid_file() -> bytes:

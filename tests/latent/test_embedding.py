@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from unibtf.errors import UnibtfError
-from unibtf.latent.embedding import (embed_latents, nearest_neighbour_agreement,
-                                     write_latent_map)
+from unibtf.latent.embedding import embed_latents, nearest_neighbour_agreement, write_latent_map
 
 
 def _maps():

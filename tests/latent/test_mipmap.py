@@ -8,8 +8,14 @@ import torch
 
 import unibtf
 from unibtf.errors import UnibtfError
-from unibtf.latent.mipmap import (build_pyramid, compare_filtering, filter_matrix,
-                                  lookup_trilinear, mip_level, write_mip_figure)
+from unibtf.latent.mipmap import (
+    build_pyramid,
+    compare_filtering,
+    filter_matrix,
+    lookup_trilinear,
+    mip_level,
+    write_mip_figure,
+)
 from unibtf.render.texture import lookup_bilinear
 
 FIG9_MATERIAL = ("fabric", 12)

@@ -8,8 +8,12 @@ import pytest
 import torch
 
 from unibtf.errors import UnibtfError
-from unibtf.latent.quilting import (_candidate_errors, minimum_error_cut, quilt_latents,
-                                    write_synthesis)
+from unibtf.latent.quilting import (
+    _candidate_errors,
+    minimum_error_cut,
+    quilt_latents,
+    write_synthesis,
+)
 
 
 def _source(h=24, w=20, k=6, seed=0):

@@ -230,12 +230,12 @@ def changed_outside(before, after, allowed: list[Path], root: Path) -> list[str]
 
 
 def run(root: Path, examples: int, seed: int) -> dict:
-    from hypothesis import HealthCheck, given, settings, seed as hseed
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import seed as hseed
 
-    from unibtf.cli import main
+    from unibtf.cli import build_parser, main
     from unibtf.cli.command import COMMANDS
     from unibtf.process_memory import peak_rss_mib
-    from unibtf.cli import build_parser
 
     build_parser()  # discovers the subcommands
     inputs = build_inputs(root / "in")

@@ -9,13 +9,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from reliability_fixtures import TINY_CODEC
 
 from unibtf.cli import main as cli_main
 from unibtf.errors import UnibtfError
 from unibtf.latent_io import LATENT_LIMIT, channel_names, read_latents
 from unibtf.model import UniversalCodec
-
-from reliability_fixtures import TINY_CODEC
 
 K = 8
 BAD = {"nan": np.nan, "inf": -np.inf, "huge": 1e30, "over_limit": 2 * LATENT_LIMIT}
@@ -146,10 +145,10 @@ def test_codec_decode_refuses_bad_rows(value):
 def test_shipped_encoder_stays_far_below_the_limit():
     """The bound's justification (latent_io.LATENT_LIMIT): real latents are O(1), and
     even absurd radiances give |z| around 10."""
+    from unibtf.encode import encode_btf
     from unibtf.model.codec import load_default_codec
     from unibtf.sampling import Sampling
     from unibtf.synth import make_material
-    from unibtf.encode import encode_btf
 
     codec = load_default_codec(32)
     s = Sampling.rings81()

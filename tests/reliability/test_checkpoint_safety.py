@@ -10,12 +10,11 @@ import sys
 import numpy as np
 import pytest
 import torch
+from reliability_fixtures import FAST_RECIPE, TINY_CODEC
 
 from unibtf.cli import main as cli_main
 from unibtf.errors import UnibtfError
 from unibtf.train import load_checkpoint, train
-
-from reliability_fixtures import FAST_RECIPE, TINY_CODEC
 
 KW = dict(recipe="cpu", model=TINY_CODEC, latent_size=None, progress=False, seed=3,
           schedule="constant", **FAST_RECIPE)

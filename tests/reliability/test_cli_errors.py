@@ -14,14 +14,13 @@ import time
 import numpy as np
 import pytest
 import torch
+from reliability_fixtures import TINY_CODEC, tiny_sampling
 
 from unibtf.cli import main as cli_main
 from unibtf.errors import UnibtfError
 from unibtf.latent_io import write_latents
 from unibtf.model import CodecConfig, UniversalCodec
 from unibtf.model.codec import MAX_PARAMETERS
-
-from reliability_fixtures import TINY_CODEC, tiny_sampling
 
 
 @pytest.fixture

@@ -17,8 +17,13 @@ import pytest
 import torch
 
 import unibtf
-from unibtf.atomic import (atomic_output_dir, atomic_write_text, owner_is_gone, owner_tag,
-                           sweep_stale_temporaries)
+from unibtf.atomic import (
+    atomic_output_dir,
+    atomic_write_text,
+    owner_is_gone,
+    owner_tag,
+    sweep_stale_temporaries,
+)
 from unibtf.latent_io import write_latents
 from unibtf.model import model_preset
 

@@ -17,8 +17,13 @@ import pytest
 import torch
 
 from unibtf.errors import UnibtfError
-from unibtf.export.onnx import ONNX_TOLERANCE, _random_inputs, check_onnx, export_onnx, \
-    float32_rounding_sd
+from unibtf.export.onnx import (
+    ONNX_TOLERANCE,
+    _random_inputs,
+    check_onnx,
+    export_onnx,
+    float32_rounding_sd,
+)
 from unibtf.model import load_default_codec, native
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from reliability_fixtures import tree_snapshot
 
 import unibtf
 from unibtf.cli import main
@@ -20,10 +21,6 @@ from unibtf.export.package import export_material, load_material_package, packag
 from unibtf.latent_io import read_latents, write_latents
 from unibtf.model import model_preset
 from unibtf.output_paths import check_outputs
-
-from reliability_fixtures import tree_snapshot
-
-
 
 
 def _codec():

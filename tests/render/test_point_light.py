@@ -8,9 +8,15 @@ import pytest
 import torch
 
 import unibtf
-from unibtf.render.point_light import (_texel_footprint, _top_pairs, _top_pairs_reference,
-                                       intersect_scene, render_btf_reference,
-                                       render_point_light, shade_directions)
+from unibtf.render.point_light import (
+    _texel_footprint,
+    _top_pairs,
+    _top_pairs_reference,
+    intersect_scene,
+    render_btf_reference,
+    render_point_light,
+    shade_directions,
+)
 from unibtf.render.scene import CameraSpec, LightSpec, SceneSpec
 from unibtf.render.texture import lookup_bilinear
 from unibtf.sampling import directions_from_degrees

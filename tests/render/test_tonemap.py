@@ -7,8 +7,14 @@ import pytest
 from PIL import Image
 
 from unibtf.errors import UnibtfError
-from unibtf.render.tonemap import (auto_exposure, read_exr, tonemap, write_exr, write_image,
-                                   write_png)
+from unibtf.render.tonemap import (
+    auto_exposure,
+    read_exr,
+    tonemap,
+    write_exr,
+    write_image,
+    write_png,
+)
 
 
 def test_tonemap_known_values():

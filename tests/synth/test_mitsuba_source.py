@@ -15,9 +15,14 @@ from unibtf.render.mitsuba import available
 from unibtf.sampling import Sampling
 from unibtf.synth.classes import ALL_CLASSES, generate_surface
 from unibtf.synth.heightfield import tile_coords
-from unibtf.synth.mitsuba_source import (MAPPING, MITSUBA_CLASSES, _spec_normal_map,
-                                         render_surface_mitsuba, surface_mesh_arrays,
-                                         tile_copies)
+from unibtf.synth.mitsuba_source import (
+    MAPPING,
+    MITSUBA_CLASSES,
+    _spec_normal_map,
+    render_surface_mitsuba,
+    surface_mesh_arrays,
+    tile_copies,
+)
 from unibtf.synth.render import render_surface
 from unibtf.synth.surface import MicroSurface
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from train_fixtures import analytic_material, tiny_sampling
 
 from unibtf import UniversalCodec
 from unibtf.btf import ArrayBtf, BtfMetadata
@@ -25,8 +26,6 @@ from unibtf.train.data import TrainingSet, read_database
 from unibtf.train.file_database import build_file_database, class_from_name
 from unibtf.train.loop import TrainingObjective, step_inputs
 from unibtf.train.recipes import recipe
-
-from train_fixtures import analytic_material, tiny_sampling
 
 UTIA_LIGHTS = [(0, 0), (30, 0), (30, 120), (60, 240)]
 UTIA_VIEWS = [(0, 0), (45, 90), (75, 300)]

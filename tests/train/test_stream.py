@@ -19,8 +19,8 @@ from mixed_fixtures import small_product, tiny_sampling, write_mixed_database
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig
 from unibtf.sampling import Sampling, directions_from_degrees
-from unibtf.train import recipe, train
 from unibtf.train import data as train_data
+from unibtf.train import recipe, train
 from unibtf.train.data import TrainingSet
 from unibtf.train.loop import step_inputs
 from unibtf.train.stream import CACHE_NAME, DiskValues

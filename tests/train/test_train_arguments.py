@@ -35,10 +35,10 @@ def test_train_refuses_a_run_dir_inside_the_database(tiny_database, capsys):
 
 
 def test_make_database_resumes_a_build_killed_before_its_index(tmp_path, capsys):
+    from train_fixtures import tiny_sampling
+
     from unibtf.synth import build_database
     from unibtf.synth.database import DATABASE_JSON
-
-    from train_fixtures import tiny_sampling
 
     out = tmp_path / "db"
     build_database(out, texels=4, sampling=tiny_sampling(), classes=("wood",), indices=(1,),
@@ -64,13 +64,12 @@ def test_make_database_refuses_a_folder_of_other_files(tmp_path, capsys):
 def test_an_unknown_validation_name_is_the_parameter_in_the_library_and_the_flag_in_the_cli(
         tmp_path, capsys):
     import numpy as np
+    from train_fixtures import tiny_sampling
 
     from unibtf.btf import ArrayBtf, BtfMetadata
     from unibtf.errors import ParameterError
     from unibtf.formats.container import write_container
     from unibtf.train.file_database import build_file_database
-
-    from train_fixtures import tiny_sampling
 
     src = tmp_path / "scans"
     src.mkdir()

@@ -5,7 +5,7 @@
 """
 
 from .custom_network import CustomNetwork, CustomNetworkConfig, train_custom_network
-from .pca import PcaModel, fit_pca, fit_material_pca, total_storage_components
+from .pca import PcaModel, fit_material_pca, fit_pca, total_storage_components
 
 __all__ = ["CustomNetwork", "CustomNetworkConfig", "train_custom_network", "PcaModel", "fit_pca",
            "fit_material_pca", "total_storage_components"]

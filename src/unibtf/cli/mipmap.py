@@ -26,7 +26,7 @@ class Mipmap:
 
     def main(self) -> int:
         from ..latent.mipmap import write_mip_report
-        from ..latent.source import load_codec, load_material, is_latent_file, read_latent_file
+        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
         from ..output_paths import check_outputs
 
         check_outputs([self.output], [self.input, self.model])

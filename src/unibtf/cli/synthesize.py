@@ -29,11 +29,10 @@ class Synthesize:
     render: bool = arg(True, help="write fig10.png")
 
     def main(self) -> int:
+        from ..errors import UnibtfError
         from ..latent.quilting import write_synthesis
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
         from ..output_paths import check_outputs
-
-        from ..errors import UnibtfError
 
         if not 1 <= self.pixels <= 4096:
             raise UnibtfError(f"--pixels must be 1 .. 4096, got {self.pixels}")

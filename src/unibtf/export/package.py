@@ -43,13 +43,19 @@ import numpy as np
 from ..atomic import atomic_output_dir
 from ..errors import UnibtfError
 from ..output_paths import check_replaceable_folder
-from ..package_io import (PACKAGE_FORMAT, PACKAGE_VERSION, MaterialPackage, ReferenceImage,
-                          load_material_package, pack_latent_layers, unpack_latent_layers)
+from ..package_io import (
+    PACKAGE_FORMAT,
+    PACKAGE_VERSION,
+    MaterialPackage,
+    ReferenceImage,
+    load_material_package,
+    pack_latent_layers,
+    unpack_latent_layers,
+)
 from ..sampling import directions_from_degrees
+from .glsl import WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture, generate_glsl
 from .latent_formats import DEFAULT_LATENT_FORMAT, decode_latents, encode_latents
 from .latent_formats import latent_format as get_latent_format
-from .glsl import (WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture,
-                   generate_glsl)
 
 __all__ = ["export_material", "export_material_from", "load_material_package", "MaterialPackage",
            "ReferenceImage", "package_foreign_reason", "check_package_target",

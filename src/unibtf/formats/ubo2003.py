@@ -20,8 +20,13 @@ from pathlib import Path
 
 from ..btf import Btf, BtfMetadata
 from ..errors import BtfFormatError
-from .image_set import DEFAULT_CACHE_BYTES, ImageSetBtf, NamedImage, describe_image_set, \
-    read_limited
+from .image_set import (
+    DEFAULT_CACHE_BYTES,
+    ImageSetBtf,
+    NamedImage,
+    describe_image_set,
+    read_limited,
+)
 from .images import IMAGE_EXTENSIONS
 
 __all__ = ["sniff", "open_btf", "describe", "parse_member_name", "Ubo2003Btf"]

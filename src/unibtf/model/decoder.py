@@ -53,8 +53,7 @@ import torch
 from torch import nn
 
 from ..errors import UnibtfError
-from .native import DecoderKernelWeights, NativeKernels, native_kernels, \
-    native_unavailable_reason
+from .native import DecoderKernelWeights, NativeKernels, native_kernels, native_unavailable_reason
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",

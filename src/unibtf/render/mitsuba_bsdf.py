@@ -144,7 +144,7 @@ class NeuralBtfBSDF(mi.BSDF):
             package = load_material_package(props.get("material"))
             for k, v in _layer_properties(package.layers, package.preprocessing).items():
                 props[k] = v
-            if not ("latents" in props):
+            if "latents" not in props:
                 props["latents"] = mi.TensorXf(package.latents)
         if ("model" in props):
             from ..model.codec import UniversalCodec
@@ -152,7 +152,7 @@ class NeuralBtfBSDF(mi.BSDF):
             codec = UniversalCodec.load(props.get("model"))
             for k, v in decoder_properties(codec).items():
                 props[k] = v
-        if not ("decoder_layers" in props):
+        if "decoder_layers" not in props:
             raise ValueError("unibtf BSDF: give 'model' (a codec path) or the decoder tensors "
                              "of unibtf.render.mitsuba_bsdf.decoder_properties(codec)")
         n = int(props.get("decoder_layers"))

@@ -34,8 +34,15 @@ from ..atomic import atomic_write_text
 from ..errors import BtfFormatError, UnibtfError
 from ..sampling import Sampling
 from .classes import ALL_CLASSES, CLASSES
-from .material import (DEFAULT_SPP, GENERATOR_VERSION, INDICES, SOURCES, is_validation_index,
-                       material_name, material_sampling)
+from .material import (
+    DEFAULT_SPP,
+    GENERATOR_VERSION,
+    INDICES,
+    SOURCES,
+    is_validation_index,
+    material_name,
+    material_sampling,
+)
 
 __all__ = ["build_database", "load_database", "write_database_index", "DATABASE_JSON",
            "is_database_file", "output_file", "entry_source", "check_build_arguments",

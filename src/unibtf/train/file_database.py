@@ -77,7 +77,8 @@ def _material_name(path: Path) -> str:
 
 
 def _describe(path: Path) -> FileMaterial:
-    from ..formats import open as open_btf, reader_for
+    from ..formats import open as open_btf
+    from ..formats import reader_for
 
     reader = reader_for(path)  # BtfFormatError naming the path when nothing claims it
     with open_btf(path) as btf:

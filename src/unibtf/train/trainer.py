@@ -37,7 +37,8 @@ from .data import TrainingSet
 from .distributed import DistributedContext
 from .loop import LearningRateSchedule, TrainingObjective, make_optimizer, step_inputs
 from .loop import validate as validate_codec
-from .recipes import TrainRecipe, recipe as make_recipe
+from .recipes import TrainRecipe
+from .recipes import recipe as make_recipe
 
 __all__ = ["Trainer", "train"]
 
