@@ -53,7 +53,10 @@ def measure_encode_paths(codec, btf: Btf, workdir, ncomp: int = 32, seed: int = 
                  "pairs": len(btf.sampling), "ncomp": ncomp, "latent_size": codec.latent_size}
     t0 = time.perf_counter()
     lat = encode_btf(codec, btf)
-    out["in_memory_full"] = {"seconds": time.perf_counter() - t0, "mse_x1e4": _score(codec, lat, btf)}
+    out["in_memory_full"] = {
+        "seconds": time.perf_counter() - t0,
+        "mse_x1e4": _score(codec, lat, btf),
+    }
     files = {"dfmf_rgb": dict(colour_model=0), "dfmf_yuv": dict(colour_model=11),
              "dfmf_log": dict(colour_model=0, log_domain_eps=codec.preprocessing.eps)}
     for key, kw in files.items():

@@ -38,7 +38,9 @@ __all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMeth
 
 
 def same_preprocessing(a, b) -> bool:
-    return bool(np.isclose(a.eps, b.eps) and np.isclose(a.mu, b.mu) and np.isclose(a.sigma, b.sigma))
+    return bool(
+        np.isclose(a.eps, b.eps) and np.isclose(a.mu, b.mu) and np.isclose(a.sigma, b.sigma)
+    )
 
 
 def stereo_pairs(sampling, pairs=None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -194,7 +194,9 @@ def _fig7(codec, btf: Btf, reference, config: EvaluationConfig, salt: int, eval_
     out = []
     with torch.inference_mode():
         for pct in config.fig7_percents:
-            idx = s.random_subset_indices(fraction=pct / 100.0, rng=[config.seed, salt, int(pct * 10)])
+            idx = s.random_subset_indices(
+                fraction=pct / 100.0, rng=[config.seed, salt, int(pct * 10)]
+            )
             w = codec.angular_weights(codec.direction_inputs(s.light[idx], s.view[idx]))
             z = codec.encode_preprocessed(y_own[:, idx], w)
             y = decode_at_pairs(codec.decoder, z, ls, vs).numpy()
@@ -355,18 +357,32 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
     paths = {"table_md": md, "table_csv": csv_path}
     if fig7:
         paths["fig7_png"], paths["fig7_csv"] = write_fig7(out, fig7)
-    pair_txt = "" if sheet_pair_dirs is None else (
-        "light (theta, phi) = ({:.0f}, {:.0f}) deg, view = ({:.0f}, {:.0f}) deg".format(*sheet_pair_dirs))
+    pair_txt = (
+        ""
+        if sheet_pair_dirs is None
+        else (
+            "light (theta, phi) = ({:.0f}, {:.0f}) deg, view = ({:.0f}, {:.0f}) deg".format(
+                *sheet_pair_dirs
+            )
+        )
+    )
     sheet = write_comparison_sheet(out / "comparison.png", sheet_rows,
                                    caption=f"Reconstructions at the measured pair nearest "
                                            f"to the paper's Fig. 4 directions: {pair_txt}")
     seconds = time.perf_counter() - t_start
     paths["comparison_png"] = sheet
-    summary = {"config": config.to_dict(), "materials": names, "seconds": round(seconds, 1),
-               "codecs": {k: str(getattr(c, "source_path", "in-memory")) for k, c in codecs.items()},
-               "reference_preprocessing": reference.to_dict(), "records": records,
-               "fig7": fig7, "custom_network_training": trainings, "latent_maps": latent_paths,
-               "threads": torch.get_num_threads()}
+    summary = {
+        "config": config.to_dict(),
+        "materials": names,
+        "seconds": round(seconds, 1),
+        "codecs": {k: str(getattr(c, "source_path", "in-memory")) for k, c in codecs.items()},
+        "reference_preprocessing": reference.to_dict(),
+        "records": records,
+        "fig7": fig7,
+        "custom_network_training": trainings,
+        "latent_maps": latent_paths,
+        "threads": torch.get_num_threads(),
+    }
     paths["json"] = out / "evaluation.json"
     atomic_write_text(paths["json"], json.dumps(summary, indent=1, default=str) + "\n")
     return EvaluationResult(records, fig7, names, paths, seconds)
@@ -426,9 +442,13 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: 
         from .. import synth as synth_mod
         from ..sampling import Sampling
 
-        log(f"generating the 7 held-out procedural materials at {synth_texels} x {synth_texels} ...")
-        materials = [synth_mod.make_material(c, 12, texels=synth_texels, sampling=Sampling.rings81())
-                     for c in HELD_OUT_CLASSES]
+        log(
+            f"generating the 7 held-out procedural materials at {synth_texels} x {synth_texels} ..."
+        )
+        materials = [
+            synth_mod.make_material(c, 12, texels=synth_texels, sampling=Sampling.rings81())
+            for c in HELD_OUT_CLASSES
+        ]
     config = quick_config() if quick else EvaluationConfig()
     if not custom:
         config = replace(config, include_custom=False)
