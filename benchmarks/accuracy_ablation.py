@@ -17,7 +17,8 @@ trainer's wall-clock budget, which a machine shared with other jobs turns into f
 steps. With ``--cpu-minutes B`` each variant first calibrates its process CPU seconds
 per step (after a throwaway run that pays the process's one-time costs, a run of
 `CALIBRATION_WARMUP` steps and one of `CALIBRATION_WARMUP` + `CALIBRATION_STEPS`, all
-without validation, 1 thread: their difference over `CALIBRATION_STEPS`), then trains ``steps = B * 60 / (CPU s per step)`` steps with
+without validation, 1 thread: their difference over `CALIBRATION_STEPS`), then trains
+``steps = B * 60 / (CPU s per step)`` steps with
 ``train(..., steps=N)`` (the cosine schedule then spans exactly those steps):
 
     OMP_NUM_THREADS=1 python benchmarks/accuracy_ablation.py --db data/db \
@@ -148,7 +149,9 @@ def _variant_setup(name: str):
     from unibtf.model.codec import CodecConfig
 
     base = model_preset("cpu", 32)
-    arch, overrides = (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    arch, overrides = (
+        (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    )
     config = CodecConfig(**{**base.to_dict(), **arch})
     return config, overrides, (VARIANTS.get(name) or RECIPE_VARIANTS[name])[0]
 
@@ -266,7 +269,9 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
     torch.set_num_threads(1)
     base = model_preset("cpu", 32)
-    arch, overrides = (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    arch, overrides = (
+        (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
+    )
     config = CodecConfig(**{**base.to_dict(), **arch})
     t0 = time.process_time()
     codec = train(db, out / name, recipe="cpu", model=config, minutes=minutes, seed=seed,
@@ -300,7 +305,9 @@ def report(out: Path) -> str:
     lines = ["| variant | what | steps | validation MSE x 1e4 | vs baseline | decoder M evals/s |",
              "|---|---|---:|---:|---:|---:|"]
     for r in rows:
-        rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        rel = (
+            "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        )
         lines.append(f"| {r['variant']} | {r['description']} | {r['steps']:,} | "
                      f"{r['validation_mse_x1e4']:.0f} | {rel} | "
                      f"{r['decoder_evals_per_s'] / 1e6:.2f} |")
@@ -323,7 +330,9 @@ def report_cpu(rows: list[dict], speeds: dict | None = None,
              "torch-path M evals/s | default-path M evals/s |",
              "|---|---|---:|---:|---:|" + "---:|" * len(names) + "---:|---:|---:|---:|---:|---:|"]
     for r in rows:
-        rel = "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        rel = (
+            "" if base is None else f"{r['validation_mse_x1e4'] / base['validation_mse_x1e4']:.2f}x"
+        )
         per = " | ".join(f"{r['per_material'][n]:.0f}" for n in names)
         geo = ""
         if base is not None:

@@ -29,8 +29,9 @@ texels x the same seeded 1,024 measured pairs, `unibtf.evaluate.report`):
       table OUT/floors.md.
 
 Parts (a)-(c) share one pass over the materials (--parts a b c); (d) reads finished
-runs only (--parts d); (e) is a pass of its own (--parts e). Results merge into OUT/diagnosis.json (materials already there
-are replaced, others kept), tables go to OUT/tables.md, figures to --figures.
+runs only (--parts d); (e) is a pass of its own (--parts e). Results merge into
+OUT/diagnosis.json (materials already there are replaced, others kept), tables go to
+OUT/tables.md, figures to --figures.
 
 Examples:
 
@@ -403,8 +404,14 @@ def write_tables(data: dict, path: Path) -> None:
 
         row("shipped encoder latents (Table 1 'Universal (32)')", lambda r: r["encoder"])
         row("(a) latents optimised, decoder frozen", lambda r: r.get("refined", {}).get("mse_x1e4"))
-        row("(b) decoder + latents fitted, from shipped", lambda r: r.get("fit_from_shipped", {}).get("mse_x1e4"))
-        row("(b) decoder + latents fitted, from scratch", lambda r: r.get("fit_from_scratch", {}).get("mse_x1e4"))
+        row(
+            "(b) decoder + latents fitted, from shipped",
+            lambda r: r.get("fit_from_shipped", {}).get("mse_x1e4"),
+        )
+        row(
+            "(b) decoder + latents fitted, from scratch",
+            lambda r: r.get("fit_from_scratch", {}).get("mse_x1e4"),
+        )
         for q in sorted({int(x) for r in mats.values() for x in r["pca"]}):
             tag = " (= total storage of k = 32 at 400 x 400)" if q == q_tot else ""
             row(f"PCA per material, {q} components{tag}", lambda r, q=q: r["pca"].get(str(q)))
@@ -433,6 +440,7 @@ def write_tables(data: dict, path: Path) -> None:
         if all("breakdown" in mats[n] for n in names):
             lines += ["", "### (c) shipped encoder-only error by bin: MSE x 1e4 (share of the "
                       "material's squared error)", ""]
+            enc = {n: mats[n]["breakdown"]["encoder"] for n in names}
             for part, title in (("light_theta", "light polar angle theta_l (deg)"),
                                 ("view_theta", "view polar angle theta_v (deg)"),
                                 ("value_level", "ground-truth linear value")):
@@ -444,9 +452,10 @@ def write_tables(data: dict, path: Path) -> None:
                     lines.append(f"| {n} | " + " | ".join(
                         f"{_fmt(b['mse_x1e4'])} ({100 * b['share']:.0f} %)" for b in bs) + " |")
                 if part == "value_level":
-                    lines.append("| share of scored values | " + " | ".join(
-                        f"{100 * np.mean([mats[n]['breakdown']['encoder'][part][i]['count'] / mats[n]['breakdown']['encoder']['total']['count'] for n in names]):.0f} %"
-                        for i in range(len(bins))) + " |")
+                    shares = [np.mean([enc[n][part][i]["count"] / enc[n]["total"]["count"]
+                                       for n in names]) for i in range(len(bins))]
+                    lines.append("| share of scored values | "
+                                 + " | ".join(f"{100 * sh:.0f} %" for sh in shares) + " |")
                 lines.append("")
             if all(len(mats[n]["breakdown"]) > 1 for n in names):
                 lines += ["Value-level MSE x 1e4 after each probe (deep shadow / diffuse / "
@@ -502,7 +511,9 @@ def write_figures(data: dict, fig_dir: Path) -> list[Path]:
             ax.set_title(title)
         axes[0].legend(fontsize=7)
         ax = axes[2]
-        lv = [b["bin"].split(" [")[0] for b in mats[names[0]]["breakdown"]["encoder"]["value_level"]]
+        lv = [
+            b["bin"].split(" [")[0] for b in mats[names[0]]["breakdown"]["encoder"]["value_level"]
+        ]
         w = 0.8 / len(names)
         for i, n in enumerate(names):
             bs = mats[n]["breakdown"]["encoder"]["value_level"]
@@ -539,9 +550,11 @@ def write_figures(data: dict, fig_dir: Path) -> list[Path]:
     fit_names = [n for n in mats if "fit_from_shipped" in mats[n]]
     if fit_names:
         fig, axes = plt.subplots(1, 3, figsize=(16, 4.4), sharey=True)
-        for ax, key, title in ((axes[0], "refined", "(a) latents, decoder frozen"),
-                               (axes[1], "fit_from_shipped", "(b) decoder + latents, from shipped"),
-                               (axes[2], "fit_from_scratch", "(b) decoder + latents, from scratch")):
+        for ax, key, title in (
+            (axes[0], "refined", "(a) latents, decoder frozen"),
+            (axes[1], "fit_from_shipped", "(b) decoder + latents, from shipped"),
+            (axes[2], "fit_from_scratch", "(b) decoder + latents, from scratch"),
+        ):
             for n in fit_names:
                 h = [x for x in mats[n].get(key, {}).get("history", []) if x["seconds"] > 0]
                 if h:

@@ -114,8 +114,15 @@ def main(argv=None) -> int:
 
     before = evaluate(parent)
     t0 = time.perf_counter()
-    tuned = train(db, a.out / ("run_rehearse" if a.rehearse else "run"), recipe="finetune", init="default", latent_size=32,
-                  minutes=a.minutes, progress=True)
+    tuned = train(
+        db,
+        a.out / ("run_rehearse" if a.rehearse else "run"),
+        recipe="finetune",
+        init="default",
+        latent_size=32,
+        minutes=a.minutes,
+        progress=True,
+    )
     t_tune = time.perf_counter() - t0
     after = evaluate(tuned)
     rec = tuned.training_record

@@ -78,12 +78,19 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         err = float((codec.decode_preprocessed(z, ls, vs)
                      - dec._forward_reference(z, ls, vs)).abs().max())
     roof = stats(times.all_roofline())
-    res = {"machine": machine(threads), "batch": BATCH, "macs_per_eval": dec.macs_per_eval(),
-           "fast_chunk": FAST_CHUNK, "native_chunk": NATIVE_CHUNK,
-           "native": native_unavailable_reason() or "loaded",
-           "native_isa": None if native_kernels() is None else native_kernels().isa,
-           "roofline": roofline.describe(), "roofline_flops": roof, "max_abs_diff_fast_vs_reference": err,
-           "kernels": {}}
+    res = {
+        "machine": machine(threads),
+        "batch": BATCH,
+        "macs_per_eval": dec.macs_per_eval(),
+        "fast_chunk": FAST_CHUNK,
+        "native_chunk": NATIVE_CHUNK,
+        "native": native_unavailable_reason() or "loaded",
+        "native_isa": None if native_kernels() is None else native_kernels().isa,
+        "roofline": roofline.describe(),
+        "roofline_flops": roof,
+        "max_abs_diff_fast_vs_reference": err,
+        "kernels": {},
+    }
     for name, t in times.seconds.items():
         evals = rate_stats(t, BATCH)
         fl = rate_stats(t, BATCH * flops_per_eval)

@@ -95,7 +95,9 @@ def main():
     r = measure(args.repeats or (3 if args.quick else 10))
     print(f"# {r['machine']['date']} {r['device']}")
     print(f"roofline fp32 GEMM 4096^2: {fmt_rate(r['roofline_flops'], 'TFLOP/s', 1e12, 1)}")
-    print(f"paper training, n = {N_PAIRS}: {fmt_rate(r['train_abrdfs_per_s'], 'ABRDFs/s', digits=1)}")
+    print(
+        f"paper training, n = {N_PAIRS}: {fmt_rate(r['train_abrdfs_per_s'], 'ABRDFs/s', digits=1)}"
+    )
     print(f"encode: {fmt_rate(r['encode_texels_per_s'], 'texels/s')}")
     print(f"decode: {fmt_rate(r['decode_evals_per_s'], 'M evals/s', 1e6, 1)}, ratio "
           f"{r['decode_ratio_to_roofline']:.2f}")

@@ -101,11 +101,17 @@ def main() -> int:
         cells = " | ".join(f"{r[f'refine{s}']:.0f} ({r[f'refine{s}'] / r['encoder'] - 1:+.0%})"
                            for s in a.steps)
         print(f"| {r['material']} | {r['texels']} | {r['encoder']:.0f} | {cells} |")
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in ["encoder"] + [f"refine{s}" for s in a.steps]}
+    mean = {
+        k: float(np.mean([r[k] for r in rows]))
+        for k in ["encoder"] + [f"refine{s}" for s in a.steps]
+    }
     print("| **mean** | | " + " | ".join(f"{mean[k]:.0f}" for k in mean) + " |")
     for s, c in cost.items():
-        print(f"cost at 22,801 pairs, {s} steps x {a.pairs} pairs: {c['wall_s_per_1000_texels']:.0f} s "
-              f"wall, {c['cpu_s_per_1000_texels']:.0f} CPU s per 1,000 texels")
+        print(
+            f"cost at 22,801 pairs, {s} steps x {a.pairs} pairs: "
+            f"{c['wall_s_per_1000_texels']:.0f} s wall, "
+            f"{c['cpu_s_per_1000_texels']:.0f} CPU s per 1,000 texels"
+        )
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(res, indent=1) + "\n")

@@ -226,9 +226,11 @@ def main():
         for name in [k for k in r if k in ("step", "autograd", "torch fused pass")
                      or "chunk " in k]:
             s = r[name]
-            print(f"  {name:18s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
-                  f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f} "
-                  f"(upper quartile {s['ratio_upper_quartile']:.2f})")
+            print(
+                f"  {name:18s} {fmt_rate(s['abrdfs_per_s'], 'ABRDFs/s')}  "
+                f"{fmt_rate(s['samples_per_s'], 'samples/s')}  ratio {s['ratio_to_roofline']:.2f} "
+                f"(upper quartile {s['ratio_upper_quartile']:.2f})"
+            )
         print(f"  naive {fmt_rate(r['naive']['abrdfs_per_s'], 'ABRDFs/s', digits=1)}  "
               f"speed-up {r['speedup_over_naive']:.1f}x; fused decoder pass speed-up "
               f"{r['speedup_over_autograd_decoder']:.2f}x")

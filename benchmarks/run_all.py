@@ -38,18 +38,38 @@ DECODER_TARGET, TRAIN_TARGET = 0.8, 0.5
 # name -> (script, full-run args, quick args, writes JSON)
 PLAN = {
     "gemm": ("bench_gemm.py", ["--threads", "1", "2"], ["--quick", "--threads", "1", "2"], True),
-    "decoder": ("bench_decoder.py", ["--threads", "1", "2", "--sweep", "--compile"],
-                ["--quick", "--threads", "1", "2"], True),
-    "train": ("bench_train_step.py", ["--threads", "1", "2", "--sweep"],
-              ["--quick", "--threads", "2", "--samples", "6561"], True),
-    "encode": ("bench_encode.py", ["--threads", "2"], ["--quick", "--repeats", "1", "--threads", "2"],
-               True),
+    "decoder": (
+        "bench_decoder.py",
+        ["--threads", "1", "2", "--sweep", "--compile"],
+        ["--quick", "--threads", "1", "2"],
+        True,
+    ),
+    "train": (
+        "bench_train_step.py",
+        ["--threads", "1", "2", "--sweep"],
+        ["--quick", "--threads", "2", "--samples", "6561"],
+        True,
+    ),
+    "encode": (
+        "bench_encode.py",
+        ["--threads", "2"],
+        ["--quick", "--repeats", "1", "--threads", "2"],
+        True,
+    ),
     "paper_gpu": ("bench_paper_gpu.py", [], ["--quick"], True),
     "synth": ("bench_synth.py", [], [], False),
-    "mitsuba": ("bench_mitsuba.py", ["--repeats", "3"],
-                ["--repeats", "1", "--size", "64", "--spp", "4"], False),
-    "ubo2014_read": ("ubo2014_read.py", ["--repeats", "3"], ["--size", "100", "--repeats", "2"],
-                     False),
+    "mitsuba": (
+        "bench_mitsuba.py",
+        ["--repeats", "3"],
+        ["--repeats", "1", "--size", "64", "--spp", "4"],
+        False,
+    ),
+    "ubo2014_read": (
+        "ubo2014_read.py",
+        ["--repeats", "3"],
+        ["--size", "100", "--repeats", "2"],
+        False,
+    ),
 }
 
 
@@ -266,11 +286,16 @@ def render(results: dict, quick: bool, started: str, load0) -> str:
              "follows an untimed warm-up call), median over rounds, so that load depresses "
              "both. See benchmarks/README.md for what each script measures and for this "
              "VM's interference.", ""]
-    makers = {"gemm": section_gemm, "decoder": section_decoder, "train": section_train,
-              "encode": section_encode, "paper_gpu": section_gpu,
-              "synth": lambda r: section_quoted("Procedural database build (bench_synth.py)", r),
-              "mitsuba": lambda r: section_quoted("Mitsuba plugin render time (bench_mitsuba.py)", r),
-              "ubo2014_read": lambda r: section_quoted("UBO2014 reader speed (ubo2014_read.py)", r)}
+    makers = {
+        "gemm": section_gemm,
+        "decoder": section_decoder,
+        "train": section_train,
+        "encode": section_encode,
+        "paper_gpu": section_gpu,
+        "synth": lambda r: section_quoted("Procedural database build (bench_synth.py)", r),
+        "mitsuba": lambda r: section_quoted("Mitsuba plugin render time (bench_mitsuba.py)", r),
+        "ubo2014_read": lambda r: section_quoted("UBO2014 reader speed (ubo2014_read.py)", r),
+    }
     for name, r in results.items():
         lines += makers[name](r)
     lines += [f"Total benchmark time: {sum(r['seconds'] for r in results.values()):.0f} s.", ""]

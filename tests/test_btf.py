@@ -59,4 +59,6 @@ def test_read_flat_at_all_or_some_pairs_and_checks_indices(random_btf):
         random_btf.read_flat([0], [len(random_btf.sampling)])
     # a crop reads through its parent's grid
     c = random_btf.crop(1, 2, 3, 2)
-    np.testing.assert_array_equal(c.read_flat([0, 5], [1]), random_btf.values[[1, 3], [2, 3]][:, [1]])
+    np.testing.assert_array_equal(
+        c.read_flat([0, 5], [1]), random_btf.values[[1, 3], [2, 3]][:, [1]]
+    )

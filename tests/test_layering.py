@@ -196,6 +196,8 @@ def test_every_module_imports(module):
 
 def test_private_names_of_another_unit_are_caught(tmp_path):
     f = tmp_path / "encode.py"
-    f.write_text("from .formats.ubo2014 import _directions, Ubo2014Btf\nfrom . import __version__\n")
+    f.write_text(
+        "from .formats.ubo2014 import _directions, Ubo2014Btf\nfrom . import __version__\n"
+    )
     assert private_imports({"unibtf.encode": f}) == [
         "unibtf.encode:1: unibtf.formats.ubo2014._directions"]

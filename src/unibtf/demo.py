@@ -69,8 +69,10 @@ def run_demo(material: str | os.PathLike | None = None, out_dir: str | os.PathLi
         codecs = load_default_codecs(latent_sizes, log)
     codecs = {c.latent_size: c for c in codecs}
     if not codecs:
-        raise UnibtfError("the demo needs the shipped weights (src/unibtf/weights/cpu_k*.safetensors); "
-                          "none of latent sizes " + ", ".join(map(str, latent_sizes)) + " is there")
+        raise UnibtfError(
+            "the demo needs the shipped weights (src/unibtf/weights/cpu_k*.safetensors); "
+            "none of latent sizes " + ", ".join(map(str, latent_sizes)) + " is there"
+        )
     if material is None:
         cls, index = DEFAULT_MATERIAL
         log(f"generating the held-out procedural material {cls}{index:02d} "

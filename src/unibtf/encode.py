@@ -295,10 +295,17 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
 
             latents, refined = refine_latents(codec, btf, latents, refine, progress=progress)
             report.refine = refined.to_dict()
-        meta = {"source": str(btf_path), "material": btf.name,
-                "model": str(getattr(codec, "source_path", model)), "latent_size": codec.latent_size,
-                "height": btf.height, "width": btf.width, "sampling": btf.sampling.name,
-                "sampling_fingerprint": btf.sampling.fingerprint(), "encode": report.to_dict()}
+        meta = {
+            "source": str(btf_path),
+            "material": btf.name,
+            "model": str(getattr(codec, "source_path", model)),
+            "latent_size": codec.latent_size,
+            "height": btf.height,
+            "width": btf.width,
+            "sampling": btf.sampling.name,
+            "sampling_fingerprint": btf.sampling.fingerprint(),
+            "encode": report.to_dict(),
+        }
     return write_latents(output, latents, meta), report
 
 

@@ -81,8 +81,10 @@ class MaterialPackage:
         with torch.no_grad():
             for lin, (w, b) in zip(dec.linear_layers(), self.layers):
                 if tuple(lin.weight.shape) != w.shape:
-                    raise UnibtfError(f"{self.path}: decoder layers {[w.shape for w, _ in self.layers]}"
-                                      " are not a unibtf decoder (equal hidden widths)")
+                    raise UnibtfError(
+                        f"{self.path}: decoder layers {[w.shape for w, _ in self.layers]}"
+                        " are not a unibtf decoder (equal hidden widths)"
+                    )
                 lin.weight.copy_(torch.from_numpy(w))
                 lin.bias.copy_(torch.from_numpy(b))
         return dec.eval()

@@ -21,10 +21,18 @@ def _config():
 @pytest.mark.slow
 def test_evaluation_table_has_every_row_and_column(tmp_path, two_materials, random_codecs):
     r = evaluate_materials(two_materials, random_codecs, tmp_path, _config(), log=lambda s: None)
-    expected_rows = ["Custom network [RJGW19] (8)", "Universal (8)", "Universal (32)",
-                     "Per-pair mean (the material's mean ABRDF)", "PCA per-texel storage (8)", "PCA per-texel storage (32)",
-                     "PCA total storage (8)", "PCA total storage (32)",
-                     "PCA total storage at 400 x 400 (8)", "PCA total storage at 400 x 400 (32)"]
+    expected_rows = [
+        "Custom network [RJGW19] (8)",
+        "Universal (8)",
+        "Universal (32)",
+        "Per-pair mean (the material's mean ABRDF)",
+        "PCA per-texel storage (8)",
+        "PCA per-texel storage (32)",
+        "PCA total storage (8)",
+        "PCA total storage (32)",
+        "PCA total storage at 400 x 400 (8)",
+        "PCA total storage at 400 x 400 (32)",
+    ]
     assert list(dict.fromkeys(x["method"] for x in r.records)) == expected_rows
     assert r.materials == ["alpha12", "beta12"]
     md = r.paths["table_md"].read_text()

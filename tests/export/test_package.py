@@ -30,7 +30,8 @@ def test_package_round_trip(tmp_path, codec8, latents8, random_btf):
     # the numpy decode of the package, and a torch decoder rebuilt from it, equal the codec
     rng = np.random.default_rng(0)
     z = lookup_bilinear(lat, rng.uniform(0, 1, 50), rng.uniform(0, 1, 50))
-    d = rng.normal(size=(50, 3)); d[:, 2] = np.abs(d[:, 2]) + 0.1
+    d = rng.normal(size=(50, 3))
+    d[:, 2] = np.abs(d[:, 2]) + 0.1
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     want = codec8.decode(z, d, d[::-1].copy())
     np.testing.assert_allclose(pkg.decode(z, d, d[::-1]), want, rtol=1e-5, atol=1e-6)

@@ -31,7 +31,9 @@ def build_raw_dfmf(view_angles, light_angles, width, height, factors, colour_mod
     if version > 2:
         meta += struct.pack("<I", len(xml)) + xml
     if version > 3:
-        meta += struct.pack("<I", 3) + b"".join(struct.pack("<I", 1) + c for c in (b"R", b"G", b"B"))
+        meta += struct.pack("<I", 3) + b"".join(
+            struct.pack("<I", 1) + c for c in (b"R", b"G", b"B")
+        )
     out = signature + struct.pack("<I", len(meta) + 4 + meta_size_delta) + meta
     out += struct.pack("<I", len(view_angles))
     for v, la in zip(view_angles, light_angles):
@@ -47,7 +49,9 @@ def build_raw_dfmf(view_angles, light_angles, width, height, factors, colour_mod
     for u, sxv in factors:
         nc = u.shape[1]
         out += struct.pack("<BIII", scalar, nc, u.shape[0], sxv.shape[0])
-        out += np.ones(nc, dt).tobytes() + np.asarray(u, dt).tobytes() + np.asarray(sxv, dt).tobytes()
+        out += (
+            np.ones(nc, dt).tobytes() + np.asarray(u, dt).tobytes() + np.asarray(sxv, dt).tobytes()
+        )
     return out
 
 

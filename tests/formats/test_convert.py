@@ -47,7 +47,9 @@ def test_convert_to_dfmf_with_log_domain(tmp_path, sampling):
     rng = np.random.default_rng(1)
     logv = (rng.uniform(-0.5, 0.5, (20, 2)) @ rng.uniform(-0.5, 0.5, (2, 3 * len(sampling))))
     truth = np.exp(logv.reshape(4, 5, len(sampling), 3)) - 1e-3
-    src = unibtf.write_container(tmp_path / "m.h5", unibtf.ArrayBtf(truth.astype(np.float32), sampling))
+    src = unibtf.write_container(
+        tmp_path / "m.h5", unibtf.ArrayBtf(truth.astype(np.float32), sampling)
+    )
     assert main(["convert", str(src), str(tmp_path / "m.btf"), "--ncomp", "6", "--scalar", "4",
                  "--log-domain-eps", "1e-3", "--no-progress"]) == 0
     with unibtf.open(tmp_path / "m.btf") as b:

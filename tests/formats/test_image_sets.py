@@ -48,7 +48,9 @@ def test_ubo2003_jpeg_zip(tmp_path):
             Image.fromarray(px).save(buf, format="JPEG", quality=90)
             decoded = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
             truth[(tl, pl, tv, pv)] = srgb8(decoded)
-            z.writestr(f"wool/{k:05d} tl{tl:03d} pl{pl:03d} tv{tv:03d} pv{pv:03d}.jpg", buf.getvalue())
+            z.writestr(
+                f"wool/{k:05d} tl{tl:03d} pl{pl:03d} tv{tv:03d} pv{pv:03d}.jpg", buf.getvalue()
+            )
         z.writestr("wool/readme.txt", "not an image")
     with unibtf.open(path) as b:
         s = b.sampling
@@ -81,7 +83,9 @@ def test_ubo2003_hdr_zip_values_are_linear(tmp_path):
     with unibtf.open(path) as b:
         tl, pl, tv, pv = [np.round(a).astype(int) % 360 for a in b.sampling.degrees()]
         for i in (0, 7, 11):
-            np.testing.assert_array_equal(b.image(i), truth[(tl[i], pl[i], tv[i], pv[i])].astype(np.float32))
+            np.testing.assert_array_equal(
+                b.image(i), truth[(tl[i], pl[i], tv[i], pv[i])].astype(np.float32)
+            )
         assert "HDR" in b.metadata.extra["variant"]
 
 
@@ -158,7 +162,9 @@ def test_view_folder_contradicting_name(tmp_path):
     make_utia_folder(root, "per-view")
     (root / "tv000_pv000" / "tl000_pl000_tv045_pv090.png").write_bytes(
         png_bytes(np.zeros((H, W, 3), np.uint8)))
-    with pytest.raises(BtfFormatError, match="says view tv045 pv090 but it lies in folder tv000_pv000"):
+    with pytest.raises(
+        BtfFormatError, match="says view tv045 pv090 but it lies in folder tv000_pv000"
+    ):
         unibtf.open(root)
 
 

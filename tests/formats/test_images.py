@@ -122,7 +122,11 @@ def test_rgbe_round_trip_and_rle():
         rle += bytes([2, 2, 0, 9])
         for c in range(4):
             line = flat[y, :, c]
-            rle += bytes([128 + 3, line[0]]) if np.all(line[:3] == line[0]) else bytes([3]) + line[:3].tobytes()
+            rle += (
+                bytes([128 + 3, line[0]])
+                if np.all(line[:3] == line[0])
+                else bytes([3]) + line[:3].tobytes()
+            )
             rle += bytes([6]) + line[3:].tobytes()
     got_rle = read_rgbe(head + b"+X 9\n" + rle)
     expect = np.frombuffer(body, np.uint8).reshape(4, 9, 4).copy()

@@ -116,9 +116,11 @@ def test_rows_are_flipped_and_pairs_light_fastest(tmp_path, raw_dfmf):
                 col = (h - 1 - y) * w + x  # file row 0 is the bottom
                 np.testing.assert_array_equal(a[y, x, :, 0], u[:, 0] * col)
         v, l = 1, 2
-        np.testing.assert_allclose(b.sampling.light[v * nl + l],
-                                   [np.sin(0.8) * np.cos(2.0), np.sin(0.8) * np.sin(2.0), np.cos(0.8)],
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            b.sampling.light[v * nl + l],
+            [np.sin(0.8) * np.cos(2.0), np.sin(0.8) * np.sin(2.0), np.cos(0.8)],
+            atol=1e-6,
+        )
         np.testing.assert_allclose(b.sampling.view[v * nl + l, 2], np.cos(0.6), atol=1e-6)
 
 
@@ -149,7 +151,9 @@ def test_texels_from_factors_equal_full_images_and_raw_factors(tmp_path, samplin
 
 def test_log_domain_dfmf_marked_and_restored(tmp_path, sampling):
     eps = 1e-3
-    logv = low_rank_channels(len(sampling), np.random.default_rng(6), -0.6, 0.6)  # log(x + eps), low rank
+    logv = low_rank_channels(
+        len(sampling), np.random.default_rng(6), -0.6, 0.6
+    )  # log(x + eps), low rank
     truth = np.exp(logv) - eps
     write_dfmf(tmp_path / "m.btf", truth, ncomp=RANK, scalar=4, log_domain_eps=eps,
                sampling=sampling)

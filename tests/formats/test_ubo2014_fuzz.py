@@ -1,8 +1,9 @@
 """Fuzzing the UBO2014 parser: mutated, truncated and resized copies of a valid file.
 
 Only BtfFormatError may escape open() + abrdf() + image(); every case must finish
-quickly (hypothesis deadline of 2 s, generous for loaded CI machines; typical cases take ~5 ms) and the process must not grow by the sizes the mutated
-headers claim (peak RSS checked around the whole run).
+quickly (hypothesis deadline of 2 s, generous for loaded CI machines; typical cases take
+~5 ms) and the process must not grow by the sizes the mutated headers claim (peak RSS
+checked around the whole run).
 """
 
 from __future__ import annotations

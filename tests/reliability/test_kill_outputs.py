@@ -2,13 +2,13 @@
 the old file or the complete new one"), for ``encode``, ``export`` and ``convert``.
 
 Each command runs 10 times over an existing output and is killed with SIGKILL after a
-random delay within its measured running time (most near its end, where it writes); afterwards the target must hold exactly
-its old bytes or the complete new output (loaded and compared with an uninterrupted
-run). A final uninterrupted run must succeed and leave no hidden temporaries: the
-killed runs' leftovers are swept (`unibtf.atomic`). So that the delays fall on the
-command's work and not on importing torch, every run is a process forked from one
-interpreter that has imported unibtf already; each is a separate process running
-``unibtf.cli.main`` and is killed like any other.
+random delay within its measured running time (most near its end, where it writes);
+afterwards the target must hold exactly its old bytes or the complete new output (loaded
+and compared with an uninterrupted run). A final uninterrupted run must succeed and leave
+no hidden temporaries: the killed runs' leftovers are swept (`unibtf.atomic`). So that the
+delays fall on the command's work and not on importing torch, every run is a process
+forked from one interpreter that has imported unibtf already; each is a separate process
+running ``unibtf.cli.main`` and is killed like any other.
 """
 
 from __future__ import annotations

@@ -167,7 +167,9 @@ def _free_port() -> int:
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_view_removes_its_temporary_package_on_a_signal(tmp_path, sig):
     torch.manual_seed(0)
-    unibtf.UniversalCodec(model_preset("cpu", latent_size=8)).eval().save(tmp_path / "m.safetensors")
+    unibtf.UniversalCodec(model_preset("cpu", latent_size=8)).eval().save(
+        tmp_path / "m.safetensors"
+    )
     lat = write_latents(tmp_path / "lat.npy", np.random.default_rng(0).normal(0, 1, (4, 4, 8)))
     tmpdir = tmp_path / "tmp"
     tmpdir.mkdir()

@@ -503,9 +503,15 @@ def _child(family: str, root: Path, examples: int) -> dict:
     except Exception as e:  # noqa: BLE001 - reported, with the minimal case, to the test
         state["failure"] = state["failure"] or f"{type(e).__name__}: {e}"
     grown = max(overall[0], peak_rss_mib()) - before
-    return {"family": family, "cases": state["cases"], "seconds": round(time.perf_counter() - t0, 2),
-            "grown_mb": round(grown, 1), "failure": state["failure"],
-            "worst_case_mb": state["worst_mb"], "worst_case": state["worst_case"]}
+    return {
+        "family": family,
+        "cases": state["cases"],
+        "seconds": round(time.perf_counter() - t0, 2),
+        "grown_mb": round(grown, 1),
+        "failure": state["failure"],
+        "worst_case_mb": state["worst_mb"],
+        "worst_case": state["worst_case"],
+    }
 
 
 if __name__ == "__main__":

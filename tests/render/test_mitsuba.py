@@ -54,7 +54,9 @@ def interactions(mi, uv_mitsuba: np.ndarray, wi: np.ndarray):
 
 
 def vec3(mi, a):
-    return mi.Vector3f(*[mi.Float(np.ascontiguousarray(a[:, c], dtype=np.float32)) for c in range(3)])
+    return mi.Vector3f(
+        *[mi.Float(np.ascontiguousarray(a[:, c], dtype=np.float32)) for c in range(3)]
+    )
 
 
 def arr(v):
@@ -199,7 +201,9 @@ def _plane_direct_centres(codec, lat, scene):
 
 
 def small_scene(shape="plane", **kw) -> SceneSpec:
-    cam = CameraSpec(origin=(0.3, -0.4, 3.2), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_deg=45)
+    cam = CameraSpec(
+        origin=(0.3, -0.4, 3.2), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_deg=45
+    )
     return SceneSpec(shape=shape, width=32, height=32, camera=cam,
                      light=LightSpec(position=(0.8, -0.6, 2.0), intensity=5.0), **kw)
 
@@ -222,7 +226,9 @@ def test_direct_light_agrees_with_numpy_reference_unmirrored(codec, tiling):
     assert err < 0.01, err
     # the test can tell a mirrored texture apart
     for flipped in (lat[:, ::-1].copy(), lat[::-1].copy()):
-        assert relative_error(img, reference_plane_direct(codec, flipped, scene)[0], inside) > 3 * err
+        assert (
+            relative_error(img, reference_plane_direct(codec, flipped, scene)[0], inside) > 3 * err
+        )
 
 
 def test_user_obj_and_rectangle_unmirrored(mi, codec, tmp_path):
@@ -240,7 +246,10 @@ def test_user_obj_and_rectangle_unmirrored(mi, codec, tmp_path):
     d["object"] = {"type": "rectangle", "bsdf": um.unibtf_bsdf_dict(codec, lat, flip_v=False)}
     rect = um.render_loaded(mi.load_dict(d), 16)
     assert relative_error(rect, ref, inside) < 0.015
-    assert relative_error(rect, reference_plane_direct(codec, lat[::-1].copy(), scene)[0], inside) > 0.05
+    assert (
+        relative_error(rect, reference_plane_direct(codec, lat[::-1].copy(), scene)[0], inside)
+        > 0.05
+    )
 
 
 def test_cylinder_frame_matches_scenespec(codec):
@@ -258,7 +267,9 @@ def test_cylinder_frame_matches_scenespec(codec):
 def test_camera_matches_scenespec(mi):
     for cam in (CameraSpec(), CameraSpec(orthographic=True, ortho_size=2.5, origin=(0.5, -1, 3))):
         scene = SceneSpec(width=8, height=6, camera=cam)
-        sensor = mi.load_dict(um.build_scene_dict(None, None, scene, bsdf={"type": "diffuse"})["sensor"])
+        sensor = mi.load_dict(
+            um.build_scene_dict(None, None, scene, bsdf={"type": "diffuse"})["sensor"]
+        )
         o, d = scene.camera_rays()
         x = (np.arange(8) + 0.5) / 8
         y = (np.arange(6) + 0.5) / 6
@@ -266,7 +277,9 @@ def test_camera_matches_scenespec(mi):
         ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(mi.Float(xx.ravel().astype(np.float32)),
                                                              mi.Float(yy.ravel().astype(np.float32))),
                                   mi.Point2f(0.5, 0.5))
-        np.testing.assert_allclose(np.broadcast_to(arr(ray.d), (48, 3)), d.reshape(-1, 3), atol=1e-5)
+        np.testing.assert_allclose(
+            np.broadcast_to(arr(ray.d), (48, 3)), d.reshape(-1, 3), atol=1e-5
+        )
         if cam.orthographic:
             op = np.broadcast_to(arr(ray.o), (48, 3))
             # Mitsuba starts orthographic rays on the near plane: compare the lines
@@ -325,7 +338,9 @@ def test_traverse_swaps_latents_without_reloading(mi, codec):
     params["object.bsdf.latents"] = mi.TensorXf(lat_b)
     params.update()
     img_swapped = um.render_loaded(loaded, 4, seed=1)
-    img_b = um.render_loaded(mi.load_dict(um.build_scene_dict(codec, lat_b, scene, spp=4)), 4, seed=1)
+    img_b = um.render_loaded(
+        mi.load_dict(um.build_scene_dict(codec, lat_b, scene, spp=4)), 4, seed=1
+    )
     np.testing.assert_allclose(img_swapped, img_b, rtol=1e-5, atol=1e-6 * float(img_b.max()))
     assert relative_error(img_a, img_b) > 0.01
 
@@ -370,8 +385,12 @@ def test_fig5_sheet_writes_png(codec, tmp_path):
     values = rng.uniform(0.1, 1.0, (8, 8, len(sampling), 3)).astype(np.float32)
     btf = unibtf.ArrayBtf(values, sampling)
     lat = asymmetric_latents()
-    scene = SceneSpec(shape="cylinder", width=48, height=48,
-                      camera=CameraSpec(origin=(0, 0, 4.5), target=(0, 0, 0), up=(0, 1, 0), fov_deg=30))
+    scene = SceneSpec(
+        shape="cylinder",
+        width=48,
+        height=48,
+        camera=CameraSpec(origin=(0, 0, 4.5), target=(0, 0, 0), up=(0, 1, 0), fov_deg=30),
+    )
     out = um.fig5_sheet(btf, codec, lat, tmp_path / "fig5.png", scene=scene, spp=4, title="test")
     from PIL import Image
 

@@ -2,11 +2,12 @@
 change a single bit of them (the database and Table 1 depend on them).
 
 Each pin is the sha256 of ``make_material(class, index, texels=16).values`` as float32
-bytes (every class's validation draw 12, three train draws, one sparse scan), recorded before the new classes and lobes were added (generator version 2). A
-change here means every database built before it no longer matches its generator: bump
-``GENERATOR_VERSION`` and rebuild, or find the change that leaked into the old lobes.
-The hashes were recorded on x86-64 (numpy's pocketfft, torch's CPU kernels); a platform
-whose float32 kernels round differently would differ in the last bits, and fail here.
+bytes (every class's validation draw 12, three train draws, one sparse scan), recorded
+before the new classes and lobes were added (generator version 2). A change here means
+every database built before it no longer matches its generator: bump ``GENERATOR_VERSION``
+and rebuild, or find the change that leaked into the old lobes. The hashes were recorded
+on x86-64 (numpy's pocketfft, torch's CPU kernels); a platform whose float32 kernels round
+differently would differ in the last bits, and fail here.
 """
 
 from __future__ import annotations
@@ -23,7 +24,11 @@ from unibtf.synth.material import GENERATOR_VERSION
 PINS: dict[tuple[str, int, str], str] = {
     ("wood", 1, "rings81"): "200dedf434493c2e6436e2b86e9fcb27ee6940496422a139dcfc6cbefa858a67",
     ("wood", 12, "rings81"): "6bd0344f8f8ffc516df33f0edfc6f2b63b809f76c7e377fe5a67bc70e17a56aa",
-    ("wallpaper", 12, "rings81"): "0862665df1e60c562306bdcff283e0feac80da6037a251a2ecb14aabb25e5902",
+    (
+        "wallpaper",
+        12,
+        "rings81",
+    ): "0862665df1e60c562306bdcff283e0feac80da6037a251a2ecb14aabb25e5902",
     ("stone", 12, "rings81"): "6f383451a7ac3d88fd17ca1e6a15bfbfacb6274c9380d2faf3f397e35e886fdb",
     ("leather", 12, "rings81"): "7c25e3cd1c350d4333d7604de5c4f3b0de6b3d98b2b9d45c9553d89f2cb8816d",
     ("felt", 1, "rings81"): "b38c03dd0d810cfae18836b7045a66b3f5511c20dbc78e158bd0f1638d6f906f",

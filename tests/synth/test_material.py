@@ -36,7 +36,9 @@ def test_same_arguments_give_identical_bytes(tiny_sampling):
     a = make_material("leather", 4, texels=12, sampling=tiny_sampling)
     b = make_material("leather", 4, texels=12, sampling=tiny_sampling)
     assert a.values.tobytes() == b.values.tobytes()
-    c = make_material("leather", 4, texels=12, sampling=tiny_sampling, seed=material_seed("leather", 4))
+    c = make_material(
+        "leather", 4, texels=12, sampling=tiny_sampling, seed=material_seed("leather", 4)
+    )
     assert c.values.tobytes() == a.values.tobytes()
 
 

@@ -129,7 +129,9 @@ def test_fabric_changes_with_light_azimuth_at_fixed_elevation():
     assert np.median(spread) > 2.0
     # and the azimuthal profile is not symmetric between the two thread directions
     prof = per_texel.mean((0, 1))
-    assert abs(prof[np.searchsorted(phis, 90)] - prof[np.searchsorted(phis, 0)]) > 0.01 * prof.mean()
+    assert (
+        abs(prof[np.searchsorted(phis, 90)] - prof[np.searchsorted(phis, 0)]) > 0.01 * prof.mean()
+    )
 
 
 @pytest.mark.parametrize("material_class", ["carpet", "stone", "leather"])

@@ -176,7 +176,9 @@ def test_init_loads_weights_exactly_first_loss_equals_parent_loss(tiny_database,
     inputs = step_inputs(group, full, torch.device("cpu"))
     pairs = group.n if full.loss_pairs is None else full.loss_pairs.shape[1]
     with torch.no_grad():
-        expected = float(TrainingObjective(parent, recipe("finetune").loss)(*inputs, len(full) * pairs * 3))
+        expected = float(
+            TrainingObjective(parent, recipe("finetune").loss)(*inputs, len(full) * pairs * 3)
+        )
     assert rec["first_step_loss"] == pytest.approx(expected, rel=1e-6)
     # and a randomly initialised run of the same settings starts elsewhere
     fresh = train(tiny_database, tmp_path / "fresh", recipe="finetune", model="cpu",

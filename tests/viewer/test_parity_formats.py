@@ -100,8 +100,10 @@ def test_glsl_decodes_each_format(page, format_case, name, extra, upload):
     assert page.upload == upload
     err = float(np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want))))
     rmse = float(np.sqrt(((got - ref) ** 2).mean()) / np.sqrt((ref ** 2).mean()))
-    print(f"\n{name} ({upload}): GLSL vs torch on its latents {err:.2e}; vs the float32 image rel. RMSE "
-          f"{rmse:.2e}")
+    print(
+        f"\n{name} ({upload}): GLSL vs torch on its latents {err:.2e}; "
+        f"vs the float32 image rel. RMSE {rmse:.2e}"
+    )
     assert err <= SAME_LATENTS_BOUND[name]
     assert rmse <= IMAGE_RMSE_BOUND[name]
     if name != "float32":

@@ -36,7 +36,9 @@ class Encode:
     mode: str = arg("auto", help="encode path", choices=["auto", "full", "subset", "compressed"])
     subset_fraction: float = arg(0.1, help="fraction of pairs the subset path gives the encoder")
     seed: int = arg(0, help="seed of the subset path's random pairs")
-    chunk_texels: int | None = arg(None, help="texels per streamed chunk (default: ~64 MiB of values)")
+    chunk_texels: int | None = arg(
+        None, help="texels per streamed chunk (default: ~64 MiB of values)"
+    )
     refine: int = arg(0, help="refine the latents for this many Adam steps per chunk, "
                               "decoder frozen (0: the encoder's latents as they are)",
                       metavar="STEPS")

@@ -11,7 +11,8 @@ from .command import arg, command
 class Evaluate:
     """Score the universal model on held-out materials beside two baselines at equal
     storage: the per-material custom network of [RJGW19] (Rainer et al. 2019, an
-    autoencoder with latent 8) and per-material PCA (per-texel and total budgets). Writes table1.md / table1.csv
+    autoencoder with latent 8) and per-material PCA (per-texel and total budgets). Writes
+    table1.md / table1.csv
     (MSE x 1e4 on preprocessed values at the measured pairs, and linear-RGB PSNR with
     peak = the material's 99.9th percentile), fig7.png / fig7.csv (error vs. the
     percentage of angular samples), comparison.png, latent maps and evaluation.json.

@@ -204,7 +204,9 @@ def _plan(btf: Btf, ncomp: int, scalar: int, n_rows: int, exact_max_bytes: int, 
     n_cols = btf.height * btf.width
     kmax = min(n_rows, n_cols)
     if not 1 <= ncomp <= kmax:
-        raise ValueError(f"ncomp must be in [1, {kmax}] for a {n_rows} x {n_cols} matrix, got {ncomp}")
+        raise ValueError(
+            f"ncomp must be in [1, {kmax}] for a {n_rows} x {n_cols} matrix, got {ncomp}"
+        )
     if method not in ("auto", "exact", "randomized"):
         raise ValueError(f"method must be 'auto', 'exact' or 'randomized', got {method!r}")
     exact = method == "exact" or (method == "auto" and n_rows * n_cols * 8 * 3 <= exact_max_bytes)
@@ -227,7 +229,9 @@ def write_dfmf(path: str | os.PathLike, source: Btf | np.ndarray, ncomp: int = 3
     """
     btf = _as_btf(source, sampling)
     if colour_model not in (0, 11):
-        raise ValueError(f"colour_model must be 0 (RGB) or 11 (log-luminance YUV), got {colour_model}")
+        raise ValueError(
+            f"colour_model must be 0 (RGB) or 11 (log-luminance YUV), got {colour_model}"
+        )
     if log_domain_eps is not None and (colour_model != 0 or not log_domain_eps > 0):
         raise ValueError("log_domain_eps needs colour_model=0 and a positive eps")
     n = len(btf.sampling)
@@ -260,7 +264,9 @@ def write_dfmf_factors(path: str | os.PathLike, sampling: Sampling, height: int,
     if scalar not in _SCALAR_DTYPES:
         raise ValueError(f"scalar must be 2 (half), 4 (float) or 8 (double), got {scalar}")
     if colour_model not in (0, 11):
-        raise ValueError(f"colour_model must be 0 (RGB) or 11 (log-luminance YUV), got {colour_model}")
+        raise ValueError(
+            f"colour_model must be 0 (RGB) or 11 (log-luminance YUV), got {colour_model}"
+        )
     n, n_cols = len(sampling), int(height) * int(width)
     if len(factors) != 3:
         raise ValueError(f"need factors for 3 channels, got {len(factors)}")

@@ -141,7 +141,9 @@ def decode_image(data: bytes, label: str) -> np.ndarray:
     except BtfFormatError:
         raise
     except Exception as e:  # decoder libraries raise many types on corrupt input
-        raise BtfFormatError(label, f"cannot decode {kind} image: {type(e).__name__}: {e}") from None
+        raise BtfFormatError(
+            label, f"cannot decode {kind} image: {type(e).__name__}: {e}"
+        ) from None
 
 
 def image_size(data: bytes, label: str) -> tuple[int, int]:
@@ -204,8 +206,11 @@ def check_finite(values: np.ndarray, label: str) -> np.ndarray:
     bad = ~np.isfinite(values)
     if bad.any():
         idx = np.argwhere(bad)[0]
-        raise BtfFormatError(label, f"{int(bad.sum())} non-finite values (NaN or Inf), the "
-                                    f"first at pixel (row, col, channel) = {tuple(int(i) for i in idx)}")
+        raise BtfFormatError(
+            label,
+            f"{int(bad.sum())} non-finite values (NaN or Inf), the "
+            f"first at pixel (row, col, channel) = {tuple(int(i) for i in idx)}",
+        )
     return values
 
 

@@ -34,8 +34,9 @@ __all__ = ["sniff", "open_btf", "describe", "parse_member_name", "Ubo2003Btf"]
 _ZIP_MAGIC = b"PK\x03\x04"
 _ZIP_ERRORS = (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError,
                RuntimeError, zlib.error, struct.error)  # what zipfile raises on damaged zips
-_NAME_RE = re.compile(r"tl\s*(\d{1,3})[\s_]*pl\s*(\d{1,3})[\s_]*tv\s*(\d{1,3})[\s_]*pv\s*(\d{1,3})$",
-                      re.IGNORECASE)
+_NAME_RE = re.compile(
+    r"tl\s*(\d{1,3})[\s_]*pl\s*(\d{1,3})[\s_]*tv\s*(\d{1,3})[\s_]*pv\s*(\d{1,3})$", re.IGNORECASE
+)
 
 
 def parse_member_name(name: str) -> tuple[int, int, int, int] | None:
@@ -73,8 +74,13 @@ class Ubo2003Btf(ImageSetBtf):
                 read, head = self._member_readers(label, info)
                 images.append(NamedImage(angles, label, read, head, info.file_size))
             kind = "HDR" if exts & {"hdr", "pic", "exr"} else "LDR"
-            super().__init__(path, images, f"UBO2003/ATRIUM zip ({kind}: {', '.join(sorted(exts))})",
-                             BtfMetadata(name=path.stem), cache_bytes=cache_bytes)
+            super().__init__(
+                path,
+                images,
+                f"UBO2003/ATRIUM zip ({kind}: {', '.join(sorted(exts))})",
+                BtfMetadata(name=path.stem),
+                cache_bytes=cache_bytes,
+            )
         except BaseException:
             self._zip.close()
             raise

@@ -471,7 +471,9 @@ class Ubo2014Factors:
     n_lights: int
     n_views: int
     row_convention: str = "row = pair = v * n_lights + l (light index fastest)"
-    col_convention: str = "col = (H - 1 - y) * W + x: the file stores rows bottom-up, y = 0 is the top"
+    col_convention: str = (
+        "col = (H - 1 - y) * W + x: the file stores rows bottom-up, y = 0 is the top"
+    )
     flip_rows: bool = True
     decode_channels: object = None
     """callable: (..., n or 1, 3) stored channels + pair indices -> linear RGB."""
@@ -593,9 +595,11 @@ class Ubo2014Btf(Btf):
                 if not np.isfinite(ut).all():
                     bad = int(np.flatnonzero(~np.isfinite(ut).T.reshape(-1))[0])
                     row, k = divmod(bad, c.ncomp)
-                    raise BtfFormatError(self.path, f"channel {c.name}: U[{row}, {k}] is NaN or Inf",
-                                         offset=c.U_offset + (row * c.U_row_stride * c.ncomp + k)
-                                         * c.scalar_size)
+                    raise BtfFormatError(
+                        self.path,
+                        f"channel {c.name}: U[{row}, {k}] is NaN or Inf",
+                        offset=c.U_offset + (row * c.U_row_stride * c.ncomp + k) * c.scalar_size,
+                    )
                 out.append(ut)
             self._UT = out
         return self._UT
@@ -622,8 +626,11 @@ class Ubo2014Btf(Btf):
     def _bad_texel_factor(self, ch: ChannelFactors, cols: np.ndarray, block: np.ndarray):
         bad = np.flatnonzero(~np.isfinite(block).all(axis=1))
         col = int(cols[bad[0]])
-        raise BtfFormatError(self.path, f"channel {ch.name}: SxV row {col} (texel column) holds "
-                                        "NaN or Inf", offset=ch.SxV_offset + col * ch.ncomp * ch.scalar_size)
+        raise BtfFormatError(
+            self.path,
+            f"channel {ch.name}: SxV row {col} (texel column) holds NaN or Inf",
+            offset=ch.SxV_offset + col * ch.ncomp * ch.scalar_size,
+        )
 
     def _read_flat(self, flat):
         flat = np.asarray(flat, dtype=np.int64)
@@ -657,9 +664,12 @@ class Ubo2014Btf(Btf):
             if not np.isfinite(rgb).all():
                 b, p, _ = np.argwhere(~np.isfinite(rgb))[0]
                 f = int(flat[s0 + b])
-                raise BtfFormatError(self.path, f"decoded value of texel (y, x) = "
-                                                f"({f // self.width}, {f % self.width}), pair {p} "
-                                                "is not finite (overflow in exp of the colour model?)")
+                raise BtfFormatError(
+                    self.path,
+                    f"decoded value of texel (y, x) = "
+                    f"({f // self.width}, {f % self.width}), pair {p} "
+                    "is not finite (overflow in exp of the colour model?)",
+                )
             out[s0:s0 + cols.size] = rgb
         return out
 

@@ -276,7 +276,9 @@ class UniversalCodec(nn.Module):
         is_np = not isinstance(latents, torch.Tensor)
         z = _as_tensor(latents, self.device)
         if z.ndim != 2 or z.shape[1] != self.latent_size:
-            raise UnibtfError(f"latents must have shape (N, {self.latent_size}), got {tuple(z.shape)}")
+            raise UnibtfError(
+                f"latents must have shape (N, {self.latent_size}), got {tuple(z.shape)}"
+            )
         check_latent_tensor(z)
         lt = _as_tensor(light, self.device)
         vw = _as_tensor(view, self.device)
@@ -317,7 +319,9 @@ class UniversalCodec(nn.Module):
         weights_path, json_path = model_paths(path)
         for p in (weights_path, json_path):
             if not p.is_file():
-                raise UnibtfError(f"{p}: no such model file (a codec is NAME.safetensors + NAME.json)")
+                raise UnibtfError(
+                    f"{p}: no such model file (a codec is NAME.safetensors + NAME.json)"
+                )
         record = read_codec_record(json_path)
         config = CodecConfig.from_dict(record["config"], source=str(json_path))
         pre = LogStandardize.from_dict(record["preprocessing"], source=str(json_path))

@@ -96,7 +96,9 @@ def _renderer(engine: str, codec, latents, mip: bool, spp: int, seed: int):
                                            f"is not installed ({e})") from None
         ok, reason = mitsuba_engine.available()
         if not ok:
-            raise ParameterError("engine", f"{ParameterError.NAME} mitsuba is unavailable: {reason}")
+            raise ParameterError(
+                "engine", f"{ParameterError.NAME} mitsuba is unavailable: {reason}"
+            )
         return lambda sc: mitsuba_engine.render_scene(codec, latents, sc, spp=spp, seed=seed,
                                                       max_depth=2)
     raise UnibtfError(f"engine must be 'builtin' or 'mitsuba', got {engine!r}")

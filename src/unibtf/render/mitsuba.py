@@ -183,10 +183,17 @@ def build_scene_dict(codec, latents: np.ndarray | None, scene: SceneSpec, *, max
         if isinstance(envmap, (str, os.PathLike)):
             if not Path(envmap).is_file():
                 raise UnibtfError(f"{envmap}: no such environment map")
-            d["environment"] = {"type": "envmap", "filename": str(envmap), "scale": float(envmap_scale)}
+            d["environment"] = {
+                "type": "envmap",
+                "filename": str(envmap),
+                "scale": float(envmap_scale),
+            }
         else:
             rgb = np.broadcast_to(np.asarray(envmap, dtype=np.float64), (3,)) * envmap_scale
-            d["environment"] = {"type": "constant", "radiance": {"type": "rgb", "value": rgb.tolist()}}
+            d["environment"] = {
+                "type": "constant",
+                "radiance": {"type": "rgb", "value": rgb.tolist()},
+            }
     return d
 
 
@@ -212,7 +219,9 @@ def _pass_seed(seed: int, i: int) -> int:
     return (int(seed) * 1_000_003 + i * 7919) % (1 << 31)
 
 
-def render_loaded(mi_scene, spp: int, seed: int = 0, max_lanes: int = MAX_LANES_PER_PASS) -> np.ndarray:
+def render_loaded(
+    mi_scene, spp: int, seed: int = 0, max_lanes: int = MAX_LANES_PER_PASS
+) -> np.ndarray:
     """Render an already loaded Mitsuba scene -> (H, W, C) float32, in passes of at most
     ``max_lanes`` samples (equal spp per pass, averaged)."""
     import mitsuba as mi
@@ -225,7 +234,9 @@ def render_loaded(mi_scene, spp: int, seed: int = 0, max_lanes: int = MAX_LANES_
     acc = None
     with _WavefrontMode():
         for i in range(n_pass):
-            img = np.array(mi.render(mi_scene, seed=_pass_seed(seed, i), spp=per_pass), dtype=np.float64)
+            img = np.array(
+                mi.render(mi_scene, seed=_pass_seed(seed, i), spp=per_pass), dtype=np.float64
+            )
             acc = img if acc is None else acc + img
     return (acc / n_pass).astype(np.float32)
 
@@ -401,7 +412,9 @@ def fig5_sheet(btf, codec, latents: np.ndarray, out_png: str | os.PathLike,
     emax = float(np.percentile(err, 99.5)) or 1.0
     import matplotlib
 
-    heat = (matplotlib.colormaps["inferno"](np.clip(err / emax, 0, 1))[..., :3] * 255).astype(np.uint8)
+    heat = (matplotlib.colormaps["inferno"](np.clip(err / emax, 0, 1))[..., :3] * 255).astype(
+        np.uint8
+    )
     tiles = [_to_srgb8(ref, exposure), _to_srgb8(dec, exposure), heat]
     labels = ["full BTF (nearest pair)", "decoded (Mitsuba)", f"|difference|, max {emax:.3g}"]
     h, w = scene.height, scene.width

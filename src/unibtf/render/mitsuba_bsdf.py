@@ -40,7 +40,9 @@ def _layer_properties(layers, pre) -> dict:
     for i, (w, b) in enumerate(layers):
         # one (in + 1, out) tensor per layer, [weight^T; bias]: a tensor whose first
         # dimension is 3 makes Mitsuba's parser try (and loudly fail) to read a colour
-        wb = np.concatenate([np.asarray(w, np.float32).T, np.asarray(b, np.float32).reshape(1, -1)], axis=0)
+        wb = np.concatenate(
+            [np.asarray(w, np.float32).T, np.asarray(b, np.float32).reshape(1, -1)], axis=0
+        )
         props[f"decoder_layer_{i}"] = mi.TensorXf(np.ascontiguousarray(wb))
     props.update(pre_eps=float(pre.eps), pre_mu=float(pre.mu), pre_sigma=float(pre.sigma))
     return props
@@ -112,7 +114,9 @@ class NeuralBtfBSDF(mi.BSDF):
         if isinstance(lat, str):
             lat = mi.TensorXf(load_latents(lat))
         elif not isinstance(lat, mi.TensorXf):
-            raise ValueError("unibtf BSDF: property 'latents' (TensorXf (H, W, k) or a path) is required")
+            raise ValueError(
+                "unibtf BSDF: property 'latents' (TensorXf (H, W, k) or a path) is required"
+            )
         if lat.ndim != 3 or lat.shape[2] != self.latent_size:
             raise ValueError(f"unibtf BSDF: latents must be (H, W, {self.latent_size}) for this "
                              f"decoder, got {tuple(lat.shape)}")
@@ -123,7 +127,9 @@ class NeuralBtfBSDF(mi.BSDF):
         self.includes_cosine = bool(props.get("includes_cosine", True))
         self.table_weight = float(props.get("table_weight", 0.75))
         if not 0.0 <= self.table_weight < 1.0:
-            raise ValueError(f"unibtf BSDF: table_weight must be in [0, 1), got {self.table_weight}")
+            raise ValueError(
+                f"unibtf BSDF: table_weight must be in [0, 1), got {self.table_weight}"
+            )
         self.table_views = int(props.get("table_views", 8))
         self.table_lights = int(props.get("table_lights", 32))
         self.texture = mi.Texture2f(self.latents, use_accel=False, filter_mode=dr.FilterMode.Linear,
@@ -174,7 +180,9 @@ class NeuralBtfBSDF(mi.BSDF):
         self.net = nn.pack(net, layout="inference")
         self.latent_size = int(weights[0].shape[1]) - 4
         if int(weights[-1].shape[0]) != 3:
-            raise ValueError(f"unibtf BSDF: the decoder must output 3 channels, got {weights[-1].shape[0]}")
+            raise ValueError(
+                f"unibtf BSDF: the decoder must output 3 channels, got {weights[-1].shape[0]}"
+            )
 
     def _rebuild_table(self):
         if self.table_weight <= 0:

@@ -59,7 +59,11 @@ class LightTable:
 
     def __init__(self, values: np.ndarray):
         values = np.asarray(values, dtype=np.float64)
-        if values.ndim != 4 or values.shape[0] != values.shape[1] or values.shape[2] != values.shape[3]:
+        if (
+            values.ndim != 4
+            or values.shape[0] != values.shape[1]
+            or values.shape[2] != values.shape[3]
+        ):
             raise ValueError(f"table values must be (V, V, L, L), got {values.shape}")
         values = np.where(np.isfinite(values), np.maximum(values, 0.0), 0.0)
         mean = values.mean(axis=(2, 3), keepdims=True)

@@ -154,12 +154,16 @@ def _wallpaper(rng: np.random.Generator, r: int) -> MicroSurface:
         motif = smoothstep(0.32, 0.4, d)
         print_mask = 1 - smoothstep(0.15, 0.22, d)
     else:
-        d = np.hypot(np.mod(k * u * 2, 1) - 0.5, np.mod(k * v * 2 + 0.25 * np.floor(k * u * 2), 1) - 0.5)
+        d = np.hypot(
+            np.mod(k * u * 2, 1) - 0.5, np.mod(k * v * 2 + 0.25 * np.floor(k * u * 2), 1) - 0.5
+        )
         motif = 1 - smoothstep(0.22, 0.3, d)
         print_mask = smoothstep(0.3, 0.34, d) * (1 - smoothstep(0.36, 0.4, d))
     texture = fbm(u, v, 16, 3, rng)
     height = p["emboss"] * motif + 0.0012 * texture
-    albedo = _mix(paper, ink2, 0.6 * motif * rng.uniform(0.3, 1.0)) * (1 + 0.06 * texture[..., None])
+    albedo = _mix(paper, ink2, 0.6 * motif * rng.uniform(0.3, 1.0)) * (
+        1 + 0.06 * texture[..., None]
+    )
     albedo = albedo * (1 - print_mask[..., None]) + ink[None, None] * print_mask[..., None]
     f0 = np.broadcast_to(np.array([0.035] * 3), (r, r, 3)).copy()
     alpha = _full(r, p["paper_alpha"])
@@ -386,7 +390,9 @@ CLASS_DESCRIPTIONS: dict[str, str] = {
 """One line per class of `ALL_CLASSES`, in its order."""
 
 
-def generate_surface(material_class: str, rng: np.random.Generator, resolution: int) -> MicroSurface:
+def generate_surface(
+    material_class: str, rng: np.random.Generator, resolution: int
+) -> MicroSurface:
     """The `MicroSurface` of one random draw of ``material_class`` on an R x R grid."""
     try:
         gen = GENERATORS[material_class]
