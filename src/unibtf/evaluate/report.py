@@ -215,7 +215,8 @@ def _sheet_pair(sampling, config: EvaluationConfig) -> int:
     return sampling.nearest_pair(light, view)
 
 
-def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,
+# materials x methods x budgets in one pass; not split this round (evaluate/ is being edited)
+def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike,  # noqa: C901
                        config: EvaluationConfig | None = None, progress: bool = False,
                        log: Callable[[str], None] = print) -> EvaluationResult:
     """Run the evaluation (module docstring) -> records, Fig. 7 data and output paths.
@@ -397,7 +398,9 @@ METRICS = ("model", "table1")
 HELD_OUT_CLASSES = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "fabric")
 
 
-def run_evaluation_command(btfs=(), db=None, synth: bool = False, synth_texels: int = 32,
+# one branch per CLI option that it maps onto EvaluationConfig; not split this round
+def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
+                           synth_texels: int = 32,
                            models=(), latent_sizes=(8, 16, 32, 64, 128), out_dir="eval_out",
                            quick: bool = False, custom: bool = True, custom_steps=None,
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
