@@ -385,7 +385,8 @@ def _fmt(v) -> str:
     return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
 
 
-def write_tables(data: dict, path: Path) -> None:
+# one optional table section after another; each if is "is this part in the data?"
+def write_tables(data: dict, path: Path) -> None:  # noqa: C901
     mats = data.get("materials", {})
     names = list(mats)
     lines = []

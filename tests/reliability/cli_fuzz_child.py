@@ -229,7 +229,8 @@ def changed_outside(before, after, allowed: list[Path], root: Path) -> list[str]
     return sorted(bad)
 
 
-def run(root: Path, examples: int, seed: int) -> dict:
+# the hypothesis body and its signal handlers are closures over one record
+def run(root: Path, examples: int, seed: int) -> dict:  # noqa: C901
     from hypothesis import HealthCheck, given, settings
     from hypothesis import seed as hseed
 

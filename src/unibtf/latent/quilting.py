@@ -92,7 +92,9 @@ def _candidate_errors(src: torch.Tensor, src_sq: torch.Tensor, template: torch.T
     return msq - 2 * cross + tsq
 
 
-def quilt_latents(latents, factor: float = DEFAULT_FACTOR, out_size: tuple[int, int] | None = None,
+# argument defaults, then the raster loop with its overlap cases; not split this round
+def quilt_latents(latents, factor: float = DEFAULT_FACTOR,  # noqa: C901
+                  out_size: tuple[int, int] | None = None,
                   patch: int | None = None, overlap: int | None = None,
                   tolerance: float = 0.1, seed: int = 0, progress: bool = False) -> QuiltResult:
     """Enlarge latent maps (H, W, k) by image quilting -> `QuiltResult`.

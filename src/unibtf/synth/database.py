@@ -218,7 +218,8 @@ def check_build_arguments(texels: int, classes: Sequence[str], indices: Iterable
     return _samplings(samplings)
 
 
-def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = None,
+# options, the resume checks and the worker pool of a resumable build; not split this round
+def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = None,  # noqa: C901
                    classes: Sequence[str] = CLASSES, indices: Iterable[int] = INDICES,
                    preview: bool = False, progress: bool = True, workers: int | None = None,
                    dtype: str = "float16", sources: Sequence[str] = ("synth",),

@@ -216,7 +216,9 @@ def render_surface(surface: MicroSurface, sampling: Sampling, supersample: int =
         torch.set_num_threads(previous)
 
 
-def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,
+# per-light and per-view passes with their closures; the output is pinned bit for bit
+# (tests/synth/test_bonn_pins.py), so it is not split this round
+def _render_surface(surface: MicroSurface, sampling: Sampling, supersample: int,  # noqa: C901
                     noise_level: float, noise_seed: int, progress: bool,
                     shadows: bool = True) -> np.ndarray:
     r = surface.resolution

@@ -276,8 +276,10 @@ class MaterialSet:
         return MaterialSet(self.names, self.classes, self.group_of, self.row_of,
                            [g.to(device) for g in self.groups])
 
+    # groups by sampling, subsets, fills and stores in one pass; not split this round
     @classmethod
-    def from_btfs(cls, btfs, preprocessing: LogStandardize | None, names=None, classes=None,
+    def from_btfs(cls, btfs, preprocessing: LogStandardize | None,  # noqa: C901
+                  names=None, classes=None,
                   progress: str | None = None, max_texels=None, store=None,
                   fill: bool = True) -> tuple["MaterialSet", LogStandardize]:
         """Stack BTFs (lazy ones are read once, one at a time) into sampling groups of

@@ -106,6 +106,20 @@ class TrainRecipe:
     when each epoch draws only ``texels_per_material`` of them anyway."""
 
     def __post_init__(self):
+        self._check_choices_and_counts()
+        self._check_numbers()
+        if self.sampling_mix is not None:
+            object.__setattr__(self, "sampling_mix", _check_mix(self.sampling_mix))
+        if self.loss not in ("l1", "l2"):
+            raise UnibtfError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
+        m = self.max_texels_per_material
+        if m is not None and (isinstance(m, bool) or int(m) != m or int(m) < 1):
+            raise UnibtfError(f"max_texels_per_material must be an integer >= 1 or None, "
+                              f"got {m!r}")
+
+    def _check_choices_and_counts(self) -> None:
+        """Raise UnibtfError for an unknown optimizer or schedule, encoder fractions out of
+        order, or a count below 1."""
         if self.optimizer not in ("sgd", "adam"):
             raise UnibtfError(f"optimizer must be 'sgd' or 'adam', got {self.optimizer!r}")
         if self.schedule not in ("constant", "cosine"):
@@ -121,6 +135,10 @@ class TrainRecipe:
             v = getattr(self, name)
             if v is not None and int(v) < 1:
                 raise UnibtfError(f"{name} must be >= 1 or None, got {v}")
+
+    def _check_numbers(self) -> None:
+        """Raise UnibtfError for a learning rate, floor, clip, checkpoint interval, warm-up
+        or memory limit outside its range."""
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise UnibtfError(f"lr must be a finite number > 0, got {self.lr}")
         if not 0.0 <= self.lr_floor <= 1.0:
@@ -138,14 +156,6 @@ class TrainRecipe:
                 math.isfinite(float(self.memory_limit_gb)) and float(self.memory_limit_gb) > 0):
             raise UnibtfError(f"memory_limit_gb must be a finite number > 0 or None, "
                               f"got {self.memory_limit_gb}")
-        if self.sampling_mix is not None:
-            object.__setattr__(self, "sampling_mix", _check_mix(self.sampling_mix))
-        if self.loss not in ("l1", "l2"):
-            raise UnibtfError(f"loss must be 'l1' or 'l2', got {self.loss!r}")
-        m = self.max_texels_per_material
-        if m is not None and (isinstance(m, bool) or int(m) != m or int(m) < 1):
-            raise UnibtfError(f"max_texels_per_material must be an integer >= 1 or None, "
-                              f"got {m!r}")
 
     def to_dict(self) -> dict:
         """The fields; ``loss`` only where it is not the default L1 (so that checkpoints and
