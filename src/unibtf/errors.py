@@ -83,7 +83,7 @@ class BtfFormatError(UnibtfError, ValueError):
         super().__init__(f"{where}: {problem}")
 
 
-def check_known_keys(given, known, where: str | None, what: str) -> None:
+def check_known_keys(given, known, where: str | os.PathLike | None, what: str) -> None:
     """Raise `UnibtfError` naming ``where`` (a file) when ``given`` has keys outside
     ``known``: configuration records never silently ignore a misspelt key."""
     unknown = sorted(set(given) - set(known))

@@ -301,8 +301,9 @@ class Sampling:
             return builders[name]()
         if name == "sparse":
             return cls.sparse(SPARSE_DEFAULT_PAIRS, seed)
-        if _sparse_pairs(name) is not None:
-            return cls.sparse(_sparse_pairs(name), seed)
+        pairs = _sparse_pairs(name)
+        if pairs is not None:
+            return cls.sparse(pairs, seed)
         raise SamplingError(f"unknown sampling {name!r}; choose one of ubo2014, rings81, "
                             f"sparse or sparseN (N pairs)")
 
@@ -364,7 +365,7 @@ class Sampling:
             raise SamplingError("give exactly one of fraction or count")
         n = len(self)
         if count is None:
-            if not 0.0 < fraction <= 1.0:
+            if fraction is None or not 0.0 < fraction <= 1.0:
                 raise SamplingError(f"fraction must be in (0, 1], got {fraction}")
             count = max(1, int(round(fraction * n)))
         if not 1 <= count <= n:
@@ -389,8 +390,8 @@ class Sampling:
 
     def pair_index(self, light_index: int, view_index: int) -> int:
         """Pair index of (light l, view v) in a product sampling: ``v * n_lights + l``."""
-        self._require_product()
-        return int(view_index) * self.n_lights + int(light_index)
+        n_lights = self._require_product()
+        return int(view_index) * n_lights + int(light_index)
 
     def nearest_pair(self, light, view) -> int:
         """Index of the measured pair closest to (light, view) (sum of angular distances)."""
@@ -399,9 +400,11 @@ class Sampling:
         score = self.light @ light + self.view @ view
         return int(np.argmax(score))
 
-    def _require_product(self):
+    def _require_product(self) -> int:
+        """``n_lights`` of a product sampling; a SamplingError for any other."""
         if self.n_lights is None:
             raise SamplingError(f"{self!r} is not a product of a light set and a view set")
+        return self.n_lights
 
     # ------------------------------------------------------------ serialisation
     def to_arrays(self) -> dict:

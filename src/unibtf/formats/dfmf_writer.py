@@ -36,7 +36,7 @@ from .ubo2014 import LOG_EPS, YUV_TO_RGB, unibtf_xml_marker
 __all__ = ["write_dfmf", "write_dfmf_factors", "write_fmf", "truncated_svd"]
 
 RGB_TO_YUV = np.linalg.inv(YUV_TO_RGB)
-_SCALAR_DTYPES = {2: np.dtype("<f2"), 4: np.dtype("<f4"), 8: np.dtype("<f8")}
+_SCALAR_DTYPES: dict[int, np.dtype] = {2: np.dtype("<f2"), 4: np.dtype("<f4"), 8: np.dtype("<f8")}
 _HALF_MAX = 65504.0
 
 
@@ -168,7 +168,7 @@ def _text80(s: str) -> bytes:
     return b + b"\0" * (80 - len(b))
 
 
-def _header_bytes(signature: bytes, btf: Btf, cosine_flag: bool, xml: str,
+def _header_bytes(signature: bytes, btf: Btf | _Grid, cosine_flag: bool, xml: str,
                   channel_names: list[str], setup: str, sensor: str, light_source: str,
                   ppmm: float, rotations: np.ndarray | None) -> bytes:
     meta = struct.pack("<I", 4) + _text80(setup) + _text80(sensor) + _text80(light_source)

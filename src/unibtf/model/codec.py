@@ -158,6 +158,9 @@ def _as_tensor(x, device, dtype=torch.float32) -> torch.Tensor:
 class UniversalCodec(nn.Module):
     """Angular MLP + encoder head + decoder + `LogStandardize`, shared by all materials."""
 
+    source_path: Path
+    """The weights file a loaded codec came from; absent on a codec built in memory."""
+
     def __init__(self, config: CodecConfig | None = None,
                  preprocessing: LogStandardize | None = None):
         super().__init__()
