@@ -1,5 +1,6 @@
-"""Rate-distortion of the codecs a user can store a BTF with (``unibtf evaluate
---rate-distortion``): error against bits per texel for
+"""Rate-distortion of the codecs a user can store a BTF with.
+
+``unibtf evaluate --rate-distortion`` measures error against bits per texel for
 
 - the universal model at each latent size k in every latent storage format
   (`unibtf.export.latent_formats`: float32, float16, uint8, uint4, bc7);
