@@ -75,6 +75,7 @@ class FitConfig:
     seed: int = 0
 
     def to_dict(self) -> dict:
+        """The config as a JSON-ready dict."""
         return asdict(self)
 
 

@@ -75,6 +75,7 @@ def measure_encode_paths(codec, btf: Btf, workdir, ncomp: int = 32, seed: int = 
 
 
 def main(argv=None) -> None:
+    """Command line entry: measure the encode cost (module docstring)."""
     from ..evaluate.report import open_material
     from ..model.codec import load_default_codec
 

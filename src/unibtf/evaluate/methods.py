@@ -38,6 +38,7 @@ __all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMeth
 
 
 def same_preprocessing(a, b) -> bool:
+    """True when two `LogStandardize` have the same eps, mu and sigma."""
     return bool(
         np.isclose(a.eps, b.eps) and np.isclose(a.mu, b.mu) and np.isclose(a.sigma, b.sigma)
     )
@@ -71,6 +72,7 @@ class UniversalMethod:
         self._convert = not same_preprocessing(codec.preprocessing, reference)
 
     def prepare(self, btf: Btf, **_) -> None:
+        """Encode ``btf`` (and refine the latents if asked); times each step."""
         t0 = time.perf_counter()
         latents = encode_btf(self.codec, btf)
         self.seconds = {"encode": time.perf_counter() - t0}
@@ -84,6 +86,7 @@ class UniversalMethod:
 
     @torch.inference_mode()
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        """Decoded values of texels ``flat`` at ``pairs`` (default all), in the table's space."""
         ls, vs = stereo_pairs(self._sampling, pairs)
         z = torch.from_numpy(self.latents[flat])
         y = decode_at_pairs(self.codec.decoder, z, ls, vs).numpy()  # [B, n', 3]
@@ -193,6 +196,7 @@ class CustomNetworkMethod:
 
     @torch.inference_mode()
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        """Decoded values of texels ``flat`` at ``pairs`` (default all)."""
         ls, vs = stereo_pairs(self._sampling, pairs)
         z = torch.from_numpy(self.latents[flat])
         return decode_at_pairs(self.net.decoder, z, ls, vs).numpy()
@@ -233,9 +237,11 @@ class PcaMethod:
         self.seconds: dict = {}
 
     def components_needed(self, texels: int, dims: int) -> int | None:
+        """Components q this budget allows for ``texels`` x ``dims`` (None: no limit)."""
         return components_for_budget(self.budget, self.latent_size, texels, dims)
 
     def prepare(self, btf: Btf, pca: MaterialPca | None = None, **_) -> None:
+        """Take the material's shared PCA and the components this budget allows."""
         self.pca = pca
         q = self.components_needed(pca.texels, pca.dims)
         self.components = None if q is None else min(q, pca.model.components)
@@ -247,6 +253,7 @@ class PcaMethod:
         return self.components is not None
 
     def reconstruct(self, flat: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
+        """The PCA reconstruction of texels ``flat`` at ``pairs`` (default all)."""
         m = self.pca.model
         n = m.mean.size // 3
         cols = np.arange(m.mean.size) if pairs is None else (
@@ -271,9 +278,11 @@ class MeanAbrdfMethod(PcaMethod):
         self.seconds: dict = {}
 
     def components_needed(self, texels: int, dims: int) -> int:
+        """No components: the mean ABRDF alone."""
         return 0
 
     def prepare(self, btf: Btf, pca: MaterialPca | None = None, **_) -> None:
+        """Take the material's PCA for its mean ABRDF."""
         self.pca = pca
         self.components = 0
         self.seconds = {"fit_shared": pca.seconds}

@@ -71,11 +71,14 @@ class ErrorAccumulator:
 
     @property
     def mse_x1e4(self) -> float:
+        """Mean squared error of the preprocessed values, x 1e4."""
         return 1e4 * self.sq_pre / max(1, self.count)
 
     @property
     def mse_linear(self) -> float:
+        """Mean squared error of the linear RGB values."""
         return self.sq_lin / max(1, self.count)
 
     def psnr_db(self, peak: float) -> float:
+        """PSNR in dB of the linear values against ``peak``."""
         return psnr_db(self.mse_linear, peak)

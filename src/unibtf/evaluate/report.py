@@ -102,6 +102,7 @@ class EvaluationConfig:
     seed: int = 0
 
     def to_dict(self) -> dict:
+        """The config as a JSON-ready dict."""
         d = asdict(self)
         d["custom"] = self.custom.to_dict()
         return d
@@ -125,6 +126,8 @@ def quick_config() -> EvaluationConfig:
 
 @dataclass
 class EvaluationResult:
+    """An evaluation's records, Fig. 7 data, material names and output paths."""
+
     records: list[dict]
     fig7: list[dict]
     materials: list[str]

@@ -28,6 +28,7 @@ _METRICS = {"mse_x1e4": "MSE x 10^4 (preprocessed, at the measured pairs; lower 
 
 
 def row_labels(results: list[dict]) -> list[str]:
+    """The methods of ``results`` in first-seen order (the table's rows)."""
     seen: dict[str, None] = {}
     for r in results:
         seen.setdefault(r["method"], None)
@@ -68,6 +69,7 @@ def table_markdown(results: list[dict], materials: list[str], metric: str = "mse
 
 
 def table_csv(results: list[dict]) -> str:
+    """``results`` as CSV text with the `CSV_COLUMNS`."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
