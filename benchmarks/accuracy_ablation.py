@@ -1,4 +1,4 @@
-"""Ablations at equal CPU time (issue 18): one change to the shipped model or recipe a run.
+r"""Ablations at equal CPU time (issue 18): one change to the shipped model or recipe a run.
 
 Each variant is the shipped ``cpu`` model (m = 128, angular 4 x 128, encoder 128,
 decoder 4 x 106, k = 32) with some fields changed, trained with the ``cpu`` recipe for
@@ -8,7 +8,7 @@ values at all pairs, 128 fixed texels of each of the 7 held-out materials: the m
 card's metric), and the decoder's speed (evaluations per second, batch 65,536, on this
 machine's default decoder path), because a renderer pays for every neuron.
 
-    python benchmarks/accuracy_ablation.py --db data/db --out out/ablation \\
+    python benchmarks/accuracy_ablation.py --db data/db --out out/ablation \
         --variant baseline --minutes 12
     python benchmarks/accuracy_ablation.py --out out/ablation --report   # the table
 
@@ -261,6 +261,7 @@ def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: in
 
 
 def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> dict:
+    """Train variant ``name`` for ``minutes`` on ``db`` and return its result record."""
     import torch
 
     from unibtf.model import model_preset
@@ -293,6 +294,7 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
 
 def report(out: Path) -> str:
+    """The Markdown table of the finished variants' records under ``out``."""
     rows = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
             if p.name not in ("decoder_speed.json", "step_costs.json")]
     if rows and all(r.get("protocol") == "cpu" for r in rows):
@@ -355,6 +357,7 @@ def report_cpu(rows: list[dict], speeds: dict | None = None,
 
 
 def main(argv=None) -> int:
+    """Command line entry: run or report the ablations (module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 2)[2])

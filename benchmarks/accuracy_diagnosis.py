@@ -1,4 +1,4 @@
-"""Accuracy diagnosis of the shipped k = 32 model on the 7 held-out materials (issue 18).
+r"""Accuracy diagnosis of the shipped k = 32 model on the 7 held-out materials (issue 18).
 
 Where does the gap to per-material PCA come from? For every held-out material (the
 validation split of a database: the 12th material of each class), scored exactly as
@@ -34,11 +34,10 @@ OUT/diagnosis.json (materials already there are replaced, others kept), tables g
 OUT/tables.md, figures to --figures.
 
 Examples:
-
     # (a)-(c) on all 7 held-out materials, 1 thread, ~40 minutes
     .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out out/accuracy
     # a quick look at one material with short budgets
-    .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out out/acc_quick \\
+    .venv/bin/python benchmarks/accuracy_diagnosis.py --db data/db --out out/acc_quick \
         --materials fabric12 --minutes-refine 0.3 --minutes-fit 0.3 --minutes-scratch 0.3
     # (d), after `unibtf train data/db --run-dir RUN ... --validation-interval 200`
     .venv/bin/python benchmarks/accuracy_diagnosis.py --parts d --train-run RUN --out out/accuracy
@@ -359,6 +358,7 @@ def _slope(points, key: str, lo: float, hi: float | None = None) -> float | None
 
 
 def run_curves(args) -> None:
+    """Part (d): the validation curves of the shipped run and the ``--train-run`` runs."""
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = _load(out / "diagnosis.json")
@@ -387,6 +387,7 @@ def _fmt(v) -> str:
 
 # one optional table section after another; each if is "is this part in the data?"
 def write_tables(data: dict, path: Path) -> None:  # noqa: C901
+    """Write the Markdown tables of the parts present in ``data`` to ``path``."""
     mats = data.get("materials", {})
     names = list(mats)
     lines = []
@@ -489,6 +490,7 @@ def write_tables(data: dict, path: Path) -> None:  # noqa: C901
 
 
 def write_figures(data: dict, fig_dir: Path) -> list[Path]:
+    """Write the diagnosis figures into ``fig_dir``; returns their paths."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -603,6 +605,7 @@ def write_figures(data: dict, fig_dir: Path) -> list[Path]:
 
 
 def main() -> None:
+    """Command line entry: run the parts asked for (module docstring)."""
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
         epilog="\n\n".join(__doc__.split("\n\n")[1:]),

@@ -50,6 +50,7 @@ def score(codec, btf, pairs: int, seed: int = 0) -> float:
 
 
 def main(argv=None) -> int:
+    """Command line entry: run the adaptation experiment (module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="Example: python benchmarks/adapt_experiment.py "

@@ -41,6 +41,7 @@ NATIVE_SWEEP = (192, 256, 384, 512, 768, 1024, 2048)
 
 
 def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
+    """Time the decoder paths on ``threads`` threads; one run's record."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     codec = UniversalCodec(model_preset("cpu", 32)).eval()
@@ -104,6 +105,7 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
 
 
 def main():
+    """Command line entry: time the decoder and print / write the results."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=11)
     ap.add_argument("--sweep", action="store_true", help="also time several chunk sizes")

@@ -113,6 +113,7 @@ def child(kind: str, threads: int, repeats: int, side: int, workdir: str) -> dic
 
 
 def run_child(kind: str, threads: int, repeats: int, side: int, workdir: str) -> dict:
+    """Run one timing of ``kind`` in a fresh process and return its JSON record."""
     cmd = [sys.executable, __file__, "--child", kind, "--threads", str(threads),
            "--repeats", str(repeats), "--side", str(side), "--workdir", workdir]
     out = subprocess.run(cmd, capture_output=True, text=True)
@@ -122,6 +123,7 @@ def run_child(kind: str, threads: int, repeats: int, side: int, workdir: str) ->
 
 
 def main():
+    """Command line entry: time the encode paths (each in its own process)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=5)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)

@@ -100,6 +100,7 @@ def fma_peak(threads: int, repeats: int) -> dict | None:
 
 
 def measure(threads: int, repeats: int, quick: bool) -> dict:
+    """Time the GEMM backends and the decoder-shaped kernels on ``threads`` threads."""
     torch.set_num_threads(threads)
     roof = Roofline()
     kernels = {f"{name} {roof.size}^2": (fn, roof.flops)
@@ -120,6 +121,7 @@ def measure(threads: int, repeats: int, quick: bool) -> dict:
 
 
 def main():
+    """Command line entry: time the GEMMs and print / write the results."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=9)
     args = ap.parse_args()

@@ -26,6 +26,7 @@ from unibtf.render import mitsuba as um
 
 
 def time_renders(scene_dict, spp: int, repeats: int) -> list[float]:
+    """Wall seconds of ``repeats`` renders of the scene after one warm-up render."""
     mi = um._mitsuba()
     loaded = mi.load_dict(scene_dict)
     um.render_loaded(loaded, spp, seed=0)  # warm-up: compiles the kernels
@@ -38,6 +39,7 @@ def time_renders(scene_dict, spp: int, repeats: int) -> list[float]:
 
 
 def main():
+    """Command line entry: time the Mitsuba plugin's renders."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--k", type=int, default=32, help="latent size")

@@ -38,6 +38,7 @@ def _timed_cuda(fn, repeats: int) -> list[float]:
 
 
 def measure(repeats: int) -> dict:
+    """Time the ``paper`` configuration's training step on the GPU."""
     from unibtf.model import UniversalCodec, model_preset
     from unibtf.train.loop import TrainingObjective, make_optimizer
     from unibtf.train.recipes import recipe
@@ -84,6 +85,7 @@ def measure(repeats: int) -> dict:
 
 
 def main():
+    """Command line entry: time on the GPU, or say why nothing was measured."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=10)
     args = ap.parse_args()

@@ -30,6 +30,7 @@ HELD_OUT = ("wood12", "wallpaper12", "stone12", "leather12", "felt12", "carpet12
 
 
 def mse_x1e4(codec, btf, latents) -> float:
+    """MSE x 1e4 of ``latents`` decoded at all of ``btf``'s pairs (preprocessed values)."""
     from unibtf.encode import decode_at_pairs
 
     n = len(btf.sampling)
@@ -48,6 +49,7 @@ def mse_x1e4(codec, btf, latents) -> float:
 
 
 def main() -> int:
+    """Command line entry: time and score refinement on the held-out materials."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--db", type=Path, default=Path("data/db"))
     p.add_argument("--materials", nargs="+", default=list(HELD_OUT))

@@ -171,6 +171,7 @@ def build_database(folder: Path, count: int, texels: int, sampling_name: str) ->
 
 
 def run_mode(mode: str, db: Path, run_dir: Path, args) -> dict:
+    """Run one training timing in ``mode`` in a child process; its JSON record."""
     child = {"mode": mode, "db": str(db), "run_dir": str(run_dir), "cap_gb": args.cap,
              "threads": args.threads[0], "steps": args.steps, "warmup": args.warmup}
     out = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(child)], capture_output=True,
@@ -181,6 +182,7 @@ def run_mode(mode: str, db: Path, run_dir: Path, args) -> dict:
 
 
 def main():
+    """Command line entry: compare the in-memory and streamed training sets."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=3)
     ap.add_argument("--db", type=Path, default=HERE.parent / "out" / "bench_stream_db",

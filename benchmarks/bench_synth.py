@@ -37,6 +37,7 @@ def _cpu_seconds() -> float:
 
 
 def main() -> None:
+    """Command line entry: time the procedural database build."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true", help="all 84 materials (default: 7)")
     ap.add_argument("--repeats", type=int, default=1)

@@ -62,6 +62,7 @@ SAMPLINGS = {6561: unibtf.Sampling.rings81, 22801: unibtf.Sampling.ubo2014}
 
 
 def training_set(n: int, rec) -> TrainingSet:
+    """Two 16 x 16 materials at ``n`` pairs as a training set for recipe ``rec``."""
     s = SAMPLINGS[n]()
     btfs = [make_material(c, 1, texels=16, sampling=s) for c in ("fabric", "leather")]
     materials, pre = MaterialSet.from_btfs(btfs, None)  # returns (set, fitted statistics)
@@ -92,6 +93,7 @@ class NaiveObjective(TrainingObjective):
     """The same loss, with the angular MLP run once per ABRDF (per texel)."""
 
     def forward(self, encoder_inputs, encoder_values, mask, light_s, view_s, targets, normaliser):
+        """The training loss, encoding texel by texel (the naive reference)."""
         latents = []
         for i in range(encoder_values.shape[0]):  # the naive way: a loop over texels
             w = self.codec.angular_weights(encoder_inputs)  # [P, 3, m] for this texel alone
@@ -105,6 +107,7 @@ class AutogradDecoderObjective(TrainingObjective):
     """The shipped objective with the decoder's loss through plain autograd."""
 
     def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
+        """The decoder's loss through the reference ``nn.Sequential`` decoder."""
         return reference_decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets,
                                          normaliser, self.loss)
 
@@ -119,11 +122,13 @@ class ChunkedObjective(TrainingObjective):
         self.native = native
 
     def decoder_loss(self, latents, light_s, view_s, targets, normaliser):
+        """The decoder's loss through the fused path at ``chunk`` rows."""
         return decoder_l1_loss(self.codec.decoder, latents, light_s, view_s, targets, normaliser,
                                chunk=self.chunk, native=self.native, loss=self.loss)
 
 
 def make_step(objective, tset, rec, counter):
+    """A closure that runs one optimiser step of ``objective`` on the next batch."""
     params = list(objective.parameters())
     opt = make_optimizer(params, rec)
     spe = tset.steps_per_epoch()
@@ -145,6 +150,7 @@ def make_step(objective, tset, rec, counter):
 
 
 def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool) -> dict:
+    """Time the training step on ``threads`` threads at ``n`` pairs; one run's record."""
     torch.set_num_threads(threads)
     rec = recipe("cpu", texels_per_material=128)  # 2 x 128 texels = 4 full batches of 64
     tset = training_set(n, rec)
@@ -205,6 +211,7 @@ def measure(threads: int, n: int, repeats: int, naive_repeats: int, sweep: bool)
 
 
 def main():
+    """Command line entry: time the training step and print / write the results."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     common_arguments(ap, repeats=15)
     ap.add_argument("--samples", type=int, nargs="+", default=[6561, 22801],

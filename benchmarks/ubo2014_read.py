@@ -22,6 +22,7 @@ from unibtf.formats.dfmf_writer import write_dfmf_factors
 
 
 def main():
+    """Command line entry: time reading a synthetic UBO2014 file."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=400)
     ap.add_argument("--ncomp", type=int, default=32)

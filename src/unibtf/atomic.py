@@ -227,10 +227,12 @@ def atomic_output_dir(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (`atomic_output`)."""
     with atomic_output(path) as tmp:
         tmp.write_bytes(data)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (`atomic_output`)."""
     with atomic_output(path) as tmp:
         tmp.write_text(text)

@@ -50,11 +50,13 @@ class BtfMetadata:
     """Format-specific facts (variant, seed, ppmm, ...); JSON-serialisable."""
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict (`from_dict` reads it back)."""
         return {"name": self.name, "material_class": self.material_class, "split": self.split,
                 "units": self.units, "source": self.source, "extra": dict(self.extra)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "BtfMetadata":
+        """The metadata of a `to_dict` dict; unknown keys are left out."""
         known = {"name", "material_class", "split", "units", "source", "extra"}
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -162,10 +164,12 @@ class Btf:
     # ------------------------------------------------------------------ public
     @property
     def name(self) -> str:
+        """The material's name (from the metadata)."""
         return self.metadata.name
 
     @property
     def material_class(self) -> str:
+        """The material's class (from the metadata)."""
         return self.metadata.material_class
 
     @property

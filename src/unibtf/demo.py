@@ -29,6 +29,8 @@ DEMO_LATENT_SIZES = (8, 32)
 
 @dataclass
 class DemoResult:
+    """What the demo wrote (folder, table, comparison sheet, latent maps), its table and time."""
+
     out_dir: Path
     table_md: Path
     comparison_png: Path

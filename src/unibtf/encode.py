@@ -168,6 +168,7 @@ class EncodeReport:
     """`unibtf.refine.RefineReport.to_dict` when the latents were refined."""
 
     def to_dict(self) -> dict:
+        """The report as a JSON-ready dict."""
         return dict(self.__dict__)
 
 

@@ -64,10 +64,12 @@ class MaterialPackage:
 
     @property
     def name(self) -> str:
+        """The material's name (from the manifest)."""
         return self.manifest["name"]
 
     @property
     def latent_size(self) -> int:
+        """k, the latent size (from the manifest)."""
         return int(self.manifest["latent_size"])
 
     def build_decoder(self):

@@ -110,6 +110,7 @@ class LogStandardize:
     __call__ = forward
 
     def to_dict(self) -> dict:
+        """The parameters as a JSON-ready dict."""
         return {"kind": "log_standardize", "eps": self.eps, "mu": self.mu, "sigma": self.sigma}
 
     @classmethod

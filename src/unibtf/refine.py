@@ -77,9 +77,11 @@ class RefineReport:
 
     @property
     def seconds_per_1000_texels(self) -> float:
+        """Wall seconds per 1,000 texels."""
         return 1000.0 * self.seconds / max(1, self.texels)
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict, with the rate per 1,000 texels."""
         d = asdict(self)
         d["seconds_per_1000_texels"] = round(self.seconds_per_1000_texels, 3)
         return d

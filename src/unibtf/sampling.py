@@ -201,15 +201,11 @@ def _validate_directions(d: np.ndarray, what: str) -> np.ndarray:
 class Sampling:
     """n (light, view) direction pairs as unit vectors of the local frame.
 
-    Attributes
-    ----------
-    light, view:
-        ``(n, 3)`` float64 unit vectors with z >= 0.
-    name:
-        A short label ("ubo2014", "rings81", "custom", ...).
-    n_lights, n_views:
-        For a product sampling (every light with every view, light index fastest),
-        the sizes of the two direction sets; None otherwise.
+    Attributes:
+        light, view: ``(n, 3)`` float64 unit vectors with z >= 0.
+        name: A short label ("ubo2014", "rings81", "custom", ...).
+        n_lights, n_views: For a product sampling (every light with every view, light
+            index fastest), the sizes of the two direction sets; None otherwise.
     """
 
     light: np.ndarray
@@ -419,6 +415,7 @@ class Sampling:
 
     @classmethod
     def from_arrays(cls, light, view, name="custom", n_lights=-1, n_views=-1) -> "Sampling":
+        """The sampling of `to_arrays`'s arrays (n_lights / n_views -1: not a product)."""
         nl = None if n_lights is None or int(n_lights) < 0 else int(n_lights)
         nv = None if n_views is None or int(n_views) < 0 else int(n_views)
         return cls(np.asarray(light, dtype=np.float64), np.asarray(view, dtype=np.float64),

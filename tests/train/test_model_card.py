@@ -18,3 +18,26 @@ def test_model_card_lists_every_model_and_material(tmp_path):
     assert "| cpu_k8 | 8 | 80 | 1.5 | 2.0 | 1234 | 99 | 667 |" in rows[0]
     assert "| cpu_k16 | 16 | 160 |" in rows[1] and "| 800 |" in rows[1]
     assert "unibtf train db --latent-size 16" in card
+
+
+def test_a_large_validation_set_is_summarised_per_source_and_sampling(tmp_path):
+    from unibtf.train.model_card import material_group
+
+    assert material_group("fabric12") == "synth rings81"
+    assert material_group("fabric12-sparse300") == "synth sparse300"
+    assert material_group("metal24-mitsuba") == "mitsuba rings81"
+    assert material_group("metal24-mitsuba-sparse300") == "mitsuba sparse300"
+    assert material_group("My Scan") == "other"
+    mse = {f"c{i}12": 100.0 + i for i in range(8)}
+    mse.update({f"c{i}12-mitsuba-sparse300": 500.0 + i for i in range(4)})
+    codec = UniversalCodec(model_preset("cpu", latent_size=8))
+    codec.save(tmp_path / "m.safetensors", extra={
+        "steps": 5, "epochs": 1.0, "train_seconds": 60.0, "validation_mse_x1e4": mse,
+        "final_validation_mse_x1e4": 250.0})
+    card = write_model_card([tmp_path / "m.safetensors"], tmp_path / "CARD.md").read_text()
+    assert "| model | k | steps | epochs | train min | mitsuba sparse300 | synth rings81 | mean |" \
+        in card
+    assert "| m | 8 | 5 | 1.0 | 1.0 | 502 (4) | 104 (8) | 250 |" in card  # group means
+    assert "| c3mitsuba |" not in card and "| c3_12 |" not in card
+    assert "| c3012-mitsuba-sparse300 |" not in card
+    assert "| c312-mitsuba-sparse300 | 503 |" in card and "| c012 | 100 |" in card

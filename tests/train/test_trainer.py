@@ -99,9 +99,10 @@ def test_the_trainer_object_steps_saves_and_resumes_like_train(tiny_database, tm
 
 @pytest.mark.parametrize("name", ["cpu", "paper"])
 def test_resume_equals_uninterrupted_run(tiny_database, tmp_path, name):
-    """Stop at step 13 (mid-epoch 2), resume to 30: bit-identical to 30 in one go. (The
-    cosine horizon follows the step target, so the stopped run uses a constant rate
-    here; the kill test below covers the cosine schedule with one command.)"""
+    """Stop at step 13 (mid-epoch 2), resume to 30: bit-identical to 30 in one go.
+
+    The cosine horizon follows the step target, so the stopped run uses a constant rate
+    here; the kill test below covers the cosine schedule with one command."""
     kw = dict(recipe=name, model=SMALL, progress=False, seed=4,
               **({"encoder_pairs": 24, "loss_pairs": 16, "schedule": "constant"}
                  if name == "cpu" else {}), validation_interval=7, validation_texels=4,

@@ -90,6 +90,7 @@ class CustomNetworkConfig:
     seed: int = 0
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict."""
         d = asdict(self)
         d["conv_channels"] = list(self.conv_channels)
         return d
@@ -122,6 +123,7 @@ class CustomNetwork(nn.Module):
 
     @property
     def latent_size(self) -> int:
+        """k, the latent size of the config."""
         return self.config.latent_size
 
     def encode_preprocessed(self, y: torch.Tensor) -> torch.Tensor:

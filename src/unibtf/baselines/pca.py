@@ -45,6 +45,7 @@ class PcaModel:
 
     @property
     def components(self) -> int:
+        """q, the number of basis vectors."""
         return int(self.basis.shape[0])
 
     def project(self, y: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ def _discover() -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``unibtf`` argument parser with every subcommand."""
     _discover()
     parser = argparse.ArgumentParser(
         prog="unibtf",
@@ -90,6 +91,7 @@ def parameter_flag(cls, parameter: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``unibtf`` with ``argv``; returns the exit status (errors printed, one line)."""
     parser = build_parser()
     ns = parser.parse_args(argv)
     cls = getattr(ns, "_command", None)

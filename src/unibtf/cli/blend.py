@@ -32,6 +32,7 @@ class Blend:
     latents_out: Path | None = arg(None, help="also write the blended latent maps here")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..latent.blend import write_blend
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
         from ..output_paths import check_outputs

@@ -82,6 +82,7 @@ def field_docs(cls) -> dict[str, str]:
 
 
 def add_to_parser(cls, parser: argparse.ArgumentParser) -> None:
+    """Add the fields of command dataclass ``cls`` to ``parser`` as flags."""
     hints = typing.get_type_hints(cls)
     groups: dict[str, argparse._ArgumentGroup] = {}
     for f in dataclasses.fields(cls):

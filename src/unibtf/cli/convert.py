@@ -28,6 +28,7 @@ class Convert:
     progress: bool = arg(True, help="show progress bars")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..formats.convert import convert_btf
         from ..output_paths import check_outputs
 

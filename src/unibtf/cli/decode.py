@@ -43,6 +43,7 @@ class Decode:
     exposure: float = arg(1.0, help="PNG exposure (linear scale before sRGB)")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..encode import decode_file
         from ..output_paths import check_outputs
 

@@ -30,6 +30,7 @@ class Demo:
     progress: bool = arg(True, help="show progress bars")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..demo import run_demo
         from ..output_paths import check_outputs
 

@@ -47,6 +47,7 @@ class Encode:
     progress: bool = arg(True, help="show a progress bar")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..encode import encode_file
         from ..errors import UnibtfError
         from ..output_paths import check_outputs

@@ -64,6 +64,7 @@ class Evaluate:
                                             "latent format, PCA and DFMF instead of Table 1")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..evaluate.report import run_evaluation_command
         from ..output_paths import check_outputs
 

@@ -47,6 +47,7 @@ class Export:
                                   "(atomically; any other folder or file is never replaced)")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..export.package import export_material_from
         from ..output_paths import check_outputs
 

@@ -28,6 +28,7 @@ class Info:
     json: bool = arg(False, help="print JSON instead of text")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..file_info import describe_file
 
         if self.path.is_dir() and (self.path / "package.json").is_file():

@@ -9,7 +9,7 @@ from .command import arg, command
 
 @command("make-database")
 class MakeDatabase:
-    """Render a procedural BTF database into OUT_DIR: every --classes x --count draws x
+    r"""Render a procedural BTF database into OUT_DIR: every --classes x --count draws x
     --source x --sampling material, one file per material, database.json, optional
     contact sheets (one per material and one per class). Resumes: finished materials
     are skipped, so a killed or extended build only renders what is missing.
@@ -33,7 +33,7 @@ class MakeDatabase:
     procedural and measured materials.
 
     Example: unibtf make-database data/db --texels 32 --sampling rings81 --preview
-    Example: unibtf make-database data/big --classes all --count 24 --source all \\
+    Example: unibtf make-database data/big --classes all --count 24 --source all \
              --sampling rings81 sparse ubo2014
     Example: unibtf make-database --list-classes
     Example: unibtf make-database data/bonn --from ~/bonn/*.btf --labels bonn.csv
@@ -69,6 +69,7 @@ class MakeDatabase:
                                      "training (a fixed random subset)")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..errors import UnibtfError
         from ..output_paths import check_outputs
 

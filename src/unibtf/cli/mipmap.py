@@ -25,6 +25,7 @@ class Mipmap:
     write_levels: bool = arg(False, help="also write each level as level_L.exr")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..latent.mipmap import write_mip_report
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
         from ..output_paths import check_outputs

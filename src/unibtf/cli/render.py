@@ -50,6 +50,7 @@ class Render:
     progress: bool = arg(True, help="progress bars")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         import math
 
         from ..latent.source import is_latent_file, load_codec, load_material

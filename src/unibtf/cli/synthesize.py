@@ -29,6 +29,7 @@ class Synthesize:
     render: bool = arg(True, help="write fig10.png")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..errors import UnibtfError
         from ..latent.quilting import write_synthesis
         from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file

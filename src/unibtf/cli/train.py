@@ -187,6 +187,7 @@ class Train:
         return out
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         import torch
 
         from ..errors import UnibtfError

@@ -25,6 +25,7 @@ class Tsne:
     seed: int = arg(0, help="random seed (subsampling and t-SNE)")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..latent.embedding import write_latent_map
         from ..latent.source import is_latent_file, load_codec, load_material
         from ..output_paths import check_outputs

@@ -77,6 +77,7 @@ class View:
     latent_size: int | None = arg(None, help="latent size of the shipped model")
 
     def main(self) -> int:
+        """Run the command with these flags; returns the exit status."""
         from ..atomic import owner_tag
         from ..errors import UnibtfError
         from ..export.viewer_server import start_viewer_server

@@ -53,7 +53,7 @@ class DecodeGraph(nn.Module):
         self.sigma = float(codec.preprocessing.sigma)
 
     def forward(self, latents, light, view):
-        # latents [N, k], light/view [N, 3] -> rgb [N, 3], preprocessed [N, 3]
+        """Latents [N, k], light / view [N, 3] -> (linear RGB, preprocessed), each [N, 3]."""
         light_s = light[:, :2] / (1 + light[:, 2:3])
         view_s = view[:, :2] / (1 + view[:, 2:3])
         y = self.decoder(latents, light_s, view_s)

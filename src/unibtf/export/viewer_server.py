@@ -107,6 +107,7 @@ class ViewerServer:
         self.url = f"{self.base}viewer/index.html?pkg=/pkg/"
 
     def close(self) -> None:
+        """Stop the server and its thread."""
         self.httpd.shutdown()
         self.httpd.server_close()
         self.thread.join(timeout=5)

@@ -95,6 +95,7 @@ def write_container(path: str | os.PathLike, btf: Btf, dtype=np.float32,
 
 
 def sniff(path: Path) -> bool:
+    """True when ``path`` is an HDF5 file holding our container."""
     if not path.is_file():
         return False
     with path.open("rb") as fh:
@@ -164,6 +165,7 @@ class ContainerBtf(Btf):
 
     @property
     def stored_dtype(self) -> np.dtype:
+        """The dtype the values are stored in."""
         return self._values.dtype
 
     def _read_values(self, selection) -> np.ndarray:
@@ -188,6 +190,7 @@ class ContainerBtf(Btf):
         return self._read_values((slice(None), i, slice(None))).reshape(self.height, self.width, 3)
 
     def close(self):
+        """Close the HDF5 file."""
         if self._file:
             self._file.close()
 
@@ -228,10 +231,12 @@ def _str_attr(attrs, key: str, default: str, path) -> str:
 
 
 def open_btf(path: Path) -> Btf:
+    """Open our container at ``path`` as a lazy `Btf`."""
     return ContainerBtf(path)
 
 
 def describe(path: Path) -> dict:
+    """Facts about the container at ``path`` (`unibtf.describe`)."""
     with ContainerBtf(path) as b:
         v = b._values
         sample = b.read_flat(np.unique(np.linspace(0, b.height * b.width - 1, 64).astype(int)))

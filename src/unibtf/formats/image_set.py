@@ -46,6 +46,7 @@ _GROUP_BYTES = 64 << 20
 
 
 def angles_label(a: tuple[int, int, int, int]) -> str:
+    """The file name part ``tlTTT plPPP tvTTT pvPPP`` of the angles (degrees)."""
     return f"tl{a[0]:03d} pl{a[1]:03d} tv{a[2]:03d} pv{a[3]:03d}"
 
 
@@ -242,6 +243,7 @@ class ImageSetBtf(Btf):
         return self.decode_all()[np.asarray(flat, dtype=np.int64)]
 
     def close(self):
+        """Drop the decoded images and remove the extraction folder."""
         self._decoded = None
         self._lru.clear()
         if self._tmpdir is not None:

@@ -79,6 +79,7 @@ class ImageHeader:
         return 2 * self.raw_bytes + METADATA_BYTES
 
     def describe(self) -> str:
+        """``W x H x C channel(s) x B bit``, for messages."""
         return (f"{self.width} x {self.height} x {self.channels} channel(s) x "
                 f"{8 * self.bytes_per_channel} bit")
 

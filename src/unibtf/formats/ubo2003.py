@@ -106,11 +106,13 @@ class Ubo2003Btf(ImageSetBtf):
         return read, lambda n: stream(lambda fh: fh.read(n))
 
     def close(self):
+        """Close the zip file."""
         super().close()
         self._zip.close()
 
 
 def sniff(path: Path) -> bool:
+    """True when ``path`` is a zip holding a UBO2003 / ATRIUM image set."""
     if not path.is_file():
         return False
     with path.open("rb") as fh:
@@ -124,9 +126,11 @@ def sniff(path: Path) -> bool:
 
 
 def open_btf(path: Path) -> Btf:
+    """Open the UBO2003 / ATRIUM zip at ``path`` as a lazy `Btf`."""
     return Ubo2003Btf(path)
 
 
 def describe(path: Path) -> dict:
+    """Facts about the zip at ``path`` (`unibtf.describe`)."""
     with Ubo2003Btf(path) as b:
         return describe_image_set(b)

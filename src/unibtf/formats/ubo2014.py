@@ -166,6 +166,7 @@ class ChannelFactors:
 
     @property
     def ncomp(self) -> int:
+        """The channel's number of components."""
         return int(self.U.shape[1])
 
 
@@ -203,10 +204,12 @@ class Ubo2014Header:
 
     @property
     def n_views(self) -> int:
+        """The number of view directions."""
         return int(self.view_angles.shape[0])
 
     @property
     def n_lights(self) -> int:
+        """The number of light directions per view."""
         return int(self.light_angles.shape[1])
 
     @property
@@ -479,6 +482,7 @@ class Ubo2014Factors:
     """callable: (..., n or 1, 3) stored channels + pair indices -> linear RGB."""
 
     def texel_column(self, ys, xs) -> np.ndarray:
+        """The stored column of texels (``ys``, ``xs``): see ``col_convention``."""
         return (self.height - 1 - np.asarray(ys, np.int64)) * self.width + np.asarray(xs, np.int64)
 
 
@@ -702,11 +706,13 @@ class Ubo2014Btf(Btf):
         return rgb.reshape(self.height, self.width, 3)[::-1].astype(np.float32)
 
     def close(self):
+        """Drop the cached factors and the file's buffer."""
         self._UT = None
         self._buf = None
 
 
 def sniff(path: Path) -> bool:
+    """True when ``path`` starts with a UBO2014 signature."""
     if not path.is_file():
         return False
     with path.open("rb") as fh:
@@ -715,10 +721,12 @@ def sniff(path: Path) -> bool:
 
 
 def open_btf(path: Path, cosine: str = "as_stored") -> Btf:
+    """Open the UBO2014 file at ``path`` as a lazy `Btf` (``cosine``: see `Ubo2014Btf`)."""
     return Ubo2014Btf(path, cosine=cosine)
 
 
 def describe(path: Path) -> dict:
+    """Facts about the UBO2014 file at ``path`` (`unibtf.describe`)."""
     with Ubo2014Btf(path) as b:
         total = b.height * b.width
         count = int(max(1, min(64, (64 << 20) // (len(b.sampling) * 12), total)))

@@ -105,6 +105,7 @@ class UtiaBtf(ImageSetBtf):
 
 
 def sniff(path: Path) -> bool:
+    """True when ``path`` is a folder of UTIA-named images."""
     if not path.is_dir():
         return False
     for p in path.iterdir():
@@ -116,9 +117,11 @@ def sniff(path: Path) -> bool:
 
 
 def open_btf(path: Path) -> Btf:
+    """Open the UTIA image folder at ``path`` as a lazy `Btf`."""
     return UtiaBtf(path)
 
 
 def describe(path: Path) -> dict:
+    """Facts about the folder at ``path`` (`unibtf.describe`)."""
     with UtiaBtf(path) as b:
         return describe_image_set(b)

@@ -43,6 +43,7 @@ class MipLevelError:
     filtering in latent space is supposed to beat."""
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict."""
         return asdict(self)
 
 

@@ -26,6 +26,9 @@ _LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
 
 @dataclass
 class MaterialSource:
+    """A material given on the command line: its latents and, where known, its BTF,
+    name and class."""
+
     latents: np.ndarray | None
     """(H, W, k) latent maps (None until encoded when only a BTF was given)."""
     btf: object | None = None
@@ -36,6 +39,7 @@ class MaterialSource:
 
 
 def is_latent_file(spec) -> bool:
+    """True when ``spec`` names a latent file (by its suffix), not a BTF."""
     return not str(spec).startswith("synth:") and Path(str(spec)).suffix.lower() in _LATENT_SUFFIXES
 
 

@@ -31,7 +31,7 @@ class AngularMLP(nn.Module):
         self.net = nn.Sequential(*mods)
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
-        # inputs: [n, 4] -> [n, 3, m]
+        """Inputs [n, 4] stereographic (light, view) -> weights [n, 3, m]."""
         out = native_mlp(inputs, self.linear_layers())
         if out is None:
             out = self.net(inputs)

@@ -195,10 +195,12 @@ class UniversalCodec(nn.Module):
     # ------------------------------------------------------------------ basics
     @property
     def latent_size(self) -> int:
+        """k, the latent size."""
         return self.config.latent_size
 
     @property
     def device(self) -> torch.device:
+        """The device of the parameters."""
         return next(self.parameters()).device
 
     def preprocess(self, values):

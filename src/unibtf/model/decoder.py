@@ -211,6 +211,9 @@ def relu_layers(x: torch.Tensor, hidden: list[tuple[torch.Tensor, ...]],
 
 
 class Decoder(nn.Module):
+    """Latent [k] + light and view directions -> preprocessed RGB [3]: ``layers`` ReLU
+    layers of ``hidden`` units (``nn.Sequential`` reference; fast paths beside it)."""
+
     def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4,
                  direction_encoding: str = "stereographic", direction_frequencies: int = 4):
         super().__init__()
@@ -240,7 +243,7 @@ class Decoder(nn.Module):
 
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
-        # latents: [N, k], light_s, view_s: [N, 2] stereographic -> [N, 3] preprocessed
+        """Latents [N, k], light_s / view_s [N, 2] stereographic -> preprocessed RGB [N, 3]."""
         if self._fast_path_applies(latents, light_s, view_s):
             return self._forward_fast(latents, light_s, view_s)
         return self._forward_reference(latents, light_s, view_s)

@@ -133,5 +133,6 @@ class EncoderHead(nn.Module):
         self.fc2 = nn.Linear(hidden, latent_size)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Pooled features [B, 3, m] -> latents [B, k]."""
         h = self.act(features.flatten(1) + self.bias)
         return self.fc2(torch.relu(self.fc1(h)))

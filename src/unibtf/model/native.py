@@ -311,6 +311,7 @@ class NativeKernels:
         return float(self._ops.fma_peak(int(iterations), int(threads)))
 
     def fma_peak_flops_per_iteration(self) -> float:
+        """FLOPs of one iteration of the FMA peak loop (24 chains of vector FMAs)."""
         return 2.0 * 24 * self.vector_width
 
 

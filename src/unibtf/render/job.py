@@ -79,6 +79,8 @@ def _check_render_arguments(scene: SceneSpec, animate, exposure_stops, spp) -> N
 
 @dataclass
 class RenderOutputs:
+    """The files a render job wrote and the notes it prints."""
+
     paths: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 

@@ -240,15 +240,19 @@ class NeuralBtfBSDF(mi.BSDF):
 
     # ------------------------------------------------------- Mitsuba BSDF API
     def eval(self, ctx, si, wo, active=True):
+        """Mitsuba's ``BSDF.eval``: the value for the outgoing direction ``wo``."""
         return self._value(ctx, si, wo, active)
 
     def pdf(self, ctx, si, wo, active=True):
+        """Mitsuba's ``BSDF.pdf``: the density with which `sample` picks ``wo``."""
         return self._pdf(ctx, si, wo, active)
 
     def eval_pdf(self, ctx, si, wo, active=True):
+        """Mitsuba's ``BSDF.eval_pdf``: `eval` and `pdf` at ``wo`` together."""
         return self._value(ctx, si, wo, active), self._pdf(ctx, si, wo, active)
 
     def sample(self, ctx, si, sample1, sample2, active=True):
+        """Mitsuba's ``BSDF.sample``: a sampled outgoing direction and its weight."""
         active = active & (si.wi.z > 0)
         radiance = ctx.mode == mi.TransportMode.Radiance
         table = self.table if radiance else None
@@ -266,9 +270,11 @@ class NeuralBtfBSDF(mi.BSDF):
         return bs, weight
 
     def traverse(self, callback):
+        """Expose ``latents`` to Mitsuba's parameter tree (not differentiable)."""
         callback.put("latents", self.latents, mi.ParamFlags.NonDifferentiable)
 
     def parameters_changed(self, keys):
+        """Check the latents after Mitsuba changed them."""
         if not keys or "latents" in keys:
             if self.latents.ndim != 3 or self.latents.shape[2] != self.latent_size:
                 raise ValueError(f"unibtf BSDF: latents must be (H, W, {self.latent_size}), "
@@ -277,6 +283,7 @@ class NeuralBtfBSDF(mi.BSDF):
             self._rebuild_table()
 
     def to_string(self):
+        """A one-line description for Mitsuba's printing."""
         h, w, k = self.latents.shape
         return (f"NeuralBtfBSDF[latents={h}x{w}x{k}, tiling=({self.tiling_u}, {self.tiling_v}), "
                 f"includes_cosine={self.includes_cosine}, table_weight={self.table_weight}]")

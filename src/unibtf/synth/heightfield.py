@@ -30,6 +30,7 @@ def tile_coords(resolution: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
+    """Hermite step: 0 below ``e0``, 1 above ``e1``, smooth between."""
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 

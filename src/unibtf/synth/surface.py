@@ -88,6 +88,7 @@ class MicroSurface:
 
     @property
     def resolution(self) -> int:
+        """The grid's side in samples."""
         return int(self.height.shape[0])
 
     def __post_init__(self):

@@ -246,9 +246,11 @@ class SamplingGroup:
 
     @property
     def n(self) -> int:
+        """n, the group's number of pairs."""
         return self.values.shape[1]
 
     def to(self, device) -> "SamplingGroup":
+        """This group with its tensors on ``device``."""
         return SamplingGroup(self.sampling, self.values.to(device), self.inputs.to(device),
                              list(self.offsets), list(self.counts))
 
@@ -273,6 +275,7 @@ class MaterialSet:
         return self.group_of[i], g.offsets[j], g.counts[j]
 
     def to(self, device) -> "MaterialSet":
+        """This set with its groups on ``device``."""
         return MaterialSet(self.names, self.classes, self.group_of, self.row_of,
                            [g.to(device) for g in self.groups])
 
@@ -741,6 +744,7 @@ class TrainingSet:
         return out
 
     def to(self, device) -> "TrainingSet":
+        """This training set with its tensors on ``device``."""
         out = TrainingSet(self.train.to(device), self.preprocessing, self.recipe, self.seed,
                           None if self.validation is None else self.validation.to(device),
                           self.database, self.selection, self.stream)
@@ -816,6 +820,7 @@ class TrainingSet:
         return [batches[j] for j in order]
 
     def steps_per_epoch(self) -> int:
+        """The number of batches in an epoch."""
         return len(self.epoch_plan(0))
 
     def batch(self, step: int, epoch: int, index: int) -> Batch:

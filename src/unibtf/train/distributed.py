@@ -31,10 +31,12 @@ class DistributedContext:
 
     @property
     def is_main(self) -> bool:
+        """True on rank 0, the process that writes outputs."""
         return self.rank == 0
 
     @property
     def active(self) -> bool:
+        """True when there is more than one process."""
         return self.world_size > 1
 
     @classmethod
@@ -86,9 +88,11 @@ class DistributedContext:
         return box[0]
 
     def barrier(self) -> None:
+        """Wait for all processes (nothing when alone)."""
         if self.active:
             dist.barrier()
 
     def close(self) -> None:
+        """Tear down the process group if this context started it."""
         if self.initialised_here and dist.is_initialized():
             dist.destroy_process_group()

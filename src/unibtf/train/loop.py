@@ -39,6 +39,7 @@ class LearningRateSchedule:
         self.kind, self.warmup, self.total, self.floor = kind, int(warmup), int(total), floor
 
     def __call__(self, step: int) -> float:
+        """The multiplier at ``step``."""
         if self.kind == "constant":
             return 1.0
         if step < self.warmup:

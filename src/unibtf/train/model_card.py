@@ -28,8 +28,29 @@ def _record(path: Path) -> dict:
     return record
 
 
+MAX_MATERIAL_COLUMNS = 10
+"""Up to this many validation materials the summary has a column each; beyond, a column per
+source and sampling (`material_group`) and a per-material table below it."""
+
+
+def material_group(name: str) -> str:
+    """The source and sampling a database material's name carries (``docs/synth.md``):
+    ``fabric12`` -> ``synth rings81``, ``fabric12-mitsuba-sparse300`` -> ``mitsuba
+    sparse300``; a name outside that scheme -> ``other``."""
+    import re
+
+    m = re.fullmatch(r"[a-z]+\d+((?:-[a-z0-9]+)*)", name)
+    if m is None:
+        return "other"
+    parts = [p for p in m.group(1).split("-") if p]
+    source = "mitsuba" if "mitsuba" in parts else "synth"
+    rest = [p for p in parts if p != "mitsuba"]
+    return f"{source} {rest[0] if len(rest) == 1 else 'rings81' if not rest else 'other'}"
+
+
 def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf shipped weights",
                         preamble: str = "") -> str:
+    """The model card (Markdown) of the saved codecs ``models``."""
     records = [_record(Path(m)) for m in models]
     out = [f"# {title}", ""]
     if preamble:
@@ -39,22 +60,41 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
         t = r.get("training", {})
         names.append(sorted(t.get("validation_mse_x1e4", {})))
     materials = sorted(set().union(*names)) if names else []
+    grouped = len(materials) > MAX_MATERIAL_COLUMNS
+    columns = sorted({material_group(m) for m in materials}) if grouped else materials
     # summary table
     out += ["## Validation (held-out materials, never seen in training)", "",
             "MSE x 10^4 on preprocessed values at all measured pairs (docs/conventions.md, "
             "Reported errors), "
-            "on the fixed random validation texels given per model.", ""]
-    header = ["model", "k", "steps", "epochs", "train min", *materials, "mean"]
+            "on the fixed random validation texels given per model"
+            + (": the mean per source and sampling (the material name's suffix), each "
+               "material below." if grouped else "."), ""]
+    header = ["model", "k", "steps", "epochs", "train min", *columns, "mean"]
     out += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in records:
         t = r.get("training", {})
         per = t.get("validation_mse_x1e4", {})
         row = [r["_path"].stem, str(r["config"]["latent_size"]), str(t.get("steps", "")),
                f"{t.get('epochs', 0):.1f}", f"{t.get('train_seconds', 0) / 60:.1f}"]
-        row += [f"{per[m]:.0f}" if m in per else "" for m in materials]
+        if grouped:
+            for g in columns:
+                vals = [v for m, v in per.items() if material_group(m) == g]
+                row.append(f"{sum(vals) / len(vals):.0f} ({len(vals)})" if vals else "")
+        else:
+            row += [f"{per[m]:.0f}" if m in per else "" for m in materials]
         row.append(f"{t.get('final_validation_mse_x1e4', float('nan')):.0f}")
         out.append("| " + " | ".join(row) + " |")
     out.append("")
+    if grouped:
+        stems = [r["_path"].stem for r in records]
+        out += ["### Per material", "", "| material | " + " | ".join(stems) + " |",
+                "|---|" + "---:|" * len(stems)]
+        for m in materials:
+            cells = [r.get("training", {}).get("validation_mse_x1e4", {}).get(m)
+                     for r in records]
+            out.append(f"| {m} | " + " | ".join("" if c is None else f"{c:.0f}"
+                                              for c in cells) + " |")
+        out.append("")
     for r in records:
         t = r.get("training", {})
         out += [f"## {r['_path'].stem}", ""]

@@ -169,6 +169,7 @@ class TrainRecipe:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<recipe>") -> "TrainRecipe":
+        """The recipe of a dict of fields; an error naming ``source`` for unknown keys."""
         check_known_keys(d, {f.name for f in dataclasses.fields(cls)}, source, "recipe keys")
         return cls(**d)
 

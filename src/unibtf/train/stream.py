@@ -92,12 +92,15 @@ class DiskValues:
 
     @property
     def nbytes(self) -> int:
+        """The bytes of the values on disk."""
         return self._row_bytes * int(self.shape[0])
 
     def contiguous(self) -> "DiskValues":
+        """Itself: the rows are read on demand (the tensor call the training set makes)."""
         return self
 
     def to(self, *args, **kwargs) -> "DiskValues":
+        """Itself: the rows stay on disk and are read to the CPU."""
         return self
 
     def rows(self, rows) -> torch.Tensor:
@@ -124,6 +127,7 @@ class DiskValues:
         return self.rows(index)
 
     def close(self) -> None:
+        """Close the file."""
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
@@ -198,6 +202,7 @@ class StreamCache:
             return None  # unreadable: rebuilt
 
     def begin(self) -> None:
+        """Start writing the cache into a temporary file beside ``path``."""
         import h5py
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -207,6 +212,7 @@ class StreamCache:
         self._writing.attrs["version"] = _VERSION
 
     def store(self, split: str) -> _DiskStore:
+        """A writer of one split's values (starts the file on first use)."""
         if self._writing is None:
             self.begin()
         return _DiskStore(self, split)
@@ -221,6 +227,7 @@ class StreamCache:
         os.replace(self._tmp, self.path)
 
     def abort(self) -> None:
+        """Close and delete an unfinished cache file."""
         if self._writing is not None:
             self._writing.close()
             self._writing = None
@@ -299,6 +306,7 @@ class BatchPrefetcher:
             self._put((None, None, e))
 
     def get(self, step: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rows and values of ``step`` (steps in order); re-raises the thread's error."""
         if step != self.next_step:
             raise RuntimeError(f"prefetcher expected step {self.next_step}, got {step}")
         t0 = time.monotonic()
@@ -316,5 +324,6 @@ class BatchPrefetcher:
         return item[1], item[2]
 
     def close(self) -> None:
+        """Stop the prefetching thread."""
         self._stop.set()
         self._thread.join(timeout=5.0)
