@@ -1,6 +1,6 @@
 # unibtf: two commands do all the set-up on a fresh machine.
 #   make demo   installs into .venv and runs the main job on the embedded default
-#   make test   installs (with the test extras, chromium, libllvm19) and runs the tests
+#   make test   installs (with the test extras, chromium, libllvm19), runs `make lint`, then the tests
 PY      ?= python3.11
 VENV    := .venv
 BIN     := $(VENV)/bin
@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 SYSSTAMP:= $(VENV)/.installed-system
 
-.PHONY: demo test test-fast bench install install-test system-deps database database-full clean
+.PHONY: demo lint test test-fast bench install install-test system-deps database database-full clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -44,7 +44,12 @@ install-test: $(TSTAMP)
 demo: $(STAMP)
 	$(BIN)/unibtf demo
 
-test: $(TSTAMP)
+# The gates (pyproject.toml): ruff on the whole tree, mypy on the public API.
+lint: $(TSTAMP)
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/mypy
+
+test: lint
 	$(BIN)/python -m pytest -q
 
 test-fast: $(TSTAMP)
