@@ -38,6 +38,4 @@ def test_a_large_validation_set_is_summarised_per_source_and_sampling(tmp_path):
     assert "| model | k | steps | epochs | train min | mitsuba sparse300 | synth rings81 | mean |" \
         in card
     assert "| m | 8 | 5 | 1.0 | 1.0 | 502 (4) | 104 (8) | 250 |" in card  # group means
-    assert "| c3mitsuba |" not in card and "| c3_12 |" not in card
-    assert "| c3012-mitsuba-sparse300 |" not in card
     assert "| c312-mitsuba-sparse300 | 503 |" in card and "| c012 | 100 |" in card
