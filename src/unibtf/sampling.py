@@ -355,7 +355,8 @@ class Sampling:
         return Sampling(self.light[idx], self.view[idx], name=name or f"{self.name}[subset]")
 
     def random_subset_indices(self, fraction: float | None = None, count: int | None = None,
-                              rng: np.random.Generator | int | None = None) -> np.ndarray:
+                              rng: np.random.Generator | int | Sequence[int] | None = None,
+                              ) -> np.ndarray:
         """Sorted random pair indices: ``count`` of them, or ``round(fraction * n)`` (>= 1)."""
         if (fraction is None) == (count is None):
             raise SamplingError("give exactly one of fraction or count")
@@ -370,7 +371,7 @@ class Sampling:
         return np.sort(rng.choice(n, size=count, replace=False))
 
     def random_subset(self, fraction: float | None = None, count: int | None = None,
-                      rng: np.random.Generator | int | None = None) -> "Sampling":
+                      rng: np.random.Generator | int | Sequence[int] | None = None) -> "Sampling":
         """A random subset of the pairs (see `random_subset_indices`)."""
         return self.subset(self.random_subset_indices(fraction, count, rng))
 
