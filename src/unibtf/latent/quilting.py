@@ -92,20 +92,10 @@ def _candidate_errors(src: torch.Tensor, src_sq: torch.Tensor, template: torch.T
     return msq - 2 * cross + tsq
 
 
-# argument defaults, then the raster loop with its overlap cases; not split this round
-def quilt_latents(latents, factor: float = DEFAULT_FACTOR,  # noqa: C901
-                  out_size: tuple[int, int] | None = None,
-                  patch: int | None = None, overlap: int | None = None,
-                  tolerance: float = 0.1, seed: int = 0, progress: bool = False) -> QuiltResult:
-    """Enlarge latent maps (H, W, k) by image quilting -> `QuiltResult`.
-
-    ``out_size`` (rows, cols) overrides ``factor`` (output = round(factor x source)).
-    ``patch`` / ``overlap`` default to `default_patch_size`.
-    """
-    src_np = np.asarray(latents, dtype=np.float32)
-    if src_np.ndim != 3:
-        raise UnibtfError(f"latent maps must be (H, W, k), got {src_np.shape}")
-    h, w, k = src_np.shape
+def _quilt_sizes(h: int, w: int, factor: float, out_size: tuple[int, int] | None,
+                 patch: int | None, overlap: int | None, seed: int) -> tuple[int, int, int, int]:
+    """The checked output size and patch geometry of `quilt_latents` for an H x W source:
+    (out rows, out cols, patch, overlap); a UnibtfError naming the bad argument."""
     if out_size is None:
         if not (np.isfinite(factor) and factor > 0):
             raise UnibtfError(f"enlargement factor must be a finite number > 0, got {factor}")
@@ -126,6 +116,22 @@ def quilt_latents(latents, factor: float = DEFAULT_FACTOR,  # noqa: C901
                           f"side {min(h, w)}")
     if not (0 <= overlap < patch):
         raise UnibtfError(f"overlap {overlap} must be >= 0 and smaller than the patch {patch}")
+    return oh, ow, patch, overlap
+
+
+def quilt_latents(latents, factor: float = DEFAULT_FACTOR, out_size: tuple[int, int] | None = None,
+                  patch: int | None = None, overlap: int | None = None,
+                  tolerance: float = 0.1, seed: int = 0, progress: bool = False) -> QuiltResult:
+    """Enlarge latent maps (H, W, k) by image quilting -> `QuiltResult`.
+
+    ``out_size`` (rows, cols) overrides ``factor`` (output = round(factor x source)).
+    ``patch`` / ``overlap`` default to `default_patch_size`.
+    """
+    src_np = np.asarray(latents, dtype=np.float32)
+    if src_np.ndim != 3:
+        raise UnibtfError(f"latent maps must be (H, W, k), got {src_np.shape}")
+    h, w, k = src_np.shape
+    oh, ow, patch, overlap = _quilt_sizes(h, w, factor, out_size, patch, overlap, seed)
     rng = np.random.default_rng(seed)
     step = patch - overlap
     ny = max(1, int(np.ceil((oh - overlap) / step)))
