@@ -218,8 +218,50 @@ def check_build_arguments(texels: int, classes: Sequence[str], indices: Iterable
     return _samplings(samplings)
 
 
-# options, the resume checks and the worker pool of a resumable build; not split this round
-def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = None,  # noqa: C901
+def _render_all(args: list[tuple], workers: int, bar) -> None:
+    """Run `_build_one` on each of ``args``: in this process when ``workers`` <= 1 or
+    there is at most one, else in a pool of spawned processes of one thread each;
+    ``bar`` (a tqdm bar or None) counts the finished materials."""
+    if workers <= 1 or len(args) <= 1:
+        for a in args:
+            _build_one(*a, threads=0)
+            if bar is not None:
+                bar.update(1)
+        return
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(_build_one, *a, threads=1) for a in args]
+        for f in as_completed(futures):
+            f.result()
+            if bar is not None:
+                bar.update(1)
+
+
+def _plan(out: Path, classes: list[str], indices: list[int], sources: list[str],
+          names: list, texels: int, dt: np.dtype, spp: int,
+          preview: bool) -> tuple[list[tuple], list[tuple]]:
+    """Every (entry, sampling) of the build in (class, index, source, sampling) order, and
+    what is left to do: (entry, sampling, True) to render, (entry, sampling, False) for
+    a finished material that lacks only its contact sheet."""
+    jobs = []  # (entry, sampling)
+    for c in classes:
+        for i in indices:
+            for src in sources:
+                for sname in names:
+                    smp = material_sampling(sname, c, i)
+                    jobs.append((_entry(c, i, texels, smp, src), smp))
+    todo = []
+    for e, smp in jobs:
+        needs_preview = preview and not (out / "previews" / f"{e['name']}.png").is_file()
+        if not _is_valid(out, e, smp, dt, spp):
+            todo.append((e, smp, True))
+        elif needs_preview:
+            todo.append((e, smp, False))
+    return jobs, todo
+
+
+def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = None,
                    classes: Sequence[str] = CLASSES, indices: Iterable[int] = INDICES,
                    preview: bool = False, progress: bool = True, workers: int | None = None,
                    dtype: str = "float16", sources: Sequence[str] = ("synth",),
@@ -253,20 +295,7 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = 
         if not ok:
             raise UnibtfError(f"the mitsuba source needs Mitsuba 3 ({why})")
     out.mkdir(parents=True, exist_ok=True)
-    jobs = []  # (entry, sampling)
-    for c in classes:
-        for i in indices:
-            for src in sources:
-                for sname in names:
-                    smp = material_sampling(sname, c, i)
-                    jobs.append((_entry(c, i, texels, smp, src), smp))
-    todo = []
-    for e, smp in jobs:
-        needs_preview = preview and not (out / "previews" / f"{e['name']}.png").is_file()
-        if not _is_valid(out, e, smp, dt, spp):
-            todo.append((e, smp, True))
-        elif needs_preview:
-            todo.append((e, smp, False))
+    jobs, todo = _plan(out, classes, indices, sources, names, texels, dt, spp, preview)
     if workers is None:
         workers = max(1, min(len(os.sched_getaffinity(0)), len(todo)))
     bar = None
@@ -287,21 +316,7 @@ def build_database(out_dir, texels: int = 32, sampling: Sampling | str | None = 
                 bar.update(1)
     args = [(os.fspath(out), e, smp.to_arrays(), dt.name, preview, int(spp)) for e, smp in render]
     try:
-        if workers <= 1 or len(render) <= 1:
-            for a in args:
-                _build_one(*a, threads=0)
-                if bar is not None:
-                    bar.update(1)
-        else:
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(max_workers=workers,
-                                     mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(_build_one, *a, threads=1) for a in args]
-                for f in as_completed(futures):
-                    f.result()
-                    if bar is not None:
-                        bar.update(1)
+        _render_all(args, workers, bar)
     finally:
         if bar is not None:
             bar.close()
