@@ -279,10 +279,8 @@ class MaterialSet:
         return MaterialSet(self.names, self.classes, self.group_of, self.row_of,
                            [g.to(device) for g in self.groups])
 
-    # groups by sampling, subsets, fills and stores in one pass; not split this round
     @classmethod
-    def from_btfs(cls, btfs, preprocessing: LogStandardize | None,  # noqa: C901
-                  names=None, classes=None,
+    def from_btfs(cls, btfs, preprocessing: LogStandardize | None, names=None, classes=None,
                   progress: str | None = None, max_texels=None, store=None,
                   fill: bool = True) -> tuple["MaterialSet", LogStandardize]:
         """Stack BTFs (lazy ones are read once, one at a time) into sampling groups of
@@ -309,20 +307,7 @@ class MaterialSet:
                  for b, sub in zip(btfs, subsets)]
         total = sum(t * len(b.sampling) * 3 * 4 for b, t in zip(btfs, sizes))
         dtype = torch.float16 if total > MEMORY_FLOAT32_LIMIT else torch.float32
-        by_fp: dict[str, int] = {}
-        groups: list[SamplingGroup] = []
-        group_of, row_of = [], []
-        for b, size in zip(btfs, sizes):  # layout first, then one allocation per group
-            fp = b.sampling.fingerprint()
-            if fp not in by_fp:
-                by_fp[fp] = len(groups)
-                inputs = torch.from_numpy(b.sampling.network_inputs())  # [n, 4]
-                groups.append(SamplingGroup(b.sampling, torch.empty(0), inputs))
-            g = groups[by_fp[fp]]
-            g.offsets.append(sum(g.counts))
-            g.counts.append(size)
-            group_of.append(by_fp[fp])
-            row_of.append(len(g.counts) - 1)
+        groups, group_of, row_of = _group_layout(btfs, sizes)  # then one allocation each
         memory = store is None
         store = _MemoryStore() if memory else store
         if not fill:
@@ -374,17 +359,44 @@ class MaterialSet:
             mu = s1 / count
             preprocessing = LogStandardize(eps=eps, mu=mu,
                                            sigma=math.sqrt(max(s2 / count - mu * mu, 1e-12)))
-            for gi, g in enumerate(groups):  # standardise in place, in chunks
-                rows = sum(g.counts)
-                step = store.chunk_texels(len(g.sampling))
-                for s in range(0, rows, step):
-                    chunk = store.read(gi, s, s + step)
-                    store.write(gi, s, ((chunk.float() - mu) / preprocessing.sigma).to(dtype))
+            _standardise_in_place(store, groups, mu, preprocessing.sigma, dtype)
         if memory:
             for gi, g in enumerate(groups):
                 g.values = store.tensors[gi]
         classes = list(classes or [b.material_class for b in btfs])
         return cls(names, classes, group_of, row_of, groups), preprocessing
+
+
+def _group_layout(btfs: list, sizes: list[int]) -> tuple[list[SamplingGroup], list[int],
+                                                         list[int]]:
+    """Group the BTFs by sampling: the groups (their offsets and counts set, no values
+    yet), each BTF's group and its row in it."""
+    by_fp: dict[str, int] = {}
+    groups: list[SamplingGroup] = []
+    group_of, row_of = [], []
+    for b, size in zip(btfs, sizes):
+        fp = b.sampling.fingerprint()
+        if fp not in by_fp:
+            by_fp[fp] = len(groups)
+            inputs = torch.from_numpy(b.sampling.network_inputs())  # [n, 4]
+            groups.append(SamplingGroup(b.sampling, torch.empty(0), inputs))
+        g = groups[by_fp[fp]]
+        g.offsets.append(sum(g.counts))
+        g.counts.append(size)
+        group_of.append(by_fp[fp])
+        row_of.append(len(g.counts) - 1)
+    return groups, group_of, row_of
+
+
+def _standardise_in_place(store, groups: list[SamplingGroup], mu: float, sigma: float,
+                          dtype: torch.dtype) -> None:
+    """Turn the stored log values of every group into ``(log - mu) / sigma``, in chunks."""
+    for gi, g in enumerate(groups):
+        rows = sum(g.counts)
+        step = store.chunk_texels(len(g.sampling))
+        for s in range(0, rows, step):
+            chunk = store.read(gi, s, s + step)
+            store.write(gi, s, ((chunk.float() - mu) / sigma).to(dtype))
 
 
 class _MaterialFile:
