@@ -170,7 +170,7 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
     dirs_v = torch.as_tensor(stereographic(btf.sampling.view), dtype=torch.float32)
     opt = torch.optim.Adam(net.parameters(), lr=c.lr)
     converge = c.steps is None
-    total = c.max_steps if converge else int(c.steps)
+    total = c.max_steps if c.steps is None else int(c.steps)
     sched = None if converge else torch.optim.lr_scheduler.CosineAnnealingLR(
         opt, T_max=max(1, total), eta_min=0.05 * c.lr)
     loss_pairs = min(c.loss_pairs, n)

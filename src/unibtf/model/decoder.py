@@ -168,7 +168,7 @@ def _relu_linear(h: torch.Tensor, layer: tuple[torch.Tensor, ...],
     pass over the output instead of two); it returns a new tensor. Elsewhere, or
     without oneDNN, ``addmm`` into ``out`` + in-place ReLU."""
     wt, b, w = layer
-    if _relu_linear_allocates(h.device):
+    if _linear_relu is not None and _relu_linear_allocates(h.device):
         return _linear_relu(h, w, b, "relu", [], "")
     return torch.addmm(b, h, wt, out=out).relu_()
 
@@ -289,7 +289,7 @@ class Decoder(nn.Module):
                     s.shape == p.shape and s.device == p.device and s.dtype == p.dtype
                     and torch.equal(s, p.detach()) for s, p in zip(snapshot, params)):
                 return weights
-        out = []
+        out: list[tuple[torch.Tensor, ...]] = []
         with torch.no_grad():
             for i, layer in enumerate(layers):
                 o, k = layer.weight.shape

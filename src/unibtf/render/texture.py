@@ -69,7 +69,7 @@ def _lookup_bilinear_reference(latents: np.ndarray, u: float, v: float) -> np.nd
     y = (1.0 - v) * h - 0.5
     j0, i0 = int(np.floor(x)), int(np.floor(y))
     fx, fy = x - j0, y - i0
-    acc = 0.0
+    acc = np.zeros(latents.shape[2])
     for di, wy in ((0, 1 - fy), (1, fy)):
         for dj, wx in ((0, 1 - fx), (1, fx)):
             acc = acc + wy * wx * latents[(i0 + di) % h, (j0 + dj) % w].astype(np.float64)

@@ -79,7 +79,7 @@ def is_database_file(file_name: str) -> bool:
         return True
     m = re.fullmatch(r"([a-z]+)(\d{2,})(-mitsuba)?(-ubo2014|-sparse\d+)?"
                      r"(\.h5|\.btf|\.material\.json)?", file_name)
-    return bool(m) and m.group(1) in ALL_CLASSES
+    return m is not None and m.group(1) in ALL_CLASSES
 
 
 def _entry(material_class: str, index: int, texels: int, sampling: Sampling,
@@ -183,7 +183,7 @@ def _build_one(out_dir: str, entry: dict, sampling_arrays: dict, dtype: str, pre
 
 def _samplings(samplings) -> list:
     """Names or `Sampling` objects, checked (a name must be one `Sampling.by_name` knows)."""
-    out = []
+    out: list[Sampling | str] = []
     for s in samplings:
         if isinstance(s, Sampling):
             out.append(s)
@@ -218,7 +218,8 @@ def check_build_arguments(texels: int, classes: Sequence[str], indices: Iterable
     return _samplings(samplings)
 
 
-def _render_all(args: list[tuple], workers: int, bar) -> None:
+def _render_all(args: list[tuple[str, dict, dict, str, bool, int]], workers: int,
+                bar) -> None:
     """Run `_build_one` on each of ``args``: in this process when ``workers`` <= 1 or
     there is at most one, else in a pool of spawned processes of one thread each;
     ``bar`` (a tqdm bar or None) counts the finished materials."""
