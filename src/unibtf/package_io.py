@@ -135,17 +135,16 @@ class MaterialPackage:
 # ----------------------------------------------------------------------------- layout
 def pack_latent_layers(latents: np.ndarray) -> np.ndarray:
     """(H, W, k) -> [L, H, W, 4] float32 with L = ceil(k / 4), zero padded."""
-    h, w, k = latents.shape
-    n_layers = (k + 3) // 4
-    padded = np.zeros((h, w, n_layers * 4), np.float32)
-    padded[..., :k] = latents
-    return np.ascontiguousarray(padded.reshape(h, w, n_layers, 4).transpose(2, 0, 1, 3))
+    from .export.latent_formats import pack_layers  # not at import: export imports us
+
+    return pack_layers(np.asarray(latents, np.float32))
 
 
 def unpack_latent_layers(layers: np.ndarray, k: int) -> np.ndarray:
     """[L, H, W, 4] -> (H, W, k)."""
-    n_layers, h, w, _ = layers.shape
-    return np.ascontiguousarray(layers.transpose(1, 2, 0, 3).reshape(h, w, n_layers * 4)[..., :k])
+    from .export.latent_formats import unpack_layers
+
+    return unpack_layers(layers, k)
 
 
 # ----------------------------------------------------------------------------- read

@@ -102,8 +102,8 @@ def latent_format(name: str) -> LatentFormat:
 
 
 # ----------------------------------------------------------------------------- layout
-def _to_layers(latents: np.ndarray) -> np.ndarray:
-    """(H, W, k) -> [L, H, W, 4], zero padded."""
+def pack_layers(latents: np.ndarray) -> np.ndarray:
+    """(H, W, k) -> [L, H, W, 4] with L = ceil(k / 4), zero padded, in the input's dtype."""
     h, w, k = latents.shape
     n = (k + 3) // 4
     padded = np.zeros((h, w, n * 4), latents.dtype)
@@ -111,11 +111,10 @@ def _to_layers(latents: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(padded.reshape(h, w, n, 4).transpose(2, 0, 1, 3))
 
 
-def _from_layers(layers: np.ndarray, k: int) -> np.ndarray:
-    """[L, H, W, 4] -> (H, W, k) float32."""
+def unpack_layers(layers: np.ndarray, k: int) -> np.ndarray:
+    """[L, H, W, 4] -> (H, W, k), in the layers' dtype."""
     n, h, w, _ = layers.shape
-    out = layers.transpose(1, 2, 0, 3).reshape(h, w, n * 4)[..., :k]
-    return np.ascontiguousarray(out, dtype=np.float32)
+    return np.ascontiguousarray(layers.transpose(1, 2, 0, 3).reshape(h, w, n * 4)[..., :k])
 
 
 def channel_ranges(latents: np.ndarray,
@@ -206,12 +205,12 @@ def encode_latents(latents: np.ndarray, name: str = DEFAULT_LATENT_FORMAT) -> tu
     if not np.isfinite(latents).all():
         raise UnibtfError("latent maps contain NaN or Inf")
     h, w, k = latents.shape
-    layers = _to_layers(latents)
+    layers = pack_layers(latents)
     lo = scale = None
     if fmt.steps is not None:
         clo, chi = channel_ranges(latents)
-        lo = _to_layers(clo[None, None, :])[:, 0, 0, :]   # [L, 4], zero for padding
-        hi = _to_layers(chi[None, None, :])[:, 0, 0, :]
+        lo = pack_layers(clo[None, None, :])[:, 0, 0, :]   # [L, 4], zero for padding
+        hi = pack_layers(chi[None, None, :])[:, 0, 0, :]
         scale = ((hi - lo) / np.float32(fmt.steps)).astype(np.float32)
         layers = _quantise(layers, lo, scale, fmt.steps)
     blobs, records, offset = [], [], 0
@@ -286,4 +285,4 @@ def decode_latents(data: bytes, meta: dict, source="latents") -> np.ndarray:
         if stacked.max(initial=0) > fmt.steps:
             raise UnibtfError(f"{source}: codes above {fmt.steps} (corrupted)")
         stacked = _dequantise(stacked, np.asarray(lo, np.float32), np.asarray(scale, np.float32))
-    return _from_layers(stacked, k)
+    return unpack_layers(stacked, k).astype(np.float32, copy=False)
