@@ -126,13 +126,14 @@ class CustomNetworkMethod:
         return out
 
     def _cache_key(self, btf: Btf, path) -> dict | None:
-        """What a cached fit must match: the material file (name, size, mtime) and every
-        setting that shapes the fit; None for a material without a file."""
-        if path is None or not Path(path).is_file():
+        """What a cached fit must match: the material's file or folder (`file_identity`:
+        path, size and mtime of every file, as the training stream cache keys its
+        reuse) and every setting that shapes the fit; None for a material without one."""
+        from ..train.stream import file_identity
+
+        if path is None or not Path(path).exists():
             return None
-        st = os.stat(path)
-        return {"format": 1, "file": Path(path).name, "size": st.st_size,
-                "mtime_ns": st.st_mtime_ns, "config": self.config.to_dict(),
+        return {"format": 1, "file": file_identity(Path(path)), "config": self.config.to_dict(),
                 "preprocessing": self.reference.to_dict(), "pairs": len(btf.sampling),
                 "texels": btf.height * btf.width}
 
