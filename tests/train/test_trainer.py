@@ -165,6 +165,39 @@ def test_time_budget_stops_cleanly_and_saves(tiny_database, tmp_path):
     assert ck["planned_steps"] < 300 * ck["steps_per_epoch"]  # horizon fitted to the budget
 
 
+def test_budget_horizon_follows_a_machine_that_slows_down(tiny_database, tmp_path,
+                                                         monkeypatch):
+    """The cosine horizon of a time-budgeted run is re-estimated as the run goes: a step
+    that becomes 3x dearer after the probe still ends the schedule at the budget (the
+    probe alone would have planned ~2.4x the steps and stopped at a high rate)."""
+    import types
+
+    import unibtf.train.trainer as trainer_module
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(trainer_module, "time",
+                        types.SimpleNamespace(monotonic=lambda: clock["t"]))
+    monkeypatch.setattr(trainer_module, "HORIZON_REFRESH_SECONDS", 0.3)
+    real_batch_loss = Trainer._batch_loss
+
+    def timed_batch_loss(self):  # fake seconds per step: 0.01, then 0.03 after step 30
+        clock["t"] += 0.01 if self.global_step < trainer_module.PROBE_STEPS else 0.03
+        return real_batch_loss(self)
+
+    monkeypatch.setattr(Trainer, "_batch_loss", timed_batch_loss)
+    t = Trainer(tiny_database, tmp_path / "slow", recipe="cpu", model=SMALL, minutes=0.05,
+                progress=False, **FAST)
+    t.run()
+    steps = t.global_step  # 30 x 0.01 s + the rest of the 3 s at 0.03 s: ~120 steps
+    assert t.stopped_by_time and 110 <= steps <= 125, steps
+    assert t.horizon_refresh_steps == 30  # 0.3 s at the probe's 0.01 s per step
+    assert abs(t.schedule.total - steps) <= 0.1 * steps, (t.schedule.total, steps)
+    final_rate = t.schedule(steps)
+    assert final_rate < t.schedule(trainer_module.PROBE_STEPS) / 4, final_rate
+    assert load_checkpoint(tmp_path / "slow" / "checkpoint.pt")["planned_steps"] == \
+        t.schedule.total
+
+
 def test_cli_trains_and_reports(tiny_database, tmp_path, capsys):
     rc = cli_main(["train", str(tiny_database), "--run-dir", str(tmp_path / "c"),
                    "--model", "cpu", "--latent-size", "8", "--steps", "3",

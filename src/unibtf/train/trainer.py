@@ -43,7 +43,11 @@ from .recipes import recipe as make_recipe
 __all__ = ["Trainer", "train"]
 
 PROBE_STEPS = 30
-"""Steps timed before fixing the cosine horizon of a time-budgeted run."""
+"""Steps timed before the first estimate of a time-budgeted run's cosine horizon."""
+HORIZON_REFRESH_SECONDS = 60.0
+"""About how often (training seconds, at the probe's pace) a time-budgeted run re-estimates
+its cosine horizon from the pace of the steps since the last estimate, so that a machine
+that slows down or speeds up during the run still ends the schedule at the budget."""
 
 
 def train(database: str | os.PathLike | TrainingSet, run_dir: str | os.PathLike,
@@ -225,7 +229,8 @@ class Trainer:
             self.max_steps = rec.epochs * spe
         self.budget_horizon = self.minutes is not None and self.steps is None and \
             self.epochs is None
-        self.horizon_pending = self.budget_horizon and rec.schedule == "cosine"
+        self.horizon_follows_budget = self.budget_horizon and rec.schedule == "cosine"
+        self.horizon_refresh_steps: int | None = None  # set by the first estimate
         self.schedule = LearningRateSchedule(rec.schedule, rec.warmup_steps, self.max_steps,
                                              rec.lr_floor)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.schedule)
@@ -258,7 +263,8 @@ class Trainer:
         self._t_loop = time.monotonic()
         self._seconds_at_loop = self.train_seconds
         self._last_checkpoint = time.monotonic()
-        self._probe_start = self._rate_ema = self.last_validation = None
+        self._rate_ema = self.last_validation = None
+        self._local_steps, self._pace_mark = 0, None  # this call's steps; (step, seconds)
 
     # ----------------------------------------------------------------- resume
     def resume(self, ckpt: dict) -> None:
@@ -278,7 +284,8 @@ class Trainer:
             raise UnibtfError(f"{path}: the checkpoint's model, optimiser or scheduler "
                               f"state does not fit this run ({type(e).__name__}: {first})") \
                 from None
-        self.horizon_pending = self.horizon_pending and not ckpt["horizon_fixed"]
+        # a budgeted horizon keeps the checkpoint's value until this call has probed the
+        # pace again (this machine, now), then follows the budget left
         if not self.budget_horizon:  # the horizon is this call's step target, not the old one
             self.schedule.total = self.max_steps
             for group, base in zip(self.optimizer.param_groups, self.scheduler.base_lrs):
@@ -296,8 +303,9 @@ class Trainer:
     def step(self) -> float:
         """One optimisation step on the global batch of step ``global_step`` (this rank's
         share under DDP); returns the batch's loss. Refuses a non-finite loss before it
-        reaches the weights. Fixes the cosine horizon of a time-budgeted run after
-        `PROBE_STEPS` timed steps, and writes the step's scalars."""
+        reaches the weights. Estimates the cosine horizon of a time-budgeted run after
+        `PROBE_STEPS` timed steps and again about every `HORIZON_REFRESH_SECONDS`, and
+        writes the step's scalars."""
         t0 = time.monotonic()
         loss, global_size, local_size = self._batch_loss()
         if self.ctx.any(not bool(torch.isfinite(loss.detach())), self.dev):
@@ -335,7 +343,7 @@ class Trainer:
 
     def _account(self, loss_value: float, rate: float) -> None:
         """After a step: the loss average, the first loss, the pace (ABRDFs/s), the
-        training time, the budgeted horizon once probed, and the step's scalars."""
+        training time, the budgeted horizon's estimates, and the step's scalars."""
         step = self.global_step
         self.loss_ema = loss_value if self.loss_ema is None else \
             0.98 * self.loss_ema + 0.02 * loss_value
@@ -343,28 +351,36 @@ class Trainer:
             self.first_loss = loss_value
         self._rate_ema = rate if self._rate_ema is None else 0.95 * self._rate_ema + 0.05 * rate
         self.train_seconds = self._seconds_at_loop + (time.monotonic() - self._t_loop)
-        if self.horizon_pending and step == min(PROBE_STEPS, self.max_steps):
-            self._fix_horizon()
-        if step == 1:
-            self._probe_start = self.train_seconds
+        self._local_steps += 1
+        if self.horizon_follows_budget:
+            local, every = self._local_steps, self.horizon_refresh_steps
+            if local == 1:  # the first step of a call pays warm-up costs: time from its end
+                self._pace_mark = (step, self.train_seconds)
+            elif local == PROBE_STEPS or (every is not None and local > PROBE_STEPS and
+                                          (local - PROBE_STEPS) % every == 0):
+                self._estimate_horizon()
         if self.writer is not None:
             self.writer.add_scalar("train/loss", loss_value, step)
             self.writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], step)
             self.writer.add_scalar("train/abrdfs_per_s", rate, step)
 
-    def _fix_horizon(self) -> None:
+    def _estimate_horizon(self) -> None:
         """The cosine schedule's last step for a time budget: the steps the remaining
-        time allows at the probe's pace (95 %), at most the step target; every rank
-        takes rank 0's."""
-        step = self.global_step
-        if self._probe_start is not None:
-            per_step = (self.train_seconds - self._probe_start) / max(1, step - 1)
-            left = self.budget_s - self.train_seconds
-            horizon = min(self.max_steps, step + int(0.95 * left / max(per_step, 1e-6)))
-        else:
-            horizon = self.max_steps
-        self.schedule.total = int(self.ctx.broadcast_object(horizon))
-        self.horizon_pending = False
+        time allows at the pace since the last estimate (95 %), at most the step target.
+        The first estimate also fixes how many steps apart the next ones come (about
+        `HORIZON_REFRESH_SECONDS` at that pace); every rank takes rank 0's values, at the
+        same steps, so DDP ranks never disagree on the schedule."""
+        step, seconds = self.global_step, self.train_seconds
+        mark_step, mark_s = self._pace_mark if self._pace_mark is not None else (0, 0.0)
+        per_step = max((seconds - mark_s) / max(1, step - mark_step), 1e-6)
+        left = max(0.0, self.budget_s - seconds)
+        horizon = min(self.max_steps, step + int(0.95 * left / per_step))
+        every = self.horizon_refresh_steps
+        if every is None:
+            every = max(PROBE_STEPS, int(HORIZON_REFRESH_SECONDS / per_step))
+        horizon, every = self.ctx.broadcast_object((horizon, every))
+        self.schedule.total, self.horizon_refresh_steps = int(horizon), int(every)
+        self._pace_mark = (step, seconds)
         if self.bar is not None:
             self.bar.total = self.schedule.total
 
@@ -394,7 +410,8 @@ class Trainer:
                 "scheduler": self.scheduler.state_dict(), "step": step, "epoch": step // spe,
                 "batch_in_epoch": step % spe, "steps_per_epoch": spe,
                 "train_seconds": self.train_seconds, "history": self.history,
-                "loss_ema": self.loss_ema, "horizon_fixed": not self.horizon_pending,
+                "loss_ema": self.loss_ema,
+                "horizon_fixed": self.horizon_refresh_steps is not None or not self.budget_horizon,
                 "planned_steps": self.schedule.total, "recipe": self.recipe.to_dict(),
                 "recipe_name": self.recipe_name, "config": self.config.to_dict(),
                 "model_name": self.model_name,
