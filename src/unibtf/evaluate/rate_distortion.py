@@ -17,9 +17,10 @@ coefficients, DFMF's SxV rows); ``side_bits_per_texel_400`` is what a material s
 (the universal decoder's float32 weights as a package ships them, PCA's float16 basis and
 mean, DFMF's U, S and header), amortised over a 400 x 400 material as a real scan has;
 the plot's axis is their sum, ``total_bits_per_texel_400``. Errors: MSE x 10^4 on the
-universal model's preprocessed values and linear-RGB PSNR (peak: the material's 99.9th
-percentile), the metrics of `unibtf.evaluate.metrics`, on a seeded subset of texels and
-pairs of each material; ``material = "mean"`` rows average the materials.
+universal model's preprocessed values (or Table 1's fixed ones: ``metric = "table1"``)
+and linear-RGB PSNR (peak: the material's 99.9th percentile), the metrics of
+`unibtf.evaluate.metrics`, on a seeded subset of texels and pairs of each material;
+``material = "mean"`` rows average the materials.
 
 Writes rate_distortion.csv, rate_distortion.png and rate_distortion.json (the run's
 settings and seconds) in the output folder.
@@ -71,6 +72,10 @@ class RateDistortionConfig:
     """Texels scored per material at most (a seeded subset of a larger one)."""
     pca_fit_texels: int = 4096
     seed: int = 0
+    metric: str = "model"
+    """The preprocessing the MSE is measured in: ``"model"`` (the codec of the median k's
+    own) or ``"table1"`` (`unibtf.evaluate.report.TABLE1_PREPROCESSING`, fixed, comparable
+    across weights)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -242,15 +247,19 @@ def rate_distortion(materials: Sequence, codecs: dict, out_dir: str | os.PathLik
     """Measure every row of the module docstring on ``materials`` (BTFs or paths) with
     ``codecs`` ({k: UniversalCodec}, one per ``config.latent_sizes``). Returns
     ``{"rows", "means", "paths", "seconds"}``; the reference preprocessing of the errors
-    is that of the codec of the median k."""
-    from .report import open_material
+    is that of the codec of the median k, or Table 1's fixed one (``config.metric``)."""
+    from .report import METRICS, TABLE1_PREPROCESSING, open_material
 
     config = config or RateDistortionConfig()
     missing = [k for k in config.latent_sizes if k not in codecs]
     if missing:
         raise UnibtfError(f"rate-distortion: no universal codec of k = {missing}")
+    if config.metric not in METRICS:
+        raise UnibtfError(f"rate-distortion: metric must be one of {', '.join(METRICS)}, "
+                          f"got {config.metric!r}")
     ks = sorted(config.latent_sizes)
-    reference = codecs[ks[len(ks) // 2]].preprocessing
+    reference = (TABLE1_PREPROCESSING if config.metric == "table1"
+                 else codecs[ks[len(ks) // 2]].preprocessing)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -300,7 +309,8 @@ def summary_table(means: list[dict]) -> str:
 def run_rate_distortion_command(btfs=(), db=None, synth: bool = False, synth_texels: int = 32,
                                 models=(), latent_sizes=(8, 16, 32, 64, 128),
                                 out_dir="eval_out", eval_pairs=None, max_texels=None,
-                                threads=None, log: Callable[[str], None] = print) -> dict:
+                                threads=None, log: Callable[[str], None] = print,
+                                metric: str = "model") -> dict:
     """``unibtf evaluate --rate-distortion``: the materials named one way (BTF files, a
     database's validation split, or the 7 held-out procedural materials), codecs from
     ``models`` (their k) or the shipped weights of ``latent_sizes``, then
@@ -337,11 +347,12 @@ def run_rate_distortion_command(btfs=(), db=None, synth: bool = False, synth_tex
         materials = [synth_mod.make_material(c, 12, texels=synth_texels,
                                              sampling=Sampling.rings81())
                      for c in HELD_OUT_CLASSES]
-    config = RateDistortionConfig(latent_sizes=tuple(sorted(codecs)))
+    config = RateDistortionConfig(latent_sizes=tuple(sorted(codecs)), metric=str(metric))
     if eval_pairs is not None:
         config.eval_pairs = int(eval_pairs)
     if max_texels is not None:
         config.max_texels = int(max_texels)
     log(f"rate-distortion of {len(materials)} material(s): universal k = "
-        f"{', '.join(map(str, config.latent_sizes))} in {', '.join(config.formats)}; PCA; DFMF")
+        f"{', '.join(map(str, config.latent_sizes))} in {', '.join(config.formats)}; PCA; DFMF; "
+        f"MSE in the {config.metric} metric")
     return rate_distortion(materials, codecs, out_dir, config, log)

@@ -12,6 +12,20 @@ target alike. `step_inputs` gathers a batch's tensors, `TrainingObjective` is th
 DDP wraps, `make_optimizer` and `LearningRateSchedule` are the recipe's optimiser and
 rate, and `validate` is the validation metric (L1 and the docs/conventions.md metric MSE x 1e4 on
 preprocessed values at measured pairs).
+
+Quantisation-aware training (the recipe's ``latent_noise``): `quantisation_noise` draws
+noise with a latent storage format's error, which the objective adds to the encoder's
+latents before the decoder's loss, detached (straight-through: the encoder's gradients
+are those of the noisy latents, as if the storage were the identity). The per-channel
+range is the one the format would choose (`unibtf.export.latent_formats.channel_ranges`'s
+percentiles), taken over the step's batch of latents; values outside it are clamped as
+the format clamps them. uint8 / uint4: uniform noise of +- half a step of that range;
+bc7: Laplace noise (BC7's error is heavy-tailed: measured kurtosis 6-10) whose RMS is
+`BC7_NOISE_RMS` of the range for the channel's component in its RGBA layer (channel c is
+component c % 4: the encoder spends its bits unevenly on R, G, B and A); measured on
+latent maps, docs/compression.md. The noise is per texel, independent: a batch holds
+random texels, not the 4 x 4 blocks of a map, so the real block round trip cannot run
+on it.
 """
 
 from __future__ import annotations
@@ -21,13 +35,49 @@ import math
 import torch
 from torch import nn
 
+from ..errors import UnibtfError
 from ..model.codec import UniversalCodec
 from ..model.decoder_training import decoder_l1_loss
 from .data import Batch, MaterialSet, SamplingGroup
 from .recipes import TrainRecipe
 
 __all__ = ["TrainingObjective", "step_inputs", "make_optimizer", "validate",
-           "LearningRateSchedule"]
+           "LearningRateSchedule", "quantisation_noise", "BC7_NOISE_RMS"]
+
+BC7_NOISE_RMS = (0.083, 0.044, 0.106, 0.092)
+"""RMS error of the bc7 latent format per unit of a channel's range, for a channel that
+is the R, G, B or A component of its layer: measured on the shipped k = 8 and 32 latent
+maps of 14 data/db materials (docs/compression.md, Quantisation-aware decoder; all
+components together 0.084). The RMS of the Laplace noise ``latent_noise="bc7"`` trains
+with."""
+_NOISE_STEPS = {"uint8": 255, "uint4": 15}
+
+
+def quantisation_noise(latents: torch.Tensor, fmt: str) -> torch.Tensor:
+    """The storage error of latent format ``fmt`` ("uint8", "uint4" or "bc7") for latents
+    [B, k], drawn from torch's global RNG: a detached [B, k] tensor to add to them
+    (see the module docstring)."""
+    from ..export.latent_formats import RANGE_PERCENTILES
+
+    z = latents.detach()
+    q = torch.tensor([p / 100.0 for p in RANGE_PERCENTILES], dtype=z.dtype, device=z.device)
+    lo, hi = torch.quantile(z, q, dim=0)  # [k] each, over the batch
+    span = (hi - lo).clamp_min(0.0)
+    clamped = torch.minimum(torch.maximum(z, lo), hi)
+    if fmt in _NOISE_STEPS:
+        step = span / _NOISE_STEPS[fmt]
+        noise = (torch.rand(z.shape, dtype=z.dtype, device=z.device) - 0.5) * step
+    elif fmt == "bc7":  # Laplace of RMS r: scale r / sqrt(2), by its inverse CDF
+        k = z.shape[1]
+        rms = torch.tensor(BC7_NOISE_RMS, dtype=z.dtype, device=z.device).repeat(
+            (k + 3) // 4)[:k]
+        u = torch.rand(z.shape, dtype=z.dtype, device=z.device) - 0.5
+        unit = -torch.sign(u) * torch.log1p(-2 * u.abs()) / math.sqrt(2.0)  # RMS 1
+        noise = unit * (rms * span)
+    else:
+        raise UnibtfError(f"latent noise: unknown latent format {fmt!r:.40}; use uint8, "
+                          "uint4 or bc7")
+    return clamped - z + noise
 
 
 class LearningRateSchedule:
@@ -51,10 +101,12 @@ class LearningRateSchedule:
 class TrainingObjective(nn.Module):
     """The codec plus the step's loss, as one module (what DDP wraps)."""
 
-    def __init__(self, codec: UniversalCodec, loss: str = "l1"):
+    def __init__(self, codec: UniversalCodec, loss: str = "l1",
+                 latent_noise: str | None = None):
         super().__init__()
         self.codec = codec
         self.loss = loss  # the recipe's: "l1" or "l2"
+        self.latent_noise = latent_noise  # the recipe's: None or a quantised latent format
 
     def forward(self, encoder_inputs: torch.Tensor, encoder_values: torch.Tensor,
                 mask: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
@@ -63,6 +115,8 @@ class TrainingObjective(nn.Module):
         light_s, view_s [B, L, 2]; targets [B, L, 3] -> sum |pred - target| / normaliser."""
         weights = self.codec.angular_weights(encoder_inputs)  # [P, 3, m], once per step
         latents = self.codec.encode_preprocessed(encoder_values, weights, mask)  # [B, k]
+        if self.latent_noise is not None:  # straight-through: the noise is detached
+            latents = latents + quantisation_noise(latents, self.latent_noise)
         return self.decoder_loss(latents, light_s, view_s, targets, normaliser)
 
     def decoder_loss(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,

@@ -35,7 +35,10 @@ from dataclasses import dataclass, replace
 
 from ..errors import UnibtfError, check_known_keys
 
-__all__ = ["TrainRecipe", "RECIPES", "recipe"]
+__all__ = ["TrainRecipe", "RECIPES", "recipe", "LATENT_NOISE_FORMATS"]
+
+LATENT_NOISE_FORMATS = ("uint8", "uint4", "bc7")
+"""Latent formats whose storage noise `TrainRecipe.latent_noise` can train with."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,13 @@ class TrainRecipe:
     function of the material's name), where its database entry sets no ``max_texels``
     of its own. None: every texel. Bounds the memory of a database with many materials
     when each epoch draws only ``texels_per_material`` of them anyway."""
+    latent_noise: str | None = None
+    """Quantisation-aware training: None (default) feeds the encoder's latents to the
+    decoder as they are; a quantised latent format (``"uint8"``, ``"uint4"`` or ``"bc7"``,
+    `unibtf.export.latent_formats`) adds noise with that format's storage error to them
+    first, straight-through (the encoder's gradients are unchanged), so that the decoder
+    learns to read stored latents (`unibtf.train.loop.quantisation_noise`; measured in
+    docs/compression.md)."""
 
     def __post_init__(self):
         self._check_choices_and_counts()
@@ -116,6 +126,9 @@ class TrainRecipe:
         if m is not None and (isinstance(m, bool) or int(m) != m or int(m) < 1):
             raise UnibtfError(f"max_texels_per_material must be an integer >= 1 or None, "
                               f"got {m!r}")
+        if self.latent_noise is not None and self.latent_noise not in LATENT_NOISE_FORMATS:
+            raise UnibtfError(f"latent_noise must be one of {', '.join(LATENT_NOISE_FORMATS)} "
+                              f"or None, got {self.latent_noise!r:.40}")
 
     def _check_choices_and_counts(self) -> None:
         """Raise UnibtfError for an unknown optimizer or schedule, encoder fractions out of
@@ -158,13 +171,15 @@ class TrainRecipe:
                               f"got {self.memory_limit_gb}")
 
     def to_dict(self) -> dict:
-        """The fields; ``loss`` only where it is not the default L1 (so that checkpoints and
-        records written before the field existed are still this recipe's)."""
+        """The fields; ``loss``, ``max_texels_per_material`` and ``latent_noise`` only where
+        they are not their defaults (so that checkpoints and records written before the
+        fields existed are still this recipe's)."""
         d = dataclasses.asdict(self)
         if d["loss"] == "l1":
             del d["loss"]
-        if d["max_texels_per_material"] is None:
-            del d["max_texels_per_material"]
+        for name in ("max_texels_per_material", "latent_noise"):
+            if d[name] is None:
+                del d[name]
         return d
 
     @classmethod
