@@ -172,3 +172,12 @@ def test_the_trainer_trains_with_the_noise(tiny_database, tmp_path):
     on = _weights(train(tiny_database, tmp_path / "on", recipe="cpu", model=SMALL, steps=3,
                         seed=3, progress=False, latent_noise="bc7", **FAST))
     assert any(not torch.equal(off[k], on[k]) for k in off)
+
+
+def test_the_train_cli_flag_sets_the_field():
+    from test_recipe_flags import _parsed
+
+    assert _parsed("--latent-noise", "bc7").recipe_overrides()["latent_noise"] == "bc7"
+    assert _parsed("--recipe", "finetune", "--latent-noise", "none"
+                   ).recipe_overrides().get("latent_noise") is None
+    assert "latent_noise" not in _parsed().recipe_overrides()

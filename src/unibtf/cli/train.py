@@ -36,7 +36,7 @@ target (default: the recipe's ``epochs``), not a change of the recipe."""
 _ALIASES = {"memory_limit_gb": ("--memory-limit",), "max_texels_per_material": ("--max-texels",)}
 """Older spellings of recipe flags, kept working."""
 
-_METAVARS = {"sampling_mix": "KIND=WEIGHT", "memory_limit_gb": "GB"}
+_METAVARS = {"sampling_mix": "KIND=WEIGHT", "memory_limit_gb": "GB", "latent_noise": "FORMAT"}
 
 RECIPE_GROUP = ("recipe fields (default: the chosen --recipe's value; 'none' unsets an "
                 "optional one)")
