@@ -50,8 +50,35 @@ VARIANTS: dict[str, tuple[str, dict]] = {
                  {"direction_encoding": "fourier", "direction_frequencies": 8}),
     "half4": ("fourier4 of s(l), s(v), s(half), s(difference) (72 inputs)",
               {"direction_encoding": "half", "direction_frequencies": 4}),
+    "basis": ("basis decoder: MLP(s(l), s(v)) 4 x 106 -> 3 (k + 1) basis values, RGB "
+              "linear in z", {"decoder_kind": "basis"}),
+    "basis64": ("basis decoder, MLP 3 x 64", {"decoder_kind": "basis", "decoder_hidden": 64,
+                                              "decoder_layers": 3}),
+    "basis256": ("basis decoder, M = 256 basis functions, coefficients MLP z -> 106 -> 256",
+                 {"decoder_kind": "basis", "basis_size": 256}),
+    "basis_half4": ("basis decoder on half4's direction features",
+                    {"decoder_kind": "basis", "direction_encoding": "half",
+                     "direction_frequencies": 4}),
 }
 """Architecture variants: `CodecConfig` fields changed from the ``cpu`` preset."""
+
+COMBINED_VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    "basis_allpairs": ("basis decoder (M = k), the loss on every measured pair (one GEMM)",
+                       {"decoder_kind": "basis"}, {"loss_pairs": 1 << 20}),
+    "basis256_allpairs": ("basis decoder, M = 256, the loss on every measured pair",
+                          {"decoder_kind": "basis", "basis_size": 256},
+                          {"loss_pairs": 1 << 20}),
+}
+"""Variants changing both: (description, `CodecConfig` fields, `TrainRecipe` fields)."""
+
+
+def variant_fields(name: str) -> tuple[str, dict, dict]:
+    """(description, architecture fields, recipe overrides) of any variant."""
+    if name in COMBINED_VARIANTS:
+        return COMBINED_VARIANTS[name]
+    if name in VARIANTS:
+        return VARIANTS[name][0], VARIANTS[name][1], {}
+    return RECIPE_VARIANTS[name][0], {}, RECIPE_VARIANTS[name][1]
 
 RECIPE_VARIANTS: dict[str, tuple[str, dict]] = {
     "loss1024": ("loss on 1,024 pairs per ABRDF (4x the recipe's 256)", {"loss_pairs": 1024}),
@@ -149,11 +176,9 @@ def _variant_setup(name: str):
     from unibtf.model.codec import CodecConfig
 
     base = model_preset("cpu", 32)
-    arch, overrides = (
-        (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
-    )
+    description, arch, overrides = variant_fields(name)
     config = CodecConfig(**{**base.to_dict(), **arch})
-    return config, overrides, (VARIANTS.get(name) or RECIPE_VARIANTS[name])[0]
+    return config, overrides, description
 
 
 def calibrate_cpu_per_step(tset, config, overrides: dict, seed: int, scratch: Path) -> float:
@@ -240,7 +265,7 @@ def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: in
                   progress=False, **overrides)
     cpu_seconds, wall = time.process_time() - t0, time.monotonic() - w0
     rec_ = codec.training_record
-    native = config.direction_encoding == "stereographic"
+    native = config.direction_encoding == "stereographic" and config.decoder_kind == "mlp"
     result = {"variant": name, "description": description, "config": config.to_dict(),
               "recipe_overrides": overrides, "parameters": config.parameter_count(),
               "protocol": "cpu", "cpu_minutes": cpu_minutes,
@@ -248,8 +273,7 @@ def run_variant_cpu(db: Path, out: Path, name: str, cpu_minutes: float, seed: in
               "epochs": round(rec_["epochs"], 2),
               "process_cpu_seconds": round(cpu_seconds, 1),
               "budget_cpu_seconds": round(steps * per_step, 1), "wall_seconds": round(wall, 1),
-              "training_path": "native" if native and overrides.get("loss", "l1") == "l1"
-              else "torch",
+              "training_path": "native" if native else "torch",
               "validation_mse_x1e4": rec_["final_validation_mse_x1e4"],
               "per_material": rec_["validation_mse_x1e4"],
               "decoder_evals_per_s": round(decoder_evals_per_second(codec)),
@@ -270,16 +294,13 @@ def run_variant(db: Path, out: Path, name: str, minutes: float, seed: int) -> di
 
     torch.set_num_threads(1)
     base = model_preset("cpu", 32)
-    arch, overrides = (
-        (VARIANTS[name][1], {}) if name in VARIANTS else ({}, RECIPE_VARIANTS[name][1])
-    )
+    description, arch, overrides = variant_fields(name)
     config = CodecConfig(**{**base.to_dict(), **arch})
     t0 = time.process_time()
     codec = train(db, out / name, recipe="cpu", model=config, minutes=minutes, seed=seed,
                   progress=False, **overrides)
     cpu_seconds = time.process_time() - t0
     rec = codec.training_record
-    description = (VARIANTS.get(name) or RECIPE_VARIANTS[name])[0]
     result = {"variant": name, "description": description, "config": config.to_dict(),
               "recipe_overrides": overrides,
               "parameters": config.parameter_count(), "minutes": minutes,
@@ -301,7 +322,7 @@ def report(out: Path) -> str:
         speed, costs = out / "decoder_speed.json", out / "step_costs.json"
         return report_cpu(rows, json.loads(speed.read_text()) if speed.is_file() else None,
                           json.loads(costs.read_text()) if costs.is_file() else None)
-    order = list(VARIANTS) + list(RECIPE_VARIANTS)
+    order = list(VARIANTS) + list(RECIPE_VARIANTS) + list(COMBINED_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
     lines = ["| variant | what | steps | validation MSE x 1e4 | vs baseline | decoder M evals/s |",
@@ -322,7 +343,7 @@ def report_cpu(rows: list[dict], speeds: dict | None = None,
     (from ``speeds``, `decoder_speeds`' evals per CPU second, where given; else the
     wall-clock evals/s each run measured after training) and CPU s per step (from
     ``costs``, `relative_step_costs`, where given; else each run's own)."""
-    order = list(VARIANTS) + list(RECIPE_VARIANTS)
+    order = list(VARIANTS) + list(RECIPE_VARIANTS) + list(COMBINED_VARIANTS)
     rows.sort(key=lambda r: order.index(r["variant"]) if r["variant"] in order else 99)
     base = next((r for r in rows if r["variant"] == "baseline"), None)
     names = list(rows[0]["per_material"])
@@ -363,7 +384,8 @@ def main(argv=None) -> int:
                                 epilog=__doc__.split("\n\n", 2)[2])
     p.add_argument("--db", type=Path, default=Path("data/db"), help="training database")
     p.add_argument("--out", type=Path, default=Path("out/ablation"), help="results folder")
-    p.add_argument("--variant", choices=sorted(VARIANTS) + sorted(RECIPE_VARIANTS),
+    p.add_argument("--variant",
+                   choices=sorted(VARIANTS) + sorted(RECIPE_VARIANTS) + sorted(COMBINED_VARIANTS),
                    help="the variant to train")
     p.add_argument("--minutes", type=float, default=12.0, help="training minutes (1 thread)")
     p.add_argument("--cpu-minutes", type=float, default=None,
@@ -383,8 +405,9 @@ def main(argv=None) -> int:
     p.add_argument("--list", action="store_true", help="list the variants")
     a = p.parse_args(argv)
     if a.list:
-        for k, (d, o) in {**VARIANTS, **RECIPE_VARIANTS}.items():
-            print(f"{k}: {d} {o}")
+        for k in [*VARIANTS, *RECIPE_VARIANTS, *COMBINED_VARIANTS]:
+            d, arch, rec = variant_fields(k)
+            print(f"{k}: {d} {arch} {rec}")
         return 0
     a.out.mkdir(parents=True, exist_ok=True)
     if a.relative_cost:

@@ -213,18 +213,25 @@ def decode_at_pairs(decoder, latents, light_s, view_s, rows_per_step: int = 1 <<
 
     Works for any `unibtf.model.decoder.Decoder`. The first layer's latent part
     (``z W_z^T``, once per texel) and direction part (``d W_d^T + b``, once per pair) are
-    computed separately and summed, so no ``[N * n, k + 4]`` input is ever built.
-    Torch tensors in and out.
+    computed separately and summed, so no ``[N * n, k + 4]`` input is ever built. A
+    `unibtf.model.basis_decoder.BasisDecoder` computes its basis once for the n pairs and
+    decodes a chunk of texels with one GEMM. Torch tensors in and out.
     """
+    n = light_s.shape[0]
+    step = max(1, rows_per_step // max(1, n))
+    out = torch.empty((latents.shape[0], n, 3), dtype=torch.float32, device=latents.device)
+    if getattr(decoder, "kind", "mlp") == "basis":
+        h0, weights = decoder.pair_weights(light_s, view_s)
+        for s in range(0, latents.shape[0], step):
+            c = decoder.coefficients_of(latents[s:s + step])
+            out[s:s + step] = h0[None] + (c @ weights).view(c.shape[0], n, 3)
+        return out
     layers = decoder.linear_layers()
     first = layers[0]
     k = latents.shape[1]
     wz, wd = first.weight[:, :k], first.weight[:, k:]  # [h, k], [h, F]
     dirs = decoder.direction_features(light_s, view_s).to(wd.dtype)  # [n, F]
     dpart = dirs @ wd.T + first.bias  # [n, h]
-    n = dirs.shape[0]
-    out = torch.empty((latents.shape[0], n, 3), dtype=torch.float32, device=latents.device)
-    step = max(1, rows_per_step // max(1, n))
     for s in range(0, latents.shape[0], step):
         z = latents[s:s + step]
         h = torch.relu((z @ wz.T)[:, None, :] + dpart[None])  # [b, n, h]

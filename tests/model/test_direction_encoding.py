@@ -5,10 +5,8 @@ s(light), s(view) refuses them by name; the recipe's squared loss."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -179,20 +177,13 @@ def test_fused_training_pass_equals_autograd(encoding, frequencies, loss):
         assert float(ref.detach()) == pytest.approx(float((d * d).sum().detach() / 50.0), rel=1e-5)
 
 
-def _tiny_database(folder: Path) -> Path:
-    spec = importlib.util.spec_from_file_location(
-        "train_fixtures_for_encodings", Path(__file__).parents[1] / "train" / "train_fixtures.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.write_tiny_database(folder)
-
-
 @pytest.mark.parametrize("encoding,frequencies,loss",
                          [("fourier", 4, "l1"), ("half", 2, "l1"), ("stereographic", 4, "l2")])
-def test_each_encoding_trains_saves_and_loads(tmp_path, encoding, frequencies, loss):
+def test_each_encoding_trains_saves_and_loads(tmp_path, tiny_train_database, encoding,
+                                              frequencies, loss):
     from unibtf.train import train
 
-    db = _tiny_database(tmp_path / "db")
+    db = tiny_train_database
     config = _config(encoding, frequencies)
     torch.set_num_threads(1)
     kw = dict(recipe="cpu", model=config, latent_size=None, progress=False, batch_size=8,

@@ -26,6 +26,7 @@ from ..latent_io import LATENT_LIMIT
 from ..preprocess import LogStandardize, check_values
 from ..sampling import stereographic
 from .angular import AngularMLP
+from .basis_decoder import BasisDecoder
 from .decoder import Decoder
 from .encoder import EncoderHead, pool_features
 
@@ -63,6 +64,15 @@ class CodecConfig:
     direction_frequencies: int = 4
     """L: octave frequencies of the ``fourier`` / ``half`` encodings (unused by
     ``stereographic``)."""
+    decoder_kind: str = "mlp"
+    """How the latent enters the decoder (`DECODER_KINDS`): ``"mlp"`` (concatenated with the
+    directions: the shipped models, and the only kind the native kernels and exporters
+    take) or ``"basis"`` (RGB linear in the latent over a universal angular basis,
+    `unibtf.model.basis_decoder`)."""
+    basis_size: int = 0
+    """M, the basis decoder's basis functions: 0 takes M = k (RGB linear in the latent);
+    another M adds a coefficient MLP z -> M (one ReLU layer of ``decoder_hidden``).
+    Unused by the ``mlp`` kind."""
 
     def __post_init__(self):
         from .decoder import DIRECTION_ENCODINGS
@@ -70,8 +80,11 @@ class CodecConfig:
         if self.direction_encoding not in DIRECTION_ENCODINGS:
             raise UnibtfError(f"codec config direction_encoding must be one of "
                               f"{sorted(DIRECTION_ENCODINGS)}, got {self.direction_encoding!r}")
+        if self.decoder_kind not in DECODER_KINDS:
+            raise UnibtfError(f"codec config decoder_kind must be one of "
+                              f"{sorted(DECODER_KINDS)}, got {self.decoder_kind!r:.40}")
         for f in dataclasses.fields(self):
-            if f.name == "direction_encoding":
+            if f.name in ("direction_encoding", "decoder_kind"):
                 continue
             v = getattr(self, f.name)
             lo, hi = _CONFIG_RANGES[f.name]
@@ -92,16 +105,28 @@ class CodecConfig:
         angular = 4 * ah + (self.angular_layers - 1) * ah * ah + ah * m3
         head = m3 + m3 * self.encoder_hidden + self.encoder_hidden * self.latent_size
         inputs = direction_feature_count(self.direction_encoding, self.direction_frequencies)
-        decoder = (self.latent_size + inputs) * dh + (self.decoder_layers - 1) * dh * dh + dh * 3
+        if self.decoder_kind == "basis":
+            m = self.basis_size or self.latent_size
+            decoder = inputs * dh + (self.decoder_layers - 1) * dh * dh + dh * 3 * (m + 1)
+            if self.basis_size:
+                decoder += self.latent_size * dh + dh * m
+        else:
+            decoder = (self.latent_size + inputs) * dh + (self.decoder_layers - 1) * dh * dh + \
+                dh * 3
         return angular + head + decoder
 
     def to_dict(self) -> dict:
         """The fields; the direction-encoding fields only where the encoding is not the
-        stereographic default, so that every record written before they existed (saved
-        models, checkpoints, model cards) is still exactly this config's."""
+        stereographic default and ``decoder_kind`` only where it is not ``"mlp"``, so that
+        every record written before they existed (saved models, checkpoints, model cards)
+        is still exactly this config's."""
         d = dataclasses.asdict(self)
         if d["direction_encoding"] == "stereographic" and d["direction_frequencies"] == 4:
             del d["direction_encoding"], d["direction_frequencies"]
+        if d["decoder_kind"] == "mlp":
+            del d["decoder_kind"]
+        if d["basis_size"] == 0:
+            del d["basis_size"]
         return d
 
     @classmethod
@@ -120,10 +145,17 @@ class CodecConfig:
 # Inclusive ranges of the config fields. The shipped and paper models sit far inside
 # (k 8..128, m 128..800, widths 106..128, 2..4 layers); the bounds only stop a damaged or
 # hostile JSON from allocating gigabytes or building a network that cannot run.
+DECODER_KINDS = {
+    "mlp": "[z, direction features] -> ReLU MLP -> RGB (the shipped models)",
+    "basis": "direction features -> ReLU MLP -> k + 1 RGB basis values; RGB linear in z",
+}
+"""How the latent enters the decoder (``CodecConfig.decoder_kind``): name -> what it is."""
+
 _CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
                   "angular_hidden": (1, 4096), "angular_layers": (1, 32),
                   "encoder_hidden": (1, 4096), "decoder_hidden": (1, 4096),
-                  "decoder_layers": (1, 32), "direction_frequencies": (0, 16)}
+                  "decoder_layers": (1, 32), "direction_frequencies": (0, 16),
+                  "basis_size": (0, 4096)}
 MAX_PARAMETERS = 1 << 26
 """Most weights a codec config may ask for (256 MiB of float32; the paper model has ~0.6 M)."""
 
@@ -168,8 +200,13 @@ class UniversalCodec(nn.Module):
         c = self.config
         self.angular = AngularMLP(c.angular_width, c.angular_hidden, c.angular_layers)
         self.head = EncoderHead(c.angular_width, c.latent_size, c.encoder_hidden)
-        self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers,
-                               c.direction_encoding, c.direction_frequencies)
+        if c.decoder_kind == "basis":
+            self.decoder: Decoder | BasisDecoder = BasisDecoder(
+                c.latent_size, c.decoder_hidden, c.decoder_layers, c.direction_encoding,
+                c.direction_frequencies, c.basis_size)
+        else:
+            self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers,
+                                   c.direction_encoding, c.direction_frequencies)
         self.preprocessing = preprocessing or LogStandardize()
         self.training_record: dict = {}
         self.reset_parameters()
@@ -182,7 +219,11 @@ class UniversalCodec(nn.Module):
         the angular MLP, the pooling and the encoder head the latents start near zero
         (std ~0.005), the decoder ignores them and plain SGD (the ``paper`` recipe) does
         not get off the ground. This init keeps activations at unit scale."""
-        for seq in (self.angular.net, self.decoder.net):
+        seqs: list[nn.Sequential] = [self.angular.net, self.decoder.net]
+        coefficients = getattr(self.decoder, "coefficients", None)
+        if isinstance(coefficients, nn.Sequential):  # the basis decoder's z -> M MLP
+            seqs.append(coefficients)
+        for seq in seqs:
             linears = [m for m in seq if isinstance(m, nn.Linear)]
             for i, layer in enumerate(linears):
                 gain = 2.0 if i < len(linears) - 1 else 1.0

@@ -120,8 +120,14 @@ def direction_features(light_s: torch.Tensor, view_s: torch.Tensor, encoding: st
 
 def require_stereographic(decoder: "Decoder", consumer: str) -> None:
     """Refuse a decoder whose directions enter otherwise than as s(light), s(view), naming
-    the encoding: ``consumer`` (the native kernels, an exporter, a plugin) would feed it
-    the wrong inputs."""
+    the encoding, and a decoder of another kind than the concatenating MLP
+    (`unibtf.model.basis_decoder`): ``consumer`` (the native kernels, an exporter, a
+    plugin) would feed it the wrong inputs."""
+    if getattr(decoder, "kind", "mlp") != "mlp":
+        raise UnibtfError(
+            f"{consumer} takes only the concatenating 'mlp' decoder; this model's decoder "
+            f"is the {decoder.kind!r} kind (CodecConfig.decoder_kind): decode it with "
+            f"UniversalCodec.decode (the torch path)")
     enc = getattr(decoder, "direction_encoding", "stereographic")
     if enc != "stereographic":
         raise UnibtfError(
@@ -213,6 +219,8 @@ def relu_layers(x: torch.Tensor, hidden: list[tuple[torch.Tensor, ...]],
 class Decoder(nn.Module):
     """Latent [k] + light and view directions -> preprocessed RGB [3]: ``layers`` ReLU
     layers of ``hidden`` units (``nn.Sequential`` reference; fast paths beside it)."""
+
+    kind = "mlp"
 
     def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4,
                  direction_encoding: str = "stereographic", direction_frequencies: int = 4):

@@ -122,13 +122,19 @@ def _l1(decode, latents, light_s, view_s, targets, normaliser: float,
         loss: str = "l1") -> torch.Tensor:
     b, l = targets.shape[:2]
     k = latents.shape[1]
-    pred = decode(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
-                  light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+    grid = getattr(getattr(decode, "__self__", decode), "grid", None)  # the basis decoder
+    if grid is not None:
+        pred = grid(latents, light_s, view_s)
+    else:
+        pred = decode(latents[:, None, :].expand(b, l, k).reshape(b * l, k),
+                      light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
     d = pred.view(b, l, 3) - targets
     return (d.abs().sum() if loss == "l1" else (d * d).sum()) / normaliser
 
 
 def _fused_applies(decoder: Decoder, *inputs: torch.Tensor) -> bool:
+    if getattr(decoder, "kind", "mlp") != "mlp":  # the basis decoder: autograd
+        return False
     if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
         return False
     w = decoder.net[0].weight

@@ -1,0 +1,142 @@
+"""The basis decoder: RGB as a latent-weighted sum of a learned universal angular basis.
+
+``CodecConfig.decoder_kind = "basis"`` (issue 18's architecture ablation; the shipped
+models use the concatenating MLP of `unibtf.model.decoder`). An MLP of the directions
+alone, h(light, view), gives M + 1 RGB basis values; the texel's coefficients c weigh
+them:
+
+    rgb(z, l, v) = h_0(l, v) + (1 / sqrt(M)) sum_j c_j(z) h_j(l, v)     (preprocessed space)
+
+with c(z) = z (M = k, ``basis_size`` 0: RGB linear in the latent) or a one-layer ReLU
+MLP z -> M (``basis_size`` M). The linear form is per-texel PCA's with the basis shared
+by every material and continuous in the directions: a universal linear basis of 32
+functions fitted to the training materials scores 1.5x lower than the shipped
+concatenating decoder on the mean of the held-out materials, and lower on every one
+(`benchmarks/universal_basis.py`, docs/accuracy.md): an MLP fed [z, s(l), s(v)] has to
+build the products of z and the directions out of ReLUs.
+
+The directions enter as in the concatenating decoder (`direction_features`); the basis
+MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1). It
+runs once per distinct direction pair of a call when the pairs repeat (training batches
+and whole-material decodes share measured pairs). Only the torch paths run it
+(inference and training through autograd); the native kernels, ONNX, GLSL, the viewer
+and the Mitsuba plugin refuse it with one line (`require_stereographic`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..errors import UnibtfError
+from .decoder import DIRECTION_ENCODINGS, direction_feature_count, direction_features
+
+__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS"]
+
+DEDUPLICATE_MIN_ROWS = 1024
+"""From this many rows on, the basis MLP runs once per distinct direction pair when at
+most half of the rows' pairs are distinct."""
+
+
+class BasisDecoder(nn.Module):
+    """Latent [k] + light and view -> preprocessed RGB [3], linear in the basis
+    coefficients c(z) (module docstring). Attributes shared with `Decoder`:
+    ``latent_size``, ``direction_encoding``, ``direction_frequencies``, ``net`` (the basis
+    MLP), `linear_layers`, `macs_per_eval`."""
+
+    kind = "basis"
+
+    def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4,
+                 direction_encoding: str = "stereographic", direction_frequencies: int = 4,
+                 basis_size: int = 0):
+        super().__init__()
+        if direction_encoding not in DIRECTION_ENCODINGS:
+            raise UnibtfError(f"unknown direction encoding {direction_encoding!r}; choose one "
+                              f"of {sorted(DIRECTION_ENCODINGS)}")
+        self.latent_size = int(latent_size)
+        self.basis_size = int(basis_size) or self.latent_size  # M
+        # z -> M coefficients: the identity (M = k, linear in z) or one ReLU layer
+        self.coefficients = None if not basis_size else nn.Sequential(
+            nn.Linear(self.latent_size, hidden), nn.ReLU(), nn.Linear(hidden, self.basis_size))
+        self.direction_encoding = direction_encoding
+        self.direction_frequencies = int(direction_frequencies)
+        self.direction_width = direction_feature_count(direction_encoding,
+                                                       direction_frequencies)
+        dims = [self.direction_width] + [hidden] * layers
+        mods: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            mods += [nn.Linear(a, b), nn.ReLU()]
+        mods.append(nn.Linear(dims[-1], 3 * (self.basis_size + 1)))
+        self.net = nn.Sequential(*mods)
+
+    def basis(self, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+        """[N, 2] stereographic light and view -> the basis [N, M + 1, 3] (row 0: the
+        coefficient-free term h_0; rows 1..M: h_j already scaled by 1 / sqrt(M)). Computed once
+        per distinct direction pair when the pairs repeat (a batch of texels at shared
+        measured pairs: training, or decoding a whole material), then gathered."""
+        x = torch.cat([light_s, view_s], dim=-1)
+        if x.shape[0] >= DEDUPLICATE_MIN_ROWS:
+            distinct, inverse = torch.unique(x, dim=0, return_inverse=True)
+            if 2 * distinct.shape[0] <= x.shape[0]:
+                return self._basis_at(distinct)[inverse]
+        return self._basis_at(x)
+
+    def _basis_at(self, x: torch.Tensor) -> torch.Tensor:
+        feats = direction_features(x[:, :2], x[:, 2:], self.direction_encoding,
+                                   self.direction_frequencies)
+        h = self.net(feats).view(-1, self.basis_size + 1, 3)
+        scale = torch.full((self.basis_size + 1, 1), 1.0 / math.sqrt(self.basis_size),
+                           dtype=h.dtype, device=h.device)
+        scale[0] = 1.0
+        return h * scale
+
+    def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
+                view_s: torch.Tensor) -> torch.Tensor:
+        """Latents [N, k], light_s / view_s [N, 2] stereographic -> preprocessed RGB [N, 3]."""
+        h = self.basis(light_s, view_s)  # [N, M + 1, 3]
+        c = self.coefficients_of(latents)  # [N, M]
+        return h[:, 0] + torch.bmm(c.unsqueeze(1), h[:, 1:]).squeeze(1)
+
+    def coefficients_of(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents [N, k] -> basis coefficients c(z) [N, M]."""
+        return latents if self.coefficients is None else self.coefficients(latents)
+
+    def pair_weights(self, light_s: torch.Tensor,
+                     view_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """n pairs ([n, 2] stereographic light and view) -> (h_0 [n, 3], the basis as a
+        matrix [M, 3 n]): decoding N texels at these pairs is then
+        ``h_0 + (c(z) @ weights).view(N, n, 3)``, one GEMM."""
+        h = self._basis_at(torch.cat([light_s, view_s], dim=-1))  # [n, M + 1, 3]
+        n = h.shape[0]
+        return h[:, 0], h[:, 1:].permute(1, 0, 2).reshape(self.basis_size, n * 3)
+
+    def grid(self, latents: torch.Tensor, light_s: torch.Tensor,
+             view_s: torch.Tensor) -> torch.Tensor:
+        """Latents [B, k] of B texels, light_s / view_s [B, L, 2] (each texel's own L pairs)
+        -> preprocessed RGB [B, L, 3]: the coefficients once per texel, the basis once per
+        distinct pair (the training loss's shape; equal to `forward` on the expanded rows).
+        Pairs shared by every texel (stride 0 on B: a loss on all measured pairs) take the
+        one-GEMM form of `pair_weights`."""
+        b, l = light_s.shape[:2]
+        c = self.coefficients_of(latents)  # [B, M]
+        if b > 1 and light_s.stride(0) == 0 and view_s.stride(0) == 0:
+            h0, weights = self.pair_weights(light_s[0], view_s[0])
+            return h0[None] + (c @ weights).view(b, l, 3)
+        h = self.basis(light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+        h = h.view(b, l, self.basis_size + 1, 3)
+        return h[:, :, 0] + torch.einsum("bm,blmc->blc", c, h[:, :, 1:])
+
+    _forward_reference = forward  # the one definition (what decoder_training calls)
+
+    def linear_layers(self) -> list[nn.Linear]:
+        """The Linear layers: the basis MLP's in order (ReLU after every one but the last),
+        then the coefficient MLP's, if any."""
+        extra = [] if self.coefficients is None else list(self.coefficients)
+        return [m for m in [*self.net, *extra] if isinstance(m, nn.Linear)]
+
+    def macs_per_eval(self) -> int:
+        """Multiply-accumulates of one evaluation: the basis MLP and the k x 3 weighting."""
+        return sum(l.in_features * l.out_features for l in self.linear_layers()) + \
+            3 * self.basis_size
