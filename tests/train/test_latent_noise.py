@@ -164,8 +164,6 @@ def test_a_run_with_the_option_records_it(tiny_database, tmp_path):
     assert TrainRecipe.from_dict(loaded.training_record["recipe_fields"]).latent_noise == "uint4"
 
 
-@pytest.mark.xfail(strict=True, reason="train/trainer.py builds TrainingObjective(codec, "
-                   "rec.loss) without rec.latent_noise (the lead's file: one argument to add)")
 def test_the_trainer_trains_with_the_noise(tiny_database, tmp_path):
     off = _weights(train(tiny_database, tmp_path / "off", recipe="cpu", model=SMALL, steps=3,
                          seed=3, progress=False, **FAST))

@@ -217,7 +217,7 @@ class Trainer:
         codec = UniversalCodec(self.config, self.tset.preprocessing)
         if self.parent is not None:  # the parent's weights, exactly (a checkpoint overrides them)
             codec.load_state_dict(self.parent.state_dict())
-        self.objective = TrainingObjective(codec, rec.loss).to(self.dev)
+        self.objective = TrainingObjective(codec, rec.loss, rec.latent_noise).to(self.dev)
         self.wrapped = self.ctx.wrap(self.objective, self.dev)
         self.params = list(self.objective.parameters())
         self.optimizer = make_optimizer(self.params, rec)
