@@ -27,14 +27,17 @@ LAYERS: list[tuple[str, ...]] = [
     ("atomic", "output_paths", "process_memory", "record_paths", "mitsuba_runtime"),
     ("sampling", "preprocess"),
     ("latent_io",),
+    # pure numpy codecs of the latent storage formats, read by package_io and by the
+    # training's quantisation noise (train.loop): placed below both, apart from export/
+    ("export.latent_formats",),
     ("btf",),
     ("formats",),
     ("synth",),
     ("model",),
+    # PCA of ABRDF matrices (numpy): the PCA baseline's and the training's universal-PCA
+    # initialisation (train.pca_init), placed below both, apart from the rest of baselines/
+    ("baselines.pca",),
     ("train", "baselines", "refine"),
-    # pure numpy codecs of the package's latent storage, read by package_io: placed
-    # below it, apart from the rest of export/
-    ("export.latent_formats",),
     ("package_io",),
     ("encode",),
     ("render",),

@@ -1,0 +1,223 @@
+"""A basis codec started from the universal PCA of a database (issue 18).
+
+A universal *linear* basis of k functions fitted to the training materials (PCA of their
+pooled ABRDFs) scores 343 on README Table 1's held-out set where the shipped k = 32
+model scores 514 (`benchmarks/universal_basis.py`), but trained from scratch the basis
+decoder (`unibtf.model.basis_decoder`) needs many CPU-hours to find such a basis. This
+module writes that basis into a codec, so that training starts from it:
+
+1. `fit_universal_pca`: PCA of a seeded ``texels_per_material`` of every training
+   material that has one sampling (the database's most common one unless named), in
+   the given preprocessing: the mean ABRDF, the k leading directions and each
+   component's standard deviation over the fitted texels;
+2. the basis decoder's MLP is fitted (full-batch Adam, squared error) to output, at
+   every pair of that sampling, the mean and the k basis functions, each scaled by its
+   component's standard deviation (and by sqrt(k), which the decoder divides out), so a
+   texel's latent is its *whitened* PCA coefficient vector: unit variance per channel,
+   what the 8-bit and block latent formats quantise best;
+3. the encoder (angular MLP, pooling, head) is distilled to output those whitened
+   coefficients from random subsets of a texel's pairs (the recipe's encoder fractions),
+   supervised squared error: the projection it learns is the least-squares one of the
+   PCA, made order-, count- and direction-independent by the pooling.
+
+`pca_initialised_codec` does all three and returns the codec with a training record of
+how it was made; `unibtf train --init` (or `Trainer(init=...)`) then fine-tunes it end
+to end. The PCA needs one common pair set, so only materials of the chosen sampling
+enter steps 1-3; the decoder's MLP carries the basis to other directions.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from ..baselines.pca import fit_pca
+from ..errors import UnibtfError
+from ..model import UniversalCodec, model_preset
+from ..model.codec import CodecConfig
+from ..preprocess import LogStandardize
+from ..sampling import Sampling, stereographic
+
+__all__ = ["UniversalPca", "fit_universal_pca", "pca_initialised_codec"]
+
+
+@dataclass
+class UniversalPca:
+    """The universal PCA of a database at one sampling (module docstring, step 1)."""
+
+    mean: np.ndarray
+    """[3 n] the mean preprocessed ABRDF (pair-major, RGB inner)."""
+    basis: np.ndarray
+    """[k, 3 n] orthonormal principal directions."""
+    scale: np.ndarray
+    """[k] each component's standard deviation over the fitted texels."""
+    sampling: Sampling
+    """The pairs the ABRDFs were measured at."""
+    sampling_name: str
+    """The database entries' sampling label the fit took."""
+    paths: list[str]
+    """The training materials fitted (files)."""
+    texels: int
+    """Texels fitted."""
+
+
+def _training_entries(database) -> list[dict]:
+    from ..synth import load_database
+
+    entries = [e for e in load_database(database) if e.get("split") == "train"]
+    if not entries:
+        raise UnibtfError(f"{database}: the database lists no training materials")
+    return entries
+
+
+def fit_universal_pca(database, preprocessing: LogStandardize, components: int,
+                      texels_per_material: int = 128, sampling: str | None = None,
+                      seed: int = 0) -> UniversalPca:
+    """Step 1 of the module docstring; ``sampling`` names the database entries' sampling
+    to fit (default: the most common one)."""
+    from ..formats import open as open_btf
+
+    entries = _training_entries(database)
+    counts = collections.Counter(e.get("sampling") for e in entries)
+    chosen = sampling or counts.most_common(1)[0][0]
+    entries = [e for e in entries if e.get("sampling") == chosen]
+    if not entries:
+        raise UnibtfError(f"{database}: no training material has sampling {chosen!r} "
+                          f"(it has {dict(counts)})")
+    rows, pairs = [], None
+    for i, e in enumerate(entries):
+        btf = open_btf(e["path"])
+        if pairs is None:
+            pairs = btf.sampling
+        elif len(btf.sampling) != len(pairs) or not np.allclose(
+                btf.sampling.light, pairs.light) or not np.allclose(btf.sampling.view,
+                                                                      pairs.view):
+            raise UnibtfError(f"{e['path']}: its pairs differ from the other "
+                              f"{chosen!r} materials'; the PCA needs one pair set")
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
+        rows.append(preprocessing.forward(v).reshape(len(flat), -1).astype(np.float32))
+    y = np.concatenate(rows)
+    pca = fit_pca(y, components)
+    if pca.components < components:
+        raise UnibtfError(f"{database}: {y.shape[0]} fitted texels give only "
+                          f"{pca.components} components, fewer than k = {components}")
+    scale = pca.project(y).std(axis=0)
+    return UniversalPca(pca.mean, pca.basis, np.maximum(scale, 1e-6), pairs, str(chosen),
+                        [e["path"] for e in entries], int(y.shape[0]))
+
+
+def _decoder_targets(pca: UniversalPca, k: int) -> torch.Tensor:
+    """[n, k + 1, 3]: the mean, then each basis function x its scale x sqrt(k)."""
+    n = len(pca.sampling)
+    mean = pca.mean.reshape(n, 3)
+    basis = (pca.basis * (pca.scale * math.sqrt(k))[:, None]).reshape(k, n, 3)
+    return torch.from_numpy(np.concatenate([mean[:, None], basis.transpose(1, 0, 2)],
+                                           axis=1).astype(np.float32))
+
+
+def _fit_decoder(codec: UniversalCodec, pca: UniversalPca, steps: int, lr: float,
+                 progress) -> float:
+    """Step 2: returns the final mean squared error of the basis values."""
+    dec = codec.decoder
+    s = pca.sampling
+    ls = torch.as_tensor(stereographic(s.light), dtype=torch.float32)
+    vs = torch.as_tensor(stereographic(s.view), dtype=torch.float32)
+    target = _decoder_targets(pca, codec.latent_size)
+    unscale = torch.ones(codec.latent_size + 1, 1)
+    unscale[1:] = math.sqrt(codec.latent_size)
+    opt = torch.optim.Adam(dec.net.parameters(), lr=lr)
+    x = torch.cat([ls, vs], dim=-1)
+    loss = torch.zeros(())
+    for i in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * i / steps)))
+        pred = dec._basis_at(x) * unscale  # undo the 1 / sqrt(k) to compare with targets
+        loss = ((pred - target) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if progress is not None:
+            progress("decoder", i + 1, steps, float(loss.detach()))
+    return float(loss.detach())
+
+
+def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
+                    steps: int, batch: int, lr: float, fractions: tuple[float, float],
+                    texels_per_material: int, seed: int, progress) -> float:
+    """Step 3: returns the final mean squared error of the whitened coefficients."""
+    from ..formats import open as open_btf
+
+    ys = []
+    n = len(pca.sampling)
+    for i, path in enumerate(pca.paths):
+        btf = open_btf(path)
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i, 3])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
+        ys.append(preprocessing.forward(v).astype(np.float32))
+    y = torch.from_numpy(np.concatenate(ys))  # [T, n, 3]
+    coeff = ((y.reshape(len(y), -1).double() - torch.from_numpy(pca.mean)) @
+             torch.from_numpy(pca.basis).T / torch.from_numpy(pca.scale)).float()  # [T, k]
+    inputs = torch.cat([torch.as_tensor(stereographic(pca.sampling.light), dtype=torch.float32),
+                        torch.as_tensor(stereographic(pca.sampling.view), dtype=torch.float32)],
+                       dim=-1)
+    params = [*codec.angular.parameters(), *codec.head.parameters()]
+    opt = torch.optim.Adam(params, lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    loss = torch.zeros(())
+    lo, hi = fractions
+    for i in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * i / steps)))
+        rows = torch.randint(0, len(y), (batch,), generator=g)
+        frac = lo + (hi - lo) * float(torch.rand((), generator=g))
+        pool = torch.randperm(n, generator=g)[:max(1, int(round(frac * n)))]
+        weights = codec.angular_weights(inputs[pool])
+        z = codec.encode_preprocessed(y[rows][:, pool], weights)
+        loss = ((z - coeff[rows]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if progress is not None:
+            progress("encoder", i + 1, steps, float(loss.detach()))
+    return float(loss.detach())
+
+
+def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: int = 32,
+                          model: str | CodecConfig = "cpu", texels_per_material: int = 128,
+                          sampling: str | None = None, decoder_steps: int = 3000,
+                          encoder_steps: int = 3000, encoder_batch: int = 32,
+                          encoder_fractions: tuple[float, float] = (0.2, 1.0),
+                          lr: float = 2e-3, seed: int = 0, progress=None) -> UniversalCodec:
+    """The basis codec of the module docstring, steps 1-3. ``model``: a preset name or
+    config (made a ``basis`` decoder with M = k); ``progress(stage, step, steps, loss)``
+    is called after every optimisation step when given."""
+    config = model_preset(model, latent_size) if isinstance(model, str) else model
+    config = replace(config, latent_size=int(latent_size), decoder_kind="basis", basis_size=0)
+    torch.manual_seed(seed)
+    codec = UniversalCodec(config, preprocessing)
+    t0 = time.process_time()
+    pca = fit_universal_pca(database, preprocessing, config.latent_size, texels_per_material,
+                            sampling, seed)
+    t_pca = time.process_time() - t0
+    dec_err = _fit_decoder(codec, pca, decoder_steps, lr, progress)
+    enc_err = _distil_encoder(codec, pca, preprocessing, encoder_steps,
+                              encoder_batch, lr, encoder_fractions, texels_per_material,
+                              seed, progress)
+    codec.training_record = {
+        "init": "universal PCA (unibtf.train.pca_init)",
+        "pca_materials": len(pca.paths), "pca_texels": pca.texels,
+        "pca_sampling": pca.sampling_name, "pca_cpu_seconds": round(t_pca, 1),
+        "decoder_fit_steps": decoder_steps, "decoder_fit_mse": dec_err,
+        "encoder_distil_steps": encoder_steps, "encoder_distil_mse": enc_err,
+        "cpu_seconds": round(time.process_time() - t0, 1), "seed": seed}
+    return codec.eval()
