@@ -39,6 +39,7 @@ import torch
 from ..baselines.pca import fit_pca
 from ..errors import UnibtfError
 from ..model import UniversalCodec, model_preset
+from ..model.basis_decoder import BasisDecoder
 from ..model.codec import CodecConfig
 from ..preprocess import LogStandardize
 from ..sampling import Sampling, stereographic
@@ -89,7 +90,8 @@ def fit_universal_pca(database, preprocessing: LogStandardize, components: int,
     if not entries:
         raise UnibtfError(f"{database}: no training material has sampling {chosen!r} "
                           f"(it has {dict(counts)})")
-    rows, pairs = [], None
+    rows: list[np.ndarray] = []
+    pairs: Sampling | None = None
     for i, e in enumerate(entries):
         btf = open_btf(e["path"])
         if pairs is None:
@@ -104,6 +106,7 @@ def fit_universal_pca(database, preprocessing: LogStandardize, components: int,
         flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
         v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
         rows.append(preprocessing.forward(v).reshape(len(flat), -1).astype(np.float32))
+    assert pairs is not None  # entries is not empty
     y = np.concatenate(rows)
     pca = fit_pca(y, components)
     if pca.components < components:
@@ -127,6 +130,7 @@ def _fit_decoder(codec: UniversalCodec, pca: UniversalPca, steps: int, lr: float
                  progress) -> float:
     """Step 2: returns the final mean squared error of the basis values."""
     dec = codec.decoder
+    assert isinstance(dec, BasisDecoder)
     s = pca.sampling
     ls = torch.as_tensor(stereographic(s.light), dtype=torch.float32)
     vs = torch.as_tensor(stereographic(s.view), dtype=torch.float32)
