@@ -169,8 +169,11 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
         v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
         ys.append(preprocessing.forward(v).astype(np.float32))
     y = torch.from_numpy(np.concatenate(ys))  # [T, n, 3]
-    coeff = ((y.reshape(len(y), -1).double() - torch.from_numpy(pca.mean)) @
-             torch.from_numpy(pca.basis).T / torch.from_numpy(pca.scale)).float()  # [T, k]
+    del ys
+    mean = torch.from_numpy(pca.mean.astype(np.float32))
+    basis_t = torch.from_numpy((pca.basis / pca.scale[:, None]).T.astype(np.float32))
+    coeff = torch.cat([(y[s:s + 1024].reshape(-1, mean.numel()) - mean) @ basis_t
+                       for s in range(0, len(y), 1024)])  # [T, k] whitened, bounded memory
     inputs = torch.cat([torch.as_tensor(stereographic(pca.sampling.light), dtype=torch.float32),
                         torch.as_tensor(stereographic(pca.sampling.view), dtype=torch.float32)],
                        dim=-1)
