@@ -51,3 +51,22 @@ def test_an_unknown_metric_is_refused(tmp_path, two_materials, random_codecs):
     codecs = {c.latent_size: c for c in random_codecs}
     with pytest.raises(UnibtfError, match="metric must be one of model, table1, got 'psnr'"):
         rate_distortion(two_materials, codecs, tmp_path / "rd", _config("psnr"))
+
+
+def test_no_baselines_gives_the_universal_rows_only(tmp_path, two_materials, random_codecs):
+    from unibtf.cli import main
+    from unibtf.formats.container import write_container
+
+    paths = []
+    for m in two_materials:
+        write_container(tmp_path / f"{m.name}.h5", m)
+        paths.append(str(tmp_path / f"{m.name}.h5"))
+    random_codecs[0].save(tmp_path / "k8.safetensors")
+    out = tmp_path / "rd"
+    assert main(["evaluate", *paths, "--rate-distortion", "--no-baselines", "--metric",
+                 "table1", "--model", str(tmp_path / "k8.safetensors"), "-o", str(out)]) == 0
+    rows = (out / "rate_distortion.csv").read_text().splitlines()[1:]
+    assert {r.split(",")[0] for r in rows} == {"universal"}
+    assert len(rows) == 5 * 3  # 5 formats x (2 materials + their mean)
+    config = json.loads((out / "rate_distortion.json").read_text())["config"]
+    assert config["pca_components"] == [] and config["metric"] == "table1"

@@ -24,7 +24,8 @@ class Evaluate:
     and .png): the universal model at each k in every latent storage format (float32,
     float16, uint8, uint4, bc7) beside per-material PCA (float16 and 8-bit coefficients)
     and DFMF files of our UBO2014 writer; it honours --model / --latent-sizes,
-    --eval-pairs (default 128), --max-texels (default 1024), --metric and --threads.
+    --eval-pairs (default 128), --max-texels (default 1024), --metric and --threads;
+    --no-baselines leaves PCA and DFMF out.
 
     Example: unibtf evaluate --db data/db -o eval_out
     Example: unibtf evaluate --db data/db --rate-distortion --threads 1 -o rd_out
@@ -62,6 +63,8 @@ class Evaluate:
     progress: bool = arg(False, help="show per-training progress bars")
     rate_distortion: bool = arg(False, help="measure error against bits per texel of every "
                                             "latent format, PCA and DFMF instead of Table 1")
+    baselines: bool = arg(True, help="with --rate-distortion: also the PCA and DFMF rows "
+                                     "(--no-baselines: the universal model's rows only)")
 
     def main(self) -> int:
         """Run the command with these flags; returns the exit status."""
@@ -91,7 +94,7 @@ class Evaluate:
             btfs=self.btfs, db=self.db, synth=self.synth, synth_texels=self.synth_texels,
             models=self.model, latent_sizes=self.latent_sizes, out_dir=self.output,
             eval_pairs=self.eval_pairs, max_texels=self.max_texels, threads=self.threads,
-            metric=self.metric)
+            metric=self.metric, baselines=self.baselines)
         print(summary_table(result["means"]))
         print(f"rate-distortion in {result['seconds']:.0f} s")
         for key, path in result["paths"].items():

@@ -64,8 +64,10 @@ class RateDistortionConfig:
     latent_sizes: tuple = (8, 16, 32, 64, 128)
     formats: tuple = tuple(LATENT_FORMATS)
     pca_components: tuple = (4, 8, 16, 32, 64)
+    """PCA component counts (empty: no PCA rows)."""
     pca_formats: tuple = ("float16", "uint8")
     dfmf_components: tuple = (4, 8, 16, 32, 64)
+    """DFMF component counts per channel (empty: no DFMF rows)."""
     eval_pairs: int = 128
     """Seeded random pairs scored per material (0: all)."""
     max_texels: int = 1024
@@ -273,8 +275,10 @@ def rate_distortion(materials: Sequence, codecs: dict, out_dir: str | os.PathLik
             t1 = time.perf_counter()
             scorer = _Scorer(btf, reference, config, salt=i)
             rows += _universal_rows(btf, name, codecs, scorer, config)
-            rows += _pca_rows(btf, name, scorer, config)
-            rows += _dfmf_rows(btf, name, scorer, config, Path(tmp))
+            if config.pca_components:
+                rows += _pca_rows(btf, name, scorer, config)
+            if config.dfmf_components:
+                rows += _dfmf_rows(btf, name, scorer, config, Path(tmp))
             log(f"  {name}: {btf.height} x {btf.width} texels, {len(scorer.pairs)} of "
                 f"{len(btf.sampling)} pairs scored, {time.perf_counter() - t1:.0f} s")
     means = _means(rows)
@@ -310,11 +314,11 @@ def run_rate_distortion_command(btfs=(), db=None, synth: bool = False, synth_tex
                                 models=(), latent_sizes=(8, 16, 32, 64, 128),
                                 out_dir="eval_out", eval_pairs=None, max_texels=None,
                                 threads=None, log: Callable[[str], None] = print,
-                                metric: str = "model") -> dict:
+                                metric: str = "model", baselines: bool = True) -> dict:
     """``unibtf evaluate --rate-distortion``: the materials named one way (BTF files, a
     database's validation split, or the 7 held-out procedural materials), codecs from
     ``models`` (their k) or the shipped weights of ``latent_sizes``, then
-    `rate_distortion`."""
+    `rate_distortion` (``baselines`` False: the universal rows only, no PCA or DFMF)."""
     from ..errors import ParameterError
     from ..model.codec import UniversalCodec, load_default_codecs
     from .report import HELD_OUT_CLASSES, held_out_materials
@@ -348,11 +352,13 @@ def run_rate_distortion_command(btfs=(), db=None, synth: bool = False, synth_tex
                                              sampling=Sampling.rings81())
                      for c in HELD_OUT_CLASSES]
     config = RateDistortionConfig(latent_sizes=tuple(sorted(codecs)), metric=str(metric))
+    if not baselines:
+        config.pca_components = config.dfmf_components = ()
     if eval_pairs is not None:
         config.eval_pairs = int(eval_pairs)
     if max_texels is not None:
         config.max_texels = int(max_texels)
     log(f"rate-distortion of {len(materials)} material(s): universal k = "
-        f"{', '.join(map(str, config.latent_sizes))} in {', '.join(config.formats)}; PCA; DFMF; "
-        f"MSE in the {config.metric} metric")
+        f"{', '.join(map(str, config.latent_sizes))} in {', '.join(config.formats)}"
+        f"{'; PCA; DFMF' if baselines else ''}; MSE in the {config.metric} metric")
     return rate_distortion(materials, codecs, out_dir, config, log)
