@@ -124,12 +124,18 @@ def torch_decoder_evals_per_second(codec, batch: int = 65536, rounds: int = 5) -
     z = torch.randn(batch, codec.latent_size, generator=g) * 0.05
     s = torch.rand(batch, 4, generator=g) * 1.2 - 0.6
     dec = codec.decoder
+    if dec.kind == "basis":  # torch only: its forward is the torch path
+        def run(zz, ss):
+            return dec(zz, ss[:, :2], ss[:, 2:])
+    else:
+        def run(zz, ss):
+            return dec._forward_fast(zz, ss[:, :2], ss[:, 2:], native=False)
     with torch.inference_mode():
-        dec._forward_fast(z[:1024], s[:1024, :2], s[:1024, 2:], native=False)  # warm-up
+        run(z[:1024], s[:1024])  # warm-up
         times = []
         for _ in range(rounds):
             t0 = time.perf_counter()
-            dec._forward_fast(z, s[:, :2], s[:, 2:], native=False)
+            run(z, s)
             times.append(time.perf_counter() - t0)
     return batch / statistics.median(times)
 

@@ -1,8 +1,9 @@
 """The basis decoder (``CodecConfig.decoder_kind = "basis"``, issue 18): RGB linear in the
 latent (M = k) over an angular basis; its three evaluation forms agree (per row, per
 texel x own pairs, per texel x shared pairs / decode_at_pairs); the default config's
-records are unchanged; it trains (with the loss on every pair), saves and loads; every
-consumer that runs only the concatenating MLP refuses it by name."""
+records are unchanged; it trains (with the loss on every pair), saves and loads; the
+exporters run it, the native kernels refuse it by name, and every consumer refuses a
+direction encoding other than the stereographic one."""
 
 from __future__ import annotations
 
@@ -88,13 +89,11 @@ def test_repeated_pairs_run_the_basis_once_per_distinct_pair():
     calls = []
     dec.net.register_forward_hook(lambda mod, inp, out: calls.append(inp[0].shape[0]))
     ls, vs = stereographic(_directions(30, 6)), stereographic(_directions(30, 7))
-    z = torch.randn(40 * 30, 8)
-    with torch.no_grad():
-        out = dec(z, ls.repeat(40, 1), vs.repeat(40, 1))  # 1,200 rows, 30 distinct pairs
-        plain = dec._basis_at(torch.cat([ls, vs], 1).repeat(40, 1))
-    assert calls[0] == 30
-    expect = plain[:, 0] + torch.bmm(z[:, None], plain[:, 1:]).squeeze(1)
-    torch.testing.assert_close(out, expect, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():  # 1,200 rows, 30 distinct pairs
+        out = dec.basis(ls.repeat(40, 1), vs.repeat(40, 1), deduplicate=True)
+        plain = dec.basis(ls.repeat(40, 1), vs.repeat(40, 1))
+    assert calls == [30, 1200]
+    torch.testing.assert_close(out, plain, rtol=1e-5, atol=1e-5)
 
 
 def test_loss_gradients_match_autograd_on_rows():
@@ -135,17 +134,29 @@ def test_trains_saves_and_loads(tmp_path, tiny_train_database, loss_pairs):
                                rtol=1e-6)
 
 
-def test_consumers_of_the_mlp_decoder_refuse_it(tmp_path):
+def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
+    """The exporters run the basis kind (their parity tests: tests/export/test_basis_exports.py,
+    tests/render/test_mitsuba_basis.py); `require_stereographic` still refuses it for a
+    consumer that does not say it runs it (the native kernels), and every consumer refuses
+    a basis decoder whose directions are not s(light), s(view)."""
     from unibtf.export.glsl import generate_glsl
     from unibtf.export.onnx import export_onnx
     from unibtf.export.package import export_material
+    from unibtf.model.decoder import require_stereographic
 
     codec = _codec()
-    with pytest.raises(UnibtfError, match="ONNX export .*'basis' kind"):
-        export_onnx(codec, tmp_path / "d.onnx")
-    assert not (tmp_path / "d.onnx").exists()
-    with pytest.raises(UnibtfError, match="GLSL .*'basis' kind"):
-        generate_glsl(codec)
-    with pytest.raises(UnibtfError, match="material-package export .*'basis' kind"):
-        export_material(codec, np.zeros((4, 4, 8), np.float32), tmp_path / "pkg")
+    assert "unibtf_decode_preprocessed" in generate_glsl(codec)
+    assert export_onnx(codec, tmp_path / "d.onnx").is_file()
+    with pytest.raises(UnibtfError, match="native decoder kernels .*'basis' kind"):
+        require_stereographic(codec.decoder, "the native decoder kernels")
+    require_stereographic(codec.decoder, "an exporter", basis=True)  # no error
+    fourier = UniversalCodec(CodecConfig(**{**_config().to_dict(),
+                                            "direction_encoding": "fourier"})).eval()
+    with pytest.raises(UnibtfError, match="ONNX export .*'fourier'"):
+        export_onnx(fourier, tmp_path / "f.onnx")
+    assert not (tmp_path / "f.onnx").exists()
+    with pytest.raises(UnibtfError, match="GLSL .*'fourier'"):
+        generate_glsl(fourier)
+    with pytest.raises(UnibtfError, match="material-package export .*'fourier'"):
+        export_material(fourier, np.zeros((4, 4, 8), np.float32), tmp_path / "pkg")
     assert not (tmp_path / "pkg").exists()

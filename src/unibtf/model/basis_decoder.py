@@ -16,9 +16,9 @@ concatenating decoder on the mean of the held-out materials, and lower on every 
 build the products of z and the directions out of ReLUs.
 
 The directions enter as in the concatenating decoder (`direction_features`); the basis
-MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1). It
-runs once per distinct direction pair of a call when the pairs repeat (training batches
-and whole-material decodes share measured pairs). Only the torch paths run it
+MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1). In
+training it runs once per distinct direction pair of the batch, and a whole material is
+decoded with one GEMM per chunk of texels (`pair_weights`). Only the torch paths run it
 (inference and training through autograd); the native kernels, ONNX, GLSL, the viewer
 and the Mitsuba plugin refuse it with one line (`require_stereographic`).
 """
@@ -71,13 +71,17 @@ class BasisDecoder(nn.Module):
         mods.append(nn.Linear(dims[-1], 3 * (self.basis_size + 1)))
         self.net = nn.Sequential(*mods)
 
-    def basis(self, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+    def basis(self, light_s: torch.Tensor, view_s: torch.Tensor,
+              deduplicate: bool = False) -> torch.Tensor:
         """[N, 2] stereographic light and view -> the basis [N, M + 1, 3] (row 0: the
-        coefficient-free term h_0; rows 1..M: h_j already scaled by 1 / sqrt(M)). Computed once
-        per distinct direction pair when the pairs repeat (a batch of texels at shared
-        measured pairs: training, or decoding a whole material), then gathered."""
+        coefficient-free term h_0; rows 1..M: h_j already scaled by 1 / sqrt(M)).
+        ``deduplicate``: computed once per distinct direction pair when at most half the
+        rows' pairs are distinct (training batches at measured pairs), then gathered; off
+        by default, since finding the distinct rows costs about one basis evaluation
+        (measured: 188k vs 221k rows/s on 1 AVX2 thread) and a renderer's pairs are
+        all distinct."""
         x = torch.cat([light_s, view_s], dim=-1)
-        if x.shape[0] >= DEDUPLICATE_MIN_ROWS:
+        if deduplicate and x.shape[0] >= DEDUPLICATE_MIN_ROWS:
             distinct, inverse = torch.unique(x, dim=0, return_inverse=True)
             if 2 * distinct.shape[0] <= x.shape[0]:
                 return self._basis_at(distinct)[inverse]
@@ -124,7 +128,7 @@ class BasisDecoder(nn.Module):
         if b > 1 and light_s.stride(0) == 0 and view_s.stride(0) == 0:
             h0, weights = self.pair_weights(light_s[0], view_s[0])
             return h0[None] + (c @ weights).view(b, l, 3)
-        h = self.basis(light_s.reshape(b * l, 2), view_s.reshape(b * l, 2))
+        h = self.basis(light_s.reshape(b * l, 2), view_s.reshape(b * l, 2), deduplicate=True)
         h = h.view(b, l, self.basis_size + 1, 3)
         return h[:, :, 0] + torch.einsum("bm,blmc->blc", c, h[:, :, 1:])
 
