@@ -13,7 +13,12 @@ import unibtf.train.trainer as trainer_module
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig, UniversalCodec
 from unibtf.train import train
-from unibtf.train.loop import BC7_NOISE_RMS, TrainingObjective, quantisation_noise
+from unibtf.train.loop import (
+    BC7_NOISE_RMS,
+    MATERIAL_RANGE_FRACTION,
+    TrainingObjective,
+    quantisation_noise,
+)
 from unibtf.train.recipes import TrainRecipe, recipe
 
 SMALL = CodecConfig(latent_size=8, angular_width=16, angular_hidden=32, angular_layers=2,
@@ -39,23 +44,16 @@ def _latents(b=4096, k=6, seed=0):
 
 
 @pytest.mark.parametrize("fmt,steps", [("uint8", 255), ("uint4", 15)])
-def test_affine_noise_is_half_a_step_of_the_batch_range(fmt, steps):
+def test_affine_noise_is_half_a_step_of_a_materials_range(fmt, steps):
     z = _latents()
     torch.manual_seed(1)
     noise = quantisation_noise(z, fmt)
     lo, hi = torch.quantile(z, torch.tensor([0.001, 0.999]), dim=0)
-    step = (hi - lo) / steps
-    inside = (z >= lo) & (z <= hi)
-    assert inside.float().mean() > 0.99
-    n = noise[inside].view(-1)
-    per = (noise / step)[inside]
+    step = MATERIAL_RANGE_FRACTION * (hi - lo) / steps  # a step of a material's range
+    per = noise / step
     assert float(per.abs().max()) <= 0.5 + 1e-5  # at most half a step
     assert abs(float(per.std()) - 12 ** -0.5) < 0.01  # uniform: step / sqrt(12)
-    assert abs(float(n.mean())) < 0.01 * float(step.mean())
-    # values outside the range are clamped into it (and get the half-step noise there)
-    out = ~inside
-    assert bool(((z + noise)[out] >= (lo - step / 2).expand_as(z)[out] - 1e-5).all())
-    assert bool(((z + noise)[out] <= (hi + step / 2).expand_as(z)[out] + 1e-5).all())
+    assert abs(float(per.mean())) < 0.01
 
 
 def test_bc7_noise_has_the_measured_rms_per_range():
@@ -63,10 +61,9 @@ def test_bc7_noise_has_the_measured_rms_per_range():
     torch.manual_seed(2)
     noise = quantisation_noise(z, "bc7")
     lo, hi = torch.quantile(z, torch.tensor([0.001, 0.999]), dim=0)
-    inside = (z >= lo) & (z <= hi)
-    rel = noise / (hi - lo)
+    rel = noise / (hi - lo)  # the batch's range
     for c in range(z.shape[1]):  # channel c is component c % 4 of its RGBA layer
-        r = rel[inside[:, c], c]
+        r = rel[:, c]
         assert abs(float(r.pow(2).mean().sqrt()) / BC7_NOISE_RMS[c % 4] - 1) < 0.06, c
         kurtosis = float(r.pow(4).mean() / r.pow(2).mean() ** 2)
         assert 4.5 < kurtosis < 7.5, kurtosis  # Laplace: 6 (a Gaussian's is 3)
@@ -84,10 +81,10 @@ def _objective_inputs(codec, b=32, p=20, l_pairs=12, seed=0):
     return enc_in, values, mask, light, view, targets, float(b * l_pairs * 3)
 
 
-@pytest.mark.parametrize("fmt,rms", [("uint4", 1 / (15 * 12 ** 0.5)),
-                                     ("bc7", sum(BC7_NOISE_RMS[c % 4] ** 2 for c in range(8))
-                                      ** 0.5 / 8 ** 0.5)])
-def test_the_objective_feeds_noisy_latents_straight_through(fmt, rms):
+@pytest.mark.parametrize("fmt,rms,fraction", [
+    ("uint4", 1 / (15 * 12 ** 0.5), MATERIAL_RANGE_FRACTION),
+    ("bc7", (sum(BC7_NOISE_RMS[c % 4] ** 2 for c in range(8)) / 8) ** 0.5, 1.0)])
+def test_the_objective_feeds_noisy_latents_straight_through(fmt, rms, fraction):
     torch.manual_seed(0)
     codec = UniversalCodec(SMALL)
     inputs = _objective_inputs(codec)
@@ -106,7 +103,7 @@ def test_the_objective_feeds_noisy_latents_straight_through(fmt, rms):
         clean = codec.encode_preprocessed(inputs[1], codec.angular_weights(inputs[0]), inputs[2])
     d = seen["latents"].detach() - clean
     span = (clean.max(0).values - clean.min(0).values)
-    rel = float((d / span).pow(2).mean().sqrt())
+    rel = float((d / (fraction * span)).pow(2).mean().sqrt())
     assert 0.6 * rms < rel < 1.2 * rms, rel  # the stated magnitude (batch of 32)
     # straight-through: the encoder gets the gradient of the noisy latents unchanged
     g_latents = seen["latents"].grad

@@ -16,16 +16,18 @@ preprocessed values at measured pairs).
 Quantisation-aware training (the recipe's ``latent_noise``): `quantisation_noise` draws
 noise with a latent storage format's error, which the objective adds to the encoder's
 latents before the decoder's loss, detached (straight-through: the encoder's gradients
-are those of the noisy latents, as if the storage were the identity). The per-channel
-range is the one the format would choose (`unibtf.export.latent_formats.channel_ranges`'s
-percentiles), taken over the step's batch of latents; values outside it are clamped as
-the format clamps them. uint8 / uint4: uniform noise of +- half a step of that range;
-bc7: Laplace noise (BC7's error is heavy-tailed: measured kurtosis 6-10) whose RMS is
-`BC7_NOISE_RMS` of the range for the channel's component in its RGBA layer (channel c is
-component c % 4: the encoder spends its bits unevenly on R, G, B and A); measured on
-latent maps, docs/compression.md. The noise is per texel, independent: a batch holds
-random texels, not the 4 x 4 blocks of a map, so the real block round trip cannot run
-on it.
+are those of the noisy latents, as if the storage were the identity). A package
+scales each channel to the material's own range (`unibtf.export.latent_formats`: the
+0.1 / 99.9 percentiles over its texels), but a training batch holds about one texel per
+material, so the noise is scaled to the same percentiles over the batch with measured
+factors (docs/compression.md, Quantisation-aware decoder); the 0.2 % of a material's
+values that a package clamps are not modelled. uint8 / uint4: uniform noise of +- half a
+step of `MATERIAL_RANGE_FRACTION` of the batch's range (a material's range); bc7:
+Laplace noise (BC7's error is heavy-tailed: measured kurtosis 6-10) whose RMS is
+`BC7_NOISE_RMS` of the batch's range for the channel's component in its RGBA layer
+(channel c is component c % 4: the encoder spends its bits unevenly on R, G, B and A).
+The noise is per texel, independent: a batch holds random texels, not the 4 x 4 blocks
+of a map, so the real block round trip cannot run on it.
 """
 
 from __future__ import annotations
@@ -42,14 +44,21 @@ from .data import Batch, MaterialSet, SamplingGroup
 from .recipes import TrainRecipe
 
 __all__ = ["TrainingObjective", "step_inputs", "make_optimizer", "validate",
-           "LearningRateSchedule", "quantisation_noise", "BC7_NOISE_RMS"]
+           "LearningRateSchedule", "quantisation_noise", "BC7_NOISE_RMS",
+           "MATERIAL_RANGE_FRACTION"]
 
-BC7_NOISE_RMS = (0.083, 0.044, 0.106, 0.092)
-"""RMS error of the bc7 latent format per unit of a channel's range, for a channel that
-is the R, G, B or A component of its layer: measured on the shipped k = 8 and 32 latent
-maps of 14 data/db materials (docs/compression.md, Quantisation-aware decoder; all
-components together 0.084). The RMS of the Laplace noise ``latent_noise="bc7"`` trains
-with."""
+BC7_NOISE_RMS = (0.054, 0.031, 0.075, 0.061)
+"""RMS error of the bc7 latent format (each material's map stored with its own ranges)
+per unit of the range of a training batch of 64 texels across the materials, for a
+channel that is the R, G, B or A component of its layer: measured with the shipped
+k = 32 weights on data/db's 77 train materials (docs/compression.md, Quantisation-aware
+decoder; all components together 0.058, or 0.092 of the material's own range). The RMS
+of the Laplace noise ``latent_noise="bc7"`` trains with."""
+MATERIAL_RANGE_FRACTION = 0.50
+"""A material's own per-channel latent range (the one a package's quantised formats use)
+over the same percentiles of a training batch of 64 texels across the materials: mean
+over channels, measured with the shipped k = 8 and 32 weights on data/db's 77 train
+materials (docs/compression.md, Quantisation-aware decoder)."""
 _NOISE_STEPS = {"uint8": 255, "uint4": 15}
 
 
@@ -63,9 +72,8 @@ def quantisation_noise(latents: torch.Tensor, fmt: str) -> torch.Tensor:
     q = torch.tensor([p / 100.0 for p in RANGE_PERCENTILES], dtype=z.dtype, device=z.device)
     lo, hi = torch.quantile(z, q, dim=0)  # [k] each, over the batch
     span = (hi - lo).clamp_min(0.0)
-    clamped = torch.minimum(torch.maximum(z, lo), hi)
-    if fmt in _NOISE_STEPS:
-        step = span / _NOISE_STEPS[fmt]
+    if fmt in _NOISE_STEPS:  # a step of a material's range
+        step = span * MATERIAL_RANGE_FRACTION / _NOISE_STEPS[fmt]
         noise = (torch.rand(z.shape, dtype=z.dtype, device=z.device) - 0.5) * step
     elif fmt == "bc7":  # Laplace of RMS r: scale r / sqrt(2), by its inverse CDF
         k = z.shape[1]
@@ -77,7 +85,7 @@ def quantisation_noise(latents: torch.Tensor, fmt: str) -> torch.Tensor:
     else:
         raise UnibtfError(f"latent noise: unknown latent format {fmt!r:.40}; use uint8, "
                           "uint4 or bc7")
-    return clamped - z + noise
+    return noise
 
 
 class LearningRateSchedule:
