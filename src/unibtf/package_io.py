@@ -5,6 +5,11 @@ A lower layer than both of its users: `unibtf.export.package` writes packages an
 re-exports these names; `unibtf.render.mitsuba_bsdf` loads them for its ``material``
 property without importing the exporter. The file layout and the latent layer layout
 are documented in `unibtf.export.package` (and for users in ``docs/viewer.md``).
+
+Two decoder kinds: the concatenating MLP (no ``decoder_kind`` key, or ``"mlp"``) and the
+basis decoder (``"decoder_kind": "basis"``, ``basis_size`` M, each layer's ``part``
+``"basis"`` (first: s(light), s(view) -> 3 (M + 1)) or ``"coefficients"`` (latent -> M;
+none when c = latent); `unibtf.model.basis_decoder`).
 """
 
 from __future__ import annotations
@@ -72,14 +77,39 @@ class MaterialPackage:
         """k, the latent size (from the manifest)."""
         return int(self.manifest["latent_size"])
 
+    @property
+    def decoder_kind(self) -> str:
+        """``"mlp"`` (the concatenating decoder) or ``"basis"`` (from the manifest)."""
+        return str(self.manifest.get("decoder_kind", "mlp"))
+
+    @property
+    def basis_layers(self) -> int:
+        """How many of `layers` are the basis MLP's (0 for the concatenating decoder)."""
+        if self.decoder_kind != "basis":
+            return 0
+        return sum(1 for r in self.manifest["layers"] if r.get("part") == "basis")
+
+    @property
+    def basis_size(self) -> int:
+        """M, the basis decoder's number of basis functions (0 for the concatenating one)."""
+        return int(self.manifest["basis_size"]) if self.decoder_kind == "basis" else 0
+
     def build_decoder(self):
-        """A torch `unibtf.model.decoder.Decoder` holding the package's weights."""
+        """A torch decoder holding the package's weights: `unibtf.model.decoder.Decoder`
+        or `unibtf.model.basis_decoder.BasisDecoder`."""
         import torch
 
+        from .model.basis_decoder import BasisDecoder
         from .model.decoder import Decoder
 
         hidden = self.layers[0][0].shape[0]
-        dec = Decoder(self.latent_size, hidden, len(self.layers) - 1)
+        n_net = self.basis_layers
+        if self.decoder_kind == "basis":
+            own = n_net < len(self.layers)  # a coefficient MLP of its own
+            dec = BasisDecoder(self.latent_size, hidden, n_net - 1,
+                               basis_size=self.basis_size if own else 0)
+        else:
+            dec = Decoder(self.latent_size, hidden, len(self.layers) - 1)
         with torch.no_grad():
             for lin, (w, b) in zip(dec.linear_layers(), self.layers):
                 if tuple(lin.weight.shape) != w.shape:
@@ -103,11 +133,16 @@ class MaterialPackage:
         cfg = (CodecConfig.from_dict(config, f"{mpath} codec.config") if config is not None
                else CodecConfig(latent_size=self.latent_size,
                                 decoder_hidden=int(self.layers[0][0].shape[0]),
-                                decoder_layers=len(self.layers) - 1))
-        if cfg.latent_size != self.latent_size or cfg.direction_encoding != "stereographic":
+                                decoder_layers=(self.basis_layers or len(self.layers)) - 1,
+                                decoder_kind=self.decoder_kind,
+                                basis_size=self.basis_size
+                                if len(self.layers) > self.basis_layers > 0 else 0))
+        if cfg.latent_size != self.latent_size or cfg.direction_encoding != "stereographic" \
+                or cfg.decoder_kind != self.decoder_kind:
             raise UnibtfError(f"{mpath}: codec.config (k = {cfg.latent_size}, "
-                              f"{cfg.direction_encoding}) does not describe the package's "
-                              f"stereographic decoder of k = {self.latent_size}")
+                              f"{cfg.direction_encoding}, {cfg.decoder_kind}) does not describe "
+                              f"the package's stereographic {self.decoder_kind} decoder of "
+                              f"k = {self.latent_size}")
         codec = UniversalCodec(cfg).eval()
         src = self.build_decoder().state_dict()
         dst = codec.decoder.state_dict()
@@ -122,14 +157,26 @@ class MaterialPackage:
         (plain numpy forward pass of the package's weights)."""
         light = np.asarray(light, np.float32)
         view = np.asarray(view, np.float32)
-        x = np.concatenate([np.asarray(latents, np.float32),
-                            light[:, :2] / (1 + light[:, 2:3]),
-                            view[:, :2] / (1 + view[:, 2:3])], axis=1)  # [N, k + 4]
-        for n, (w, b) in enumerate(self.layers):
-            x = x @ w.T + b
-            if n < len(self.layers) - 1:
-                x = np.maximum(x, 0)
+        dirs = [light[:, :2] / (1 + light[:, 2:3]), view[:, :2] / (1 + view[:, 2:3])]
+        lat = np.asarray(latents, np.float32)
+        n_net = self.basis_layers
+        if not n_net:
+            x = _mlp(self.layers, np.concatenate([lat, *dirs], axis=1))  # [N, k + 4] -> [N, 3]
+        else:
+            m = self.basis_size
+            h = _mlp(self.layers[:n_net], np.concatenate(dirs, axis=1)).reshape(-1, m + 1, 3)
+            c = _mlp(self.layers[n_net:], lat) if len(self.layers) > n_net else lat  # [N, M]
+            x = h[:, 0] + np.einsum("nm,nmc->nc", c, h[:, 1:]) / np.float32(np.sqrt(m))
         return self.preprocessing.inverse(x.astype(np.float32))
+
+
+def _mlp(layers, x: np.ndarray) -> np.ndarray:
+    """(weight [out, in], bias [out]) layers with a ReLU after all but the last, on x."""
+    for n, (w, b) in enumerate(layers):
+        x = x @ w.T + b
+        if n < len(layers) - 1:
+            x = np.maximum(x, 0)
+    return x
 
 
 # ----------------------------------------------------------------------------- layout
@@ -221,6 +268,7 @@ def _check_manifest_fields(m: dict, mpath: Path) -> None:
             raise UnibtfError(f"{mpath}: layers[{i}] must be an object")
         for key, low in (("in", 1), ("out", 1), ("weight_offset", 0), ("bias_offset", 0)):
             _count(layer.get(key), f"layers[{i}].{key}", mpath, low)
+    _check_decoder_kind(m, mpath)
     refs = m.get("references", [])
     if not isinstance(refs, list) or not all(isinstance(r, dict) for r in refs):
         raise UnibtfError(f"{mpath}: 'references' must be a list of objects")
@@ -239,6 +287,21 @@ def _check_manifest_fields(m: dict, mpath: Path) -> None:
                               f"{v!r:.40}")
 
 
+def _check_decoder_kind(m: dict, mpath: Path) -> None:
+    """``decoder_kind`` (absent: the concatenating MLP) and a basis decoder's
+    ``basis_size`` and layer parts."""
+    kind = m.get("decoder_kind", "mlp")
+    if kind not in ("mlp", "basis"):
+        raise UnibtfError(f"{mpath}: decoder_kind must be 'mlp' or 'basis', got {kind!r:.40}")
+    if kind == "basis":
+        _count(m.get("basis_size"), "basis_size", mpath)
+        parts = [layer.get("part") for layer in m["layers"]]
+        n_net = parts.count("basis")
+        if not n_net or parts != ["basis"] * n_net + ["coefficients"] * (len(parts) - n_net):
+            raise UnibtfError(f"{mpath}: a basis decoder's layers must be of part 'basis', "
+                              f"then 'coefficients', got {parts!r:.80}")
+
+
 def load_material_package(path: str | os.PathLike) -> MaterialPackage:
     """Read a package folder written by `export_material`; sizes and checksums checked."""
     path = Path(path)
@@ -253,13 +316,16 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
     layers = []
     for i, l in enumerate(m["layers"]):
         wo, bo = int(l["weight_offset"]), int(l["bias_offset"])
+        chained = i and l.get("part") == m["layers"][i - 1].get("part")
         if wo + l["in"] * l["out"] > len(blob) or bo + l["out"] > len(blob) \
-                or (i and l["in"] != m["layers"][i - 1]["out"]):
+                or (chained and l["in"] != m["layers"][i - 1]["out"]):
             raise UnibtfError(f"{path / 'package.json'}: layers[{i}] does not fit decoder.bin "
                               f"({len(blob)} floats) or its previous layer")
         layers.append((blob[wo:wo + l["in"] * l["out"]].reshape(l["out"], l["in"]).copy(),
                        blob[bo:bo + l["out"]].copy()))
-    if layers[0][0].shape[1] != k + 4 or layers[-1][0].shape[0] != 3:
+    if m.get("decoder_kind", "mlp") == "basis":
+        _check_basis_layers(m, layers, k, path / "package.json")
+    elif layers[0][0].shape[1] != k + 4 or layers[-1][0].shape[0] != 3:
         raise UnibtfError(f"{path / 'package.json'}: decoder layers do not take k + 4 = {k + 4} "
                           "inputs to 3 outputs")
     p = m["preprocessing"]
@@ -274,6 +340,23 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
                                    int(r.get("pair_index", -1))))
     latents = check_latent_values(latents, path / latent_file)
     return MaterialPackage(path, m, latents, layers, pre, refs)
+
+
+def _check_basis_layers(m: dict, layers: list, k: int, mpath: Path) -> None:
+    """A basis decoder's layer shapes: the basis MLP 4 -> 3 (M + 1), the coefficient MLP
+    k -> M (or none, with M = k)."""
+    size = int(m["basis_size"])
+    n_net = sum(1 for r in m["layers"] if r.get("part") == "basis")
+    net, coef = layers[:n_net], layers[n_net:]
+    if net[0][0].shape[1] != 4 or net[-1][0].shape[0] != 3 * (size + 1):
+        raise UnibtfError(f"{mpath}: the basis MLP's layers do not take 4 inputs to "
+                          f"3 (M + 1) = {3 * (size + 1)} outputs (M = {size})")
+    if coef and (coef[0][0].shape[1] != k or coef[-1][0].shape[0] != size):
+        raise UnibtfError(f"{mpath}: the coefficient MLP's layers do not take the k = {k} "
+                          f"latent channels to M = {size} coefficients")
+    if not coef and size != k:
+        raise UnibtfError(f"{mpath}: basis_size {size} must equal k = {k} without a "
+                          "coefficient MLP (c = latent)")
 
 
 def _read_latents(path: Path, m: dict, h: int, w: int, k: int) -> tuple[np.ndarray, str]:

@@ -21,6 +21,16 @@ blocks, one block = 4 consecutive texels, texel r of block (o, i) holding
 ``(t % width, t / width)``. 37.8k weights do not fit in uniforms portably (WebGL2
 guarantees 224 vec4 uniforms, and 16 KB per uniform block, less than a layer), a texture
 does.
+
+The basis decoder (``decoder_kind = "basis"``, `unibtf.model.basis_decoder`): the same
+three functions, ``unibtf_decode_preprocessed`` running the basis MLP on the one input
+vec4 (s(light), s(view)), the coefficient MLP on the latent (or c = z when ``basis_size``
+is 0) and returning ``h_0 + (1 / sqrt M) sum_j c_j h_j``. Its texture (`decoder_layout`
+names the parts): the basis MLP's layers, the first of 4 inputs, the last with its
+3 (M + 1) outputs stored one basis function per 4 rows (row 4j + c holds output 3j + c,
+row 4j + 3 zeros, so that basis function j is ``h[j].rgb``); then the coefficient MLP's,
+the first taking the latent padded to 4L inputs. Each layer's record says its ``part``
+(``"basis"`` or ``"coefficients"``).
 """
 
 from __future__ import annotations
@@ -30,7 +40,7 @@ import numpy as np
 from ..model.decoder import require_stereographic
 
 __all__ = ["generate_glsl", "decoder_weight_texture", "decoder_layer_arrays",
-           "WEIGHT_TEXTURE_WIDTH"]
+           "decoder_layout", "WEIGHT_TEXTURE_WIDTH"]
 
 WEIGHT_TEXTURE_WIDTH = 1024
 """Width in texels of the weight texture (well under the 4096 every WebGL2 GPU offers)."""
@@ -42,15 +52,35 @@ def _pad4(n: int) -> int:
 
 def decoder_layer_arrays(codec) -> list[tuple[np.ndarray, np.ndarray]]:
     """The decoder's Linear layers as float32 (weight [out, in], bias [out]) pairs."""
-    require_stereographic(codec.decoder, "the GLSL / material-package export")
+    require_stereographic(codec.decoder, "the GLSL / material-package export", basis=True)
     return [(l.weight.detach().cpu().numpy().astype(np.float32),
              l.bias.detach().cpu().numpy().astype(np.float32))
             for l in codec.decoder.linear_layers()]
 
 
-def _padded_layer_dims(layers, latent_size: int) -> list[tuple[int, int]]:
+def decoder_layout(codec) -> tuple[int, int] | None:
+    """None for the concatenating MLP; for the basis decoder (M = its basis size, the
+    number of Linear layers of its basis MLP, which come first in `decoder_layer_arrays`;
+    the coefficient MLP's follow, if any)."""
+    dec = codec.decoder
+    if getattr(dec, "kind", "mlp") != "basis":
+        return None
+    return int(dec.basis_size), sum(1 for m in dec.net if hasattr(m, "weight"))
+
+
+def _padded_layer_dims(layers, latent_size: int, basis=None) -> list[tuple[int, int]]:
     """(in, out) of each layer after padding: the first layer's input is the latent
-    padded to 4L channels followed by one vec4 (s(light), s(view))."""
+    padded to 4L channels followed by one vec4 (s(light), s(view)). The basis decoder
+    (``basis`` = `decoder_layout`): the basis MLP's first layer takes the one vec4, its
+    last gives 4 (M + 1) rows; the coefficient MLP's first takes the latent's 4L."""
+    if basis is not None:
+        m, n_net = basis
+        dims = []
+        for n, (w, _) in enumerate(layers):
+            out_f, in_f = w.shape
+            in_p = 4 if n == 0 else _pad4(latent_size) if n == n_net else _pad4(in_f)
+            dims.append((in_p, 4 * (m + 1) if n == n_net - 1 else _pad4(out_f)))
+        return dims
     dims = []
     for n, (w, _) in enumerate(layers):
         out_f, in_f = w.shape
@@ -59,30 +89,40 @@ def _padded_layer_dims(layers, latent_size: int) -> list[tuple[int, int]]:
     return dims
 
 
-def decoder_weight_texture(layers, latent_size: int,
-                           width: int = WEIGHT_TEXTURE_WIDTH) -> tuple[np.ndarray, list[dict]]:
+def decoder_weight_texture(layers, latent_size: int, width: int = WEIGHT_TEXTURE_WIDTH,
+                           basis: tuple[int, int] | None = None
+                           ) -> tuple[np.ndarray, list[dict]]:
     """Pack (weight [out, in], bias [out]) layers -> (texture [rows, width, 4] float32,
-    per-layer {in, out, in_padded, out_padded, weight_texel, bias_texel})."""
+    per-layer {in, out, in_padded, out_padded, weight_texel, bias_texel}); for the basis
+    decoder (``basis`` = `decoder_layout`) each record adds its ``part``."""
     k, k4 = latent_size, _pad4(latent_size)
     blocks: list[np.ndarray] = []
     info: list[dict] = []
     offset = 0
-    for n, ((w, b), (in_p, out_p)) in enumerate(zip(layers, _padded_layer_dims(layers, k))):
+    dims = _padded_layer_dims(layers, k, basis)
+    for n, ((w, b), (in_p, out_p)) in enumerate(zip(layers, dims)):
         out_f, in_f = w.shape
         wp = np.zeros((out_p, in_p), np.float32)
-        if n == 0:  # latent channels, zero padding to k4, then the 4 direction inputs
+        bp = np.zeros(out_p, np.float32)
+        if basis is not None and n == basis[1] - 1:  # output 3j + c -> row 4j + c
+            rows = 4 * (np.arange(out_f) // 3) + np.arange(out_f) % 3
+            wp[rows, :in_f] = w
+            bp[rows] = b
+        elif n == 0 and basis is None:  # latent channels, zero padding to k4, then 4 directions
             wp[:out_f, :k] = w[:, :k]
             wp[:out_f, k4:k4 + 4] = w[:, k:k + 4]
+            bp[:out_f] = b
         else:
             wp[:out_f, :in_f] = w
-        bp = np.zeros(out_p, np.float32)
-        bp[:out_f] = b
+            bp[:out_f] = b
         # [out_p/4, in_p/4, 4 rows, 4 cols]: block (o, i), texel r = W[4o + r, 4i:4i+4]
         tiles = wp.reshape(out_p // 4, 4, in_p // 4, 4).transpose(0, 2, 1, 3)
         blocks += [tiles.reshape(-1, 4), bp.reshape(-1, 4)]
         n_w = out_p * in_p // 4
         info.append({"in": int(in_f), "out": int(out_f), "in_padded": in_p,
                      "out_padded": out_p, "weight_texel": offset, "bias_texel": offset + n_w})
+        if basis is not None:
+            info[-1]["part"] = "basis" if n < basis[1] else "coefficients"
         offset += n_w + out_p // 4
     flat = np.concatenate(blocks)  # [texels, 4]
     rows = (len(flat) + width - 1) // width
@@ -98,15 +138,22 @@ def generate_glsl(codec, width: int = WEIGHT_TEXTURE_WIDTH) -> str:
     shader supplies them (``#version 300 es`` / ``precision highp float;``).
     """
     layers = decoder_layer_arrays(codec)
-    _, info = decoder_weight_texture(layers, codec.latent_size, width)
+    basis = decoder_layout(codec)
+    _, info = decoder_weight_texture(layers, codec.latent_size, width, basis)
     pre = codec.preprocessing
     k = codec.latent_size
     n_layers = _pad4(k) // 4
     widest = max(max(d["in_padded"], d["out_padded"]) for d in info) // 4
     lines = [
-        f"// unibtf decoder, generated by unibtf.export.glsl for k = {k}, layers "
-        + " -> ".join([str(info[0]["in"])] + [str(d["out"]) for d in info])
-        + ".",
+        (f"// unibtf decoder, generated by unibtf.export.glsl for k = {k}, layers "
+         + " -> ".join([str(info[0]["in"])] + [str(d["out"]) for d in info])
+         + ".") if basis is None else
+        (f"// unibtf basis decoder, generated by unibtf.export.glsl for k = {k}, M = {basis[0]}: "
+         "basis MLP " + " -> ".join([str(info[0]["in"])]
+                                    + [str(d["out"]) for d in info[:basis[1]]])
+         + ("" if len(info) == basis[1] else ", coefficient MLP " + " -> ".join(
+             [str(info[basis[1]]["in"])] + [str(d["out"]) for d in info[basis[1]:]]))
+         + "."),
         "// Weight texture layout: see unibtf/export/glsl.py (4x4 blocks of 4 texels, then bias).",
         f"#define UNIBTF_LATENT_SIZE {k}",
         f"#define UNIBTF_LAYERS {n_layers}",
@@ -144,35 +191,7 @@ def generate_glsl(codec, width: int = WEIGHT_TEXTURE_WIDTH) -> str:
         "    }",
         "}",
         "",
-        "// Decoder MLP: (latent, s(light), s(view)) -> preprocessed RGB.",
-        "highp vec3 unibtf_decode_preprocessed(highp vec4 z[UNIBTF_LAYERS], highp vec2 light_s,",
-        "                                      highp vec2 view_s) {",
-        "    highp vec4 a[UNIBTF_WIDEST];",
-        "    highp vec4 h[UNIBTF_WIDEST];",
-        "    for (int i = 0; i < UNIBTF_LAYERS; ++i) a[i] = z[i];",
-        "    a[UNIBTF_LAYERS] = vec4(light_s, view_s);",
-    ]
-    for n, d in enumerate(info):
-        last = n == len(info) - 1
-        src, dst = ("a", "h") if n % 2 == 0 else ("h", "a")
-        lines += [
-            f"    // layer {n}: {d['in']} -> {d['out']}" + ("" if last else ", ReLU"),
-            f"    for (int o = 0; o < {d['out_padded'] // 4}; ++o) {{",
-            f"        highp vec4 acc = unibtf_w({d['bias_texel']} + o);",
-            f"        int t = {d['weight_texel']} + o * {d['in_padded']};",
-            f"        for (int i = 0; i < {d['in_padded'] // 4}; ++i) {{",
-            f"            highp vec4 x = {src}[i];",
-            "            acc += vec4(dot(unibtf_w(t), x), dot(unibtf_w(t + 1), x),",
-            "                        dot(unibtf_w(t + 2), x), dot(unibtf_w(t + 3), x));",
-            "            t += 4;",
-            "        }",
-            f"        {dst}[o] = " + ("acc;" if last else "max(acc, vec4(0.0));"),
-            "    }",
-        ]
-    out_arr = "h" if len(info) % 2 == 1 else "a"
-    lines += [
-        f"    return {out_arr}[0].rgb;",
-        "}",
+    ] + (_mlp_body(info) if basis is None else _basis_body(info, basis, n_layers)) + [
         "",
         "// Preprocessed -> linear RGB: exp(y * sigma + mu) - eps.",
         "highp vec3 unibtf_postprocess(highp vec3 y) {",
@@ -192,6 +211,77 @@ def generate_glsl(codec, width: int = WEIGHT_TEXTURE_WIDTH) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _layer_lines(n: int, d: dict, src: str, dst: str, last: bool) -> list[str]:
+    """GLSL of one padded layer (record ``d`` of `decoder_weight_texture`): vec4 arrays
+    ``src`` -> ``dst``, ReLU unless ``last``."""
+    return [
+        f"    // layer {n}: {d['in']} -> {d['out']}" + ("" if last else ", ReLU"),
+        f"    for (int o = 0; o < {d['out_padded'] // 4}; ++o) {{",
+        f"        highp vec4 acc = unibtf_w({d['bias_texel']} + o);",
+        f"        int t = {d['weight_texel']} + o * {d['in_padded']};",
+        f"        for (int i = 0; i < {d['in_padded'] // 4}; ++i) {{",
+        f"            highp vec4 x = {src}[i];",
+        "            acc += vec4(dot(unibtf_w(t), x), dot(unibtf_w(t + 1), x),",
+        "                        dot(unibtf_w(t + 2), x), dot(unibtf_w(t + 3), x));",
+        "            t += 4;",
+        "        }",
+        f"        {dst}[o] = " + ("acc;" if last else "max(acc, vec4(0.0));"),
+        "    }",
+    ]
+
+
+def _mlp_body(info: list[dict]) -> list[str]:
+    """``unibtf_decode_preprocessed`` of the concatenating MLP."""
+    lines = [
+        "// Decoder MLP: (latent, s(light), s(view)) -> preprocessed RGB.",
+        "highp vec3 unibtf_decode_preprocessed(highp vec4 z[UNIBTF_LAYERS], highp vec2 light_s,",
+        "                                      highp vec2 view_s) {",
+        "    highp vec4 a[UNIBTF_WIDEST];",
+        "    highp vec4 h[UNIBTF_WIDEST];",
+        "    for (int i = 0; i < UNIBTF_LAYERS; ++i) a[i] = z[i];",
+        "    a[UNIBTF_LAYERS] = vec4(light_s, view_s);",
+    ]
+    for n, d in enumerate(info):
+        src, dst = ("a", "h") if n % 2 == 0 else ("h", "a")
+        lines += _layer_lines(n, d, src, dst, n == len(info) - 1)
+    out_arr = "h" if len(info) % 2 == 1 else "a"
+    return lines + [f"    return {out_arr}[0].rgb;", "}"]
+
+
+def _basis_body(info: list[dict], basis: tuple[int, int], n_latent: int) -> list[str]:
+    """``unibtf_decode_preprocessed`` of the basis decoder: the basis MLP on the
+    directions (arrays a / h, basis function j = its output's [j].rgb), the coefficient
+    MLP on the latent (arrays p / q; c = z without one), then h_0 + sum_j c_j h_j / sqrt M."""
+    m, n_net = basis
+    lines = [
+        "// Basis decoder: h(s(light), s(view)) -> M + 1 RGB basis functions, coefficients",
+        "// c(latent); preprocessed RGB = h_0 + (1 / sqrt M) sum_j c_j h_j.",
+        "highp vec3 unibtf_decode_preprocessed(highp vec4 z[UNIBTF_LAYERS], highp vec2 light_s,",
+        "                                      highp vec2 view_s) {",
+        "    highp vec4 a[UNIBTF_WIDEST];",
+        "    highp vec4 h[UNIBTF_WIDEST];",
+        "    a[0] = vec4(light_s, view_s);",
+    ]
+    for n, d in enumerate(info[:n_net]):
+        src, dst = ("a", "h") if n % 2 == 0 else ("h", "a")
+        lines += _layer_lines(n, d, src, dst, n == n_net - 1)
+    hb = "h" if n_net % 2 == 1 else "a"
+    coef = info[n_net:]
+    if coef:
+        lines += ["    highp vec4 p[UNIBTF_WIDEST];", "    highp vec4 q[UNIBTF_WIDEST];",
+                  f"    for (int i = 0; i < {n_latent}; ++i) p[i] = z[i];"]
+        for j, d in enumerate(coef):
+            src, dst = ("p", "q") if j % 2 == 0 else ("q", "p")
+            lines += _layer_lines(n_net + j, d, src, dst, j == len(coef) - 1)
+        c = "q" if len(coef) % 2 == 1 else "p"
+    else:
+        c = "z"
+    lines.append("    highp vec3 y = vec3(0.0);")
+    for j in range(m):
+        lines.append(f"    y += {c}[{j // 4}].{'xyzw'[j % 4]} * {hb}[{j + 1}].rgb;")
+    return lines + [f"    return {hb}[0].rgb + y * {_glsl_float(1.0 / np.sqrt(m))};", "}"]
 
 
 def _glsl_float(x: float) -> str:

@@ -12,10 +12,17 @@ difference scales with the magnitudes inside the MLP and, through the exponentia
 the inverse preprocessing, with the output's own magnitude (a fixed bound of 1e-5
 relative to max(1, |rgb|) tripped at 1.5e-5 on the shipped k = 32 weights with the
 AVX2 native decoder).
+
+The basis decoder (``decoder_kind = "basis"``, `unibtf.model.basis_decoder`) exports too:
+the graph runs its basis MLP on every row's directions (no de-duplication: the
+``torch.unique`` of `BasisDecoder.basis` has no plain ONNX form), the coefficient MLP
+(or c = z) and the weighted sum ``h_0 + (1 / sqrt M) sum_j c_j h_j``; the rounding model
+follows that form (`float32_rounding_sd`), so the same `ONNX_TOLERANCE` applies.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -26,7 +33,7 @@ from torch import nn
 
 from ..atomic import atomic_output
 from ..errors import UnibtfError
-from ..model.decoder import require_stereographic
+from ..model.decoder import direction_features, require_stereographic
 
 __all__ = ["export_onnx", "check_onnx", "float32_rounding_sd", "DecodeGraph",
            "ONNX_TOLERANCE"]
@@ -46,7 +53,7 @@ class DecodeGraph(nn.Module):
 
     def __init__(self, codec):
         super().__init__()
-        require_stereographic(codec.decoder, "the ONNX export")
+        require_stereographic(codec.decoder, "the ONNX export", basis=True)
         self.decoder = codec.decoder
         self.eps = float(codec.preprocessing.eps)
         self.mu = float(codec.preprocessing.mu)
@@ -56,8 +63,23 @@ class DecodeGraph(nn.Module):
         """Latents [N, k], light / view [N, 3] -> (linear RGB, preprocessed), each [N, 3]."""
         light_s = light[:, :2] / (1 + light[:, 2:3])
         view_s = view[:, :2] / (1 + view[:, 2:3])
-        y = self.decoder(latents, light_s, view_s)
+        if getattr(self.decoder, "kind", "mlp") == "basis":
+            y = self._basis_forward(latents, light_s, view_s)
+        else:
+            y = self.decoder(latents, light_s, view_s)
         return torch.exp(y * self.sigma + self.mu) - self.eps, y
+
+    def _basis_forward(self, latents, light_s, view_s):
+        """`BasisDecoder.forward` without its de-duplication of direction pairs: the
+        basis MLP on every row, then h_0 + (1 / sqrt M) sum_j c_j h_j."""
+        dec = self.decoder
+        m = dec.basis_size
+        feats = direction_features(light_s, view_s, dec.direction_encoding,
+                                   dec.direction_frequencies)
+        h = dec.net(feats).view(-1, m + 1, 3)
+        c = dec.coefficients_of(latents)  # [N, M]
+        weighted = torch.bmm(c.unsqueeze(1), h[:, 1:] * (1.0 / math.sqrt(m))).squeeze(1)
+        return h[:, 0] + weighted
 
 
 def _random_inputs(k: int, n: int, seed: int = 0):
@@ -81,13 +103,51 @@ def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.nda
     terms, n x unit-roundoff**2 x (sum of its squared terms + bias**2); a ReLU passes
     the variance of the units it lets through. The rgb output adds the slope of the
     inverse preprocessing, (rgb + eps) sigma, and a few roundings of the exponential.
+
+    The basis decoder: the basis MLP (from the 4 direction inputs) and the coefficient
+    MLP (from the latent; c = z, one rounding, without one) as above, then the scaling
+    by 1 / sqrt(M) (one rounding) and the weighted sum y = h_0 + sum_j c_j g_j, a dot
+    product of M + 1 terms: var(h_0) + sum_j (c_j^2 var(g_j) + g_j^2 var(c_j)) plus
+    (M + 1) unit-roundoff^2 x its squared terms.
     """
     lat = np.asarray(latents, np.float64)
     light, view = np.asarray(light, np.float64), np.asarray(view, np.float64)
-    h = np.concatenate([lat, light[:, :2] / (1 + light[:, 2:3]),
-                        view[:, :2] / (1 + view[:, 2:3])], axis=1)  # [N, k + 4]
-    var = (_U * h) ** 2
-    layers = codec.decoder.linear_layers()
+    dirs = np.concatenate([light[:, :2] / (1 + light[:, 2:3]),
+                           view[:, :2] / (1 + view[:, 2:3])], axis=1)  # [N, 4]
+    dec = codec.decoder
+    layers = dec.linear_layers()
+    if getattr(dec, "kind", "mlp") == "basis":
+        n_net = sum(isinstance(m, nn.Linear) for m in dec.net)
+        hb, var_hb = _layers_rounding(layers[:n_net], dirs, (_U * dirs) ** 2)
+        if n_net < len(layers):
+            c, var_c = _layers_rounding(layers[n_net:], lat, (_U * lat) ** 2)
+        else:
+            c, var_c = lat, (_U * lat) ** 2
+        m = dec.basis_size
+        hb, var_hb = hb.reshape(-1, m + 1, 3), var_hb.reshape(-1, m + 1, 3)
+        s = 1.0 / math.sqrt(m)
+        g = hb[:, 1:] * s
+        var_g = var_hb[:, 1:] * s * s + (_U * g) ** 2
+        terms = c[:, :, None] * g  # [N, M, 3]
+        h = hb[:, 0] + terms.sum(axis=1)
+        var = (var_hb[:, 0] + (c[:, :, None] ** 2 * var_g).sum(axis=1)
+               + (g ** 2 * var_c[:, :, None]).sum(axis=1)
+               + _U ** 2 * (m + 1) * (hb[:, 0] ** 2 + (terms ** 2).sum(axis=1)))
+    else:
+        x = np.concatenate([lat, dirs], axis=1)  # [N, k + 4]
+        h, var = _layers_rounding(layers, x, (_U * x) ** 2)
+    pre = codec.preprocessing
+    sd_y = np.sqrt(var)  # [N, 3]
+    with np.errstate(over="ignore"):
+        shifted = np.exp(h * pre.sigma + pre.mu)  # rgb + eps, [N, 3]
+    sd_rgb = np.sqrt((shifted * pre.sigma * sd_y) ** 2 + 4 * (_U * shifted) ** 2
+                     + (_U * pre.eps) ** 2)
+    return sd_y, sd_rgb
+
+
+def _layers_rounding(layers, h: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear layers (ReLU after all but the last) on float64 inputs ``h`` with rounding
+    variance ``var`` -> (outputs, their rounding variance): `float32_rounding_sd`'s model."""
     for i, layer in enumerate(layers):
         w = layer.weight.detach().double().cpu().numpy()  # [out, in]
         b = layer.bias.detach().double().cpu().numpy()
@@ -97,13 +157,7 @@ def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.nda
             var *= z > 0
             z = np.maximum(z, 0)
         h = z
-    pre = codec.preprocessing
-    sd_y = np.sqrt(var)  # [N, 3]
-    with np.errstate(over="ignore"):
-        shifted = np.exp(h * pre.sigma + pre.mu)  # rgb + eps, [N, 3]
-    sd_rgb = np.sqrt((shifted * pre.sigma * sd_y) ** 2 + 4 * (_U * shifted) ** 2
-                     + (_U * pre.eps) ** 2)
-    return sd_y, sd_rgb
+    return h, var
 
 
 def _in_rounding_units(got: np.ndarray, want: np.ndarray, sd: np.ndarray) -> float:

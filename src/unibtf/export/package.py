@@ -12,6 +12,9 @@ its names are re-exported here). Layout
                               `unibtf.export.latent_formats`; package.json's latent_format
                               records it with per-layer ranges, byte counts and checksums)
     decoder.bin               decoder weights, float32, per layer W[out][in] row-major, then b[out]
+                              (a basis decoder's: the basis MLP's layers, then the
+                              coefficient MLP's; package.json's decoder_kind, basis_size
+                              and each layer's part say so)
     decoder_texture_f32.bin   the same weights packed for the GLSL (RGBA32F, see export/glsl.py)
     decoder.glsl              GLSL ES 3.0 lookup + decoder functions (export/glsl.py)
     decoder.onnx              latents, light, view -> linear RGB (export/onnx.py)
@@ -53,7 +56,13 @@ from ..package_io import (
     unpack_latent_layers,
 )
 from ..sampling import directions_from_degrees
-from .glsl import WEIGHT_TEXTURE_WIDTH, decoder_layer_arrays, decoder_weight_texture, generate_glsl
+from .glsl import (
+    WEIGHT_TEXTURE_WIDTH,
+    decoder_layer_arrays,
+    decoder_layout,
+    decoder_weight_texture,
+    generate_glsl,
+)
 from .latent_formats import DEFAULT_LATENT_FORMAT, decode_latents, encode_latents
 from .latent_formats import latent_format as get_latent_format
 
@@ -167,6 +176,7 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
     out_dir = Path(out_dir)
     name = name or (getattr(reference_btf, "name", "") or out_dir.name)
     layers = decoder_layer_arrays(codec)
+    basis = decoder_layout(codec)
     pre = codec.preprocessing
 
     with atomic_output_dir(out_dir) as tmp:
@@ -176,14 +186,17 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
 
         layer_records, blob, offset = [], [], 0
         for n, (wt, b) in enumerate(layers):
+            last = n == len(layers) - 1 or (basis is not None and n == basis[1] - 1)
             layer_records.append({"in": int(wt.shape[1]), "out": int(wt.shape[0]),
-                                  "activation": "relu" if n < len(layers) - 1 else "none",
+                                  "activation": "none" if last else "relu",
                                   "weight_offset": offset, "bias_offset": offset + wt.size})
+            if basis is not None:
+                layer_records[-1]["part"] = "basis" if n < basis[1] else "coefficients"
             blob += [wt.astype("<f4").ravel(), b.astype("<f4")]
             offset += wt.size + b.size
         (tmp / "decoder.bin").write_bytes(np.concatenate(blob).tobytes())
 
-        tex, tex_layers = decoder_weight_texture(layers, k, WEIGHT_TEXTURE_WIDTH)
+        tex, tex_layers = decoder_weight_texture(layers, k, WEIGHT_TEXTURE_WIDTH, basis)
         (tmp / "decoder_texture_f32.bin").write_bytes(tex.astype("<f4").tobytes())
         (tmp / "decoder.glsl").write_text(generate_glsl(codec, WEIGHT_TEXTURE_WIDTH))
         if onnx:
@@ -237,6 +250,7 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             "stereographic": "s(d) = (d.x, d.y) / (1 + d.z), d a unit vector in the material "
                              "frame (z = normal, x = texture u)",
             "decoder_input": "concat(latent[0:k], s(light), s(view))",
+            **({} if basis is None else _basis_manifest(basis)),
             "layers": layer_records,
             "decoder_texture": {"file": "decoder_texture_f32.bin", "width": int(tex.shape[1]),
                                 "height": int(tex.shape[0]), "format": "RGBA32F",
@@ -257,6 +271,22 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
         }
         (tmp / "package.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return out_dir
+
+
+def _basis_manifest(basis: tuple[int, int]) -> dict:
+    """The manifest keys of a basis decoder (`unibtf.model.basis_decoder`); a package of
+    the concatenating MLP has none of them."""
+    m, _ = basis
+    return {
+        "decoder_kind": "basis",
+        "basis_size": m,
+        "decoder_input": "basis MLP (the layers of part 'basis'): s(light), s(view); "
+                         "coefficient MLP (part 'coefficients', absent when c = latent): "
+                         "latent[0:k]",
+        "decoder_output": f"h = basis MLP output viewed as [M + 1][3] (M = {m}), c = "
+                          "coefficients (the latent itself without a coefficient MLP); "
+                          "preprocessed RGB y = h[0] + (1 / sqrt(M)) sum_j c[j] h[j + 1]",
+    }
 
 
 # ----------------------------------------------------------------------------- inputs

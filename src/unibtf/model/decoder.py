@@ -118,12 +118,14 @@ def direction_features(light_s: torch.Tensor, view_s: torch.Tensor, encoding: st
     return torch.cat(feats, dim=-1)
 
 
-def require_stereographic(decoder: "Decoder", consumer: str) -> None:
+def require_stereographic(decoder: "Decoder", consumer: str, basis: bool = False) -> None:
     """Refuse a decoder whose directions enter otherwise than as s(light), s(view), naming
     the encoding, and a decoder of another kind than the concatenating MLP
-    (`unibtf.model.basis_decoder`): ``consumer`` (the native kernels, an exporter, a
-    plugin) would feed it the wrong inputs."""
-    if getattr(decoder, "kind", "mlp") != "mlp":
+    (`unibtf.model.basis_decoder`) unless ``basis`` (the consumer runs the basis kind too:
+    the ONNX, GLSL / package and Mitsuba exports): ``consumer`` (the native kernels, an
+    exporter, a plugin) would feed it the wrong inputs."""
+    kind = getattr(decoder, "kind", "mlp")
+    if kind != "mlp" and not (basis and kind == "basis"):
         raise UnibtfError(
             f"{consumer} takes only the concatenating 'mlp' decoder; this model's decoder "
             f"is the {decoder.kind!r} kind (CodecConfig.decoder_kind): decode it with "

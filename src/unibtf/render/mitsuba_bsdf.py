@@ -8,6 +8,11 @@ This is the one place where Mitsuba's ``wi``/``wo`` become the BTF's view/light:
 radiance mode (camera paths, Mitsuba's ``path`` integrator) ``si.wi`` is the view and
 ``wo`` the light. BTFs are not reciprocal; in importance mode (light paths) the two
 are swapped for ``eval`` and the sampling falls back to cosine sampling.
+
+Both decoder kinds run: the concatenating MLP (one ``drjit.nn`` network on the latent,
+s(light), s(view)) and the basis decoder (`unibtf.model.basis_decoder`: a network on
+s(light), s(view) giving the M + 1 RGB basis functions, the coefficient network on the
+latent or c = z, and ``h_0 + (1 / sqrt M) sum_j c_j h_j``).
 """
 
 from __future__ import annotations
@@ -28,15 +33,22 @@ def decoder_properties(codec) -> dict:
     """Plugin properties that carry a codec's decoder: weights as tensors + preprocessing."""
     from ..model.decoder import require_stereographic
 
-    require_stereographic(codec.decoder, "the Mitsuba plugin")
+    dec = codec.decoder
+    require_stereographic(dec, "the Mitsuba plugin", basis=True)
     layers = [(l.weight.detach().cpu().numpy(), l.bias.detach().cpu().numpy())
-              for l in codec.decoder.linear_layers()]
-    return _layer_properties(layers, codec.preprocessing)
+              for l in dec.linear_layers()]
+    basis = None
+    if getattr(dec, "kind", "mlp") == "basis":
+        basis = (int(dec.basis_size), sum(1 for m in dec.net if hasattr(m, "weight")))
+    return _layer_properties(layers, codec.preprocessing, basis)
 
 
-def _layer_properties(layers, pre) -> dict:
-    """[(weight [out, in], bias [out]), ...] + LogStandardize -> plugin properties."""
+def _layer_properties(layers, pre, basis: tuple[int, int] | None = None) -> dict:
+    """[(weight [out, in], bias [out]), ...] + LogStandardize -> plugin properties; a
+    basis decoder's ``basis`` = (M, how many of the layers are the basis MLP's, first)."""
     props = {"decoder_layers": len(layers)}
+    if basis is not None:
+        props.update(decoder_basis_size=int(basis[0]), decoder_basis_layers=int(basis[1]))
     for i, (w, b) in enumerate(layers):
         # one (in + 1, out) tensor per layer, [weight^T; bias]: a tensor whose first
         # dimension is 3 makes Mitsuba's parser try (and loudly fail) to read a colour
@@ -85,7 +97,9 @@ class NeuralBtfBSDF(mi.BSDF):
       overrides the package's).
     - the decoder: either ``model`` (path of a codec ``.safetensors``/``.json``) or the
       tensors of `decoder_properties` (``decoder_layers``, ``decoder_layer_{i}``
-      = [weight^T; bias] (in + 1, out), ``pre_eps``, ``pre_mu``, ``pre_sigma``).
+      = [weight^T; bias] (in + 1, out), ``pre_eps``, ``pre_mu``, ``pre_sigma``; a basis
+      decoder adds ``decoder_basis_size`` M and ``decoder_basis_layers``, the number of
+      its first layers that form the basis MLP, the rest the coefficient MLP).
     - ``tiling_u``, ``tiling_v`` (float, 1): uv multipliers before the lookup.
     - ``flip_v`` (bool, true): the shape's Mitsuba uv has v pointing down the image, as
       Mitsuba's OBJ/PLY loaders store it (they write 1 - v of the file); set false for
@@ -148,7 +162,10 @@ class NeuralBtfBSDF(mi.BSDF):
             from ..package_io import load_material_package
 
             package = load_material_package(props.get("material"))
-            for k, v in _layer_properties(package.layers, package.preprocessing).items():
+            basis = None if package.decoder_kind != "basis" else (package.basis_size,
+                                                                  package.basis_layers)
+            for k, v in _layer_properties(package.layers, package.preprocessing,
+                                          basis).items():
                 props[k] = v
             if "latents" not in props:
                 props["latents"] = mi.TensorXf(package.latents)
@@ -168,21 +185,30 @@ class NeuralBtfBSDF(mi.BSDF):
         self.eps = float(props.get("pre_eps"))
         self.mu = float(props.get("pre_mu"))
         self.sigma = float(props.get("pre_sigma"))
-        mods = []
-        for i, w in enumerate(weights):
-            mods.append(nn.Linear(w.shape[1], w.shape[0]))
-            if i < n - 1:
-                mods.append(nn.ReLU())
-        net = nn.Sequential(*mods).alloc(mi.TensorXf, weights[0].shape[1])
-        for i, (w, b) in enumerate(zip(weights, biases)):
-            net[f"layers.{2 * i}.weights"] = mi.TensorXf(w)
-            net[f"layers.{2 * i}.bias"] = mi.TensorXf(b)
-        self.net = nn.pack(net, layout="inference")
-        self.latent_size = int(weights[0].shape[1]) - 4
-        if int(weights[-1].shape[0]) != 3:
-            raise ValueError(
-                f"unibtf BSDF: the decoder must output 3 channels, got {weights[-1].shape[0]}"
-            )
+        n_net = int(props.get("decoder_basis_layers", 0))
+        self.basis_size = int(props.get("decoder_basis_size", 0)) if n_net else 0
+        self.coefficients = None
+        if not n_net:
+            self.net = _drjit_mlp(weights, biases)
+            self.latent_size = int(weights[0].shape[1]) - 4
+            if int(weights[-1].shape[0]) != 3:
+                raise ValueError(f"unibtf BSDF: the decoder must output 3 channels, got "
+                                 f"{weights[-1].shape[0]}")
+            return
+        m = self.basis_size
+        if not 0 < n_net <= n or int(weights[0].shape[1]) != 4 \
+                or int(weights[n_net - 1].shape[0]) != 3 * (m + 1):
+            raise ValueError(f"unibtf BSDF: the basis MLP (decoder_basis_layers {n_net} of "
+                             f"{n}) must take 4 inputs to 3 (M + 1) outputs, M = {m}")
+        self.net = _drjit_mlp(weights[:n_net], biases[:n_net])
+        if n_net < n:
+            if int(weights[-1].shape[0]) != m:
+                raise ValueError(f"unibtf BSDF: the coefficient MLP must output M = {m}, got "
+                                 f"{weights[-1].shape[0]}")
+            self.coefficients = _drjit_mlp(weights[n_net:], biases[n_net:])
+            self.latent_size = int(weights[n_net].shape[1])
+        else:
+            self.latent_size = m  # c = z
 
     def _rebuild_table(self):
         if self.table_weight <= 0:
@@ -214,8 +240,16 @@ class NeuralBtfBSDF(mi.BSDF):
         """Latent channels (k Floats) + local view/light -> linear RGB (clamped at 0)."""
         ls = mi.Vector2f(light.x, light.y) / (1.0 + light.z)
         vs = mi.Vector2f(view.x, view.y) / (1.0 + view.z)
-        out = list(self.net(nn.CoopVec(*z, ls.x, ls.y, vs.x, vs.y)))
-        rgb = mi.Color3f(out[0], out[1], out[2])
+        if self.basis_size:
+            h = list(self.net(nn.CoopVec(ls.x, ls.y, vs.x, vs.y)))  # [3 (M + 1)]
+            c = list(z) if self.coefficients is None else \
+                list(self.coefficients(nn.CoopVec(*z)))
+            y = [h[ch] + (1.0 / float(np.sqrt(self.basis_size))) * sum(
+                c[j] * h[3 * (j + 1) + ch] for j in range(self.basis_size)) for ch in range(3)]
+            rgb = mi.Color3f(y[0], y[1], y[2])
+        else:
+            out = list(self.net(nn.CoopVec(*z, ls.x, ls.y, vs.x, vs.y)))
+            rgb = mi.Color3f(out[0], out[1], out[2])
         rgb = dr.exp(rgb * self.sigma + self.mu) - self.eps
         return dr.maximum(rgb, 0.0)
 
@@ -287,6 +321,21 @@ class NeuralBtfBSDF(mi.BSDF):
         h, w, k = self.latents.shape
         return (f"NeuralBtfBSDF[latents={h}x{w}x{k}, tiling=({self.tiling_u}, {self.tiling_v}), "
                 f"includes_cosine={self.includes_cosine}, table_weight={self.table_weight}]")
+
+
+def _drjit_mlp(weights: list[np.ndarray], biases: list[np.ndarray]):
+    """A packed ``drjit.nn`` network of Linear layers ([out, in] weights, [out] biases)
+    with a ReLU after all but the last."""
+    mods = []
+    for i, w in enumerate(weights):
+        mods.append(nn.Linear(w.shape[1], w.shape[0]))
+        if i < len(weights) - 1:
+            mods.append(nn.ReLU())
+    net = nn.Sequential(*mods).alloc(mi.TensorXf, weights[0].shape[1])
+    for i, (w, b) in enumerate(zip(weights, biases)):
+        net[f"layers.{2 * i}.weights"] = mi.TensorXf(w)
+        net[f"layers.{2 * i}.bias"] = mi.TensorXf(b)
+    return nn.pack(net, layout="inference")
 
 
 mi.register_bsdf("unibtf", lambda props: NeuralBtfBSDF(props))

@@ -1,0 +1,86 @@
+"""The Mitsuba plugin runs the basis decoder (``decoder_kind = "basis"``, issue 18): its
+eval equals `UniversalCodec.decode` for c = z (basis_size 0) and a coefficient MLP, from
+the codec and from a material package."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import unibtf
+from unibtf.export.package import export_material
+from unibtf.model import model_preset
+from unibtf.model.codec import CodecConfig
+from unibtf.render import lookup_bilinear
+from unibtf.render import mitsuba as um
+
+OK, WHY = um.available()
+pytestmark = pytest.mark.skipif(not OK, reason=f"Mitsuba cannot render here: {WHY}")
+
+
+def basis_codec(basis_size: int, k: int = 8) -> unibtf.UniversalCodec:
+    """A small random basis codec with outputs of order 1 (biases and a preprocessing
+    that make the signal vary)."""
+    base = model_preset("cpu", k)
+    cfg = CodecConfig(**{**base.to_dict(), "decoder_hidden": 24, "decoder_layers": 2,
+                         "angular_width": 16, "angular_hidden": 16, "encoder_hidden": 16,
+                         "decoder_kind": "basis", "basis_size": basis_size})
+    torch.manual_seed(11 + basis_size)
+    codec = unibtf.UniversalCodec(cfg).eval()
+    codec.preprocessing = unibtf.LogStandardize(eps=1e-3, mu=-1.5, sigma=1.2)
+    with torch.no_grad():
+        for layer in codec.decoder.linear_layers():
+            layer.bias.normal_(0, 0.3)
+    return codec
+
+
+def _inputs(n: int, k: int, seed: int):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(2, n, 3))
+    d[..., 2] = np.abs(d[..., 2]) + 0.05
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    lat = rng.normal(0, 1, (5, 7, k)).astype(np.float32)
+    return lat, rng.uniform(0, 1, (n, 2)), d[0], d[1]
+
+
+def _eval(mi, bsdf, uv, view, light):
+    import drjit as dr
+
+    si = dr.zeros(mi.SurfaceInteraction3f, len(view))
+    si.uv = mi.Point2f(*[mi.Float(uv[:, c].astype(np.float32)) for c in range(2)])
+    si.wi = mi.Vector3f(*[mi.Float(view[:, c].astype(np.float32)) for c in range(3)])
+    si.sh_frame = mi.Frame3f(mi.Normal3f(0, 0, 1))
+    wo = mi.Vector3f(*[mi.Float(light[:, c].astype(np.float32)) for c in range(3)])
+    out = bsdf.eval(mi.BSDFContext(), si, wo)
+    return np.stack([np.array(c, dtype=np.float64) for c in out], axis=-1)
+
+
+@pytest.mark.parametrize("basis_size", [0, 5])
+def test_basis_eval_equals_codec_decode(basis_size):
+    mi = um._mitsuba()
+    codec = basis_codec(basis_size)
+    lat, uv, view, light = _inputs(1500, 8, seed=basis_size)
+    bsdf = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
+    got = _eval(mi, bsdf, np.stack([uv[:, 0], 1 - uv[:, 1]], 1), view, light)
+    z = lookup_bilinear(lat, uv[:, 0], uv[:, 1])
+    want = codec.decode(z, light.astype(np.float32), view.astype(np.float32))
+    assert want.std() > 0.05  # a varied signal
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    other = basis_codec(basis_size + 1 if basis_size else 8)  # another decoder differs
+    with torch.no_grad():
+        other.decoder.net[-1].bias.add_(0.1)
+    assert np.abs(other.decode(z, light.astype(np.float32), view.astype(np.float32))
+                  - got).max() > 1e-3
+
+
+def test_plugin_loads_a_basis_package(tmp_path):
+    mi = um._mitsuba()
+    codec = basis_codec(5)
+    lat, uv, view, light = _inputs(500, 8, seed=3)
+    out = export_material(codec, lat, tmp_path / "pkg", onnx=False)
+    from_pkg = mi.load_dict({"type": "unibtf", "material": str(out)})
+    direct = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
+    got, want = _eval(mi, from_pkg, uv, view, light), _eval(mi, direct, uv, view, light)
+    assert np.abs(want).max() > 0
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
