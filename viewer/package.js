@@ -157,14 +157,27 @@ async function loadLatents(source, manifest) {
   return { format: record.name, data, layerBytes, lo, scale };
 }
 
-/** The weight texture with the affine ranges of quantised latents folded into the first
- *  layer: the shader sees UNORM values v = q / steps, and W z + b with z = lo + v * scale
+/** The weight texture with the affine ranges of quantised latents folded into the layer that
+ *  takes the latent (the first; a basis decoder's: its coefficient MLP's first, or basisFold):
+ *  the shader sees UNORM values v = q / steps, and W z + b with z = lo + v * scale
  *  * steps equals (W diag(scale * steps)) v + (b + W lo). Layout of unibtf/export/glsl.py:
  *  block (o, i) = 4 texels, texel r holding W[4o + r][4i .. 4i + 3]; bias after the blocks. */
 export function foldLatentRanges(weights, manifest, latents) {
   if (!latents.lo) return weights;
   const steps = LATENT_FORMATS[latents.format].steps;
-  const info = manifest.decoder_texture.layers[0];
+  const texLayers = manifest.decoder_texture.layers;
+  if (manifest.decoder_kind === "basis") {
+    // the latent enters the coefficient MLP's first layer (folded as below) or, with
+    // c = z, the weighted sum: fold into the basis MLP's last layer (basisFold)
+    const first = texLayers.findIndex((l) => l.part === "coefficients");
+    if (first < 0) return basisFold(weights, manifest, latents, steps);
+    return firstLayerFold(weights, texLayers[first], manifest, latents, steps);
+  }
+  return firstLayerFold(weights, texLayers[0], manifest, latents, steps);
+}
+
+/** W z + b of the layer that takes the latent, with z = lo + v * scale * steps. */
+function firstLayerFold(weights, info, manifest, latents, steps) {
   const out = new Float32Array(weights);
   const blocksIn = info.in_padded / 4;
   const nLatent = 4 * manifest.latent_layers;
@@ -177,6 +190,37 @@ export function foldLatentRanges(weights, manifest, latents) {
       out[t] = weights[t] * (latents.scale[c] * steps);
     }
     out[4 * (info.bias_texel + o) + r] = weights[4 * (info.bias_texel + o) + r] + shift;
+  }
+  return out;
+}
+
+/** The basis decoder with c = z (unibtf/export/glsl.py): y = h_0 + (1 / sqrt M) sum_j z_j h_j
+ *  and z_j = lo_j + v_j * scale_j * steps give h_0' = h_0 + (1 / sqrt M) sum_j lo_j h_j and
+ *  h_j' = scale_j * steps * h_j; every h is linear in the basis MLP's last layer (basis
+ *  function j in its rows 4j .. 4j + 2), so the fold scales and adds those rows. */
+function basisFold(weights, manifest, latents, steps) {
+  const M = manifest.basis_size;
+  const info = manifest.decoder_texture.layers.filter((l) => l.part === "basis").pop();
+  if (!(M > 0 && M <= manifest.latent_size && info.out_padded === 4 * (M + 1))) {
+    throw new PackageError(`package.json: basis_size ${M} does not fit decoder_texture's basis layers`);
+  }
+  const out = new Float32Array(weights);
+  const blocksIn = info.in_padded / 4;
+  const inv = 1 / Math.sqrt(M);
+  const texel = (row, col) => 4 * (info.weight_texel + ((row >> 2) * blocksIn + (col >> 2)) * 4
+    + (row & 3)) + (col & 3);
+  const biasAt = (row) => 4 * (info.bias_texel + (row >> 2)) + (row & 3);
+  for (let c = 0; c < 3; c++) {
+    for (let col = 0; col <= info.in_padded; col++) { // col === in_padded: the bias
+      const at = (row) => (col < info.in_padded ? texel(row, col) : biasAt(row));
+      let shift = 0;
+      for (let j = 0; j < M; j++) {
+        const t = at(4 * (j + 1) + c);
+        shift += weights[t] * latents.lo[j];
+        out[t] = weights[t] * (latents.scale[j] * steps);
+      }
+      out[at(c)] = weights[at(c)] + inv * shift;
+    }
   }
   return out;
 }

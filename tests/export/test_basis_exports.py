@@ -66,7 +66,7 @@ def test_onnx_runs_the_basis_decoder(tmp_path, basis_size):
     codec = basis_codec(basis_size)
     path = export_onnx(codec, tmp_path / "decoder.onnx")  # its own check passed
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    for n in (1, 1500):  # 1500 rows: torch de-duplicates from 1024 rows, the graph does not
+    for n in (1, 1500):  # 1500 rows, half of them repeated pairs
         lat, light, view = _inputs(n, K, seed=n)
         if n > 1:
             light[n // 2:], view[n // 2:] = light[:n // 2], view[:n // 2]  # repeated pairs
