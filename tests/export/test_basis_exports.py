@@ -1,8 +1,9 @@
 """The exporters run the basis decoder (``decoder_kind = "basis"``, issue 18), each
 against `UniversalCodec.decode`, for c = z (basis_size 0) and a coefficient MLP: ONNX
 (onnxruntime), the GLSL weight texture (a numpy walk of its layout, as the shader reads
-it), the material package (manifest keys, decoder.bin read back, `build_codec`), and the
-refusal of malformed basis packages; the concatenating decoder's package keeps its keys."""
+it), the material package (manifest keys, decoder.bin read back, `build_codec`,
+``unibtf decode PKG``), and the refusal of malformed basis packages; the concatenating
+decoder's package keeps its keys."""
 
 from __future__ import annotations
 
@@ -198,3 +199,20 @@ def test_malformed_basis_package_is_an_error_naming_it(tmp_path, damage, message
     with pytest.raises(UnibtfError, match=message) as e:
         load_material_package(out)
     assert str(mpath) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_cli_decodes_a_basis_package(tmp_path):
+    """`unibtf decode PKG` decodes with the package's own (basis) decoder."""
+    from unibtf.cli import main
+    from unibtf.sampling import directions_from_degrees
+
+    codec = basis_codec(0)
+    maps = np.random.default_rng(6).normal(0, 1, (4, 5, K)).astype(np.float32)
+    out = export_material(codec, maps, tmp_path / "pkg", onnx=False)
+    assert main(["decode", str(out), "--light", "45", "0", "--view", "30", "90",
+                 "-o", str(tmp_path / "img.npy")]) == 0
+    got = np.load(tmp_path / "img.npy")
+    light = np.broadcast_to(directions_from_degrees(45.0, 0.0), (20, 3)).astype(np.float32)
+    view = np.broadcast_to(directions_from_degrees(30.0, 90.0), (20, 3)).astype(np.float32)
+    want = codec.decode(load_material_package(out).latents.reshape(20, K), light, view)
+    np.testing.assert_allclose(got.reshape(20, 3), want, rtol=1e-5, atol=1e-6)
