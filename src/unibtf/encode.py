@@ -110,6 +110,11 @@ def log_factors_of(btf) -> LogFactors | None:
     return fn() if callable(fn) else None
 
 
+def _pools(codec) -> bool:
+    """Whether the codec's encoder is the pooling one (the compressed-domain path's)."""
+    return getattr(codec.config, "encoder_kind", "pooling") == "pooling"
+
+
 def _is_factorised(btf) -> bool:
     return bool(getattr(btf, "factorised", False)) or log_factors_of(btf) is not None
 
@@ -123,6 +128,10 @@ def encode_log_factors(codec, factors: LogFactors, chunk_texels: int = 16384,
     the model's input space: use the subset path). Cost per texel: O(nc x m).
     """
     pre = codec.preprocessing
+    if not _pools(codec):
+        raise UnibtfError(f"{factors.name or 'factors'}: the compressed-domain encoding runs "
+                          "the pooling encoder; this model's is the projection encoder: "
+                          "encode from the pairs (mode full or subset)")
     if not np.isclose(factors.eps, pre.eps, rtol=1e-6, atol=0.0):
         raise UnibtfError(
             f"{factors.name or 'factors'}: stored as log(x + {factors.eps:g}) but the model "
@@ -184,7 +193,8 @@ def encode_material(codec, btf: Btf, mode: str = "auto", subset_fraction: float 
         raise UnibtfError(f"unknown encode mode {mode!r}; choose auto, full, subset or compressed")
     n = len(btf.sampling)
     factors = log_factors_of(btf)
-    fits = factors is not None and np.isclose(factors.eps, codec.preprocessing.eps, rtol=1e-6)
+    fits = factors is not None and np.isclose(factors.eps, codec.preprocessing.eps,
+                                              rtol=1e-6) and _pools(codec)
     t0 = time.perf_counter()
     if mode == "compressed" or (mode == "auto" and fits):
         if factors is None:

@@ -29,6 +29,7 @@ from .angular import AngularMLP
 from .basis_decoder import BasisDecoder
 from .decoder import Decoder
 from .encoder import EncoderHead, pool_features
+from .projection_encoder import project_latents
 
 __all__ = ["CodecConfig", "UniversalCodec", "load_default_codec", "load_default_codecs",
            "load_codec", "read_codec_record", "model_paths",
@@ -73,6 +74,12 @@ class CodecConfig:
     """M, the basis decoder's basis functions: 0 takes M = k (RGB linear in the latent);
     another M adds a coefficient MLP z -> M (one ReLU layer of ``decoder_hidden``).
     Unused by the ``mlp`` kind."""
+    encoder_kind: str = "pooling"
+    """How measurements become a latent (`ENCODER_KINDS`): ``"pooling"`` (the angular MLP,
+    order-invariant pooling and the encoder head: the shipped models) or ``"projection"``
+    (the ridge least-squares fit of the latent to the measurements through the basis
+    decoder's own basis at the measured pairs: needs ``decoder_kind="basis"`` with M = k;
+    no encoder weights; see `unibtf.model.projection_encoder`)."""
 
     def __post_init__(self):
         from .decoder import DIRECTION_ENCODINGS
@@ -83,8 +90,15 @@ class CodecConfig:
         if self.decoder_kind not in DECODER_KINDS:
             raise UnibtfError(f"codec config decoder_kind must be one of "
                               f"{sorted(DECODER_KINDS)}, got {self.decoder_kind!r:.40}")
+        if self.encoder_kind not in ENCODER_KINDS:
+            raise UnibtfError(f"codec config encoder_kind must be one of "
+                              f"{sorted(ENCODER_KINDS)}, got {self.encoder_kind!r:.40}")
+        if self.encoder_kind == "projection" and (self.decoder_kind != "basis"
+                                                  or self.basis_size not in (0, self.latent_size)):
+            raise UnibtfError("codec config encoder_kind 'projection' needs decoder_kind "
+                              "'basis' with basis_size 0 (RGB linear in the latent)")
         for f in dataclasses.fields(self):
-            if f.name in ("direction_encoding", "decoder_kind"):
+            if f.name in ("direction_encoding", "decoder_kind", "encoder_kind"):
                 continue
             v = getattr(self, f.name)
             lo, hi = _CONFIG_RANGES[f.name]
@@ -127,6 +141,8 @@ class CodecConfig:
             del d["decoder_kind"]
         if d["basis_size"] == 0:
             del d["basis_size"]
+        if d["encoder_kind"] == "pooling":
+            del d["encoder_kind"]
         return d
 
     @classmethod
@@ -150,6 +166,12 @@ DECODER_KINDS = {
     "basis": "direction features -> ReLU MLP -> k + 1 RGB basis values; RGB linear in z",
 }
 """How the latent enters the decoder (``CodecConfig.decoder_kind``): name -> what it is."""
+
+ENCODER_KINDS = {
+    "pooling": "angular MLP -> order-invariant pooling -> encoder head (the shipped models)",
+    "projection": "ridge least squares onto the basis decoder's basis at the measured pairs",
+}
+"""How measurements become a latent (``CodecConfig.encoder_kind``): name -> what it is."""
 
 _CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
                   "angular_hidden": (1, 4096), "angular_layers": (1, 32),
@@ -254,12 +276,20 @@ class UniversalCodec(nn.Module):
 
     # ------------------------------------------------- tensor-level (training)
     def angular_weights(self, inputs: torch.Tensor) -> torch.Tensor:
-        """[n, 4] stereographic (s(light), s(view)) -> [n, 3, m]."""
+        """[n, 4] stereographic (s(light), s(view)) -> what the encoder needs of the n
+        pairs: the angular weights [n, 3, m] (pooling), or the basis decoder's basis at
+        the pairs [n, k + 1, 3] (projection). Callers pass it on to `encode_preprocessed`
+        / `encode_linear` unopened."""
+        if isinstance(self.decoder, BasisDecoder) and self.config.encoder_kind == "projection":
+            return self.decoder.basis(inputs[:, :2], inputs[:, 2:])
         return self.angular(inputs)
 
     def encode_preprocessed(self, y: torch.Tensor, weights: torch.Tensor,
                             mask: torch.Tensor | None = None) -> torch.Tensor:
-        """y [B, n, 3] preprocessed, weights [n, 3, m], mask [B, n] -> latents [B, k]."""
+        """y [B, n, 3] preprocessed, weights (`angular_weights` of the n pairs), mask [B, n]
+        -> latents [B, k]."""
+        if self.config.encoder_kind == "projection":
+            return project_latents(y, weights, mask)
         return self.head(pool_features(y, weights, mask))
 
     def encode_linear(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -271,6 +301,9 @@ class UniversalCodec(nn.Module):
         ``mean(y A) = mean((log(x + eps) - mu) A) / sigma``.
         """
         pre = self.preprocessing
+        if self.config.encoder_kind == "projection":
+            y = values.add_(pre.eps).log_().sub_(pre.mu).div_(pre.sigma)
+            return project_latents(y, weights)
         centred = values.add_(pre.eps).log_().sub_(pre.mu)  # [B, n, 3]
         return self.head(pool_features(centred, weights) / pre.sigma)
 

@@ -15,10 +15,13 @@ module writes that basis into a codec, so that training starts from it:
    component's standard deviation (and by sqrt(k), which the decoder divides out), so a
    texel's latent is its *whitened* PCA coefficient vector: unit variance per channel,
    what the 8-bit and block latent formats quantise best;
-3. the encoder (angular MLP, pooling, head) is distilled to output those whitened
-   coefficients from random subsets of a texel's pairs (the recipe's encoder fractions),
-   supervised squared error: the projection it learns is the least-squares one of the
-   PCA, made order-, count- and direction-independent by the pooling.
+3. the encoder: by default the projection encoder (`unibtf.model.projection_encoder`),
+   the least-squares fit through the decoder's own basis, which needs no training; or
+   (``encoder="pooling"``) the angular MLP, pooling and head distilled to output the
+   whitened coefficients from random subsets of a texel's pairs (the recipe's encoder
+   fractions), supervised squared error. Measured on README Table 1's set, the distilled
+   pooling encoder reached a whitened MSE of 0.20 in 3,000 steps and the codec 579,
+   far from the PCA's 343: the projection is the one to use.
 
 `pca_initialised_codec` does all three and returns the codec with a training record of
 how it was made; `unibtf train --init` (or `Trainer(init=...)`) then fine-tunes it end
@@ -200,16 +203,20 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
 
 
 def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: int = 32,
-                          model: str | CodecConfig = "cpu", texels_per_material: int = 128,
+                          model: str | CodecConfig = "cpu", encoder: str = "projection",
+                          texels_per_material: int = 128,
                           sampling: str | None = None, decoder_steps: int = 3000,
                           encoder_steps: int = 3000, encoder_batch: int = 32,
                           encoder_fractions: tuple[float, float] = (0.2, 1.0),
                           lr: float = 2e-3, seed: int = 0, progress=None) -> UniversalCodec:
     """The basis codec of the module docstring, steps 1-3. ``model``: a preset name or
-    config (made a ``basis`` decoder with M = k); ``progress(stage, step, steps, loss)``
+    config (made a ``basis`` decoder with M = k); ``encoder``: ``"projection"`` (the
+    least-squares encoder of the decoder's basis: exact, no step 3) or ``"pooling"``
+    (the angular MLP + head, distilled in step 3); ``progress(stage, step, steps, loss)``
     is called after every optimisation step when given."""
     config = model_preset(model, latent_size) if isinstance(model, str) else model
-    config = replace(config, latent_size=int(latent_size), decoder_kind="basis", basis_size=0)
+    config = replace(config, latent_size=int(latent_size), decoder_kind="basis", basis_size=0,
+                     encoder_kind=encoder)
     torch.manual_seed(seed)
     codec = UniversalCodec(config, preprocessing)
     t0 = time.process_time()
@@ -217,14 +224,16 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
                             sampling, seed)
     t_pca = time.process_time() - t0
     dec_err = _fit_decoder(codec, pca, decoder_steps, lr, progress)
-    enc_err = _distil_encoder(codec, pca, preprocessing, encoder_steps,
-                              encoder_batch, lr, encoder_fractions, texels_per_material,
-                              seed, progress)
+    enc_err = None if encoder == "projection" else _distil_encoder(
+        codec, pca, preprocessing, encoder_steps, encoder_batch, lr, encoder_fractions,
+        texels_per_material, seed, progress)
     codec.training_record = {
         "init": "universal PCA (unibtf.train.pca_init)",
         "pca_materials": len(pca.paths), "pca_texels": pca.texels,
         "pca_sampling": pca.sampling_name, "pca_cpu_seconds": round(t_pca, 1),
         "decoder_fit_steps": decoder_steps, "decoder_fit_mse": dec_err,
-        "encoder_distil_steps": encoder_steps, "encoder_distil_mse": enc_err,
+        "encoder": encoder,
+        "encoder_distil_steps": 0 if enc_err is None else encoder_steps,
+        "encoder_distil_mse": enc_err,
         "cpu_seconds": round(time.process_time() - t0, 1), "seed": seed}
     return codec.eval()
