@@ -18,9 +18,13 @@ build the products of z and the directions out of ReLUs.
 The directions enter as in the concatenating decoder (`direction_features`); the basis
 MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1). In
 training it runs once per distinct direction pair of the batch, and a whole material is
-decoded with one GEMM per chunk of texels (`pair_weights`). Only the torch paths run it
-(inference and training through autograd); the native kernels, ONNX, GLSL, the viewer
-and the Mitsuba plugin refuse it with one line (`require_stereographic`).
+decoded with one GEMM per chunk of texels (`pair_weights`). The torch paths run it
+(inference, and training through autograd), and so do the exporters: ONNX, GLSL and the
+material package (hence the viewer), and the Mitsuba plugin, each parity-tested against
+`UniversalCodec.decode` (docs/viewer.md, docs/mitsuba.md). The native kernels do not:
+they refuse it with one line (`require_stereographic`), and the torch path decodes
+(about 150k evaluations per second on one AVX2 thread against the native MLP's 370k,
+`benchmarks/accuracy_ablation.py`).
 """
 
 from __future__ import annotations
