@@ -1,17 +1,17 @@
 r"""Build the PCA-initialised basis codec of `unibtf.train.pca_init` on a database (issue 18).
 
-Writes OUT/init.safetensors (+ .json); score it with
+Writes OUT/init_kK.safetensors (+ .json) for each --latent-size K; score one with
 
-    unibtf evaluate --db data/db --model OUT/init.safetensors --latent-sizes 32 \
+    unibtf evaluate --db data/db --model OUT/init_k32.safetensors --latent-sizes 32 \
         --metric table1 --no-custom --threads 1 -o OUT/eval
 
-and fine-tune it with ``unibtf train DB --init OUT/init.safetensors ...``. The
+and fine-tune it with ``unibtf train DB --init OUT/init_k32.safetensors ...``. The
 preprocessing is README Table 1's fixed one (`TABLE1_PREPROCESSING`), the one data/db's
 training statistics give.
 
 Example (about 10 CPU-minutes on 1 thread of a 2-core AVX2 machine):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/basis_init.py --db data/db \
-        --out out/basis_init --latent-size 32
+        --out out/basis_init --latent-size 8 16 32 64 128
 """
 
 from __future__ import annotations
@@ -27,13 +27,14 @@ def main(argv=None) -> int:
     import torch
 
     from unibtf.evaluate.report import TABLE1_PREPROCESSING
-    from unibtf.train.pca_init import pca_initialised_codec
+    from unibtf.train.pca_init import fit_universal_pca, pca_initialised_codec
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--db", type=Path, default=Path("data/db"))
     ap.add_argument("--out", type=Path, default=Path("out/basis_init"))
-    ap.add_argument("--latent-size", type=int, default=32)
+    ap.add_argument("--latent-size", type=int, nargs="+", default=[32],
+                    help="one codec per size, from one PCA fit (OUT/init_kK.safetensors)")
     ap.add_argument("--decoder-steps", type=int, default=3000)
     ap.add_argument("--encoder-steps", type=int, default=3000)
     ap.add_argument("--texels-per-material", type=int, default=128)
@@ -47,14 +48,17 @@ def main(argv=None) -> int:
             last["t"] = time.monotonic()
             print(f"{stage} {step}/{steps} loss {loss:.5f}", file=sys.stderr, flush=True)
 
-    codec = pca_initialised_codec(args.db, TABLE1_PREPROCESSING, args.latent_size,
-                                  texels_per_material=args.texels_per_material,
-                                  decoder_steps=args.decoder_steps,
-                                  encoder_steps=args.encoder_steps, seed=args.seed,
-                                  progress=progress)
+    pca = fit_universal_pca(args.db, TABLE1_PREPROCESSING, max(args.latent_size),
+                            args.texels_per_material, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
-    codec.save(args.out / "init.safetensors")
-    print(codec.training_record)
+    for k in args.latent_size:
+        codec = pca_initialised_codec(args.db, TABLE1_PREPROCESSING, k, pca=pca,
+                                      texels_per_material=args.texels_per_material,
+                                      decoder_steps=args.decoder_steps,
+                                      encoder_steps=args.encoder_steps, seed=args.seed,
+                                      progress=progress)
+        codec.save(args.out / f"init_k{k}.safetensors")
+        print(k, codec.training_record, flush=True)
     return 0
 
 

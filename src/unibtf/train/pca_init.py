@@ -208,20 +208,29 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
                           sampling: str | None = None, decoder_steps: int = 3000,
                           encoder_steps: int = 3000, encoder_batch: int = 32,
                           encoder_fractions: tuple[float, float] = (0.2, 1.0),
-                          lr: float = 2e-3, seed: int = 0, progress=None) -> UniversalCodec:
+                          lr: float = 2e-3, seed: int = 0, progress=None,
+                          pca: UniversalPca | None = None) -> UniversalCodec:
     """The basis codec of the module docstring, steps 1-3. ``model``: a preset name or
     config (made a ``basis`` decoder with M = k); ``encoder``: ``"projection"`` (the
     least-squares encoder of the decoder's basis: exact, no step 3) or ``"pooling"``
     (the angular MLP + head, distilled in step 3); ``progress(stage, step, steps, loss)``
-    is called after every optimisation step when given."""
+    is called after every optimisation step when given. ``pca``: a `fit_universal_pca`
+    of at least ``latent_size`` components to take the leading ones of (one fit serves
+    every latent size) instead of fitting one here."""
     config = model_preset(model, latent_size) if isinstance(model, str) else model
     config = replace(config, latent_size=int(latent_size), decoder_kind="basis", basis_size=0,
                      encoder_kind=encoder)
     torch.manual_seed(seed)
     codec = UniversalCodec(config, preprocessing)
     t0 = time.process_time()
-    pca = fit_universal_pca(database, preprocessing, config.latent_size, texels_per_material,
-                            sampling, seed)
+    if pca is None:
+        pca = fit_universal_pca(database, preprocessing, config.latent_size,
+                                texels_per_material, sampling, seed)
+    elif pca.basis.shape[0] < config.latent_size:
+        raise UnibtfError(f"the given universal PCA has {pca.basis.shape[0]} components, "
+                          f"fewer than k = {config.latent_size}")
+    k = config.latent_size
+    pca = replace(pca, basis=pca.basis[:k], scale=pca.scale[:k])
     t_pca = time.process_time() - t0
     dec_err = _fit_decoder(codec, pca, decoder_steps, lr, progress)
     enc_err = None if encoder == "projection" else _distil_encoder(
