@@ -223,6 +223,7 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
     torch.manual_seed(seed)
     codec = UniversalCodec(config, preprocessing)
     t0 = time.process_time()
+    shared = pca is not None  # fitted by the caller: its cost is the caller's to report
     if pca is None:
         pca = fit_universal_pca(database, preprocessing, config.latent_size,
                                 texels_per_material, sampling, seed)
@@ -239,7 +240,8 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
     codec.training_record = {
         "init": "universal PCA (unibtf.train.pca_init)",
         "pca_materials": len(pca.paths), "pca_texels": pca.texels,
-        "pca_sampling": pca.sampling_name, "pca_cpu_seconds": round(t_pca, 1),
+        "pca_sampling": pca.sampling_name,
+        "pca_cpu_seconds": None if shared else round(t_pca, 1),
         "decoder_fit_steps": decoder_steps, "decoder_fit_mse": dec_err,
         "encoder": encoder,
         "encoder_distil_steps": 0 if enc_err is None else encoder_steps,
