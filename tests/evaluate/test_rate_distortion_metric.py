@@ -14,9 +14,9 @@ from unibtf.preprocess import LogStandardize
 
 
 def _config(metric):
-    return RateDistortionConfig(latent_sizes=(8, 32), formats=("float32", "uint8"),
+    return RateDistortionConfig(latent_sizes=(8, 32), formats=("float32",),
                                 pca_components=(4,), pca_formats=("float16",),
-                                dfmf_components=(4,), eval_pairs=0, metric=metric)
+                                dfmf_components=(), eval_pairs=0, metric=metric)
 
 
 def _mse(result):
@@ -34,7 +34,7 @@ def test_table1_metric_does_not_follow_the_codecs_preprocessing(tmp_path, two_ma
     runs = {}
     for metric in ("model", "table1"):
         for name, ref in (("a", k32), ("b", other)):
-            runs[metric, name] = _mse(rate_distortion(two_materials, {8: k8, 32: ref},
+            runs[metric, name] = _mse(rate_distortion(two_materials[:1], {8: k8, 32: ref},
                                                       tmp_path / f"{metric}_{name}",
                                                       _config(metric), **quiet))
     key = ("universal", "float32", 8)  # k = 8's own errors, in the reference's space

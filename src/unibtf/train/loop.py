@@ -25,7 +25,7 @@ values that a package clamps are not modelled. uint8 / uint4: uniform noise of +
 step of `MATERIAL_RANGE_FRACTION` of the batch's range (a material's range); bc7:
 Laplace noise (BC7's error is heavy-tailed: measured kurtosis 6-10) whose RMS is
 `BC7_NOISE_RMS` of the batch's range for the channel's component in its RGBA layer
-(channel c is component c % 4: the encoder spends its bits unevenly on R, G, B and A).
+(channel c is component c % 4: etcpak's BC7 encoder spends its bits unevenly on them).
 The noise is per texel, independent: a batch holds random texels, not the 4 x 4 blocks
 of a map, so the real block round trip cannot run on it.
 """
