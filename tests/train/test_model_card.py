@@ -39,3 +39,16 @@ def test_a_large_validation_set_is_summarised_per_source_and_sampling(tmp_path):
         in card
     assert "| m | 8 | 5 | 1.0 | 1.0 | 502 (4) | 104 (8) | 250 |" in card  # group means
     assert "| c312-mitsuba-sparse300 | 503 |" in card and "| c012 | 100 |" in card
+
+
+def test_the_parent_line_says_what_made_a_start_that_is_no_trainer_run():
+    from unibtf.train.model_card import _parent_line
+
+    made = _parent_line({"model": "init_k8.safetensors", "steps": None,
+                         "made_by": "universal PCA (unibtf.train.pca_init)"})
+    assert made == ("- parent model (--init): init_k8.safetensors "
+                    "(universal PCA (unibtf.train.pca_init))")
+    assert "see the preamble" in _parent_line({"model": "x.safetensors", "steps": None})
+    run = _parent_line({"model": "m", "steps": 40, "database": "db",
+                        "final_validation_mse_x1e4": 12.5})
+    assert run == "- parent model (--init): m (40 steps on `db`, validation MSE x 1e4 12.5)"

@@ -115,14 +115,21 @@ def model_card_markdown(models: list[str | os.PathLike], title: str = "unibtf sh
                 f"validation MSE x 1e4 {t.get('final_validation_mse_x1e4', float('nan')):.1f} "
                 f"({t.get('validation_texels_per_material')} texels per material)",
                 f"- date {t.get('date', '')}, hardware: {t.get('hardware', '')}",
-                *([f"- parent model (--init): {portable_path(t['parent'].get('model') or '')} "
-                   f"({t['parent'].get('steps')} steps on "
-                   f"`{portable_path(t['parent'].get('database') or '')}`, "
-                   f"validation MSE x 1e4 "
-                   f"{t['parent'].get('final_validation_mse_x1e4')})"]
-                  if t.get("parent") else []),
+                *([_parent_line(t["parent"])] if t.get("parent") else []),
                 f"- command: `{portable_command(t.get('command', ''))}`", ""]
     return "\n".join(out)
+
+
+def _parent_line(parent: dict) -> str:
+    """The card's line on a fine-tuned model's ``--init`` parent: a trainer run (its steps,
+    database and validation), or a start made otherwise (what made it, where recorded)."""
+    name = portable_path(parent.get("model") or "")
+    if parent.get("steps") is None:
+        made = parent.get("made_by") or "not a trainer run: see the preamble"
+        return f"- parent model (--init): {name} ({made})"
+    return (f"- parent model (--init): {name} ({parent.get('steps')} steps on "
+            f"`{portable_path(parent.get('database') or '')}`, validation MSE x 1e4 "
+            f"{parent.get('final_validation_mse_x1e4')})")
 
 
 def write_model_card(models: list[str | os.PathLike], out_path: str | os.PathLike,

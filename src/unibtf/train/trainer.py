@@ -621,4 +621,6 @@ def _parent_codec(init, latent_size) -> tuple[UniversalCodec, dict]:
                "preprocessing": parent.preprocessing.to_dict(),
                "steps": t.get("steps"), "database": t.get("database"),
                "final_validation_mse_x1e4": t.get("final_validation_mse_x1e4")}
+    if t.get("init"):  # a start not made by the trainer (unibtf.train.pca_init): how
+        summary["made_by"] = str(t["init"])
     return parent, summary
