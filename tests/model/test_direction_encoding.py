@@ -14,7 +14,7 @@ import torch
 
 from unibtf.errors import UnibtfError
 from unibtf.model import UniversalCodec, model_preset
-from unibtf.model.codec import CodecConfig, default_weights_dir, load_default_codec
+from unibtf.model.codec import CodecConfig
 from unibtf.model.decoder import Decoder, direction_feature_count, direction_features
 from unibtf.model.decoder_training import decoder_l1_loss, reference_decoder_l1_loss
 from unibtf.sampling import stereographic
@@ -46,12 +46,16 @@ def _codec(encoding: str, frequencies: int, k: int = 8) -> UniversalCodec:
 
 # ------------------------------------------------------------------ the default
 
-def test_shipped_weights_decode_as_the_plain_definition():
-    """The shipped model's config record has no encoding keys, loads as the stereographic
-    default, and its decode equals the first layer fed [z, s(l), s(v)] as before."""
-    record = json.loads((default_weights_dir() / "cpu_k32.json").read_text())
+def test_a_saved_cpu_model_decodes_as_the_plain_definition(tmp_path):
+    """A saved ``cpu`` model's config record has no encoding keys, loads as the
+    stereographic default, and its decode equals the first layer fed [z, s(l), s(v)] as
+    before (the shipped weights are basis-decoder models since issue 18:
+    tests/model/test_basis_decoder.py)."""
+    torch.manual_seed(0)
+    UniversalCodec(model_preset("cpu", 32)).save(tmp_path / "m.safetensors")
+    record = json.loads((tmp_path / "m.json").read_text())
     assert "direction_encoding" not in record["config"]
-    codec = load_default_codec(32)
+    codec = UniversalCodec.load(tmp_path / "m.safetensors")
     assert codec.config.direction_encoding == "stereographic"
     assert codec.config.to_dict() == record["config"]  # records and checkpoints still match
     assert codec.decoder.direction_width == 4
