@@ -13,10 +13,11 @@ from unibtf.model.codec import default_weights_dir, load_default_codec
 SHIPPED = [k for k in (8, 16, 32, 64, 128)
            if (default_weights_dir() / f"cpu_k{k}.safetensors").is_file()]
 
-CLAIMED = (32, 64)
+CLAIMED = (32, 64, 128)
 """Latent sizes for which the claim holds with the shipped weights (README Table 1: at
-k = 32, the default, 514 vs 1,808 mean MSE x 1e4; at k = 64, 586 vs 844). At k = 128 the
-11-minute CPU model (611) does not beat 5-component PCA at equal total storage (401)."""
+k = 32, the default, 360 vs 1,808 mean MSE x 1e4; at k = 64, 278 vs 844; at k = 128, 249
+vs 401: the universal-basis generation of issue 18; the previous one, 611 at k = 128,
+did not beat 5-component PCA there)."""
 
 pytestmark = pytest.mark.skipif(
     not SHIPPED, reason=f"no shipped weights yet: {default_weights_dir()}/cpu_k*.safetensors "
