@@ -85,3 +85,13 @@ def test_the_trainer_fine_tunes_it(tiny_database, tmp_path):
     assert tuned.training_record["parent"]["preprocessing"] == PRE.to_dict()
     assert isinstance(UniversalCodec.load(tmp_path / "run" / "model.safetensors").decoder,
                       type(codec.decoder))
+
+
+def test_the_pooling_encoder_can_be_distilled_instead(tiny_database):
+    torch.set_num_threads(1)
+    codec = pca_initialised_codec(tiny_database, PRE, 4, model=SMALL, encoder="pooling",
+                                  texels_per_material=36, decoder_steps=50,
+                                  encoder_steps=400, lr=3e-3)
+    rec = codec.training_record
+    assert codec.config.encoder_kind == "pooling" and rec["encoder_distil_steps"] == 400
+    assert rec["encoder_distil_mse"] < 0.5  # whitened targets: predicting 0 scores 1

@@ -140,19 +140,29 @@ def _fit_decoder(codec: UniversalCodec, pca: UniversalPca, steps: int, lr: float
     target = _decoder_targets(pca, codec.latent_size)
     unscale = torch.ones(codec.latent_size + 1, 1)
     unscale[1:] = math.sqrt(codec.latent_size)
-    opt = torch.optim.Adam(dec.net.parameters(), lr=lr)
     x = torch.cat([ls, vs], dim=-1)
+
+    def loss_of_step(_):  # undo the 1 / sqrt(k) to compare with the targets
+        return ((dec._basis_at(x) * unscale - target) ** 2).mean()
+
+    return _adam_cosine(list(dec.net.parameters()), loss_of_step, steps, lr, "decoder",
+                        progress)
+
+
+def _adam_cosine(params, loss_of_step, steps: int, lr: float, stage: str, progress) -> float:
+    """``steps`` Adam steps on ``loss_of_step(i)`` with a cosine decay of ``lr`` to 2 %;
+    returns the last loss."""
+    opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
     for i in range(steps):
         for group in opt.param_groups:
             group["lr"] = lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * i / steps)))
-        pred = dec._basis_at(x) * unscale  # undo the 1 / sqrt(k) to compare with targets
-        loss = ((pred - target) ** 2).mean()
+        loss = loss_of_step(i)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         if progress is not None:
-            progress("decoder", i + 1, steps, float(loss.detach()))
+            progress(stage, i + 1, steps, float(loss.detach()))
     return float(loss.detach())
 
 
@@ -181,25 +191,17 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
                         torch.as_tensor(stereographic(pca.sampling.view), dtype=torch.float32)],
                        dim=-1)
     params = [*codec.angular.parameters(), *codec.head.parameters()]
-    opt = torch.optim.Adam(params, lr=lr)
     g = torch.Generator().manual_seed(seed)
-    loss = torch.zeros(())
     lo, hi = fractions
-    for i in range(steps):
-        for group in opt.param_groups:
-            group["lr"] = lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * i / steps)))
+
+    def loss_of_step(_):  # a random batch of texels, each seen through a random pool
         rows = torch.randint(0, len(y), (batch,), generator=g)
         frac = lo + (hi - lo) * float(torch.rand((), generator=g))
         pool = torch.randperm(n, generator=g)[:max(1, int(round(frac * n)))]
-        weights = codec.angular_weights(inputs[pool])
-        z = codec.encode_preprocessed(y[rows][:, pool], weights)
-        loss = ((z - coeff[rows]) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if progress is not None:
-            progress("encoder", i + 1, steps, float(loss.detach()))
-    return float(loss.detach())
+        z = codec.encode_preprocessed(y[rows][:, pool], codec.angular_weights(inputs[pool]))
+        return ((z - coeff[rows]) ** 2).mean()
+
+    return _adam_cosine(params, loss_of_step, steps, lr, "encoder", progress)
 
 
 def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: int = 32,
