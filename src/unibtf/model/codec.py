@@ -67,19 +67,19 @@ class CodecConfig:
     ``stereographic``)."""
     decoder_kind: str = "mlp"
     """How the latent enters the decoder (`DECODER_KINDS`): ``"mlp"`` (concatenated with the
-    directions: the shipped models, and the only kind the native kernels and exporters
-    take) or ``"basis"`` (RGB linear in the latent over a universal angular basis,
-    `unibtf.model.basis_decoder`)."""
+    directions: the paper's and the presets', and the only kind the native kernels take) or
+    ``"basis"`` (RGB linear in the latent over a universal angular basis: the shipped
+    weights since issue 18; `unibtf.model.basis_decoder`)."""
     basis_size: int = 0
     """M, the basis decoder's basis functions: 0 takes M = k (RGB linear in the latent);
     another M adds a coefficient MLP z -> M (one ReLU layer of ``decoder_hidden``).
     Unused by the ``mlp`` kind."""
     encoder_kind: str = "pooling"
     """How measurements become a latent (`ENCODER_KINDS`): ``"pooling"`` (the angular MLP,
-    order-invariant pooling and the encoder head: the shipped models) or ``"projection"``
+    order-invariant pooling and the encoder head: the paper's) or ``"projection"``
     (the ridge least-squares fit of the latent to the measurements through the basis
     decoder's own basis at the measured pairs: needs ``decoder_kind="basis"`` with M = k;
-    no encoder weights; see `unibtf.model.projection_encoder`)."""
+    no encoder weights; the shipped weights'; see `unibtf.model.projection_encoder`)."""
 
     def __post_init__(self):
         from .decoder import DIRECTION_ENCODINGS
@@ -158,21 +158,21 @@ class CodecConfig:
             raise UnibtfError(f"{source}: {e}") from None
 
 
-# Inclusive ranges of the config fields. The shipped and paper models sit far inside
-# (k 8..128, m 128..800, widths 106..128, 2..4 layers); the bounds only stop a damaged or
-# hostile JSON from allocating gigabytes or building a network that cannot run.
 DECODER_KINDS = {
-    "mlp": "[z, direction features] -> ReLU MLP -> RGB (the shipped models)",
+    "mlp": "[z, direction features] -> ReLU MLP -> RGB (the paper's)",
     "basis": "direction features -> ReLU MLP -> k + 1 RGB basis values; RGB linear in z",
 }
 """How the latent enters the decoder (``CodecConfig.decoder_kind``): name -> what it is."""
 
 ENCODER_KINDS = {
-    "pooling": "angular MLP -> order-invariant pooling -> encoder head (the shipped models)",
+    "pooling": "angular MLP -> order-invariant pooling -> encoder head (the paper's)",
     "projection": "ridge least squares onto the basis decoder's basis at the measured pairs",
 }
 """How measurements become a latent (``CodecConfig.encoder_kind``): name -> what it is."""
 
+# Inclusive ranges of the config fields. The shipped and paper models sit far inside
+# (k 8..128, m 128..800, widths 106..128, 2..4 layers); the bounds only stop a damaged or
+# hostile JSON from allocating gigabytes or building a network that cannot run.
 _CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
                   "angular_hidden": (1, 4096), "angular_layers": (1, 32),
                   "encoder_hidden": (1, 4096), "decoder_hidden": (1, 4096),
