@@ -58,18 +58,21 @@ def training_coefficients(db: Path, pca, reference, m: int) -> np.ndarray:
     return np.concatenate(out)
 
 
-def autoencoder(m: int, k: int, hidden: int, layers: int):
-    """Encoder m -> hidden^layers -> k and decoder k -> hidden^layers -> m (ReLU MLPs)."""
+def autoencoder(m: int, k: int, hidden: int, layers: int, decoder_hidden: int | None = None,
+                decoder_layers: int | None = None):
+    """Encoder m -> hidden^layers -> k and decoder k -> decoder_hidden^decoder_layers -> m
+    (ReLU MLPs; the decoder's width and depth default to the encoder's)."""
     from torch import nn
 
-    def mlp(a, b):
+    def mlp(a, b, hidden=hidden, layers=layers):
         dims = [a] + [hidden] * layers
         mods: list[nn.Module] = []
         for x, y in zip(dims[:-1], dims[1:]):
             mods += [nn.Linear(x, y), nn.ReLU()]
         return nn.Sequential(*mods, nn.Linear(dims[-1], b))
 
-    return mlp(m, k), mlp(k, m)
+    return mlp(m, k), mlp(k, m, decoder_hidden or hidden,
+                          layers if decoder_layers is None else decoder_layers)
 
 
 def main(argv=None) -> int:
@@ -93,6 +96,11 @@ def main(argv=None) -> int:
     ap.add_argument("--latent-size", type=int, default=32, help="k (default 32)")
     ap.add_argument("--hidden", type=int, default=512, help="autoencoder width")
     ap.add_argument("--layers", type=int, default=2, help="hidden layers per half")
+    ap.add_argument("--decoder-hidden", type=int, default=None,
+                    help="the decoding half's width (default: --hidden); a renderer pays "
+                         "for it at every evaluation, the encoding half only at encode time")
+    ap.add_argument("--decoder-layers", type=int, default=None,
+                    help="the decoding half's hidden layers (default: --layers)")
     ap.add_argument("--minutes", type=float, default=8.0, help="training CPU minutes")
     ap.add_argument("--fit-texels", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
@@ -107,7 +115,8 @@ def main(argv=None) -> int:
     scale = float(c_train.std())
     print(f"basis M = {m}, {c_train.shape[0]} training texels, "
           f"{time.process_time() - t0:.0f} CPU s", flush=True)
-    enc, dec = autoencoder(m, k, args.hidden, args.layers)
+    enc, dec = autoencoder(m, k, args.hidden, args.layers, args.decoder_hidden,
+                           args.decoder_layers)
     params = [*enc.parameters(), *dec.parameters()]
     opt = torch.optim.Adam(params, lr=1e-3)
     budget = args.minutes * 60.0
@@ -162,7 +171,10 @@ def main(argv=None) -> int:
     (args.out / "basis_autoencoder.md").write_text(table + "\n")
     (args.out / "basis_autoencoder.json").write_text(json.dumps({
         "rows": rows, "materials": names, "basis_size": m, "latent_size": k,
-        "hidden": args.hidden, "layers": args.layers, "steps": step, "batch": batch,
+        "hidden": args.hidden, "layers": args.layers,
+        "decoder_hidden": args.decoder_hidden or args.hidden,
+        "decoder_layers": args.layers if args.decoder_layers is None else args.decoder_layers,
+        "steps": step, "batch": batch,
         "train_cpu_seconds": round(train_s, 1), "training_texels": int(c_train.shape[0]),
         "final_loss": float(loss), "machine": platform.processor() or platform.machine()},
         indent=1) + "\n")

@@ -12,6 +12,12 @@ training statistics give.
 Example (about 10 CPU-minutes on 1 thread of a 2-core AVX2 machine):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/basis_init.py --db data/db \
         --out out/basis_init --latent-size 8 16 32 64 128
+
+A non-linear code of k floats over M universal functions (``--basis-size M``: the
+decoder's coefficient MLP and the projection's coefficient encoder, trained as an
+autoencoder of the PCA coefficients for ``--code-steps``) writes OUT/init_kK_mM:
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/basis_init.py --db data/db \
+        --out out/basis_init --latent-size 32 --basis-size 256
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -27,6 +34,7 @@ def main(argv=None) -> int:
     import torch
 
     from unibtf.evaluate.report import TABLE1_PREPROCESSING
+    from unibtf.model import model_preset
     from unibtf.train.pca_init import fit_universal_pca, pca_initialised_codec
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
@@ -38,6 +46,12 @@ def main(argv=None) -> int:
     ap.add_argument("--decoder-steps", type=int, default=3000)
     ap.add_argument("--encoder-steps", type=int, default=3000)
     ap.add_argument("--texels-per-material", type=int, default=128)
+    ap.add_argument("--basis-size", type=int, default=0,
+                    help="M universal functions under a non-linear code (default 0: M = k)")
+    ap.add_argument("--code-steps", type=int, default=20000,
+                    help="autoencoder steps of the non-linear code (with --basis-size)")
+    ap.add_argument("--encoder-hidden", type=int, default=512,
+                    help="the coefficient encoder's width (with --basis-size)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -48,16 +62,21 @@ def main(argv=None) -> int:
             last["t"] = time.monotonic()
             print(f"{stage} {step}/{steps} loss {loss:.5f}", file=sys.stderr, flush=True)
 
-    pca = fit_universal_pca(args.db, TABLE1_PREPROCESSING, max(args.latent_size),
+    pca = fit_universal_pca(args.db, TABLE1_PREPROCESSING,
+                            max(*args.latent_size, args.basis_size),
                             args.texels_per_material, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
+    model = "cpu" if not args.basis_size else replace(
+        model_preset("cpu", 32), encoder_hidden=args.encoder_hidden)
+    suffix = f"_m{args.basis_size}" if args.basis_size else ""
     for k in args.latent_size:
-        codec = pca_initialised_codec(args.db, TABLE1_PREPROCESSING, k, pca=pca,
+        codec = pca_initialised_codec(args.db, TABLE1_PREPROCESSING, k, model=model, pca=pca,
                                       texels_per_material=args.texels_per_material,
                                       decoder_steps=args.decoder_steps,
                                       encoder_steps=args.encoder_steps, seed=args.seed,
-                                      progress=progress)
-        codec.save(args.out / f"init_k{k}.safetensors")
+                                      progress=progress, basis_size=args.basis_size,
+                                      code_steps=args.code_steps)
+        codec.save(args.out / f"init_k{k}{suffix}.safetensors")
         print(k, codec.training_record, flush=True)
     return 0
 

@@ -95,3 +95,34 @@ def test_the_pooling_encoder_can_be_distilled_instead(tiny_database):
     rec = codec.training_record
     assert codec.config.encoder_kind == "pooling" and rec["encoder_distil_steps"] == 400
     assert rec["encoder_distil_mse"] < 0.5  # whitened targets: predicting 0 scores 1
+
+
+def test_a_non_linear_code_over_more_functions_than_floats(tiny_database, tmp_path):
+    """k = 2 floats over M = 6 functions: the code's autoencoder trains on the whitened
+    coefficients, and the codec encodes (projection, then the coefficient encoder) and
+    decodes well below the mean ABRDF's error, saved and loaded alike."""
+    torch.set_num_threads(1)
+    codec = pca_initialised_codec(tiny_database, PRE, 2, model=SMALL, texels_per_material=36,
+                                  decoder_steps=600, lr=3e-3, basis_size=6, code_steps=800,
+                                  code_batch=64, code_lr=3e-3, code_texels_per_material=36)
+    rec = codec.training_record
+    assert codec.config.basis_size == 6 and rec["basis_size"] == 6
+    assert rec["code_fit_steps"] == 800 and codec.coefficient_encoder is not None
+    pca = fit_universal_pca(tiny_database, PRE, 6, texels_per_material=36)
+    y = _training_values(pca)  # [T, n, 3]
+    signal = float(np.mean((y.reshape(len(y), -1) - pca.mean) ** 2))  # the mean's error
+    assert rec["code_fit_mse"] < 0.5 * signal
+    s = pca.sampling
+    values = np.clip(PRE.inverse(y), 0, None)
+    z = codec.encode(values, s.light, s.view)
+    assert z.shape == (len(y), 2)
+    ls, vs = np.repeat(s.light[None], len(y), 0), np.repeat(s.view[None], len(y), 0)
+    rgb = codec.decode(np.repeat(z, len(s), 0), ls.reshape(-1, 3), vs.reshape(-1, 3))
+    err = float(np.mean((PRE.forward(np.clip(rgb, 0, None)).reshape(y.shape) - y) ** 2))
+    assert err < 0.5 * signal
+    codec.save(tmp_path / "nl.safetensors")
+    back = UniversalCodec.load(tmp_path / "nl.safetensors")
+    np.testing.assert_allclose(back.encode(values, s.light, s.view), z, rtol=1e-5, atol=1e-5)
+    with pytest.raises(UnibtfError, match="takes the projection encoder"):
+        pca_initialised_codec(tiny_database, PRE, 2, model=SMALL, encoder="pooling",
+                              basis_size=6)

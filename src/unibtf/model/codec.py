@@ -72,14 +72,17 @@ class CodecConfig:
     weights since issue 18; `unibtf.model.basis_decoder`)."""
     basis_size: int = 0
     """M, the basis decoder's basis functions: 0 takes M = k (RGB linear in the latent);
-    another M adds a coefficient MLP z -> M (one ReLU layer of ``decoder_hidden``).
-    Unused by the ``mlp`` kind."""
+    another M adds a coefficient MLP z -> M (one ReLU layer of ``decoder_hidden``: a
+    non-linear code of k floats over M universal functions). Unused by the ``mlp`` kind."""
     encoder_kind: str = "pooling"
     """How measurements become a latent (`ENCODER_KINDS`): ``"pooling"`` (the angular MLP,
     order-invariant pooling and the encoder head: the paper's) or ``"projection"``
-    (the ridge least-squares fit of the latent to the measurements through the basis
-    decoder's own basis at the measured pairs: needs ``decoder_kind="basis"`` with M = k;
-    no encoder weights; the shipped weights'; see `unibtf.model.projection_encoder`)."""
+    (the ridge least-squares fit of the M basis coefficients to the measurements through
+    the basis decoder's own basis at the measured pairs: needs ``decoder_kind="basis"``;
+    with ``basis_size`` 0 the coefficients are the latent and the encoder has no weights
+    (the shipped weights'), with ``basis_size`` M a coefficient encoder, a ReLU MLP
+    M -> ``encoder_hidden`` -> ``encoder_hidden`` -> k, maps them to the latent; see
+    `unibtf.model.projection_encoder`)."""
 
     def __post_init__(self):
         from .decoder import DIRECTION_ENCODINGS
@@ -93,10 +96,9 @@ class CodecConfig:
         if self.encoder_kind not in ENCODER_KINDS:
             raise UnibtfError(f"codec config encoder_kind must be one of "
                               f"{sorted(ENCODER_KINDS)}, got {self.encoder_kind!r:.40}")
-        if self.encoder_kind == "projection" and (self.decoder_kind != "basis"
-                                                  or self.basis_size not in (0, self.latent_size)):
+        if self.encoder_kind == "projection" and self.decoder_kind != "basis":
             raise UnibtfError("codec config encoder_kind 'projection' needs decoder_kind "
-                              "'basis' with basis_size 0 (RGB linear in the latent)")
+                              "'basis' (it fits the basis decoder's coefficients)")
         for f in dataclasses.fields(self):
             if f.name in ("direction_encoding", "decoder_kind", "encoder_kind"):
                 continue
@@ -124,6 +126,9 @@ class CodecConfig:
             decoder = inputs * dh + (self.decoder_layers - 1) * dh * dh + dh * 3 * (m + 1)
             if self.basis_size:
                 decoder += self.latent_size * dh + dh * m
+                if self.encoder_kind == "projection":  # the coefficient encoder
+                    eh = self.encoder_hidden
+                    decoder += m * eh + eh * eh + eh * self.latent_size
         else:
             decoder = (self.latent_size + inputs) * dh + (self.decoder_layers - 1) * dh * dh + \
                 dh * 3
@@ -160,13 +165,14 @@ class CodecConfig:
 
 DECODER_KINDS = {
     "mlp": "[z, direction features] -> ReLU MLP -> RGB (the paper's)",
-    "basis": "direction features -> ReLU MLP -> k + 1 RGB basis values; RGB linear in z",
+    "basis": "direction features -> ReLU MLP -> M + 1 RGB basis values; RGB linear in c(z)",
 }
 """How the latent enters the decoder (``CodecConfig.decoder_kind``): name -> what it is."""
 
 ENCODER_KINDS = {
     "pooling": "angular MLP -> order-invariant pooling -> encoder head (the paper's)",
-    "projection": "ridge least squares onto the basis decoder's basis at the measured pairs",
+    "projection": "ridge least squares onto the basis decoder's basis at the measured pairs "
+                  "(then a coefficient-encoder MLP M -> k where basis_size is M)",
 }
 """How measurements become a latent (``CodecConfig.encoder_kind``): name -> what it is."""
 
@@ -229,6 +235,13 @@ class UniversalCodec(nn.Module):
         else:
             self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers,
                                    c.direction_encoding, c.direction_frequencies)
+        # projection onto M != k basis functions: their M coefficients -> the k latents
+        self.coefficient_encoder: nn.Sequential | None = None
+        if c.encoder_kind == "projection" and c.basis_size:
+            eh = c.encoder_hidden
+            self.coefficient_encoder = nn.Sequential(
+                nn.Linear(c.basis_size, eh), nn.ReLU(), nn.Linear(eh, eh), nn.ReLU(),
+                nn.Linear(eh, c.latent_size))
         self.preprocessing = preprocessing or LogStandardize()
         self.training_record: dict = {}
         self.reset_parameters()
@@ -245,6 +258,8 @@ class UniversalCodec(nn.Module):
         coefficients = getattr(self.decoder, "coefficients", None)
         if isinstance(coefficients, nn.Sequential):  # the basis decoder's z -> M MLP
             seqs.append(coefficients)
+        if self.coefficient_encoder is not None:  # the projection's M -> k MLP
+            seqs.append(self.coefficient_encoder)
         for seq in seqs:
             linears = [m for m in seq if isinstance(m, nn.Linear)]
             for i, layer in enumerate(linears):
@@ -278,7 +293,7 @@ class UniversalCodec(nn.Module):
     def angular_weights(self, inputs: torch.Tensor) -> torch.Tensor:
         """[n, 4] stereographic (s(light), s(view)) -> what the encoder needs of the n
         pairs: the angular weights [n, 3, m] (pooling), or the basis decoder's basis at
-        the pairs [n, k + 1, 3] (projection). Callers pass it on to `encode_preprocessed`
+        the pairs [n, M + 1, 3] (projection). Callers pass it on to `encode_preprocessed`
         / `encode_linear` unopened."""
         if isinstance(self.decoder, BasisDecoder) and self.config.encoder_kind == "projection":
             return self.decoder.basis(inputs[:, :2], inputs[:, 2:])
@@ -289,8 +304,15 @@ class UniversalCodec(nn.Module):
         """y [B, n, 3] preprocessed, weights (`angular_weights` of the n pairs), mask [B, n]
         -> latents [B, k]."""
         if self.config.encoder_kind == "projection":
-            return project_latents(y, weights, mask)
+            return self.latents_of_coefficients(project_latents(y, weights, mask))
         return self.head(pool_features(y, weights, mask))
+
+    def latents_of_coefficients(self, coefficients: torch.Tensor) -> torch.Tensor:
+        """The projection encoder's basis coefficients [B, M] -> latents [B, k]: the
+        coefficient encoder where the decoder has M != k functions, else themselves."""
+        if self.coefficient_encoder is None:
+            return coefficients
+        return self.coefficient_encoder(coefficients)
 
     def encode_linear(self, values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Linear-RGB values [B, n, 3] (a tensor this call may overwrite) -> latents [B, k].
@@ -303,7 +325,7 @@ class UniversalCodec(nn.Module):
         pre = self.preprocessing
         if self.config.encoder_kind == "projection":
             y = values.add_(pre.eps).log_().sub_(pre.mu).div_(pre.sigma)
-            return project_latents(y, weights)
+            return self.latents_of_coefficients(project_latents(y, weights))
         centred = values.add_(pre.eps).log_().sub_(pre.mu)  # [B, n, 3]
         return self.head(pool_features(centred, weights) / pre.sigma)
 

@@ -10,6 +10,10 @@ those pairs is a linear least-squares problem with a k x k normal matrix:
 
 It takes any count, order and directions of pairs, like the pooling encoder, has no
 weights of its own, and is exact for its decoder: no encoder error beyond the basis'.
+Where the decoder's M basis functions are weighed by a coefficient MLP c(z) of a shorter
+latent (``basis_size`` M > 0), the same fit gives the M coefficients and the codec's
+coefficient encoder (an MLP, `UniversalCodec.latents_of_coefficients`) maps them to the
+k latents: the fit is exact, the MLP is the learned part.
 The ridge term is the prior of a latent of unit variance per channel (the whitened
 coefficients `unibtf.train.pca_init` starts from) under measurement noise of variance
 `RIDGE`; it keeps the solve well posed from few pairs. With a mask (training's random
@@ -30,8 +34,8 @@ RIDGE = 0.03
 
 def project_latents(y: torch.Tensor, basis: torch.Tensor,
                     mask: torch.Tensor | None = None, ridge: float = RIDGE) -> torch.Tensor:
-    """y [B, n, 3] preprocessed, basis [n, k + 1, 3] (`BasisDecoder.basis` at the n pairs),
-    mask [B, n] 0/1 or None -> latents [B, k] (module docstring)."""
+    """y [B, n, 3] preprocessed, basis [n, k + 1, 3] (`BasisDecoder.basis` at the n pairs;
+    k here is its M), mask [B, n] 0/1 or None -> coefficients [B, k] (module docstring)."""
     h0, h = basis[:, 0], basis[:, 1:]  # [n, 3], [n, k, 3]
     k = h.shape[1]
     r = y - h0[None]  # [B, n, 3]

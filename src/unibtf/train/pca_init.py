@@ -23,7 +23,15 @@ module writes that basis into a codec, so that training starts from it:
    pooling encoder reached a whitened MSE of 0.20 in 3,000 steps and the codec 579,
    far from the PCA's 343: the projection is the one to use.
 
-`pca_initialised_codec` does all three and returns the codec with a training record of
+With ``basis_size`` M > k (a non-linear code of k floats over M universal functions:
+the decoder's coefficient MLP c(z), the projection's coefficient encoder), step 2 fits M
+functions and a step 4 trains the two MLPs as an autoencoder of the training texels'
+whitened PCA coefficients (`_fit_code`): the squared error of each coefficient weighted
+by its component's variance, which is the ABRDF's squared error (the basis is
+orthonormal), so it trains on M-vectors alone, with no decoder evaluation per pair
+(`benchmarks/basis_autoencoder.py` measures that code with the exact PCA basis).
+
+`pca_initialised_codec` does all of it and returns the codec with a training record of
 how it was made; `unibtf train --init` (or `Trainer(init=...)`) then fine-tunes it end
 to end. The PCA needs one common pair set, so only materials of the chosen sampling
 enter steps 1-3; the decoder's MLP carries the basis to other directions.
@@ -137,9 +145,10 @@ def _fit_decoder(codec: UniversalCodec, pca: UniversalPca, steps: int, lr: float
     s = pca.sampling
     ls = torch.as_tensor(stereographic(s.light), dtype=torch.float32)
     vs = torch.as_tensor(stereographic(s.view), dtype=torch.float32)
-    target = _decoder_targets(pca, codec.latent_size)
-    unscale = torch.ones(codec.latent_size + 1, 1)
-    unscale[1:] = math.sqrt(codec.latent_size)
+    m = dec.basis_size
+    target = _decoder_targets(pca, m)
+    unscale = torch.ones(m + 1, 1)
+    unscale[1:] = math.sqrt(m)
     x = torch.cat([ls, vs], dim=-1)
 
     def loss_of_step(_):  # undo the 1 / sqrt(k) to compare with the targets
@@ -164,6 +173,49 @@ def _adam_cosine(params, loss_of_step, steps: int, lr: float, stage: str, progre
         if progress is not None:
             progress(stage, i + 1, steps, float(loss.detach()))
     return float(loss.detach())
+
+
+def _whitened_coefficients(pca: UniversalPca, preprocessing, texels_per_material: int,
+                           seed: int) -> torch.Tensor:
+    """[T, M] whitened PCA coefficients of a seeded ``texels_per_material`` of every
+    fitted material (one material at a time: bounded memory)."""
+    from ..formats import open as open_btf
+
+    mean = pca.mean.astype(np.float32)
+    basis_t = (pca.basis / pca.scale[:, None]).T.astype(np.float32)  # [3 n, M]
+    out = []
+    for i, path in enumerate(pca.paths):
+        btf = open_btf(path)
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i, 4])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
+        y = preprocessing.forward(v).reshape(len(flat), -1).astype(np.float32)
+        out.append(torch.from_numpy((y - mean) @ basis_t))
+    return torch.cat(out)
+
+
+def _fit_code(codec: UniversalCodec, pca: UniversalPca, preprocessing, steps: int,
+              batch: int, lr: float, texels_per_material: int, seed: int,
+              progress) -> float:
+    """Step 4 (module docstring): the coefficient encoder and the decoder's coefficient
+    MLP as an autoencoder of whitened coefficient vectors; returns the last batch's
+    variance-weighted squared error per ABRDF value (preprocessed units)."""
+    dec = codec.decoder
+    assert isinstance(dec, BasisDecoder) and dec.coefficients is not None
+    assert codec.coefficient_encoder is not None
+    coeff = _whitened_coefficients(pca, preprocessing, texels_per_material, seed)
+    weight = torch.from_numpy((pca.scale ** 2).astype(np.float32))
+    per_value = 1.0 / pca.mean.size  # the weighted sum over M is the ABRDF's squared error
+    params = [*codec.coefficient_encoder.parameters(), *dec.coefficients.parameters()]
+    g = torch.Generator().manual_seed(seed)
+
+    def loss_of_step(_):
+        c = coeff[torch.randint(0, len(coeff), (batch,), generator=g)]
+        err = dec.coefficients_of(codec.coefficient_encoder(c)) - c
+        return (err.square() * weight).sum(dim=1).mean() * per_value
+
+    return _adam_cosine(params, loss_of_step, steps, lr, "code", progress)
 
 
 def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
@@ -211,34 +263,44 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
                           encoder_steps: int = 3000, encoder_batch: int = 32,
                           encoder_fractions: tuple[float, float] = (0.2, 1.0),
                           lr: float = 2e-3, seed: int = 0, progress=None,
-                          pca: UniversalPca | None = None) -> UniversalCodec:
-    """The basis codec of the module docstring, steps 1-3. ``model``: a preset name or
-    config (made a ``basis`` decoder with M = k); ``encoder``: ``"projection"`` (the
-    least-squares encoder of the decoder's basis: exact, no step 3) or ``"pooling"``
-    (the angular MLP + head, distilled in step 3); ``progress(stage, step, steps, loss)``
-    is called after every optimisation step when given. ``pca``: a `fit_universal_pca`
-    of at least ``latent_size`` components to take the leading ones of (one fit serves
-    every latent size) instead of fitting one here."""
+                          pca: UniversalPca | None = None, basis_size: int = 0,
+                          code_steps: int = 20000, code_batch: int = 512,
+                          code_lr: float = 1e-3,
+                          code_texels_per_material: int = 1024) -> UniversalCodec:
+    """The basis codec of the module docstring. ``model``: a preset name or config (made
+    a ``basis`` decoder of ``basis_size`` functions, 0: M = k); ``encoder``:
+    ``"projection"`` (the least-squares encoder of the decoder's basis: exact, no step 3)
+    or ``"pooling"`` (the angular MLP + head, distilled in step 3; only with M = k);
+    ``progress(stage, step, steps, loss)`` is called after every optimisation step when
+    given. ``pca``: a `fit_universal_pca` of at least M components to take the leading
+    ones of (one fit serves every latent size) instead of fitting one here. ``code_*``:
+    step 4's Adam steps, batch, learning rate and texels per material (M > k only)."""
     config = model_preset(model, latent_size) if isinstance(model, str) else model
-    config = replace(config, latent_size=int(latent_size), decoder_kind="basis", basis_size=0,
-                     encoder_kind=encoder)
+    if basis_size and encoder != "projection":
+        raise UnibtfError("a basis of M != k functions takes the projection encoder "
+                          f"(encoder='projection'), not {encoder!r}")
+    config = replace(config, latent_size=int(latent_size), decoder_kind="basis",
+                     basis_size=int(basis_size), encoder_kind=encoder)
     torch.manual_seed(seed)
     codec = UniversalCodec(config, preprocessing)
     t0 = time.process_time()
     shared = pca is not None  # fitted by the caller: its cost is the caller's to report
+    m = config.basis_size or config.latent_size
     if pca is None:
-        pca = fit_universal_pca(database, preprocessing, config.latent_size,
-                                texels_per_material, sampling, seed)
-    elif pca.basis.shape[0] < config.latent_size:
+        pca = fit_universal_pca(database, preprocessing, m, texels_per_material, sampling,
+                                seed)
+    elif pca.basis.shape[0] < m:
         raise UnibtfError(f"the given universal PCA has {pca.basis.shape[0]} components, "
-                          f"fewer than k = {config.latent_size}")
-    k = config.latent_size
-    pca = replace(pca, basis=pca.basis[:k], scale=pca.scale[:k])
+                          f"fewer than M = {m}")
+    pca = replace(pca, basis=pca.basis[:m], scale=pca.scale[:m])
     t_pca = time.process_time() - t0
     dec_err = _fit_decoder(codec, pca, decoder_steps, lr, progress)
     enc_err = None if encoder == "projection" else _distil_encoder(
         codec, pca, preprocessing, encoder_steps, encoder_batch, lr, encoder_fractions,
         texels_per_material, seed, progress)
+    code_err = None if not config.basis_size else _fit_code(
+        codec, pca, preprocessing, code_steps, code_batch, code_lr, code_texels_per_material,
+        seed, progress)
     codec.training_record = {
         "init": "universal PCA (unibtf.train.pca_init)",
         "pca_materials": len(pca.paths), "pca_texels": pca.texels,
@@ -248,5 +310,8 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
         "encoder": encoder,
         "encoder_distil_steps": 0 if enc_err is None else encoder_steps,
         "encoder_distil_mse": enc_err,
+        "basis_size": m,
+        "code_fit_steps": code_steps if config.basis_size else 0,
+        "code_fit_mse": code_err,
         "cpu_seconds": round(time.process_time() - t0, 1), "seed": seed}
     return codec.eval()
