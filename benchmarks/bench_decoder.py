@@ -11,6 +11,14 @@ FLOP/s. ``--sweep`` also times both implementations at several chunk sizes (how
 the reference (compile time and steady rate). The native kernels' instruction-set
 variant is printed and recorded (``UNIBTF_NATIVE_ISA=generic|avx2|avx512`` forces one).
 
+Then the basis decoder (`unibtf.model.basis_decoder`, the shipped weights' kind): the
+shipped k = 32 model (src/unibtf/weights/cpu_k32: c = z, M = 32) at batch 65,536 and a
+``basis_size`` 512 one (random weights: the coefficient MLP z -> 106 -> 512) at
+`BASIS_512_BATCH`, each through ``decode_preprocessed`` (the native op
+``unibtf::decode_basis`` where the kernels load) beside the torch definition
+(``native=False``), interleaved with the same roofline; ``--sweep`` adds native chunk
+sizes (how `NATIVE_BASIS_CHUNK` was chosen).
+
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
 """
 
@@ -31,13 +39,63 @@ from timing import (
     stats,
     write_json,
 )
-from unibtf.model import UniversalCodec, model_preset
+from unibtf.model import CodecConfig, UniversalCodec, model_preset
+from unibtf.model.basis_decoder import NATIVE_BASIS_CHUNK
+from unibtf.model.codec import default_weights_dir
 from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
 from unibtf.model.native import native_kernels, native_unavailable_reason
 
 BATCH = 65536
 SWEEP = (1024, 2048, 4096, 8192, 16384)
 NATIVE_SWEEP = (192, 256, 384, 512, 768, 1024, 2048)
+BASIS_512_BATCH = 16384
+"""Rows per call of the basis_size 512 model (about 6x the MACs per evaluation)."""
+BASIS_SWEEP = (64, 128, 256, 512, 1024)
+
+
+def basis_models() -> dict[str, tuple[UniversalCodec, int]]:
+    """The basis decoders timed: name -> (codec, rows per call)."""
+    shipped = UniversalCodec.load(default_weights_dir() / "cpu_k32.safetensors").eval()
+    torch.manual_seed(0)
+    wide = UniversalCodec(CodecConfig(**{**model_preset("cpu", 32).to_dict(),
+                                         "decoder_kind": "basis", "basis_size": 512})).eval()
+    return {"shipped cpu_k32 (c = z, M = 32)": (shipped, BATCH),
+            "basis_size 512 (random weights)": (wide, BASIS_512_BATCH)}
+
+
+def measure_basis(repeats: int, sweep: bool, roofline: Roofline) -> dict:
+    """Time the basis decoders' native and torch paths (the caller set the threads)."""
+    out = {}
+    native_ok = native_unavailable_reason() is None
+    for name, (codec, batch) in basis_models().items():
+        dec = codec.decoder
+        g = torch.Generator().manual_seed(1)
+        z = torch.randn(batch, 32, generator=g) * 0.3
+        ls = torch.rand(batch, 2, generator=g) * 2 - 1
+        vs = torch.rand(batch, 2, generator=g) * 2 - 1
+        flops = batch * 2.0 * dec.macs_per_eval()
+        with torch.inference_mode():
+            kernels = {"native (decode_preprocessed)": lambda c=codec, z=z, ls=ls, vs=vs:
+                       c.decode_preprocessed(z, ls, vs),
+                       "torch (native=False)": lambda d=dec, z=z, ls=ls, vs=vs:
+                       d._forward_fast(z, ls, vs, native=False)}
+            if sweep and native_ok:
+                for c in BASIS_SWEEP:
+                    kernels[f"native, chunk {c}"] = lambda c=c, d=dec, z=z, ls=ls, vs=vs: \
+                        d._forward_fast(z, ls, vs, chunk=c, native=True)
+            times = interleaved(kernels, repeats, roofline)
+            err = float((codec.decode_preprocessed(z, ls, vs)
+                         - dec._forward_reference(z, ls, vs)).abs().max())
+        rec = {"batch": batch, "basis_size": dec.basis_size,
+               "macs_per_eval": dec.macs_per_eval(), "native_chunk": NATIVE_BASIS_CHUNK,
+               "max_abs_diff_default_vs_reference": err, "kernels": {}}
+        for kname, t in times.seconds.items():
+            rec["kernels"][kname] = {
+                "evals_per_s": rate_stats(t, batch), "flops": rate_stats(t, flops),
+                "ratio_to_roofline": times.ratio(kname, flops),
+                "ratio_upper_quartile": times.ratio_upper_quartile(kname, flops)}
+        out[name] = rec
+    return out
 
 
 def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
@@ -78,6 +136,7 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         times = interleaved(kernels, repeats, roofline)
         err = float((codec.decode_preprocessed(z, ls, vs)
                      - dec._forward_reference(z, ls, vs)).abs().max())
+        basis = measure_basis(repeats, sweep, roofline)
     roof = stats(times.all_roofline())
     res = {
         "machine": machine(threads),
@@ -91,6 +150,7 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         "roofline_flops": roof,
         "max_abs_diff_fast_vs_reference": err,
         "kernels": {},
+        "basis": basis,
     }
     for name, t in times.seconds.items():
         evals = rate_stats(t, BATCH)
@@ -127,6 +187,15 @@ def main():
                   f"(upper quartile {k['ratio_upper_quartile']:.2f})")
         if "compile_seconds" in r:
             print(f"  torch.compile: {r['compile_seconds']}")
+        isa = r["native_isa"] or "no native kernels"
+        for name, b in r["basis"].items():
+            print(f"basis decoder, {name}: batch {b['batch']}, {b['macs_per_eval']} MACs/eval; "
+                  f"default vs reference max |diff| {b['max_abs_diff_default_vs_reference']:.2e}")
+            for kname, k in b["kernels"].items():
+                where = f"[{isa}]" if kname.startswith("native") else "[torch]"
+                print(f"  {kname:28s} {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 3)}  "
+                      f"{where} {m['threads']} threads  ratio {k['ratio_to_roofline']:.2f} "
+                      f"(upper quartile {k['ratio_upper_quartile']:.2f})")
     write_json(args.json, {"runs": runs})
 
 

@@ -35,13 +35,25 @@ import torch
 from torch import nn
 
 from ..errors import UnibtfError
-from .decoder import DIRECTION_ENCODINGS, direction_feature_count, direction_features
+from .decoder import (
+    DIRECTION_ENCODINGS,
+    NATIVE_MIN_ROWS_PER_THREAD,
+    PAD_TO,
+    direction_feature_count,
+    direction_features,
+    require_stereographic,
+)
+from .native import BasisKernelWeights, NativeKernels, native_kernels, native_unavailable_reason
 
-__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS"]
+__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "NATIVE_BASIS_CHUNK"]
 
 DEDUPLICATE_MIN_ROWS = 1024
 """From this many rows on, the basis MLP runs once per distinct direction pair when at
 most half of the rows' pairs are distinct."""
+
+NATIVE_BASIS_CHUNK = 256
+"""Rows per chunk of the native path, in each thread (`benchmarks/bench_decoder.py
+--sweep`)."""
 
 
 class BasisDecoder(nn.Module):
@@ -74,6 +86,13 @@ class BasisDecoder(nn.Module):
             mods += [nn.Linear(a, b), nn.ReLU()]
         mods.append(nn.Linear(dims[-1], 3 * (self.basis_size + 1)))
         self.net = nn.Sequential(*mods)
+        self._native_cache: tuple | None = None  # (parameter snapshot, width, kernel weights)
+
+    def __getstate__(self):
+        """Copies and pickles leave the native weight cache behind (rebuilt on first use)."""
+        state = dict(super().__getstate__())
+        state["_native_cache"] = None
+        return state
 
     def basis(self, light_s: torch.Tensor, view_s: torch.Tensor,
               deduplicate: bool = False) -> torch.Tensor:
@@ -102,7 +121,16 @@ class BasisDecoder(nn.Module):
 
     def forward(self, latents: torch.Tensor, light_s: torch.Tensor,
                 view_s: torch.Tensor) -> torch.Tensor:
-        """Latents [N, k], light_s / view_s [N, 2] stereographic -> preprocessed RGB [N, 3]."""
+        """Latents [N, k], light_s / view_s [N, 2] stereographic -> preprocessed RGB [N, 3]:
+        the native kernels in inference (`_forward_fast`), else the torch definition."""
+        if self._fast_path_applies(latents, light_s, view_s):
+            return self._forward_fast(latents, light_s, view_s)
+        return self._forward_reference(latents, light_s, view_s)
+
+    def _forward_reference(self, latents: torch.Tensor, light_s: torch.Tensor,
+                           view_s: torch.Tensor) -> torch.Tensor:
+        """The one torch definition (training through autograd, what decoder_training
+        calls, and what the native path is tested against)."""
         h = self.basis(light_s, view_s)  # [N, M + 1, 3]
         c = self.coefficients_of(latents)  # [N, M]
         return h[:, 0] + torch.bmm(c.unsqueeze(1), h[:, 1:]).squeeze(1)
@@ -136,7 +164,106 @@ class BasisDecoder(nn.Module):
         h = h.view(b, l, self.basis_size + 1, 3)
         return h[:, :, 0] + torch.einsum("bm,blmc->blc", c, h[:, :, 1:])
 
-    _forward_reference = forward  # the one definition (what decoder_training calls)
+    # ------------------------------------------------------------- native path
+    def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
+        """As `Decoder._fast_path_applies`: inference (nothing records gradients), not
+        tracing / scripting / compiling, float32 2-D inputs on the weights' device."""
+        if torch.is_grad_enabled() and (any(t.requires_grad for t in inputs)
+                                        or any(p.requires_grad for p in self.parameters())):
+            return False
+        if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+            return False
+        w = self.net[0].weight
+        return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
+                   for t in inputs) and w.dtype == torch.float32
+
+    def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
+                      view_s: torch.Tensor, chunk: int | None = None,
+                      workers: int | None = None, native: bool | None = None) -> torch.Tensor:
+        """Inference only; the values of `_forward_reference` to float rounding.
+
+        ``native`` as in `Decoder._forward_fast`: None (default) takes the native kernels
+        (op ``unibtf::decode_basis``) where they load (CPU) and the encoding is the
+        stereographic one, else the torch definition; False the torch definition; True
+        requires them (RuntimeError where unavailable, UnibtfError for another encoding).
+        Native: ``workers`` (default: torch's intra-op thread count) contiguous row parts
+        (at most one per `NATIVE_MIN_ROWS_PER_THREAD` rows), ``chunk`` (default
+        `NATIVE_BASIS_CHUNK`) rows at a time in each. A NaN input decodes to NaN in its
+        row, as in the torch definition."""
+        plain = self.direction_encoding == "stereographic"
+        if native and not plain:
+            require_stereographic(self, "the native decoder kernels", basis=True)
+        kernels = native_kernels() if native is not False and plain \
+            and latents.device.type == "cpu" else None
+        if native and kernels is None:
+            raise RuntimeError(f"native decoder kernels unavailable: "
+                               f"{native_unavailable_reason() or 'not a CPU tensor'}")
+        if kernels is None:
+            return self._forward_reference(latents, light_s, view_s)
+        weights = self._native_weights(kernels)
+        n = latents.shape[0]
+        workers = torch.get_num_threads() if workers is None else max(1, int(workers))
+        parts = max(1, min(workers, n // NATIVE_MIN_ROWS_PER_THREAD))
+        return kernels.decode_basis(weights, latents, light_s, view_s,
+                                    chunk=int(chunk or NATIVE_BASIS_CHUNK), threads=parts)
+
+    def _native_weights(self, kernels: NativeKernels | None = None) -> BasisKernelWeights:
+        """The layers as `NativeKernels.decode_basis` reads them, for the running
+        variant's vector width: hidden widths zero-padded to a multiple of `PAD_TO`, the
+        basis MLP's last layer's columns reordered to [h_0 | h_1..h_M of r | of g | of b]
+        (each block padded to the vector width) with the 1 / sqrt(M) scale folded into
+        h_1..h_M's weights and biases. Cached against a snapshot of the parameters' values
+        (as `Decoder._fast_weights`: version counters miss in-place optimiser writes)."""
+        require_stereographic(self, "the native decoder kernels", basis=True)
+        kernels = kernels or native_kernels()
+        vw = kernels.vector_width if kernels is not None else PAD_TO
+        layers = self.linear_layers()
+        params = [p for l in layers for p in (l.weight, l.bias)]
+        cache = getattr(self, "_native_cache", None)
+        if cache is not None and cache[1] == vw and len(cache[0]) == len(params) and all(
+                s.shape == p.shape and s.dtype == p.dtype and torch.equal(s, p.detach())
+                for s, p in zip(cache[0], params)):
+            return cache[2]
+
+        def up(n: int, q: int) -> int:
+            return -(-n // q) * q
+
+        def dense(layer: nn.Linear, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+            o, i = layer.weight.shape
+            wt = layer.weight.new_zeros((i, width))
+            wt[:, :o] = layer.weight.detach().T
+            b = layer.bias.new_zeros(width)
+            b[:o] = layer.bias.detach()
+            return wt, b
+
+        m, q = self.basis_size, max(PAD_TO, vw)
+        mp = up(m, vw)
+        nets = len(self.net) // 2 + 1  # the basis MLP's Linear layers
+        basis, coef = layers[:nets], layers[nets:]
+        with torch.no_grad():
+            wts, bs = zip(*[dense(l, up(l.out_features, q)) for l in basis[:-1]])
+            last = basis[-1]
+            w = last.weight.detach().view(m + 1, 3, -1)  # [M + 1, 3, in]
+            b = last.bias.detach().view(m + 1, 3)
+            wt = w.new_zeros((w.shape[2], vw + 3 * mp))
+            bias = b.new_zeros(vw + 3 * mp)
+            scale = 1.0 / math.sqrt(m)
+            wt[:, :3] = w[0].T
+            bias[:3] = b[0]
+            for c in range(3):
+                wt[:, vw + c * mp:vw + c * mp + m] = w[1:, c].T * scale
+                bias[vw + c * mp:vw + c * mp + m] = b[1:, c] * scale
+            cw: list[torch.Tensor] = []
+            cb: list[torch.Tensor] = []
+            for i, l in enumerate(coef):
+                t, v = dense(l, mp if i == len(coef) - 1 else up(l.out_features, q))
+                cw.append(t)
+                cb.append(v)
+        weights = BasisKernelWeights(
+            self.latent_size, m, vw, [*wts, wt], [*bs, bias], [l.in_features for l in basis],
+            cw, cb, [l.in_features for l in coef])
+        self._native_cache = ([p.detach().clone() for p in params], vw, weights)
+        return weights
 
     def linear_layers(self) -> list[nn.Linear]:
         """The Linear layers: the basis MLP's in order (ReLU after every one but the last),

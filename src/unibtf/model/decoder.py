@@ -122,8 +122,9 @@ def require_stereographic(decoder: "Decoder", consumer: str, basis: bool = False
     """Refuse a decoder whose directions enter otherwise than as s(light), s(view), naming
     the encoding, and a decoder of another kind than the concatenating MLP
     (`unibtf.model.basis_decoder`) unless ``basis`` (the consumer runs the basis kind too:
-    the ONNX, GLSL / package and Mitsuba exports): ``consumer`` (the native kernels, an
-    exporter, a plugin) would feed it the wrong inputs."""
+    the native decode kernels, op ``unibtf::decode_basis``, and the ONNX, GLSL / package
+    and Mitsuba exports; the native training pass does not): ``consumer`` (the native
+    kernels, an exporter, a plugin) would feed it the wrong inputs."""
     kind = getattr(decoder, "kind", "mlp")
     if kind != "mlp" and not (basis and kind == "basis"):
         raise UnibtfError(

@@ -6,10 +6,12 @@ machine through ``torch.utils.cpp_extension`` into a cache directory (at install
 torch operators in the ``unibtf`` namespace, registering their fake (meta) kernels and
 the training loss's autograd formula, choosing the instruction-set variant, and the
 typed calls the model's hot paths use: the decoder (`NativeKernels.decode`, op
-``unibtf::decode``), its training loss and gradients (`NativeKernels.decoder_loss`, op
-``unibtf::decoder_loss``), and a GEMM with bias and ReLU fused (`NativeKernels.gemm`, ops
-``unibtf::gemm`` / ``unibtf::gemm_into``: the angular MLP, `unibtf.model.dense_mlp`, and
-the encoder's pooling), plus the FMA peak loop for the benchmarks.
+``unibtf::decode``), the basis decoder (`NativeKernels.decode_basis`, op
+``unibtf::decode_basis``: inference only), the decoder's training loss and gradients
+(`NativeKernels.decoder_loss`, op ``unibtf::decoder_loss``), and a GEMM with bias and
+ReLU fused (`NativeKernels.gemm`, ops ``unibtf::gemm`` / ``unibtf::gemm_into``: the
+angular MLP, `unibtf.model.dense_mlp`, and the encoder's pooling), plus the FMA peak
+loop for the benchmarks.
 
 One build runs on every x86-64 CPU: the kernels are compiled once per instruction set
 (``generic``: the baseline; ``avx2``: AVX2 + FMA, 16 ymm registers; ``avx512``: 32 zmm
@@ -54,7 +56,7 @@ try:
 except ImportError:  # not POSIX: no lock across processes
     fcntl = None
 
-__all__ = ["NativeKernels", "DecoderKernelWeights", "native_kernels",
+__all__ = ["NativeKernels", "DecoderKernelWeights", "BasisKernelWeights", "native_kernels",
            "native_unavailable_reason", "describe", "select_isa", "ISA_ENV"]
 
 CSRC = Path(__file__).with_name("csrc")
@@ -182,6 +184,11 @@ def _register_python_parts() -> None:
           threads=1):
         return latents.new_empty((latents.shape[0], outputs))
 
+    @lib.register_fake("unibtf::decode_basis")
+    def _(latents, light_s, view_s, weights_t, biases, in_features, coef_weights_t,
+          coef_biases, coef_in_features, basis_size, chunk=256, threads=1):
+        return latents.new_empty((latents.shape[0], 3))
+
     @lib.register_fake("unibtf::decoder_loss")
     def _(latents, light_s, view_s, targets, weights, biases, normaliser, loss, chunk, threads):
         return (latents.new_empty(()), latents.new_empty(latents.shape),
@@ -228,6 +235,25 @@ class DecoderKernelWeights:
                 wts[-1] = wts[-1][:, :keep].contiguous()
                 biases[-1] = biases[-1][:keep].contiguous()
         return cls(latent_size, outputs, wts, biases, [int(k) for _, _, k in layers])
+
+
+@dataclass
+class BasisKernelWeights:
+    """A basis decoder as `NativeKernels.decode_basis` reads it: the basis MLP's layers
+    (W^T [K', NP], bias [NP], real input width; the last layer's NP = vector width + 3 x
+    ``basis_size`` rounded up to the vector width, laid out as the kernel reads it,
+    csrc/kernels.h) and the coefficient MLP's (none: c = z), each NP a multiple of the
+    vector width it was built for."""
+
+    latent_size: int
+    basis_size: int
+    vector_width: int
+    weights_t: list[torch.Tensor]
+    biases: list[torch.Tensor]
+    kin: list[int]
+    coef_weights_t: list[torch.Tensor]
+    coef_biases: list[torch.Tensor]
+    coef_kin: list[int]
 
 
 class NativeKernels:
@@ -280,6 +306,32 @@ class NativeKernels:
         if out is None:
             return res
         with torch.inference_mode(out.is_inference()):  # a Python thread has no mode of its own
+            return out.copy_(res)
+
+    def decode_basis(self, weights: BasisKernelWeights, latents: torch.Tensor,
+                     light_s: torch.Tensor, view_s: torch.Tensor,
+                     out: torch.Tensor | None = None, chunk: int = 256,
+                     threads: int = 1) -> torch.Tensor:
+        """The basis decoder on latents [N, k], light_s / view_s [N, 2] -> RGB [N, 3]
+        (copied into ``out`` where given), ``chunk`` rows at a time in each thread."""
+        z, ls, vs = (self._rows(t, n) for t, n in ((latents, "latents"), (light_s, "light_s"),
+                                                    (view_s, "view_s")))
+        n = z.shape[0]
+        if z.shape[1] != weights.latent_size or ls.shape != (n, 2) or vs.shape != (n, 2) \
+                or (out is not None and out.shape != (n, 3)):
+            raise ValueError(f"decode_basis: shapes {tuple(z.shape)}, {tuple(ls.shape)}, "
+                             f"{tuple(vs.shape)} -> {None if out is None else tuple(out.shape)} "
+                             f"do not match a k = {weights.latent_size} basis decoder")
+        if weights.vector_width != self.vector_width:
+            raise ValueError(f"decode_basis: weights laid out for {weights.vector_width}-lane "
+                             f"vectors; the {self.isa} kernels run {self.vector_width}")
+        res = self._ops.decode_basis(z, ls, vs, weights.weights_t, weights.biases, weights.kin,
+                                     weights.coef_weights_t, weights.coef_biases,
+                                     weights.coef_kin, weights.basis_size, int(chunk),
+                                     int(threads))
+        if out is None:
+            return res
+        with torch.inference_mode(out.is_inference()):
             return out.copy_(res)
 
     def decoder_loss(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,

@@ -54,6 +54,33 @@ struct TrainArgs {
     int64_t chunk;
 };
 
+/* The basis decoder's inference (unibtf/model/basis_decoder.py) on rows [0, n):
+ *   rgb = h_0(l, v) + sum_j c_j(z) h_j(l, v),
+ * h = the basis MLP on [light, view] (the `basis` layers: ReLU after all but the last),
+ * c = z (ncoef 0: M = k) or the coefficient MLP on z (the `coef` layers, ReLU after all
+ * but the last; its last layer's padded width is mp). The basis MLP's last layer has
+ * np = vw + 3 mp columns: [h_0 r, g, b, zeros to the vector width | h_1..h_M of r,
+ * zeros to mp | the same of g | of b] (mp = M rounded up to the vector width; the
+ * 1 / sqrt(M) scale already in its weights). Columns beyond a real width are zeros. */
+struct LayerStack {
+    int nlayers;
+    int kin[kMaxLayers];  /* real input width of each layer (rows of wt read) */
+    int np[kMaxLayers];   /* padded output width, a multiple of the vector width */
+    const float *wt[kMaxLayers]; int64_t ldw[kMaxLayers];
+    const float *bias[kMaxLayers];
+};
+
+struct BasisDecodeArgs {
+    int64_t n;
+    int k, m, mp;  /* latent size, basis size M, M padded to the vector width */
+    const float *z; int64_t ldz;
+    const float *ls; int64_t ldl;
+    const float *vs; int64_t ldv;
+    LayerStack basis, coef;  /* coef.nlayers 0: c = z */
+    float *out; int64_t ldo;  /* [n, 3] */
+    int64_t chunk;
+};
+
 struct IsaKernels {
     const char *name;
     int vector_width;
@@ -64,6 +91,8 @@ struct IsaKernels {
                  int acc);
     /* DecodeArgs rows [r0, r1) in this thread; 0, or -1 when memory ran out. */
     int (*decode)(const DecodeArgs &args, int64_t r0, int64_t r1);
+    /* BasisDecodeArgs rows [r0, r1) in this thread; 0, or -1 when memory ran out. */
+    int (*decode_basis)(const BasisDecodeArgs &args, int64_t r0, int64_t r1);
     /* TrainArgs ABRDFs [a0, a1) in this thread: adds the weight gradients into dwt[l]
      * [kin[l], np[l]] and db[l] [np[l]], the latents' into g_latents [nb, k] (rows a0..);
      * returns the loss sum; *status = -1 when memory ran out. */

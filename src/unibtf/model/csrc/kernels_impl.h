@@ -15,6 +15,8 @@
  * dimension (KC) so that a block of A stays in L2 and a panel of B in L1. The ReLU is
  * NaN-propagating (x < 0 ? 0 : x), as torch's: a NaN input decodes to NaN.
  * Decoder: each call runs all layers of a chunk of rows whose activations stay in L2.
+ * Basis decoder: the same layers for the basis MLP (and the coefficient MLP), then the
+ * coefficient-weighted sum of the basis per row.
  * Training: the same forward on one ABRDF's rows at a time, then the loss gradient and
  * the backward through the same buffers.
  */
@@ -133,6 +135,23 @@ float *alloc_floats(int64_t count) {
     return (float *)std::aligned_alloc(64, bytes ? bytes : 64);
 }
 
+/* The dense layers of a chunk: `rows` rows of a (row stride lda) through nlayers layers
+ * (ReLU after all but the last), alternating between the buffers h0 and h1 (each
+ * rows x the widest np); returns the last layer's output, lda set to its row stride. */
+const float *run_layers(const float *a, int64_t &lda, int64_t rows, int nlayers,
+                        const int *kin, const int *np, const float *const *wt,
+                        const int64_t *ldw, const float *const *bias, float *h0, float *h1) {
+    float *dst = h0;
+    for (int l = 0; l < nlayers; l++) {
+        gemm(a, lda, 1, rows, kin[l], wt[l], ldw[l], np[l], bias[l], dst, np[l],
+             l < nlayers - 1, 0);
+        a = dst;
+        lda = np[l];
+        dst = dst == h0 ? h1 : h0;
+    }
+    return a;
+}
+
 int decode(const DecodeArgs &d, int64_t r0, int64_t r1) {
     int64_t n = r1 - r0;
     if (n <= 0) return 0;
@@ -157,16 +176,9 @@ int decode(const DecodeArgs &d, int64_t r0, int64_t r1) {
             xr[k + 2] = d.vs[(s + r) * d.ldv];
             xr[k + 3] = d.vs[(s + r) * d.ldv + 1];
         }
-        const float *a = x;
         int64_t lda = k0;
-        float *dst = h0;
-        for (int l = 0; l < d.nlayers; l++) {
-            gemm(a, lda, 1, rows, d.kin[l], d.wt[l], d.ldw[l], d.np[l], d.bias[l], dst,
-                 d.np[l], l < d.nlayers - 1, 0);
-            a = dst;
-            lda = d.np[l];
-            dst = dst == h0 ? h1 : h0;
-        }
+        const float *a = run_layers(x, lda, rows, d.nlayers, d.kin, d.np, d.wt, d.ldw, d.bias,
+                                    h0, h1);
         for (int64_t r = 0; r < rows; r++)
             for (int j = 0; j < d.nout; j++) d.out[(s + r) * d.ldo + j] = a[r * lda + j];
     }
@@ -174,6 +186,85 @@ done:
     std::free(x);
     std::free(h0);
     std::free(h1);
+    return status;
+}
+
+inline float lane_sum(vf v) {
+    float s = 0.0f;
+#pragma GCC unroll 16
+    for (int i = 0; i < VW; i++) s += v[i];
+    return s;
+}
+
+int widest(const LayerStack &s) {
+    int w = 0;
+    for (int l = 0; l < s.nlayers; l++) w = s.np[l] > w ? s.np[l] : w;
+    return w;
+}
+
+/* The basis decoder (BasisDecodeArgs) on rows [r0, r1), a chunk at a time: the basis MLP
+ * on [light, view] and the coefficients c(z) through the same layer code (`run_layers`),
+ * then rgb_c = h_0c + sum_j c_j h_jc, VW coefficients at a time. */
+int decode_basis(const BasisDecodeArgs &d, int64_t r0, int64_t r1) {
+    int64_t n = r1 - r0;
+    if (n <= 0) return 0;
+    const int k = d.k, mp = d.mp, wb = widest(d.basis);
+    const int wc = d.coef.nlayers ? widest(d.coef) : mp;
+    const int64_t chunk = d.chunk < 1 ? 1 : min64(d.chunk, n);
+    float *x = alloc_floats(chunk * 4), *h0 = alloc_floats(chunk * wb),
+          *h1 = alloc_floats(chunk * wb), *c0 = alloc_floats(chunk * wc),
+          *c1 = d.coef.nlayers ? alloc_floats(chunk * wc) : nullptr;
+    int status = 0;
+    if (!x || !h0 || !h1 || !c0 || (d.coef.nlayers && !c1)) {
+        status = -1;
+        goto done;
+    }
+    if (!d.coef.nlayers) __builtin_memset(c0, 0, sizeof(float) * chunk * mp);  /* the padding */
+    for (int64_t s = r0; s < r1; s += chunk) {
+        int64_t rows = min64(r1 - s, chunk);
+        for (int64_t r = 0; r < rows; r++) {
+            float *xr = x + r * 4;
+            xr[0] = d.ls[(s + r) * d.ldl];
+            xr[1] = d.ls[(s + r) * d.ldl + 1];
+            xr[2] = d.vs[(s + r) * d.ldv];
+            xr[3] = d.vs[(s + r) * d.ldv + 1];
+        }
+        int64_t ldh = 4;
+        const float *h = run_layers(x, ldh, rows, d.basis.nlayers, d.basis.kin, d.basis.np,
+                                    d.basis.wt, d.basis.ldw, d.basis.bias, h0, h1);
+        const float *c = c0;
+        int64_t ldc = mp;
+        if (d.coef.nlayers) {
+            ldc = d.ldz;
+            c = run_layers(d.z + s * d.ldz, ldc, rows, d.coef.nlayers, d.coef.kin, d.coef.np,
+                           d.coef.wt, d.coef.ldw, d.coef.bias, c0, c1);
+        } else {
+            for (int64_t r = 0; r < rows; r++) {
+                const float *zr = d.z + (s + r) * d.ldz;
+                for (int i = 0; i < k; i++) c0[r * mp + i] = zr[i];
+            }
+        }
+        for (int64_t r = 0; r < rows; r++) {
+            const float *hr = h + r * ldh + VW, *cr = c + r * ldc;
+            vf ar = {}, ag = {}, ab = {};
+            for (int j = 0; j < mp; j += VW) {
+                vf cv = load(cr + j);
+                ar += cv * load(hr + j);
+                ag += cv * load(hr + mp + j);
+                ab += cv * load(hr + 2 * mp + j);
+            }
+            float *o = d.out + (s + r) * d.ldo;
+            o[0] = h[r * ldh] + lane_sum(ar);
+            o[1] = h[r * ldh + 1] + lane_sum(ag);
+            o[2] = h[r * ldh + 2] + lane_sum(ab);
+        }
+    }
+done:
+    std::free(x);
+    std::free(h0);
+    std::free(h1);
+    std::free(c0);
+    std::free(c1);
     return status;
 }
 
@@ -323,7 +414,7 @@ double fma_loop(int64_t iters) {
     return s;
 }
 
-const IsaKernels kTable = {UNIBTF_ISA, VW, gemm, decode, train, fma_loop};
+const IsaKernels kTable = {UNIBTF_ISA, VW, gemm, decode, decode_basis, train, fma_loop};
 
 }  // namespace
 

@@ -212,6 +212,93 @@ at::Tensor decode(const at::Tensor &latents, const at::Tensor &light_s, const at
     return out;
 }
 
+/* ------------------------------------------------------------- basis decoder inference */
+/* `what`'s layers into `st` with the checks of `decode`: the first reads `first_in`
+ * columns; returns the last layer's padded width. */
+int64_t layer_stack(LayerStack &st, at::TensorList weights_t, at::TensorList biases,
+                    at::IntArrayRef in_features, int64_t first_in, const char *what,
+                    int64_t vw) {
+    int64_t layers = (int64_t)weights_t.size();
+    TORCH_CHECK_VALUE(layers <= kMaxLayers && (int64_t)biases.size() == layers &&
+                          (int64_t)in_features.size() == layers,
+                      "decode_basis: ", what, ": ", layers, " weights, ", biases.size(),
+                      " biases, ", in_features.size(), " input widths: expected up to ",
+                      kMaxLayers, " of each");
+    TORCH_CHECK_VALUE(layers == 0 || in_features[0] == first_in, "decode_basis: ", what,
+                      " reads ", layers ? in_features[0] : 0, " inputs, not ", first_in);
+    st.nlayers = (int)layers;
+    int64_t prev = first_in;
+    for (int64_t l = 0; l < layers; l++) {
+        const at::Tensor &w = weights_t[l], &b = biases[l];
+        check_f32(w, "decode_basis: weights_t", 2);
+        check_f32(b, "decode_basis: biases", 1);
+        int64_t np = w.size(1);
+        TORCH_CHECK_VALUE(w.stride(1) == 1 && np % vw == 0 && w.size(0) >= in_features[l] &&
+                              in_features[l] >= 1 && in_features[l] <= prev &&
+                              b.size(0) == np && b.is_contiguous(),
+                          "decode_basis: ", what, " layer ", l, " W^T ", w.sizes(), " bias ",
+                          b.sizes(), ": expected [>= ", in_features[l], ", a multiple of ", vw,
+                          "] with unit column stride and a bias of that width");
+        st.kin[l] = (int)in_features[l];
+        st.np[l] = (int)np;
+        st.wt[l] = w.data_ptr<float>();
+        st.ldw[l] = w.stride(0);
+        st.bias[l] = b.data_ptr<float>();
+        prev = np;
+    }
+    return prev;
+}
+
+at::Tensor decode_basis(const at::Tensor &latents, const at::Tensor &light_s,
+                        const at::Tensor &view_s, at::TensorList weights_t,
+                        at::TensorList biases, at::IntArrayRef in_features,
+                        at::TensorList coef_weights_t, at::TensorList coef_biases,
+                        at::IntArrayRef coef_in_features, int64_t basis_size, int64_t chunk,
+                        int64_t threads) {
+    const IsaKernels &kern = active();
+    const int64_t vw = kern.vector_width;
+    at::Tensor z = rows_of(latents, "decode_basis: latents"),
+               ls = rows_of(light_s, "decode_basis: light_s"),
+               vs = rows_of(view_s, "decode_basis: view_s");
+    int64_t n = z.size(0), k = z.size(1), m = basis_size, mp = round_up(m, vw);
+    TORCH_CHECK_VALUE(ls.size(0) == n && ls.size(1) == 2 && vs.size(0) == n && vs.size(1) == 2,
+                      "decode_basis: light_s ", ls.sizes(), " and view_s ", vs.sizes(),
+                      " must be [", n, ", 2]");
+    TORCH_CHECK_VALUE(m >= 1 && k >= 1, "decode_basis: basis size ", m, ", latent size ", k);
+    BasisDecodeArgs d{};
+    TORCH_CHECK_VALUE(!weights_t.empty(), "decode_basis: no basis layers");
+    int64_t last = layer_stack(d.basis, weights_t, biases, in_features, 4, "the basis MLP", vw);
+    TORCH_CHECK_VALUE(last == vw + 3 * mp, "decode_basis: the basis MLP's last layer is ",
+                      last, " wide; a basis of ", m, " functions takes ", vw + 3 * mp,
+                      " (h_0, then M = ", m, " rounded up to ", mp, " per channel)");
+    if (coef_weights_t.empty()) {
+        TORCH_CHECK_VALUE(k == m, "decode_basis: latents ", z.sizes(), " for c = z with M = ",
+                          m, " (a k = ", m, " decoder)");
+        d.coef.nlayers = 0;
+    } else {
+        int64_t cw = layer_stack(d.coef, coef_weights_t, coef_biases, coef_in_features, k,
+                                 "the coefficient MLP (latents)", vw);
+        TORCH_CHECK_VALUE(cw == mp, "decode_basis: the coefficient MLP gives ", cw,
+                          " columns for M = ", m, " (padded: ", mp, ")");
+    }
+    at::Tensor out = at::empty({n, 3}, z.options());
+    d.n = n; d.k = (int)k; d.m = (int)m; d.mp = (int)mp; d.chunk = chunk;
+    d.z = z.data_ptr<float>(); d.ldz = z.stride(0);
+    d.ls = ls.data_ptr<float>(); d.ldl = ls.stride(0);
+    d.vs = vs.data_ptr<float>(); d.ldv = vs.stride(0);
+    d.out = out.data_ptr<float>(); d.ldo = out.stride(0);
+    if (n == 0) return out;
+    int64_t parts = std::max<int64_t>(1, std::min(threads, n));
+    std::vector<int64_t> cuts = split(n, parts);
+    std::atomic<int> status{0};
+    at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
+        for (int64_t p = p0; p < p1; p++)
+            if (kern.decode_basis(d, cuts[p], cuts[p + 1]) != 0) status.store(-1);
+    });
+    TORCH_CHECK(status.load() == 0, "native basis decode of ", n, " rows: out of memory");
+    return out;
+}
+
 /* ------------------------------------------------------------- decoder training */
 std::tuple<at::Tensor, at::Tensor, std::vector<at::Tensor>, std::vector<at::Tensor>>
 decoder_loss(const at::Tensor &latents, const at::Tensor &light_s, const at::Tensor &view_s,
@@ -356,6 +443,9 @@ TORCH_LIBRARY(unibtf, m) {
     m.def("decode(Tensor latents, Tensor light_s, Tensor view_s, Tensor[] weights_t, "
           "Tensor[] biases, int[] in_features, int outputs, int chunk=512, int threads=1) "
           "-> Tensor");
+    m.def("decode_basis(Tensor latents, Tensor light_s, Tensor view_s, Tensor[] weights_t, "
+          "Tensor[] biases, int[] in_features, Tensor[] coef_weights_t, Tensor[] coef_biases, "
+          "int[] coef_in_features, int basis_size, int chunk=256, int threads=1) -> Tensor");
     m.def("decoder_loss(Tensor latents, Tensor light_s, Tensor view_s, Tensor targets, "
           "Tensor[] weights, Tensor[] biases, float normaliser, str loss, int chunk, int threads) "
           "-> (Tensor, Tensor, Tensor[], Tensor[])");  /* no defaults: autograd's input spec */
@@ -365,5 +455,6 @@ TORCH_LIBRARY_IMPL(unibtf, CPU, m) {
     m.impl("gemm", &unibtf::gemm);
     m.impl("gemm_into", &unibtf::gemm_into);
     m.impl("decode", &unibtf::decode);
+    m.impl("decode_basis", &unibtf::decode_basis);
     m.impl("decoder_loss", &unibtf::decoder_loss);
 }
