@@ -137,6 +137,7 @@ def encode_log_factors(codec, factors: LogFactors, chunk_texels: int = 16384,
             f"{factors.name or 'factors'}: stored as log(x + {factors.eps:g}) but the model "
             f"uses log(x + {pre.eps:g}); encode from a subset of pairs instead")
     device = codec.device
+    head = codec.pooling_networks()[1]
     s = factors.sampling
     n = len(s)
     weights = codec.angular_weights(codec.direction_inputs(s.light, s.view, device))  # [n,3,m]
@@ -157,7 +158,7 @@ def encode_log_factors(codec, factors: LogFactors, chunk_texels: int = 16384,
             sxv = torch.as_tensor(np.asarray(factors.SxV[c][rows], dtype=np.float64),
                                   device=device)  # [B, nc_c]
             feats[:, c, :] = (sxv @ proj[c] - pre.mu * mean_w[c]) / pre.sigma
-        out[start:stop] = codec.head(feats.to(torch.float32)).cpu().numpy()
+        out[start:stop] = head(feats.to(torch.float32)).cpu().numpy()
     return out.reshape(factors.height, factors.width, codec.latent_size)
 
 

@@ -39,12 +39,55 @@ def test_config_rules_and_default_records():
     assert "encoder_kind" not in model_preset("cpu", 32).to_dict()
     with pytest.raises(UnibtfError, match="'projection' needs decoder_kind 'basis'"):
         CodecConfig(encoder_kind="projection")
-    with pytest.raises(UnibtfError, match="'projection' needs decoder_kind 'basis'"):
-        CodecConfig(encoder_kind="projection", decoder_kind="basis", basis_size=64)
     with pytest.raises(UnibtfError, match="encoder_kind must be one of"):
         CodecConfig(encoder_kind="attention")
     c = _codec().config
     assert CodecConfig.from_dict(c.to_dict()) == c
+
+
+def test_a_projection_codec_holds_no_pooling_networks(tmp_path):
+    """No angular MLP or head is allocated or saved; a file saved with them (before they
+    were dropped) loads to the same codec; asking for them says why there are none."""
+    from safetensors.torch import load_file, save_file
+
+    codec = _codec()
+    assert codec.angular is None and codec.head is None
+    with pytest.raises(UnibtfError, match="projection encoder: it has no angular MLP"):
+        codec.pooling_networks()
+    codec.save(tmp_path / "p.safetensors")
+    state = load_file(str(tmp_path / "p.safetensors"))
+    assert not any(k.startswith(("angular.", "head.")) for k in state)
+    assert sum(v.numel() for v in state.values()) == sum(
+        p.numel() for p in codec.parameters())
+    legacy = UniversalCodec(model_preset("cpu", 6))  # the pooling networks' weights
+    state.update({f"angular.{k}": v for k, v in legacy.angular.state_dict().items()})
+    save_file(state, str(tmp_path / "p.safetensors"))
+    back = UniversalCodec.load(tmp_path / "p.safetensors")
+    light, view = _directions(30, 4), _directions(30, 5)
+    z = np.full((30, 6), 0.3, np.float32)
+    np.testing.assert_array_equal(back.decode(z, light, view), codec.decode(z, light, view))
+
+
+def test_projection_onto_more_functions_than_floats_has_a_coefficient_encoder():
+    """basis_size M != k: the ridge fit gives M coefficients, an MLP M -> k the latent."""
+    base = model_preset("cpu", 6)
+    config = CodecConfig(**{**base.to_dict(), "decoder_hidden": 24, "decoder_layers": 2,
+                            "decoder_kind": "basis", "encoder_kind": "projection",
+                            "basis_size": 20, "encoder_hidden": 16})
+    codec = UniversalCodec(config).eval()
+    enc = codec.coefficient_encoder
+    assert enc is not None and enc[0].in_features == 20 and enc[-1].out_features == 6
+    assert config.parameter_count() == sum(p.numel() for n, p in codec.named_parameters()
+                                           if n.endswith("weight"))
+    light, view = _directions(50, 1), _directions(50, 2)
+    values = np.random.default_rng(0).uniform(0.01, 0.5, (3, 50, 3)).astype(np.float32)
+    y = torch.from_numpy(codec.preprocess(values))
+    with torch.no_grad():
+        basis = codec.angular_weights(codec.direction_inputs(light, view))  # [50, 21, 3]
+        expected = enc(project_latents(y, basis))
+    assert basis.shape == (50, 21, 3)
+    np.testing.assert_allclose(codec.encode(values, light, view), expected.numpy(),
+                               rtol=1e-4, atol=1e-5)
 
 
 def test_decoded_latents_come_back_from_any_pairs_in_any_order():

@@ -113,13 +113,16 @@ class CodecConfig:
                               f"than the {MAX_PARAMETERS:,} this unibtf allocates")
 
     def parameter_count(self) -> int:
-        """Weights of the three networks (biases aside): what allocating them costs."""
+        """Weights of the networks the codec allocates (biases aside; a projection codec has
+        no angular MLP or encoder head): what allocating them costs."""
         m3 = 3 * self.angular_width
         from .decoder import direction_feature_count
 
         ah, dh = self.angular_hidden, self.decoder_hidden
         angular = 4 * ah + (self.angular_layers - 1) * ah * ah + ah * m3
         head = m3 + m3 * self.encoder_hidden + self.encoder_hidden * self.latent_size
+        if self.encoder_kind != "pooling":  # allocated by the pooling encoder only
+            angular = head = 0
         inputs = direction_feature_count(self.direction_encoding, self.direction_frequencies)
         if self.decoder_kind == "basis":
             m = self.basis_size or self.latent_size
@@ -226,8 +229,12 @@ class UniversalCodec(nn.Module):
         super().__init__()
         self.config = config or CodecConfig()
         c = self.config
-        self.angular = AngularMLP(c.angular_width, c.angular_hidden, c.angular_layers)
-        self.head = EncoderHead(c.angular_width, c.latent_size, c.encoder_hidden)
+        # the pooling encoder's networks; a projection codec has none (nor saves any)
+        self.angular: AngularMLP | None = None
+        self.head: EncoderHead | None = None
+        if c.encoder_kind == "pooling":
+            self.angular = AngularMLP(c.angular_width, c.angular_hidden, c.angular_layers)
+            self.head = EncoderHead(c.angular_width, c.latent_size, c.encoder_hidden)
         if c.decoder_kind == "basis":
             self.decoder: Decoder | BasisDecoder = BasisDecoder(
                 c.latent_size, c.decoder_hidden, c.decoder_layers, c.direction_encoding,
@@ -254,7 +261,10 @@ class UniversalCodec(nn.Module):
         the angular MLP, the pooling and the encoder head the latents start near zero
         (std ~0.005), the decoder ignores them and plain SGD (the ``paper`` recipe) does
         not get off the ground. This init keeps activations at unit scale."""
-        seqs: list[nn.Sequential] = [self.angular.net, self.decoder.net]
+        # the order draws the same weights as before projection codecs dropped the angular MLP
+        seqs: list[nn.Sequential] = [self.decoder.net]
+        if self.angular is not None:
+            seqs.insert(0, self.angular.net)
         coefficients = getattr(self.decoder, "coefficients", None)
         if isinstance(coefficients, nn.Sequential):  # the basis decoder's z -> M MLP
             seqs.append(coefficients)
@@ -266,6 +276,8 @@ class UniversalCodec(nn.Module):
                 gain = 2.0 if i < len(linears) - 1 else 1.0
                 nn.init.normal_(layer.weight, 0.0, (gain / layer.in_features) ** 0.5)
                 nn.init.zeros_(layer.bias)
+        if self.head is None:
+            return
         for layer, gain in ((self.head.fc1, 2.0), (self.head.fc2, 1.0)):
             nn.init.normal_(layer.weight, 0.0, (gain / layer.in_features) ** 0.5)
             nn.init.zeros_(layer.bias)
@@ -297,7 +309,14 @@ class UniversalCodec(nn.Module):
         / `encode_linear` unopened."""
         if isinstance(self.decoder, BasisDecoder) and self.config.encoder_kind == "projection":
             return self.decoder.basis(inputs[:, :2], inputs[:, 2:])
-        return self.angular(inputs)
+        return self.pooling_networks()[0](inputs)
+
+    def pooling_networks(self) -> tuple[AngularMLP, EncoderHead]:
+        """The pooling encoder's angular MLP and head (a projection codec has none)."""
+        if self.angular is None or self.head is None:
+            raise UnibtfError("this codec's encoder is the projection encoder: it has no "
+                              "angular MLP or encoder head (CodecConfig.encoder_kind)")
+        return self.angular, self.head
 
     def encode_preprocessed(self, y: torch.Tensor, weights: torch.Tensor,
                             mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -305,7 +324,7 @@ class UniversalCodec(nn.Module):
         -> latents [B, k]."""
         if self.config.encoder_kind == "projection":
             return self.latents_of_coefficients(project_latents(y, weights, mask))
-        return self.head(pool_features(y, weights, mask))
+        return self.pooling_networks()[1](pool_features(y, weights, mask))
 
     def latents_of_coefficients(self, coefficients: torch.Tensor) -> torch.Tensor:
         """The projection encoder's basis coefficients [B, M] -> latents [B, k]: the
@@ -327,7 +346,7 @@ class UniversalCodec(nn.Module):
             y = values.add_(pre.eps).log_().sub_(pre.mu).div_(pre.sigma)
             return self.latents_of_coefficients(project_latents(y, weights))
         centred = values.add_(pre.eps).log_().sub_(pre.mu)  # [B, n, 3]
-        return self.head(pool_features(centred, weights) / pre.sigma)
+        return self.pooling_networks()[1](pool_features(centred, weights) / pre.sigma)
 
     def decode_preprocessed(self, latents: torch.Tensor, light_s: torch.Tensor,
                             view_s: torch.Tensor) -> torch.Tensor:
@@ -431,6 +450,9 @@ class UniversalCodec(nn.Module):
             state = load_file(str(weights_path))
         except Exception as e:  # safetensors raises its own error types
             raise UnibtfError(f"{weights_path}: cannot read weights ({e})") from None
+        if config.encoder_kind != "pooling":  # files saved before projection codecs had none
+            state = {k: v for k, v in state.items()
+                     if not k.startswith(("angular.", "head."))}
         missing = set(codec.state_dict()) - set(state)
         extra = set(state) - set(codec.state_dict())
         if missing or extra:

@@ -242,7 +242,7 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
     inputs = torch.cat([torch.as_tensor(stereographic(pca.sampling.light), dtype=torch.float32),
                         torch.as_tensor(stereographic(pca.sampling.view), dtype=torch.float32)],
                        dim=-1)
-    params = [*codec.angular.parameters(), *codec.head.parameters()]
+    params = [p for net in codec.pooling_networks() for p in net.parameters()]
     g = torch.Generator().manual_seed(seed)
     lo, hi = fractions
 
