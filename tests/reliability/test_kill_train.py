@@ -65,7 +65,13 @@ def test_sigkill_at_random_points_then_resume_equals_uninterrupted(synth_db, tmp
         before = _checkpoint_step(ckpt)
         proc = start(run, before is not None)
         if i % 2 == 0:  # a random moment: start-up, a step or a checkpoint write
-            time.sleep(rng.uniform(0.0, 0.75 * wall))
+            # before the last steps but on the last try, however fast this run goes
+            # against the timed one (a loaded machine makes the timing a poor guide)
+            deadline = time.monotonic() + rng.uniform(0.0, 0.75 * wall)
+            cap = STEPS if i == 8 else STEPS - 10
+            while time.monotonic() < deadline and proc.poll() is None \
+                    and (_checkpoint_step(ckpt) or 0) < cap:
+                time.sleep(0.01)
         else:  # a random step a few past the last checkpoint: wait until it is saved
             target = min(STEPS, (before or 0) + rng.randint(1, 8))
             deadline = time.monotonic() + 120
