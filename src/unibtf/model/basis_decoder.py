@@ -1,7 +1,7 @@
 """The basis decoder: RGB as a latent-weighted sum of a learned universal angular basis.
 
-``CodecConfig.decoder_kind = "basis"`` (issue 18's architecture ablation; the shipped
-models use the concatenating MLP of `unibtf.model.decoder`). An MLP of the directions
+``CodecConfig.decoder_kind = "basis"`` (issue 18; the shipped weights' kind; the
+concatenating MLP is `unibtf.model.decoder`'s). An MLP of the directions
 alone, h(light, view), gives M + 1 RGB basis values; the texel's coefficients c weigh
 them:
 
@@ -21,10 +21,11 @@ training it runs once per distinct direction pair of the batch, and a whole mate
 decoded with one GEMM per chunk of texels (`pair_weights`). The torch paths run it
 (inference, and training through autograd), and so do the exporters: ONNX, GLSL and the
 material package (hence the viewer), and the Mitsuba plugin, each parity-tested against
-`UniversalCodec.decode` (docs/viewer.md, docs/mitsuba.md). The native kernels do not:
-they refuse it with one line (`require_stereographic`), and the torch path decodes
-(about 150k evaluations per second on one AVX2 thread against the native MLP's 370k,
-`benchmarks/accuracy_ablation.py`).
+`UniversalCodec.decode` (docs/viewer.md, docs/mitsuba.md). In inference on the CPU the
+native kernels run it (op ``unibtf::decode_basis``, `_forward_fast`; training stays on
+autograd): the shipped k = 32 at 0.46 M evaluations/s on one AVX2 thread against the
+torch definition's 0.145 M (`benchmarks/bench_decoder.py --threads 1 2`; figures in
+benchmarks/README.md).
 """
 
 from __future__ import annotations
