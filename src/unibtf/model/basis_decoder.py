@@ -53,8 +53,9 @@ DEDUPLICATE_MIN_ROWS = 1024
 most half of the rows' pairs are distinct."""
 
 NATIVE_BASIS_CHUNK = 256
-"""Rows per chunk of the native path, in each thread (`benchmarks/bench_decoder.py
---sweep`)."""
+"""Rows per chunk of the native path, in each thread: a chunk's hidden activations
+(256 x 112 floats) stay in L2. `benchmarks/bench_decoder.py --sweep` (64..1,024, 1 and 2
+threads, M = 32 and 512) put them all within the noise of a loaded 2-core machine."""
 
 
 class BasisDecoder(nn.Module):
