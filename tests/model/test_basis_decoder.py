@@ -2,8 +2,8 @@
 latent (M = k) over an angular basis; its three evaluation forms agree (per row, per
 texel x own pairs, per texel x shared pairs / decode_at_pairs); the default config's
 records are unchanged; it trains (with the loss on every pair), saves and loads; the
-exporters run it, the native kernels refuse it by name, and every consumer refuses a
-direction encoding other than the stereographic one."""
+exporters and the native decode kernel run it, the native training pass refuses it by
+name, and every consumer refuses a direction encoding other than the stereographic one."""
 
 from __future__ import annotations
 
@@ -137,7 +137,8 @@ def test_trains_saves_and_loads(tmp_path, tiny_train_database, loss_pairs):
 def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
     """The exporters run the basis kind (their parity tests: tests/export/test_basis_exports.py,
     tests/render/test_mitsuba_basis.py); `require_stereographic` still refuses it for a
-    consumer that does not say it runs it (the native kernels), and every consumer refuses
+    consumer that does not say it runs it (the native training pass: the native decode
+    kernel runs it, tests/model/test_native_basis.py), and every consumer refuses
     a basis decoder whose directions are not s(light), s(view)."""
     from unibtf.export.glsl import generate_glsl
     from unibtf.export.onnx import export_onnx
@@ -147,8 +148,12 @@ def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
     codec = _codec()
     assert "unibtf_decode_preprocessed" in generate_glsl(codec)
     assert export_onnx(codec, tmp_path / "d.onnx").is_file()
-    with pytest.raises(UnibtfError, match="native decoder kernels .*'basis' kind"):
-        require_stereographic(codec.decoder, "the native decoder kernels")
+    with pytest.raises(UnibtfError, match="native training pass .*'basis' kind"):
+        require_stereographic(codec.decoder, "the native training pass")
+    z = torch.zeros((2, codec.latent_size), requires_grad=True)
+    d = torch.zeros((2, 3, 2))
+    with pytest.raises(UnibtfError, match="native training pass .*'basis' kind"):
+        decoder_l1_loss(codec.decoder, z, d, d, torch.zeros((2, 3, 3)), 1.0, native=True)
     require_stereographic(codec.decoder, "an exporter", basis=True)  # no error
     fourier = UniversalCodec(CodecConfig(**{**_config().to_dict(),
                                             "direction_encoding": "fourier"})).eval()

@@ -95,6 +95,8 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     if not (torch.is_grad_enabled()
             and (latents.requires_grad or any(p.requires_grad for p in params))):
         return _l1(decoder, latents, light_s, view_s, targets, normaliser, loss)  # no grads
+    if native and getattr(decoder, "kind", "mlp") != "mlp":  # no fused pass of the basis kind
+        require_stereographic(decoder, "the native training pass")
     if not _fused_applies(decoder, latents, light_s, view_s, targets):
         return reference_decoder_l1_loss(decoder, latents, light_s, view_s, targets,
                                          normaliser, loss)
