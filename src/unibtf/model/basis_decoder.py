@@ -42,6 +42,7 @@ from .decoder import (
     PAD_TO,
     direction_feature_count,
     direction_features,
+    fast_path_applies,
     require_stereographic,
 )
 from .native import BasisKernelWeights, NativeKernels, native_kernels, native_unavailable_reason
@@ -168,16 +169,7 @@ class BasisDecoder(nn.Module):
 
     # ------------------------------------------------------------- native path
     def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
-        """As `Decoder._fast_path_applies`: inference (nothing records gradients), not
-        tracing / scripting / compiling, float32 2-D inputs on the weights' device."""
-        if torch.is_grad_enabled() and (any(t.requires_grad for t in inputs)
-                                        or any(p.requires_grad for p in self.parameters())):
-            return False
-        if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
-            return False
-        w = self.net[0].weight
-        return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
-                   for t in inputs) and w.dtype == torch.float32
+        return fast_path_applies(self, *inputs)  # the concatenating decoder's rule
 
     def _forward_fast(self, latents: torch.Tensor, light_s: torch.Tensor,
                       view_s: torch.Tensor, chunk: int | None = None,

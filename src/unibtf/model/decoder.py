@@ -57,7 +57,7 @@ from .native import DecoderKernelWeights, NativeKernels, native_kernels, native_
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
-           "require_stereographic"]
+           "fast_path_applies", "require_stereographic"]
 
 DIRECTION_ENCODINGS = {
     "stereographic": "s(light), s(view): 4 inputs (the shipped model)",
@@ -116,6 +116,22 @@ def direction_features(light_s: torch.Tensor, view_s: torch.Tensor, encoding: st
         a = x * (math.pi * 2.0 ** j)
         feats += [torch.sin(a), torch.cos(a)]
     return torch.cat(feats, dim=-1)
+
+
+def fast_path_applies(decoder: nn.Module, *inputs: torch.Tensor) -> bool:
+    """Whether a decoder's inference fast path (native or torch) may run: nothing records
+    gradients, not tracing / scripting / compiling, float32 2-D inputs on the weights'
+    device (``decoder.net[0]``). Both decoder kinds ask it."""
+    if torch.is_grad_enabled() and (any(t.requires_grad for t in inputs)
+                                    or any(p.requires_grad for p in decoder.parameters())):
+        return False
+    if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
+        return False
+    net = decoder.net
+    assert isinstance(net, nn.Sequential)
+    w = net[0].weight
+    return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
+               for t in inputs) and w.dtype == torch.float32
 
 
 def require_stereographic(decoder: "Decoder", consumer: str, basis: bool = False) -> None:
@@ -274,14 +290,7 @@ class Decoder(nn.Module):
 
     # ------------------------------------------------------------- fast path
     def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
-        if torch.is_grad_enabled() and (any(t.requires_grad for t in inputs)
-                                        or any(p.requires_grad for p in self.parameters())):
-            return False
-        if torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling():
-            return False
-        w = self.net[0].weight
-        return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
-                   for t in inputs) and w.dtype == torch.float32
+        return fast_path_applies(self, *inputs)
 
     def _fast_weights(self, cached: bool = True) -> list[tuple[torch.Tensor, ...]]:
         """Per hidden layer (W^T zero-padded to [in', out'], bias padded to [out'], the

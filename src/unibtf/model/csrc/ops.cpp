@@ -112,6 +112,20 @@ std::vector<int64_t> split(int64_t n, int64_t parts) {
     return cuts;
 }
 
+/* Run part(r0, r1) on min(threads, n) contiguous row parts of n rows on the intra-op
+ * threads; false when any part returned non-zero (out of memory). */
+template <typename Part>
+bool run_row_parts(int64_t n, int64_t threads, Part part) {
+    int64_t parts = std::max<int64_t>(1, std::min(threads, n));
+    std::vector<int64_t> cuts = split(n, parts);
+    std::atomic<int> status{0};
+    at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
+        for (int64_t p = p0; p < p1; p++)
+            if (part(cuts[p], cuts[p + 1]) != 0) status.store(-1);
+    });
+    return status.load() == 0;
+}
+
 /* ------------------------------------------------------------- GEMM */
 void gemm_into(at::Tensor out, const at::Tensor &a, const at::Tensor &b,
                const c10::optional<at::Tensor> &bias, bool relu, bool accumulate,
@@ -201,14 +215,10 @@ at::Tensor decode(const at::Tensor &latents, const at::Tensor &light_s, const at
     d.vs = vs.data_ptr<float>(); d.ldv = vs.stride(0);
     d.out = out.data_ptr<float>(); d.ldo = out.stride(0); d.nout = (int)outputs;
     if (n == 0) return out;
-    int64_t parts = std::max<int64_t>(1, std::min(threads, n));
-    std::vector<int64_t> cuts = split(n, parts);
-    std::atomic<int> status{0};
-    at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
-        for (int64_t p = p0; p < p1; p++)
-            if (kern.decode(d, cuts[p], cuts[p + 1]) != 0) status.store(-1);
+    bool ok = run_row_parts(n, threads, [&](int64_t r0, int64_t r1) {
+        return kern.decode(d, r0, r1);
     });
-    TORCH_CHECK(status.load() == 0, "native decode of ", n, " rows: out of memory");
+    TORCH_CHECK(ok, "native decode of ", n, " rows: out of memory");
     return out;
 }
 
@@ -288,14 +298,10 @@ at::Tensor decode_basis(const at::Tensor &latents, const at::Tensor &light_s,
     d.vs = vs.data_ptr<float>(); d.ldv = vs.stride(0);
     d.out = out.data_ptr<float>(); d.ldo = out.stride(0);
     if (n == 0) return out;
-    int64_t parts = std::max<int64_t>(1, std::min(threads, n));
-    std::vector<int64_t> cuts = split(n, parts);
-    std::atomic<int> status{0};
-    at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
-        for (int64_t p = p0; p < p1; p++)
-            if (kern.decode_basis(d, cuts[p], cuts[p + 1]) != 0) status.store(-1);
+    bool ok = run_row_parts(n, threads, [&](int64_t r0, int64_t r1) {
+        return kern.decode_basis(d, r0, r1);
     });
-    TORCH_CHECK(status.load() == 0, "native basis decode of ", n, " rows: out of memory");
+    TORCH_CHECK(ok, "native basis decode of ", n, " rows: out of memory");
     return out;
 }
 
