@@ -175,24 +175,29 @@ def _adam_cosine(params, loss_of_step, steps: int, lr: float, stage: str, progre
     return float(loss.detach())
 
 
+def _fitted_texels(pca: UniversalPca, preprocessing, texels_per_material: int, seed: int,
+                   salt: int):
+    """Per fitted material, the preprocessed values [t, n, 3] float32 of a seeded random
+    ``texels_per_material`` of its texels (``salt`` tells the draws of two steps apart)."""
+    from ..formats import open as open_btf
+
+    for i, path in enumerate(pca.paths):
+        btf = open_btf(path)
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i, salt])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
+        yield preprocessing.forward(v).astype(np.float32)
+
+
 def _whitened_coefficients(pca: UniversalPca, preprocessing, texels_per_material: int,
                            seed: int) -> torch.Tensor:
     """[T, M] whitened PCA coefficients of a seeded ``texels_per_material`` of every
     fitted material (one material at a time: bounded memory)."""
-    from ..formats import open as open_btf
-
     mean = pca.mean.astype(np.float32)
     basis_t = (pca.basis / pca.scale[:, None]).T.astype(np.float32)  # [3 n, M]
-    out = []
-    for i, path in enumerate(pca.paths):
-        btf = open_btf(path)
-        total = btf.height * btf.width
-        rng = np.random.default_rng([seed, i, 4])
-        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
-        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        y = preprocessing.forward(v).reshape(len(flat), -1).astype(np.float32)
-        out.append(torch.from_numpy((y - mean) @ basis_t))
-    return torch.cat(out)
+    return torch.cat([torch.from_numpy((y.reshape(len(y), -1) - mean) @ basis_t)
+                      for y in _fitted_texels(pca, preprocessing, texels_per_material, seed, 4)])
 
 
 def _fit_code(codec: UniversalCodec, pca: UniversalPca, preprocessing, steps: int,
@@ -222,19 +227,9 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
                     steps: int, batch: int, lr: float, fractions: tuple[float, float],
                     texels_per_material: int, seed: int, progress) -> float:
     """Step 3: returns the final mean squared error of the whitened coefficients."""
-    from ..formats import open as open_btf
-
-    ys = []
     n = len(pca.sampling)
-    for i, path in enumerate(pca.paths):
-        btf = open_btf(path)
-        total = btf.height * btf.width
-        rng = np.random.default_rng([seed, i, 3])
-        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
-        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        ys.append(preprocessing.forward(v).astype(np.float32))
-    y = torch.from_numpy(np.concatenate(ys))  # [T, n, 3]
-    del ys
+    y = torch.from_numpy(np.concatenate(list(
+        _fitted_texels(pca, preprocessing, texels_per_material, seed, 3))))  # [T, n, 3]
     mean = torch.from_numpy(pca.mean.astype(np.float32))
     basis_t = torch.from_numpy((pca.basis / pca.scale[:, None]).T.astype(np.float32))
     coeff = torch.cat([(y[s:s + 1024].reshape(-1, mean.numel()) - mean) @ basis_t
