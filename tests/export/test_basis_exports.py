@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import unibtf
+from basis_codecs import small_basis_codec
 from unibtf.errors import UnibtfError
 from unibtf.export.glsl import (
     decoder_layer_arrays,
@@ -23,25 +24,13 @@ from unibtf.export.glsl import (
 )
 from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx, float32_rounding_sd
 from unibtf.export.package import export_material, load_material_package
-from unibtf.model import model_preset
-from unibtf.model.codec import CodecConfig
 
 K = 10  # not a multiple of 4: the latent's padding is exercised
 
 
 def basis_codec(basis_size: int, k: int = K, seed: int = 0) -> unibtf.UniversalCodec:
-    """A small random basis codec whose outputs vary (biases N(0, 0.3^2))."""
-    base = model_preset("cpu", k)
-    cfg = CodecConfig(**{**base.to_dict(), "decoder_hidden": 24, "decoder_layers": 2,
-                         "angular_width": 16, "angular_hidden": 16, "encoder_hidden": 16,
-                         "decoder_kind": "basis", "basis_size": basis_size})
-    torch.manual_seed(seed + 7 * basis_size)
-    codec = unibtf.UniversalCodec(cfg).eval()
-    codec.preprocessing = unibtf.LogStandardize(eps=1e-3, mu=-1.2, sigma=1.1)
-    with torch.no_grad():
-        for layer in codec.decoder.linear_layers():
-            layer.bias.normal_(0, 0.3)
-    return codec
+    """A small random basis codec whose outputs vary (`basis_codecs.small_basis_codec`)."""
+    return small_basis_codec(basis_size, k, seed + 7 * basis_size, mu=-1.2, sigma=1.1)
 
 
 def _inputs(n: int, k: int, seed: int):

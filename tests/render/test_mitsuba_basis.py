@@ -9,9 +9,8 @@ import pytest
 import torch
 
 import unibtf
+from basis_codecs import small_basis_codec
 from unibtf.export.package import export_material
-from unibtf.model import model_preset
-from unibtf.model.codec import CodecConfig
 from unibtf.render import lookup_bilinear
 from unibtf.render import mitsuba as um
 
@@ -20,19 +19,8 @@ pytestmark = pytest.mark.skipif(not OK, reason=f"Mitsuba cannot render here: {WH
 
 
 def basis_codec(basis_size: int, k: int = 8) -> unibtf.UniversalCodec:
-    """A small random basis codec with outputs of order 1 (biases and a preprocessing
-    that make the signal vary)."""
-    base = model_preset("cpu", k)
-    cfg = CodecConfig(**{**base.to_dict(), "decoder_hidden": 24, "decoder_layers": 2,
-                         "angular_width": 16, "angular_hidden": 16, "encoder_hidden": 16,
-                         "decoder_kind": "basis", "basis_size": basis_size})
-    torch.manual_seed(11 + basis_size)
-    codec = unibtf.UniversalCodec(cfg).eval()
-    codec.preprocessing = unibtf.LogStandardize(eps=1e-3, mu=-1.5, sigma=1.2)
-    with torch.no_grad():
-        for layer in codec.decoder.linear_layers():
-            layer.bias.normal_(0, 0.3)
-    return codec
+    """A small random basis codec with outputs of order 1 (`basis_codecs.small_basis_codec`)."""
+    return small_basis_codec(basis_size, k, 11 + basis_size, mu=-1.5, sigma=1.2)
 
 
 def _inputs(n: int, k: int, seed: int):
