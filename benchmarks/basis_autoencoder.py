@@ -37,7 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-from universal_basis import score, training_matrix  # the script's own folder: on sys.path
+from universal_basis import (  # the script's own folder: on sys.path
+    held_out_texels,
+    score,
+    training_matrix,
+)
 
 
 def training_coefficients(db: Path, pca, reference, m: int) -> np.ndarray:
@@ -80,13 +84,7 @@ def main(argv=None) -> int:
     import torch
 
     from unibtf.baselines.pca import fit_pca
-    from unibtf.evaluate.report import (
-        TABLE1_PREPROCESSING,
-        EvaluationConfig,
-        _eval_subset,
-        held_out_materials,
-        open_material,
-    )
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -134,19 +132,14 @@ def main(argv=None) -> int:
         opt.step()
         step += 1
         if step % 2000 == 0:
-            print(f"step {step} loss {float(loss):.5f}", flush=True)
+            print(f"step {step} loss {float(loss.detach()):.5f}", flush=True)
     train_s = time.process_time() - t_train
-    config = EvaluationConfig()
     rows: dict[str, dict[str, float]] = {}
     names = []
-    for mi, path in enumerate(held_out_materials(args.db)):
-        btf = open_material(path)
-        name = btf.name or Path(path).stem
+    for name, y3, pairs in held_out_texels(args.db, ref):
         names.append(name)
-        flat, pairs = _eval_subset(btf, config, mi)
-        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        y = ref.forward(v).reshape(len(flat), -1).astype(np.float64)
-        shape = (len(flat), -1, 3)
+        shape = y3.shape
+        y = y3.reshape(len(y3), -1)
         c = (y - pca.mean) @ pca.basis.T
         with torch.no_grad():
             ct = torch.from_numpy(c.astype(np.float32)) / scale
@@ -176,7 +169,7 @@ def main(argv=None) -> int:
         "decoder_layers": args.layers if args.decoder_layers is None else args.decoder_layers,
         "steps": step, "batch": batch,
         "train_cpu_seconds": round(train_s, 1), "training_texels": int(c_train.shape[0]),
-        "final_loss": float(loss), "machine": platform.processor() or platform.machine()},
+        "final_loss": float(loss.detach()), "machine": platform.processor() or platform.machine()},
         indent=1) + "\n")
     return 0
 

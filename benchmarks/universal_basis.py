@@ -60,6 +60,25 @@ def training_matrix(db: Path, fit_texels: int, seed: int, reference) -> tuple[np
     return np.concatenate(rows), count
 
 
+def held_out_texels(db: Path, reference):
+    """Per held-out material of ``db``: (name, its Table 1 texels' preprocessed ABRDFs
+    ``(T, n, 3)`` float64, the scored pairs), exactly as `unibtf evaluate` picks them
+    (`unibtf.evaluate.report._eval_subset`)."""
+    from unibtf.evaluate.report import (
+        EvaluationConfig,
+        _eval_subset,
+        held_out_materials,
+        open_material,
+    )
+
+    config = EvaluationConfig()
+    for mi, path in enumerate(held_out_materials(db)):
+        btf = open_material(path)
+        flat, pairs = _eval_subset(btf, config, mi)
+        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
+        yield btf.name or Path(path).stem, reference.forward(v).astype(np.float64), pairs
+
+
 def score(y_true: np.ndarray, y_hat: np.ndarray, pairs) -> float:
     """MSE x 1e4 over the scored pairs of ``(T, n, 3)`` arrays."""
     d = (y_hat - y_true) if pairs is None else (y_hat[:, pairs] - y_true[:, pairs])
@@ -69,13 +88,7 @@ def score(y_true: np.ndarray, y_hat: np.ndarray, pairs) -> float:
 def main(argv=None) -> int:
     """Fit the universal basis, score the held-out materials, write the table."""
     from unibtf.baselines.pca import fit_pca
-    from unibtf.evaluate.report import (
-        TABLE1_PREPROCESSING,
-        EvaluationConfig,
-        _eval_subset,
-        held_out_materials,
-        open_material,
-    )
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,17 +105,12 @@ def main(argv=None) -> int:
     fit_s = time.process_time() - t0
     print(f"universal basis: {universal.components} components from {y_fit.shape[0]} texels "
           f"of {n_materials} materials, {fit_s:.0f} CPU s", flush=True)
-    config = EvaluationConfig()
     rows: dict[str, dict[str, float]] = {}
     names = []
-    for mi, path in enumerate(held_out_materials(args.db)):
-        btf = open_material(path)
-        name = btf.name or Path(path).stem
+    for name, y3, pairs in held_out_texels(args.db, ref):
         names.append(name)
-        flat, pairs = _eval_subset(btf, config, mi)
-        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        y = ref.forward(v).reshape(len(flat), -1).astype(np.float64)
-        shape = (len(flat), -1, 3)
+        shape = y3.shape
+        y = y3.reshape(len(y3), -1)
         coeffs = universal.project(y)
         for m in COMPONENTS:
             if m > universal.components:
