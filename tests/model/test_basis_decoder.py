@@ -165,3 +165,20 @@ def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
     with pytest.raises(UnibtfError, match="material-package export .*'fourier'"):
         export_material(fourier, np.zeros((4, 4, 8), np.float32), tmp_path / "pkg")
     assert not (tmp_path / "pkg").exists()
+
+
+def test_a_decoder_deeper_than_the_native_kernels_take_decodes_on_torch():
+    """CodecConfig allows 32 layers, the native kernels 16 per MLP: the default path falls
+    back to torch (equal to the definition) where asking for native is refused."""
+    from unibtf.model.decoder import Decoder
+    from unibtf.model.native import MAX_LAYERS, native_kernels
+
+    torch.manual_seed(0)
+    z, d = torch.randn(7, 8), torch.randn(7, 2) * 0.3
+    for dec in (BasisDecoder(8, 16, MAX_LAYERS + 2), Decoder(8, 16, MAX_LAYERS + 2)):
+        with torch.no_grad():
+            ref = dec._forward_reference(z, d, d)
+            torch.testing.assert_close(dec(z, d, d), ref, rtol=1e-5, atol=1e-6)
+            if native_kernels() is not None:
+                with pytest.raises(ValueError, match="expected"):
+                    dec._forward_fast(z, d, d, native=True)

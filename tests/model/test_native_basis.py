@@ -250,9 +250,9 @@ def test_bad_inputs_are_refused_with_the_reason(native_kernels):
     with pytest.raises(ValueError, match="c = z with M = 8"):
         torch.ops.unibtf.decode_basis(z, ls, vs, w.weights_t, w.biases, w.kin, [], [], [],
                                       8, 64, 1)
-    with pytest.raises(ValueError, match="a basis of 9 functions takes"):
+    with pytest.raises(ValueError, match="a basis of 17 functions takes"):  # 17 pads to
         torch.ops.unibtf.decode_basis(z[:, :8], ls, vs, w.weights_t, w.biases, w.kin, [],
-                                      [], [], 9, 64, 1)
+                                      [], [], 17, 64, 1)  # more than 8 at 4, 8, 16 lanes
     with pytest.raises(ValueError, match="basis MLP layer 1"):
         bad = list(w.weights_t)
         bad[1] = bad[1][:, :7].contiguous()

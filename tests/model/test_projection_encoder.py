@@ -61,6 +61,7 @@ def test_a_projection_codec_holds_no_pooling_networks(tmp_path):
         p.numel() for p in codec.parameters())
     legacy = UniversalCodec(model_preset("cpu", 6))  # the pooling networks' weights
     state.update({f"angular.{k}": v for k, v in legacy.angular.state_dict().items()})
+    state.update({f"head.{k}": v for k, v in legacy.head.state_dict().items()})
     save_file(state, str(tmp_path / "p.safetensors"))
     back = UniversalCodec.load(tmp_path / "p.safetensors")
     light, view = _directions(30, 4), _directions(30, 5)

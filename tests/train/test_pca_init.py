@@ -68,7 +68,7 @@ def test_the_initialised_codec_reproduces_the_pca(tiny_database):
 def test_bad_selections_are_refused(tiny_database):
     with pytest.raises(UnibtfError, match="no training material has sampling 'rings81'"):
         fit_universal_pca(tiny_database, PRE, 4, sampling="rings81")
-    with pytest.raises(UnibtfError, match="only .* components, fewer than k = 500"):
+    with pytest.raises(UnibtfError, match="only .* components, fewer than the 500 asked for"):
         fit_universal_pca(tiny_database, PRE, 500, texels_per_material=36)
 
 
@@ -123,6 +123,6 @@ def test_a_non_linear_code_over_more_functions_than_floats(tiny_database, tmp_pa
     codec.save(tmp_path / "nl.safetensors")
     back = UniversalCodec.load(tmp_path / "nl.safetensors")
     np.testing.assert_allclose(back.encode(values, s.light, s.view), z, rtol=1e-5, atol=1e-5)
-    with pytest.raises(UnibtfError, match="takes the projection encoder"):
+    with pytest.raises(UnibtfError, match="a basis_size takes encoder=.projection."):
         pca_initialised_codec(tiny_database, PRE, 2, model=SMALL, encoder="pooling",
                               basis_size=6)

@@ -45,7 +45,13 @@ from .decoder import (
     fast_path_applies,
     require_stereographic,
 )
-from .native import BasisKernelWeights, NativeKernels, native_kernels, native_unavailable_reason
+from .native import (
+    MAX_LAYERS,
+    BasisKernelWeights,
+    NativeKernels,
+    native_kernels,
+    native_unavailable_reason,
+)
 
 __all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "NATIVE_BASIS_CHUNK"]
 
@@ -187,8 +193,9 @@ class BasisDecoder(nn.Module):
         plain = self.direction_encoding == "stereographic"
         if native and not plain:
             require_stereographic(self, "the native decoder kernels", basis=True)
+        deep = len([m for m in self.net if isinstance(m, nn.Linear)]) > MAX_LAYERS
         kernels = native_kernels() if native is not False and plain \
-            and latents.device.type == "cpu" else None
+            and latents.device.type == "cpu" and (native or not deep) else None
         if native and kernels is None:
             raise RuntimeError(f"native decoder kernels unavailable: "
                                f"{native_unavailable_reason() or 'not a CPU tensor'}")

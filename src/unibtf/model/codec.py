@@ -261,7 +261,8 @@ class UniversalCodec(nn.Module):
         the angular MLP, the pooling and the encoder head the latents start near zero
         (std ~0.005), the decoder ignores them and plain SGD (the ``paper`` recipe) does
         not get off the ground. This init keeps activations at unit scale."""
-        # the order draws the same weights as before projection codecs dropped the angular MLP
+        # a pooling codec draws the same weights as before projection codecs dropped the
+        # angular MLP; a projection codec draws fewer (its decoder's start differs per seed)
         seqs: list[nn.Sequential] = [self.decoder.net]
         if self.angular is not None:
             seqs.insert(0, self.angular.net)

@@ -53,7 +53,13 @@ import torch
 from torch import nn
 
 from ..errors import UnibtfError
-from .native import DecoderKernelWeights, NativeKernels, native_kernels, native_unavailable_reason
+from .native import (
+    MAX_LAYERS,
+    DecoderKernelWeights,
+    NativeKernels,
+    native_kernels,
+    native_unavailable_reason,
+)
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
@@ -387,7 +393,8 @@ class Decoder(nn.Module):
         if native and self.direction_encoding != "stereographic":
             require_stereographic(self, "the native decoder kernels")
         kernels = native_kernels() if native is not False and latents.device.type == "cpu" \
-            and self.direction_encoding == "stereographic" else None
+            and self.direction_encoding == "stereographic" \
+            and (native or len(self.linear_layers()) <= MAX_LAYERS) else None
         if native and kernels is None:
             raise RuntimeError(f"native decoder kernels unavailable: "
                                f"{native_unavailable_reason() or 'not a CPU tensor'}")

@@ -56,7 +56,7 @@ import torch
 
 from ..errors import UnibtfError
 from .decoder import Decoder, hidden_buffers, relu_layers, require_stereographic
-from .native import NativeKernels, native_kernels, native_unavailable_reason
+from .native import MAX_LAYERS, NativeKernels, native_kernels, native_unavailable_reason
 from .row_threads import run_row_parts, split_bounds
 
 __all__ = ["decoder_l1_loss", "TRAIN_CHUNK", "NATIVE_TRAIN_CHUNK"]
@@ -103,7 +103,8 @@ def decoder_l1_loss(decoder: Decoder, latents: torch.Tensor, light_s: torch.Tens
     plain = decoder.direction_encoding == "stereographic"
     if native and not plain:  # the native pass: stereographic inputs only
         require_stereographic(decoder, "the native training pass")
-    kernels = native_kernels() if native is not False and plain else None
+    fits = native or len(decoder.linear_layers()) <= MAX_LAYERS  # deeper: the torch pass
+    kernels = native_kernels() if native is not False and plain and fits else None
     if native and kernels is None:
         raise RuntimeError(f"native decoder kernels unavailable: {native_unavailable_reason()}")
     if kernels is not None:

@@ -65,6 +65,9 @@ HEADERS = ("kernels.h", "kernels_impl.h")
 CFLAGS = ("-O3", "-ffp-contract=fast")
 NAME = "unibtf_native"
 ISA_ENV = "UNIBTF_NATIVE_ISA"
+MAX_LAYERS = 16
+"""Most Linear layers one MLP of a native call may have (``kMaxLayers`` in csrc/kernels.h):
+a deeper decoder decodes on the torch path."""
 
 _lock = threading.Lock()
 _state: dict = {}  # "kernels": NativeKernels | None, "reason": str | None, "error": str
@@ -241,7 +244,7 @@ class DecoderKernelWeights:
 class BasisKernelWeights:
     """A basis decoder as `NativeKernels.decode_basis` reads it: the basis MLP's layers
     (W^T [K', NP], bias [NP], real input width; the last layer's NP = vector width + 3 x
-    ``basis_size`` rounded up to the vector width, laid out as the kernel reads it,
+    (``basis_size`` rounded up to the vector width), laid out as the kernel reads it,
     csrc/kernels.h) and the coefficient MLP's (none: c = z), each NP a multiple of the
     vector width it was built for."""
 

@@ -4,7 +4,8 @@ measurements through the basis decoder's basis (``CodecConfig.encoder_kind =
 
 With a basis decoder linear in the latent (`unibtf.model.basis_decoder`, M = k),
 ``y(l, v) = h_0(l, v) + H(l, v) z`` for the texel's measured pairs, so the best latent for
-those pairs is a linear least-squares problem with a k x k normal matrix:
+those pairs is a linear least-squares problem with a k x k normal matrix (M x M where
+the decoder has M functions):
 
     z = (H^T H + RIDGE I)^-1 H^T (y - h_0)        (over the texel's measured pairs and RGB)
 

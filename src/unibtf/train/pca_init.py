@@ -122,7 +122,8 @@ def fit_universal_pca(database, preprocessing: LogStandardize, components: int,
     pca = fit_pca(y, components)
     if pca.components < components:
         raise UnibtfError(f"{database}: {y.shape[0]} fitted texels give only "
-                          f"{pca.components} components, fewer than k = {components}")
+                          f"{pca.components} components, fewer than the {components} "
+                          f"asked for")
     scale = pca.project(y).std(axis=0)
     return UniversalPca(pca.mean, pca.basis, np.maximum(scale, 1e-6), pairs, str(chosen),
                         [e["path"] for e in entries], int(y.shape[0]))
@@ -272,8 +273,9 @@ def pca_initialised_codec(database, preprocessing: LogStandardize, latent_size: 
     step 4's Adam steps, batch, learning rate and texels per material (M > k only)."""
     config = model_preset(model, latent_size) if isinstance(model, str) else model
     if basis_size and encoder != "projection":
-        raise UnibtfError("a basis of M != k functions takes the projection encoder "
-                          f"(encoder='projection'), not {encoder!r}")
+        raise UnibtfError("the PCA start distils a pooling encoder only for M = k "
+                          "(basis_size 0); a basis_size takes encoder='projection', "
+                          f"not {encoder!r}")
     config = replace(config, latent_size=int(latent_size), decoder_kind="basis",
                      basis_size=int(basis_size), encoder_kind=encoder)
     torch.manual_seed(seed)
