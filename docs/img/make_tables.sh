@@ -5,9 +5,10 @@
 #   make database-full (or its first parts)                             (data/world: Dome 1 renders)
 #   unibtf make-database data/pt --classes wood wallpaper stone leather felt carpet fabric \
 #       --indices 12 --source mitsuba --sampling rings81                (path-traced held-out)
-# Every table is measured in Table 1's fixed metric space (--metric table1). Without
-# --no-custom the first command also trains the custom network of [RJGW19] on each material
-# until converged (up to 10,000 steps, about 20 CPU-minutes per material); its fits are
+# Every table is measured in Table 1's fixed metric space (--metric table1). With
+# CUSTOM=--custom the first command also trains the custom network of [RJGW19] on each
+# material until converged (up to 10,000 steps; measured 2026-12-18: 5,000-8,250 steps,
+# 7-14 minutes per material on one shared AVX2 core, 67 minutes for the 7); its fits are
 # cached in $O/db/custom_cache, so a rerun with new weights does not retrain them.
 # About 20 minutes on 2 cores with --no-custom.
 set -e
