@@ -52,6 +52,9 @@ def main(argv=None) -> int:
                     help="autoencoder steps of the non-linear code (with --basis-size)")
     ap.add_argument("--encoder-hidden", type=int, default=512,
                     help="the coefficient encoder's width (with --basis-size)")
+    ap.add_argument("--decoder-hidden", type=int, default=None,
+                    help="the basis MLP's width (default: the cpu preset's, 106); OUT names "
+                         "get _hH")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -66,9 +69,13 @@ def main(argv=None) -> int:
                             max(*args.latent_size, args.basis_size),
                             args.texels_per_material, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
-    model = "cpu" if not args.basis_size else replace(
-        model_preset("cpu", 32), encoder_hidden=args.encoder_hidden)
-    suffix = f"_m{args.basis_size}" if args.basis_size else ""
+    model = model_preset("cpu", 32)
+    if args.basis_size:
+        model = replace(model, encoder_hidden=args.encoder_hidden)
+    if args.decoder_hidden:
+        model = replace(model, decoder_hidden=args.decoder_hidden)
+    suffix = (f"_m{args.basis_size}" if args.basis_size else "") + \
+        (f"_h{args.decoder_hidden}" if args.decoder_hidden else "")
     for k in args.latent_size:
         codec = pca_initialised_codec(args.db, TABLE1_PREPROCESSING, k, model=model, pca=pca,
                                       texels_per_material=args.texels_per_material,
