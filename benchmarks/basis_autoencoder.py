@@ -39,6 +39,7 @@ import numpy as np
 
 from universal_basis import (  # the script's own folder: on sys.path
     held_out_texels,
+    markdown_table,
     score,
     training_matrix,
 )
@@ -152,13 +153,7 @@ def main(argv=None) -> int:
             rows.setdefault(label, {})[name] = score(y.reshape(shape), y_hat.reshape(shape),
                                                      pairs)
         print(name, {a: round(b[name], 1) for a, b in rows.items()}, flush=True)
-    lines = ["| code | " + " | ".join(names) + " | **mean** |",
-             "|---|" + "---:|" * (len(names) + 1)]
-    for label, per in rows.items():
-        vals = [per[n] for n in names]
-        lines.append(f"| {label} | " + " | ".join(f"{x:.4g}" for x in vals) +
-                     f" | **{np.mean(vals):.4g}** |")
-    table = "\n".join(lines)
+    table = markdown_table("code", rows, names)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "basis_autoencoder.md").write_text(table + "\n")

@@ -79,6 +79,18 @@ def held_out_texels(db: Path, reference):
         yield btf.name or Path(path).stem, reference.forward(v).astype(np.float64), pairs
 
 
+def markdown_table(first: str, rows: dict[str, dict[str, float]], names: list[str]) -> str:
+    """A Markdown table: one row per label of ``rows`` (material -> MSE), one column per
+    material of ``names`` and their mean; ``first`` heads the label column."""
+    lines = [f"| {first} | " + " | ".join(names) + " | **mean** |",
+             "|---|" + "---:|" * (len(names) + 1)]
+    for label, per in rows.items():
+        vals = [per[n] for n in names]
+        lines.append(f"| {label} | " + " | ".join(f"{x:.4g}" for x in vals) +
+                     f" | **{np.mean(vals):.4g}** |")
+    return "\n".join(lines)
+
+
 def score(y_true: np.ndarray, y_hat: np.ndarray, pairs) -> float:
     """MSE x 1e4 over the scored pairs of ``(T, n, 3)`` arrays."""
     d = (y_hat - y_true) if pairs is None else (y_hat[:, pairs] - y_true[:, pairs])
@@ -126,13 +138,7 @@ def main(argv=None) -> int:
                 y.reshape(shape), y_hat.reshape(shape), pairs)
         print(name, {k: round(v[name], 1) for k, v in rows.items()}, flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    lines = ["| basis | " + " | ".join(names) + " | **mean** |",
-             "|---|" + "---:|" * (len(names) + 1)]
-    for label, per in rows.items():
-        vals = [per[n] for n in names]
-        lines.append(f"| {label} | " + " | ".join(f"{x:.4g}" for x in vals) +
-                     f" | **{np.mean(vals):.4g}** |")
-    table = "\n".join(lines)
+    table = markdown_table("basis", rows, names)
     print(table)
     (args.out / "universal_basis.md").write_text(table + "\n")
     (args.out / "universal_basis.json").write_text(json.dumps({

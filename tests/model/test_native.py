@@ -19,20 +19,6 @@ def kernels(native_kernels):
     return native_kernels
 
 
-@pytest.fixture(params=["generic", "avx2", "avx512"])
-def variant(request, native_kernels):
-    """Each compiled variant in turn (skipped where this CPU cannot run it), restored
-    after the test."""
-    variants = native_kernels.variants()
-    if request.param not in variants:
-        pytest.skip(f"{request.param} is not compiled on this machine type")
-    if not variants[request.param]:
-        pytest.skip(f"this CPU cannot run the {request.param} variant")
-    before = native_module.select_isa(request.param)
-    yield request.param
-    native_module.select_isa(before)
-
-
 @pytest.mark.parametrize("rows", [1, 5, 6, 7, 13, 100])
 @pytest.mark.parametrize("k,np_", [(1, 16), (36, 112), (106, 112), (20, 48), (64, 128)])
 @pytest.mark.parametrize("relu", [False, True])

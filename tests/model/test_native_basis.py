@@ -14,27 +14,12 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
 
-import unibtf.model.native as native_module
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig, UniversalCodec, model_preset
 from unibtf.model.basis_decoder import BasisDecoder
 from unibtf.model.codec import default_weights_dir
 from unibtf.model.decoder import require_stereographic
 from unibtf.model.native import NativeKernels
-
-
-@pytest.fixture(params=["generic", "avx2", "avx512"])
-def variant(request, native_kernels):
-    """Each compiled variant in turn (skipped where this CPU cannot run it), restored
-    after the test (as tests/model/test_native.py)."""
-    variants = native_kernels.variants()
-    if request.param not in variants:
-        pytest.skip(f"{request.param} is not compiled on this machine type")
-    if not variants[request.param]:
-        pytest.skip(f"this CPU cannot run the {request.param} variant")
-    before = native_module.select_isa(request.param)
-    yield request.param
-    native_module.select_isa(before)
 
 
 def _decoder(k=8, basis_size=0, seed=0, encoding="stereographic"):
