@@ -15,7 +15,7 @@ SHIPPED = [k for k in (8, 16, 32, 64, 128)
 
 CLAIMED = (32, 64, 128)
 """Latent sizes for which the claim holds with the shipped weights (README Table 1: at
-k = 32, the default, 360 vs 1,808 mean MSE x 1e4; at k = 64, 278 vs 844; at k = 128, 249
+k = 32, the default, 360 vs 1,808 mean MSE x 1e4; at k = 64, 278 vs 844; at k = 128, 214
 vs 401: the universal-basis generation of issue 18; the previous one, 611 at k = 128,
 did not beat 5-component PCA there)."""
 
