@@ -43,7 +43,9 @@ from .decoder import (
     direction_feature_count,
     direction_features,
     fast_path_applies,
+    parameter_snapshot,
     require_stereographic,
+    snapshot_matches,
 )
 from .native import (
     MAX_LAYERS,
@@ -174,6 +176,10 @@ class BasisDecoder(nn.Module):
         return h[:, :, 0] + torch.einsum("bm,blmc->blc", c, h[:, :, 1:])
 
     # ------------------------------------------------------------- native path
+    def _basis_layer_count(self) -> int:
+        """Linear layers of the basis MLP (`linear_layers` lists them first)."""
+        return sum(isinstance(m, nn.Linear) for m in self.net)
+
     def _fast_path_applies(self, *inputs: torch.Tensor) -> bool:
         return fast_path_applies(self, *inputs)  # the concatenating decoder's rule
 
@@ -193,7 +199,7 @@ class BasisDecoder(nn.Module):
         plain = self.direction_encoding == "stereographic"
         if native and not plain:
             require_stereographic(self, "the native decoder kernels", basis=True)
-        deep = len([m for m in self.net if isinstance(m, nn.Linear)]) > MAX_LAYERS
+        deep = self._basis_layer_count() > MAX_LAYERS
         kernels = native_kernels() if native is not False and plain \
             and latents.device.type == "cpu" and (native or not deep) else None
         if native and kernels is None:
@@ -214,16 +220,14 @@ class BasisDecoder(nn.Module):
         basis MLP's last layer's columns reordered to [h_0 | h_1..h_M of r | of g | of b]
         (each block padded to the vector width) with the 1 / sqrt(M) scale folded into
         h_1..h_M's weights and biases. Cached against a snapshot of the parameters' values
-        (as `Decoder._fast_weights`: version counters miss in-place optimiser writes)."""
+        (`snapshot_matches`, as `Decoder._fast_weights`)."""
         require_stereographic(self, "the native decoder kernels", basis=True)
         kernels = kernels or native_kernels()
         vw = kernels.vector_width if kernels is not None else PAD_TO
         layers = self.linear_layers()
         params = [p for l in layers for p in (l.weight, l.bias)]
         cache = getattr(self, "_native_cache", None)
-        if cache is not None and cache[1] == vw and len(cache[0]) == len(params) and all(
-                s.shape == p.shape and s.dtype == p.dtype and torch.equal(s, p.detach())
-                for s, p in zip(cache[0], params)):
+        if cache is not None and cache[1] == vw and snapshot_matches(cache[0], params):
             return cache[2]
 
         def up(n: int, q: int) -> int:
@@ -239,7 +243,7 @@ class BasisDecoder(nn.Module):
 
         m, q = self.basis_size, max(PAD_TO, vw)
         mp = up(m, vw)
-        nets = len(self.net) // 2 + 1  # the basis MLP's Linear layers
+        nets = self._basis_layer_count()
         basis, coef = layers[:nets], layers[nets:]
         with torch.no_grad():
             wts, bs = zip(*[dense(l, up(l.out_features, q)) for l in basis[:-1]])
@@ -263,7 +267,7 @@ class BasisDecoder(nn.Module):
         weights = BasisKernelWeights(
             self.latent_size, m, vw, [*wts, wt], [*bs, bias], [l.in_features for l in basis],
             cw, cb, [l.in_features for l in coef])
-        self._native_cache = ([p.detach().clone() for p in params], vw, weights)
+        self._native_cache = (parameter_snapshot(params), vw, weights)
         return weights
 
     def linear_layers(self) -> list[nn.Linear]:

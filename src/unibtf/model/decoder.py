@@ -63,7 +63,7 @@ from .native import (
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
-           "fast_path_applies", "require_stereographic"]
+           "fast_path_applies", "parameter_snapshot", "require_stereographic", "snapshot_matches"]
 
 DIRECTION_ENCODINGS = {
     "stereographic": "s(light), s(view): 4 inputs (the shipped model)",
@@ -122,6 +122,21 @@ def direction_features(light_s: torch.Tensor, view_s: torch.Tensor, encoding: st
         a = x * (math.pi * 2.0 ** j)
         feats += [torch.sin(a), torch.cos(a)]
     return torch.cat(feats, dim=-1)
+
+
+def parameter_snapshot(params: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Copies of ``params``' current values, for `snapshot_matches`."""
+    return [p.detach().clone() for p in params]
+
+
+def snapshot_matches(snapshot: list[torch.Tensor], params: list[torch.Tensor]) -> bool:
+    """Whether ``params`` still hold the values of ``snapshot`` (`parameter_snapshot`):
+    how both decoders' weight caches decide reuse. Values, not version counters: those
+    miss updates (the fused Adam kernel and ``p.data`` writes leave them unchanged), a
+    comparison of ~50k floats does not (measured 0.08 ms per call)."""
+    return len(snapshot) == len(params) and all(
+        s.shape == p.shape and s.device == p.device and s.dtype == p.dtype
+        and torch.equal(s, p.detach()) for s, p in zip(snapshot, params))
 
 
 def fast_path_applies(decoder: nn.Module, *inputs: torch.Tensor) -> bool:
@@ -304,16 +319,13 @@ class Decoder(nn.Module):
         W @ h^T, since a GEMM with 3 output columns is 4x slower than one with 3 output
         rows.
 
-        Cached (``cached=True``) against a snapshot of the parameters' *values*: version
-        counters miss updates (the fused Adam kernel and ``p.data`` writes leave them
-        unchanged), a comparison of ~50k floats does not (measured 0.08 ms per call)."""
+        Cached (``cached=True``) against a snapshot of the parameters' *values*
+        (`snapshot_matches`)."""
         layers = self.linear_layers()
         params = [p for l in layers for p in (l.weight, l.bias)]
         if cached and self._fast_cache is not None:
             snapshot, weights = self._fast_cache
-            if len(snapshot) == len(params) and all(
-                    s.shape == p.shape and s.device == p.device and s.dtype == p.dtype
-                    and torch.equal(s, p.detach()) for s, p in zip(snapshot, params)):
+            if snapshot_matches(snapshot, params):
                 return weights
         out: list[tuple[torch.Tensor, ...]] = []
         with torch.no_grad():
@@ -331,7 +343,7 @@ class Decoder(nn.Module):
                 b[:o] = layer.bias.detach()
                 out.append((wt, b, wt.T.contiguous()))
         if cached:
-            self._fast_cache = ([p.detach().clone() for p in params], out)
+            self._fast_cache = (parameter_snapshot(params), out)
         return out
 
     def native_layers(self, weights: list[tuple[torch.Tensor, ...]]
