@@ -191,14 +191,23 @@ def _fitted_texels(pca: UniversalPca, preprocessing, texels_per_material: int, s
         yield preprocessing.forward(v).astype(np.float32)
 
 
+def _whitened(pca: UniversalPca, y: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """Preprocessed values [T, n, 3] -> their whitened PCA coefficients [T, M] float32,
+    ``chunk`` texels at a time (bounded memory)."""
+    mean = pca.mean.astype(np.float32)
+    basis_t = (pca.basis / pca.scale[:, None]).T.astype(np.float32)  # [3 n, M]
+    flat = y.reshape(len(y), -1)
+    return np.concatenate([(flat[s:s + chunk] - mean) @ basis_t
+                           for s in range(0, len(flat), chunk)])
+
+
 def _whitened_coefficients(pca: UniversalPca, preprocessing, texels_per_material: int,
                            seed: int) -> torch.Tensor:
     """[T, M] whitened PCA coefficients of a seeded ``texels_per_material`` of every
     fitted material (one material at a time: bounded memory)."""
-    mean = pca.mean.astype(np.float32)
-    basis_t = (pca.basis / pca.scale[:, None]).T.astype(np.float32)  # [3 n, M]
-    return torch.cat([torch.from_numpy((y.reshape(len(y), -1) - mean) @ basis_t)
-                      for y in _fitted_texels(pca, preprocessing, texels_per_material, seed, 4)])
+    return torch.from_numpy(np.concatenate([
+        _whitened(pca, y) for y in _fitted_texels(pca, preprocessing, texels_per_material,
+                                                  seed, 4)]))
 
 
 def _fit_code(codec: UniversalCodec, pca: UniversalPca, preprocessing, steps: int,
@@ -229,12 +238,10 @@ def _distil_encoder(codec: UniversalCodec, pca: UniversalPca, preprocessing,
                     texels_per_material: int, seed: int, progress) -> float:
     """Step 3: returns the final mean squared error of the whitened coefficients."""
     n = len(pca.sampling)
-    y = torch.from_numpy(np.concatenate(list(
-        _fitted_texels(pca, preprocessing, texels_per_material, seed, 3))))  # [T, n, 3]
-    mean = torch.from_numpy(pca.mean.astype(np.float32))
-    basis_t = torch.from_numpy((pca.basis / pca.scale[:, None]).T.astype(np.float32))
-    coeff = torch.cat([(y[s:s + 1024].reshape(-1, mean.numel()) - mean) @ basis_t
-                       for s in range(0, len(y), 1024)])  # [T, k] whitened, bounded memory
+    y_np = np.concatenate(list(_fitted_texels(pca, preprocessing, texels_per_material, seed,
+                                              3)))  # [T, n, 3]
+    coeff = torch.from_numpy(_whitened(pca, y_np))  # [T, k]
+    y = torch.from_numpy(y_np)
     inputs = torch.cat([torch.as_tensor(stereographic(pca.sampling.light), dtype=torch.float32),
                         torch.as_tensor(stereographic(pca.sampling.view), dtype=torch.float32)],
                        dim=-1)
