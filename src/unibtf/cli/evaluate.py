@@ -27,11 +27,16 @@ class Evaluate:
     --eval-pairs (default 128), --max-texels (default 1024), --metric and --threads;
     --no-baselines leaves PCA and DFMF out.
 
+    --adapt 32 adds a row for the largest evaluated universal codec (k = 128 by default)
+    adapted to each material at 32 floats per texel: the material's principal subspace of
+    its universal coefficients, folded into the decoder's output layer (no training).
+
     Example: unibtf evaluate --db data/db -o eval_out
+    Example: unibtf evaluate --db data/db --metric table1 --no-custom --adapt 16 32 -o eval_out
     Example: unibtf evaluate --db data/db --rate-distortion --threads 1 -o rd_out
     """
 
-    parameter_flags = {"refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
+    parameter_flags = {"adapt_sizes": "--adapt", "refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
     """run_evaluation_command's parameters named otherwise here (its errors name them)."""
 
     btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",
@@ -55,6 +60,9 @@ class Evaluate:
     refine: int = arg(0, help="also score the encoder's latents refined this many steps "
                               "against each material (encode --refine), a row per k",
                       metavar="STEPS")
+    adapt: list[int] = arg([], help="also score the largest evaluated codec adapted to each "
+                                    "material at these latent sizes (encode --adapt), a row "
+                                    "per size", metavar="K")
     metric: str = arg("model", help="the preprocessing the MSE is measured in: 'model' (the "
                                     "k = 32 codec's own) or 'table1' (README Table 1's fixed "
                                     "space, comparable across weights)",
@@ -80,7 +88,7 @@ class Evaluate:
             quick=self.quick, custom=self.custom, custom_steps=self.custom_steps,
             eval_pairs=self.eval_pairs, max_texels=self.max_texels,
             fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress,
-            refine_steps=self.refine, metric=self.metric)
+            refine_steps=self.refine, metric=self.metric, adapt_sizes=self.adapt)
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():

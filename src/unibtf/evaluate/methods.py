@@ -4,6 +4,9 @@ reconstructs any texels at any of its measured pairs in the table's preprocessed
 - `UniversalMethod`: a trained `UniversalCodec` (the material is unseen): `encode_btf`
   from all pairs, `decode_at_pairs`; with a `RefineConfig`, the latents are then refined
   against the material with the decoder frozen (`unibtf.refine`, ``encode --refine``).
+- `AdaptedMethod`: a universal codec with a linear basis adapted to the material at a
+  smaller latent size (`unibtf.adapt`, ``encode --adapt``): the material's principal
+  subspace of the universal coefficients folded into the decoder's output layer, closed form.
 - `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material (with a
   ``cache_dir``, a trained network and its latents are kept there and reused by a rerun
   on the same file with the same settings: the slowest row is trained once).
@@ -28,12 +31,17 @@ import numpy as np
 import torch
 
 from ..baselines.custom_network import CustomNetworkConfig, train_custom_network
-from ..baselines.pca import PcaModel, components_for_budget, fit_material_pca
+from ..baselines.pca import (
+    REFERENCE_TEXELS,
+    PcaModel,
+    components_for_budget,
+    fit_material_pca,
+)
 from ..btf import Btf
 from ..encode import decode_at_pairs, default_chunk_texels, encode_btf
 from ..sampling import stereographic
 
-__all__ = ["UniversalMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMethod", "MaterialPca",
+__all__ = ["UniversalMethod", "AdaptedMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMethod", "MaterialPca",
            "same_preprocessing"]
 
 
@@ -93,6 +101,36 @@ class UniversalMethod:
         if self._convert:  # the codec's space -> the table's space
             y = self.reference.forward(np.clip(self.codec.postprocess(y), 0.0, None))
         return y
+
+
+class AdaptedMethod(UniversalMethod):
+    """The universal codec (linear basis, M functions) adapted to the material at latent
+    size q (`unibtf.adapt.adapt_material`): q floats per texel plus the material's own
+    output layer, counted amortised over a 400 x 400 material (as the ``total400`` PCA
+    row counts its basis)."""
+
+    family = "universal_adapted"
+
+    def __init__(self, codec, latent_size: int, reference):
+        from ..adapt import _check_linear_basis
+
+        _check_linear_basis(codec)
+        super().__init__(codec, reference)
+        self.universal = codec
+        self.latent_size = int(latent_size)
+        self.label = f"Universal ({codec.latent_size}) adapted to {self.latent_size}"
+        head = 3 * (self.latent_size + 1) * (codec.decoder.net[-1].weight.shape[1] + 1)
+        self.floats_per_texel = round(self.latent_size + head / REFERENCE_TEXELS, 2)
+        self.report = None
+
+    def prepare(self, btf: Btf, **_) -> None:
+        """Encode ``btf`` with the universal codec and adapt it (times each step)."""
+        from ..adapt import adapt_material
+
+        self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size)
+        self.seconds = dict(self.report.seconds)
+        self.latents = latents.reshape(-1, self.latent_size)
+        self._sampling = btf.sampling
 
 
 class CustomNetworkMethod:

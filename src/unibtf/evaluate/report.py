@@ -44,6 +44,7 @@ from ..preprocess import LogStandardize
 from ..sampling import directions_from_degrees, stereographic
 from .figures import write_comparison_sheet, write_fig7
 from .methods import (
+    AdaptedMethod,
     CustomNetworkMethod,
     MaterialPca,
     MeanAbrdfMethod,
@@ -96,6 +97,9 @@ class EvaluationConfig:
     """The preprocessing the table's MSE is measured in: ``"model"`` (the codec of
     `fig7_latent_size`'s own) or ``"table1"`` (`TABLE1_PREPROCESSING`, fixed: the first
     shipped model's, so that tables of different weights measure in the same space)."""
+    adapt_sizes: tuple[int, ...] = ()
+    """A row per size q: the largest universal codec with a linear basis (M > q functions)
+    adapted to each material at q floats per texel (`unibtf.adapt`, ``encode --adapt``)."""
     refine_steps: int = 0
     """With > 0: a row per latent size for the encoder's latents refined this many steps
     against each material, decoder frozen (`unibtf.refine`, default pairs and rate)."""
@@ -163,6 +167,25 @@ def _pick_codec(codecs: dict, k: int):
         return codecs[k]
     best = min(codecs, key=lambda c: (abs(c - k), c))
     return codecs[best]
+
+
+def _adaptable_codec(codecs: dict, sizes) -> object | None:
+    """The codec the adapted rows start from: the largest one with a linear basis decoder
+    and the projection encoder, larger than every size asked (None when none is asked)."""
+    if not sizes:
+        return None
+    linear = [c for c in codecs.values() if c.config.decoder_kind == "basis"
+              and not c.config.basis_size and c.config.encoder_kind == "projection"]
+    if not linear:
+        raise UnibtfError("adapted rows need a universal codec with a linear basis decoder and "
+                          "the projection encoder (the shipped weights'); none is evaluated")
+    source = max(linear, key=lambda c: c.latent_size)
+    bad = [q for q in sizes if not 1 <= int(q) < source.latent_size]
+    if bad:
+        raise ParameterError("adapt_sizes", f"{ParameterError.NAME} must be in 1 .. "
+                             f"{source.latent_size - 1} (below the largest evaluated codec's "
+                             f"k = {source.latent_size}), got {bad}")
+    return source
 
 
 def _eval_subset(btf: Btf, config: EvaluationConfig, salt: int):
@@ -243,6 +266,7 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
         raise ParameterError("metric", f"{ParameterError.NAME} must be one of "
                              f"{', '.join(METRICS)}, got {config.metric!r}")
     reference = TABLE1_PREPROCESSING if config.metric == "table1" else main_codec.preprocessing
+    adapt_source = _adaptable_codec(codecs, config.adapt_sizes)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -271,6 +295,7 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
 
             refine = RefineConfig(steps=int(config.refine_steps), seed=config.seed)
             methods += [UniversalMethod(c, reference, refine) for c in codecs.values()]
+        methods += [AdaptedMethod(adapt_source, q, reference) for q in config.adapt_sizes]
         pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
         if pca_rows:
             pca_rows.insert(0, MeanAbrdfMethod())
@@ -408,7 +433,8 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
                            quick: bool = False, custom: bool = True, custom_steps=None,
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
                            progress: bool = False, log: Callable[[str], None] = print,
-                           refine_steps=None, metric: str | None = None) -> EvaluationResult:
+                           refine_steps=None, metric: str | None = None,
+                           adapt_sizes=()) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
@@ -470,4 +496,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
         config = replace(config, refine_steps=int(refine_steps))
     if metric is not None:
         config = replace(config, metric=str(metric))
+    if adapt_sizes:
+        config = replace(config, adapt_sizes=tuple(int(q) for q in adapt_sizes))
     return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)
