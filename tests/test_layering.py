@@ -1,7 +1,7 @@
 """Imports point one way: no lower layer of unibtf imports a higher one.
 
 The pipeline, lowest first: errors and small helpers -> samplings, preprocessing and
-latent files -> Btf -> formats -> synth -> model -> train / baselines / refine ->
+latent files -> Btf -> formats -> synth -> model -> train / baselines / refine / adapt ->
 package reading -> encode -> render -> latent / export -> evaluate -> demo -> the
 package root -> cli. `LAYERS` lists every unit of ``src/unibtf`` (a top-level module or
 package, or a module placed apart from its package) in that order; a module may import
@@ -37,7 +37,7 @@ LAYERS: list[tuple[str, ...]] = [
     # PCA of ABRDF matrices (numpy): the PCA baseline's and the training's universal-PCA
     # initialisation (train.pca_init), placed below both, apart from the rest of baselines/
     ("baselines.pca",),
-    ("train", "baselines", "refine"),
+    ("train", "baselines", "refine", "adapt"),
     ("package_io",),
     ("encode",),
     ("render",),

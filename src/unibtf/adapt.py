@@ -23,6 +23,8 @@ are the universal model's; what is the material's own is the output layer, 3 (q 
 (hidden + 1) floats (16,002 at q = 32 over a 160-wide basis MLP: 0.1 floats per texel of a
 400 x 400 material), stored beside the latents. Encoding stays one evaluation of the
 universal encoder per texel plus two M x M symmetric eigenproblems.
+`unibtf.encode.adapt_material` encodes a material and adapts in one call; ``unibtf encode
+--adapt K`` and ``unibtf evaluate --adapt K`` run it.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ import torch
 from .btf import Btf
 from .errors import UnibtfError
 
-__all__ = ["AdaptReport", "adapt_codec", "adapt_material", "adapted_head_floats"]
+__all__ = ["AdaptReport", "adapt_codec", "adapt_coefficients", "adapted_head_floats",
+           "check_adaptable"]
 
 GRAM_JITTER = 1e-9
 """Relative ridge on the Gram matrix (times its mean eigenvalue) before its Cholesky
@@ -47,7 +50,7 @@ factor: basis functions that coincide at the material's pairs stay factorable.""
 
 @dataclass
 class AdaptReport:
-    """What `adapt_material` did."""
+    """What an adaptation did (`adapt_coefficients`, `unibtf.encode.adapt_material`)."""
 
     latent_size: int
     """q, the adapted codec's latent size."""
@@ -61,7 +64,8 @@ class AdaptReport:
     pairs: int
     """Pairs the coefficients and the metric were taken at."""
     seconds: dict = dataclasses.field(default_factory=dict)
-    """"encode" (the universal coefficients) and "fit" (the eigenproblems and the fold)."""
+    """"fit" (the eigenproblems and the fold) and, from `unibtf.encode.adapt_material`,
+    "encode" (the universal coefficients)."""
 
     def to_dict(self) -> dict:
         """JSON-ready."""
@@ -75,7 +79,9 @@ def adapted_head_floats(codec) -> int:
     return int(last.weight.numel() + last.bias.numel())
 
 
-def _check_linear_basis(codec) -> None:
+def check_adaptable(codec) -> None:
+    """Raise `UnibtfError` unless ``codec`` can be adapted: a basis decoder linear in its
+    latent and the projection encoder (the shipped weights')."""
     from .model.basis_decoder import BasisDecoder
 
     if not isinstance(codec.decoder, BasisDecoder) or codec.decoder.coefficients is not None:
@@ -97,7 +103,7 @@ def adapt_codec(codec, coefficients: np.ndarray, light_s: torch.Tensor, view_s: 
     in it [T, q] float32, the explained variance fraction)."""
     from .model.codec import UniversalCodec
 
-    _check_linear_basis(codec)
+    check_adaptable(codec)
     m = codec.latent_size
     q = int(latent_size)
     if not 1 <= q <= m:
@@ -150,28 +156,21 @@ def adapt_codec(codec, coefficients: np.ndarray, light_s: torch.Tensor, view_s: 
     return adapted.to(codec.device).eval(), latents.float().numpy(), explained
 
 
-def adapt_material(codec, btf: Btf, latent_size: int, pairs=None, chunk_texels: int | None = None,
-                   progress: bool = False):
-    """Encode ``btf`` with the universal ``codec`` and adapt the codec to it at
-    ``latent_size`` = q (`adapt_codec`, its metric at the pairs the encoder saw: ``pairs``,
-    default all measured pairs). Returns (adapted codec, latent maps (H, W, q) float32,
-    `AdaptReport`)."""
-    from .encode import encode_btf
+def adapt_coefficients(codec, btf: Btf, coefficients: np.ndarray, latent_size: int, pairs=None):
+    """`adapt_codec` for the latent maps ``coefficients`` (H, W, M) that ``codec`` encoded
+    ``btf`` to from ``pairs`` (None: every measured pair): the metric is taken at those
+    pairs. Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
     from .sampling import stereographic
 
-    _check_linear_basis(codec)
     t0 = time.perf_counter()
-    coefficients = encode_btf(codec, btf, chunk_texels=chunk_texels, pairs=pairs,
-                              progress=progress)
-    t1 = time.perf_counter()
     idx = slice(None) if pairs is None else np.asarray(pairs, dtype=np.int64)
     ls, vs = (torch.as_tensor(stereographic(d[idx]), dtype=torch.float32)
               for d in (btf.sampling.light, btf.sampling.view))
     adapted, latents, explained = adapt_codec(
-        codec, coefficients.reshape(-1, codec.latent_size), ls, vs, latent_size)
+        codec, np.asarray(coefficients).reshape(-1, codec.latent_size), ls, vs, latent_size)
+    adapted.training_record["adapted"]["material"] = btf.name
     report = AdaptReport(latent_size=adapted.latent_size,
                          universal_latent_size=codec.latent_size, explained=explained,
                          head_floats=adapted_head_floats(adapted), pairs=int(ls.shape[0]),
-                         seconds={"encode": t1 - t0, "fit": time.perf_counter() - t1})
-    adapted.training_record["adapted"]["material"] = btf.name
+                         seconds={"fit": time.perf_counter() - t0})
     return adapted, latents.reshape(btf.height, btf.width, -1), report

@@ -42,7 +42,7 @@ from .sampling import Sampling, stereographic
 __all__ = ["encode_btf", "decode_latents", "decode_abrdf", "decode_at_pairs", "LogFactors",
            "encode_log_factors", "encode_material", "EncodeReport", "log_factors_of",
            "default_chunk_texels", "SUBSET_FRACTION", "encode_file", "decode_file",
-           "load_codec"]
+           "load_codec", "adapt_material", "adapted_model_path", "codec_for_latents"]
 
 SUBSET_FRACTION = 0.10
 """Fraction of pairs the fast path gives the encoder (paper, Fig. 7: converged by 10%)."""
@@ -176,6 +176,8 @@ class EncodeReport:
     subset_seed: int | None = None
     refine: dict | None = None
     """`unibtf.refine.RefineReport.to_dict` when the latents were refined."""
+    adapt: dict | None = None
+    """`unibtf.adapt.AdaptReport.to_dict` when the codec was adapted to the material."""
 
     def to_dict(self) -> dict:
         """The report as a JSON-ready dict."""
@@ -290,13 +292,63 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
 
 
 # ------------------------------------------------------------- file level (CLI)
+def adapt_material(codec, btf: Btf, latent_size: int, pairs=None, chunk_texels: int | None = None,
+                   progress: bool = False):
+    """Encode ``btf`` with the universal ``codec`` (from ``pairs``, default every measured
+    pair) and adapt the codec to it at ``latent_size`` = q (`unibtf.adapt`). Returns
+    (adapted codec, latent maps (H, W, q) float32, `unibtf.adapt.AdaptReport`)."""
+    from .adapt import adapt_coefficients, check_adaptable
+
+    check_adaptable(codec)
+    t0 = time.perf_counter()
+    coefficients = encode_btf(codec, btf, chunk_texels=chunk_texels, pairs=pairs,
+                              progress=progress)
+    encode_seconds = time.perf_counter() - t0
+    adapted, latents, report = adapt_coefficients(codec, btf, coefficients, latent_size, pairs)
+    report.seconds["encode"] = encode_seconds
+    return adapted, latents, report
+
+
+def adapted_model_path(output) -> "Path":
+    """Where `encode_file` with ``adapt`` writes the material's adapted codec: beside the
+    latent maps, ``NAME.model.safetensors`` (and its ``.json``) for ``NAME.exr``."""
+    from pathlib import Path
+
+    output = Path(output)
+    return output.with_name(output.stem + ".model.safetensors")
+
+
+def codec_for_latents(latents_path, meta: dict, model=None, latent_size: int | None = None):
+    """The codec that decodes a latent-map file: ``model`` when given (not None or
+    ``"default"``); else the model its metadata names, looked up beside the file first (an
+    adapted codec, `adapted_model_path`) then as recorded; else the shipped codec of
+    ``latent_size`` (default: the maps' k from ``meta``)."""
+    from pathlib import Path
+
+    if model is not None and str(model) != "default":
+        return load_codec(model)
+    named = meta.get("model")
+    if named:
+        for candidate in (Path(latents_path).parent / Path(str(named)).name, Path(str(named))):
+            if candidate.is_file():
+                return load_codec(candidate)
+        if meta.get("adapted"):
+            raise UnibtfError(f"{latents_path}: its latents were adapted to the material and "
+                              f"need their model {Path(str(named)).name}, which is not beside "
+                              f"them (pass --model)")
+    return load_codec(None, int(latent_size or meta.get("latent_size") or 32))
+
+
 def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",
                 subset_fraction: float = SUBSET_FRACTION, seed: int = 0,
-                chunk_texels: int | None = None, progress: bool = False, refine=None):
-    """Open ``btf_path``, encode it (`encode_material`), optionally refine the latents
-    against the material's values (``refine``: a `unibtf.refine.RefineConfig`), write the
-    latent maps to ``output`` with their metadata; atomic. Returns (output path,
-    `EncodeReport`); the refinement's report is ``report.refine``."""
+                chunk_texels: int | None = None, progress: bool = False, refine=None,
+                adapt: int | None = None):
+    """Open ``btf_path``, encode it (`encode_material`), optionally adapt the codec to the
+    material at ``adapt`` floats per texel (`unibtf.adapt`; the adapted codec is written
+    to `adapted_model_path`), optionally refine the latents against the material's values
+    (``refine``: a `unibtf.refine.RefineConfig`), write the latent maps to ``output`` with
+    their metadata; atomic. Returns (output path, `EncodeReport`); the adaptation's and the
+    refinement's reports are ``report.adapt`` and ``report.refine``."""
     from pathlib import Path
 
     from .formats import open as open_btf
@@ -309,6 +361,15 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
     with open_btf(btf_path) as btf:
         latents, report = encode_material(codec, btf, mode=mode, subset_fraction=subset_fraction,
                                           seed=seed, chunk_texels=chunk_texels, progress=progress)
+        if adapt:
+            from .adapt import adapt_coefficients
+
+            pairs = None if report.path != "subset" else \
+                btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+            codec, latents, adapted = adapt_coefficients(codec, btf, latents, int(adapt), pairs)
+            codec.save(adapted_model_path(output))
+            codec.source_path = adapted_model_path(output)
+            report.adapt = adapted.to_dict()
         if refine is not None and refine.steps > 0:
             from .refine import refine_latents
 
@@ -317,7 +378,9 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
         meta = {
             "source": str(btf_path),
             "material": btf.name,
-            "model": str(getattr(codec, "source_path", model)),
+            "model": (adapted_model_path(output).name if adapt
+                      else str(getattr(codec, "source_path", model))),
+            "adapted": bool(adapt),
             "latent_size": codec.latent_size,
             "height": btf.height,
             "width": btf.width,
@@ -362,9 +425,7 @@ def decode_file(latents_path, output, model=None, light_deg=(45.0, 0.0), view_de
         codec = pkg.build_codec() if model is None else load_codec(model, lat.shape[2])
     else:
         lat, meta = read_latents(latents_path)
-        if model is None and meta.get("model") and Path(meta["model"]).is_file():
-            model = meta["model"]
-        codec = load_codec(model, lat.shape[2])
+        codec = codec_for_latents(latents_path, meta, model, lat.shape[2])
     if codec.latent_size != lat.shape[2]:
         raise UnibtfError(f"{latents_path}: latent maps have k = {lat.shape[2]} but the model "
                           f"has k = {codec.latent_size}")

@@ -9,8 +9,8 @@ import torch
 
 import unibtf
 from unibtf import ArrayBtf, BtfMetadata
-from unibtf.adapt import adapt_codec, adapt_material, adapted_head_floats
-from unibtf.encode import decode_at_pairs, encode_btf
+from unibtf.adapt import adapt_codec, adapted_head_floats
+from unibtf.encode import adapt_material, decode_at_pairs, encode_btf
 from unibtf.errors import UnibtfError
 from unibtf.model.codec import CodecConfig
 from unibtf.model.projection_encoder import project_latents
@@ -153,3 +153,75 @@ def test_bad_inputs_are_refused(small_sampling):
         adapt_codec(_codec(kind="mlp", encoder="pooling"), good, ls, vs, 3)
     with pytest.raises(UnibtfError, match="projection encoder"):
         adapt_codec(_codec(encoder="pooling"), good, ls, vs, 3)
+
+
+def test_encode_adapt_writes_a_model_that_decode_and_export_find(tmp_path, smooth_btf, capsys):
+    from unibtf.cli import main
+    from unibtf.formats.container import write_container
+    from unibtf.latent_io import read_latents
+    from unibtf.package_io import load_material_package
+
+    codec = _codec(seed=7)
+    model = tmp_path / "universal.safetensors"
+    codec.save(model)
+    src = write_container(tmp_path / "m.h5", smooth_btf)
+    out = tmp_path / "lat.exr"
+    assert main(["encode", str(src), "--model", str(model), "--adapt", "4", "-o", str(out),
+                 "--no-progress"]) == 0
+    said = capsys.readouterr().out
+    assert "adapted the k = 12 model to the material at k = 4" in said
+    lat, meta = read_latents(out)
+    assert lat.shape == (9, 7, 4) and meta["adapted"] and meta["model"] == "lat.model.safetensors"
+    assert meta["encode"]["adapt"]["head_floats"] == 3 * 5 * 25
+    adapted = unibtf.UniversalCodec.load(tmp_path / "lat.model.safetensors")
+    assert (tmp_path / "lat.model.json").is_file()  # not lat.json / lat.safetensors
+    assert not (tmp_path / "lat.safetensors").exists()
+    # decode without --model: the adapted codec beside the maps
+    assert main(["decode", str(out), "--texel", "2", "3", "--sampling", str(src),
+                 "-o", str(tmp_path / "ab.npy")]) == 0
+    s = smooth_btf.sampling
+    want = adapted.decode(np.repeat(lat[2, 3][None], len(s), 0), s.light, s.view)
+    np.testing.assert_allclose(np.load(tmp_path / "ab.npy"), want, rtol=1e-5, atol=1e-6)
+    # the adapted latents decode close to the universal codec's own reconstruction
+    universal = encode_btf(codec, smooth_btf)
+    ref = codec.decode(np.repeat(universal[2, 3][None], len(s), 0), s.light, s.view)
+    assert np.abs(np.log(want + 1e-3) - np.log(ref + 1e-3)).mean() < 0.05
+    # export without --model: the package carries the adapted decoder
+    assert main(["export", str(out), "-o", str(tmp_path / "pkg"), "--no-onnx"]) == 0
+    pkg = load_material_package(tmp_path / "pkg")
+    assert pkg.build_codec().latent_size == 4
+    # moved without its model: one line naming what is missing
+    (tmp_path / "lat.model.safetensors").rename(tmp_path / "elsewhere.safetensors")
+    capsys.readouterr()
+    assert main(["decode", str(out), "-o", str(tmp_path / "img.exr")]) == 2
+    assert "lat.model.safetensors" in capsys.readouterr().err
+    # a source model too small for the size asked: the flag is named
+    assert main(["encode", str(src), "--adapt", "32", "-o", str(tmp_path / "b.exr"),
+                 "--no-progress"]) == 2
+    assert "--latent-size 128" in capsys.readouterr().err
+
+
+def test_evaluate_adds_an_adapted_row_equal_to_a_direct_computation(tmp_path, small_sampling):
+    from dataclasses import replace
+
+    from unibtf.errors import ParameterError
+    from unibtf.evaluate.report import evaluate_materials, quick_config
+
+    codec = _codec(seed=8)
+    rng = np.random.default_rng(6)
+    btf = _material(codec, small_sampling, rng.normal(size=(200, M)) * np.geomspace(1, 0.1, M))
+    cfg = replace(quick_config(), include_custom=False, pca_budgets=(), fig7_percents=(),
+                  write_latent_maps=False, eval_pairs=None, max_eval_texels=200,
+                  metric="model", adapt_sizes=(4,))
+    r = evaluate_materials([btf], [codec], tmp_path, cfg, log=lambda s: None)
+    by = {x["method"]: x for x in r.records}
+    row = by["Universal (12) adapted to 4"]
+    assert row["family"] == "universal_adapted" and row["floats_per_texel"] == 4.0
+    adapted, latents, _ = adapt_material(codec, btf, 4)
+    target = codec.preprocess(np.asarray(btf.read_flat(np.arange(200)), np.float64))
+    direct = 1e4 * np.mean((_decoded(adapted, latents, small_sampling) - target) ** 2)
+    assert row["mse_x1e4"] == pytest.approx(direct, rel=1e-4)
+    assert row["mse_x1e4"] > by["Universal (12)"]["mse_x1e4"]
+    with pytest.raises(ParameterError, match="below the largest evaluated codec"):
+        evaluate_materials([btf], [codec], tmp_path, replace(cfg, adapt_sizes=(12,)),
+                           log=lambda s: None)

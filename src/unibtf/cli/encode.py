@@ -24,7 +24,15 @@ class Encode:
     random pairs per step): lower error, same decoder, at a cost of minutes per 1,000
     texels (docs/accuracy.md has the measured trade-off).
 
+    --adapt K adapts the universal model to the material at K floats per texel (beyond
+    the paper, no training): the material's principal subspace of its universal
+    coefficients, folded into the decoder's output layer, written beside the maps as
+    NAME.model.safetensors (decode, export and info find it there). Start from a large
+    universal model: the shipped k = 128 adapted to 32 scores 236 on README Table 1's
+    materials where the shipped k = 32 scores 360 (docs/accuracy.md).
+
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr
+    Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --latent-size 128 --adapt 32
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --refine 50
     """
 
@@ -39,6 +47,8 @@ class Encode:
     chunk_texels: int | None = arg(
         None, help="texels per streamed chunk (default: ~64 MiB of values)"
     )
+    adapt: int = arg(0, help="adapt the model to this material at this many floats per texel "
+                             "(below the model's k; 0: the universal latents)", metavar="K")
     refine: int = arg(0, help="refine the latents for this many Adam steps per chunk, "
                               "decoder frozen (0: the encoder's latents as they are)",
                       metavar="STEPS")
@@ -56,7 +66,17 @@ class Encode:
                 if self.output.suffix.lower() == ".npy" else None)
         from ..refine import RefineConfig
 
-        check_outputs([self.output, meta], [self.btf, self.model])
+        from ..encode import adapted_model_path
+
+        from ..model.codec import model_paths
+
+        adapted = list(model_paths(adapted_model_path(self.output))) if self.adapt else []
+        check_outputs([self.output, meta, *adapted], [self.btf, self.model])
+        if self.adapt < 0:
+            raise UnibtfError(f"--adapt must be a latent size >= 1 (0: off), got {self.adapt}")
+        if self.adapt and self.model is None and self.adapt >= self.latent_size:
+            raise UnibtfError(f"--adapt {self.adapt} needs a larger universal model than "
+                              f"k = {self.latent_size}: pass --latent-size 128 (or --model)")
         if not 0 <= self.refine <= 100000:
             raise UnibtfError(f"--refine must be 0 .. 100000 steps, got {self.refine}")
         refine = RefineConfig(steps=self.refine, pairs_per_step=self.refine_pairs,
@@ -65,9 +85,15 @@ class Encode:
                                   latent_size=self.latent_size, mode=self.mode,
                                   subset_fraction=self.subset_fraction, seed=self.seed,
                                   chunk_texels=self.chunk_texels, progress=self.progress,
-                                  refine=refine)
+                                  refine=refine, adapt=self.adapt or None)
         print(f"encoded {self.btf} ({report.path} path: {report.pairs_used} of "
               f"{report.pairs_total} pairs, {report.reason}) in {report.seconds:.1f} s")
+        if report.adapt is not None:
+            a = report.adapt
+            print(f"adapted the k = {a['universal_latent_size']} model to the material at "
+                  f"k = {a['latent_size']} ({100 * a['explained']:.2f} % of its coefficients' "
+                  f"variance kept) in {a['seconds']['fit']:.1f} s; its model: "
+                  f"{adapted_model_path(self.output)}")
         if report.refine is not None:
             r = report.refine
             print(f"refined {r['texels']} texels x {r['steps']} steps in {r['seconds']:.1f} s "

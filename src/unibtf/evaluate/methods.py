@@ -112,9 +112,9 @@ class AdaptedMethod(UniversalMethod):
     family = "universal_adapted"
 
     def __init__(self, codec, latent_size: int, reference):
-        from ..adapt import _check_linear_basis
+        from ..adapt import check_adaptable
 
-        _check_linear_basis(codec)
+        check_adaptable(codec)
         super().__init__(codec, reference)
         self.universal = codec
         self.latent_size = int(latent_size)
@@ -125,7 +125,7 @@ class AdaptedMethod(UniversalMethod):
 
     def prepare(self, btf: Btf, **_) -> None:
         """Encode ``btf`` with the universal codec and adapt it (times each step)."""
-        from ..adapt import adapt_material
+        from ..encode import adapt_material
 
         self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size)
         self.seconds = dict(self.report.seconds)

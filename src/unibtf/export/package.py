@@ -298,11 +298,13 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
     .safetensors, `unibtf.latent_io`) or a BTF (anything `unibtf.open` reads; encoded with
     the model, and its images at a few measured pairs kept as references).
 
-    ``model``: a saved codec path, or None / ``"default"`` for the shipped codec
-    (`load_codec`) with ``latent_size`` (default: the latent file's k, else 32).
+    ``model``: a saved codec path, or None / ``"default"`` for the model a latent file's
+    metadata names (an adapted codec beside it, `unibtf.encode.codec_for_latents`), else
+    the shipped codec (`load_codec`) of ``latent_size`` (default: the latent file's k, else 32).
     ``replace``, ``latent_format``: as in `export_material`; checked, like the inputs,
     before any work.
     """
+    from ..encode import codec_for_latents
     from ..latent_io import LATENT_SUFFIXES, read_latents
     from ..model.codec import load_codec
     from ..output_paths import check_outputs
@@ -314,7 +316,7 @@ def export_material_from(material, out_dir, model=None, latent_size: int | None 
 
     if material.suffix.lower() in LATENT_SUFFIXES and material.is_file():
         latents, meta = read_latents(material)
-        codec = load_codec(model, latent_size or latents.shape[2])
+        codec = codec_for_latents(material, meta, model, latent_size or latents.shape[2])
         if latents.shape[2] != codec.latent_size:
             raise UnibtfError(f"{material}: latent size {latents.shape[2]} does not match the "
                               f"model's {codec.latent_size}")

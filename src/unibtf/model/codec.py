@@ -495,13 +495,14 @@ def read_codec_record(path: str | os.PathLike) -> dict:
 
 def model_paths(path: str | os.PathLike) -> tuple[Path, Path]:
     """(NAME.safetensors, NAME.json) of a saved codec given either file or a folder
-    (``model.*`` inside)."""
+    (``model.*`` inside). Only those two suffixes are replaced: ``a.model.safetensors``
+    pairs with ``a.model.json``."""
     p = Path(path)
     if p.is_dir():
         p = p / "model.safetensors"
     if p.suffix in (".safetensors", ".json"):
         p = p.with_suffix("")
-    return p.with_suffix(".safetensors"), p.with_suffix(".json")
+    return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
 
 
 def default_weights_dir() -> Path:
