@@ -12,7 +12,8 @@ the reference (compile time and steady rate). The native kernels' instruction-se
 variant is printed and recorded (``UNIBTF_NATIVE_ISA=generic|avx2|avx512`` forces one).
 
 Then the basis decoder (`unibtf.model.basis_decoder`, the shipped weights' kind): the
-shipped k = 32 model (src/unibtf/weights/cpu_k32: c = z, M = 32) at batch 65,536 and a
+shipped k = 32 and k = 128 models (src/unibtf/weights/cpu_k32, cpu_k128: c = z), the
+decoder ``encode --adapt 32`` makes of cpu_k128 (`unibtf.adapt`), at batch 65,536, and a
 ``basis_size`` 512 one (random weights: the coefficient MLP z -> 106 -> 512) at
 `BASIS_512_BATCH`, each through ``decode_preprocessed`` (the native op
 ``unibtf::decode_basis`` where the kernels load) beside the torch definition
@@ -59,7 +60,18 @@ def basis_models() -> dict[str, tuple[UniversalCodec, int]]:
     torch.manual_seed(0)
     wide = UniversalCodec(CodecConfig(**{**model_preset("cpu", 32).to_dict(),
                                          "decoder_kind": "basis", "basis_size": 512})).eval()
+    k128 = UniversalCodec.load(default_weights_dir() / "cpu_k128.safetensors").eval()
+    # the decoder `unibtf encode --adapt 32` makes from cpu_k128 (its cost does not depend
+    # on the material: seeded random coefficients stand in for one)
+    from unibtf.adapt import adapt_codec
+
+    g = torch.Generator().manual_seed(2)
+    pairs = torch.rand(512, 4, generator=g) * 2 - 1
+    adapted, _, _ = adapt_codec(k128, torch.randn(256, 128, generator=g).numpy(),
+                                pairs[:, :2], pairs[:, 2:], 32)
     return {"shipped cpu_k32 (c = z, M = 32)": (shipped, BATCH),
+            "shipped cpu_k128 (160 wide, M = 128)": (k128, BATCH),
+            "cpu_k128 adapted to 32 (160 wide, M = 32)": (adapted, BATCH),
             "basis_size 512 (random weights)": (wide, BASIS_512_BATCH)}
 
 
@@ -70,7 +82,7 @@ def measure_basis(repeats: int, sweep: bool, roofline: Roofline) -> dict:
     for name, (codec, batch) in basis_models().items():
         dec = codec.decoder
         g = torch.Generator().manual_seed(1)
-        z = torch.randn(batch, 32, generator=g) * 0.3
+        z = torch.randn(batch, codec.latent_size, generator=g) * 0.3
         ls = torch.rand(batch, 2, generator=g) * 2 - 1
         vs = torch.rand(batch, 2, generator=g) * 2 - 1
         flops = batch * 2.0 * dec.macs_per_eval()
