@@ -14,6 +14,11 @@ two questions get numbers:
    is linear in a universal angular basis (out = g(z) . h(l, v)), whatever its g and
    encoder: the error of the best M-term universal basis is the floor of such a decoder.
 
+3. How close does a *material-adapted* linear code get (`unibtf.adapt`, ``encode --adapt``)?
+   With ``--adapt Q``: the held-out material's own PCA of its M universal coefficients,
+   the first Q kept (``universal M adapted to Q``), the bound of an adapted codec whose
+   universal basis is exact.
+
 Scored exactly as README Table 1 (`unibtf evaluate --metric table1`): MSE x 1e4 in the
 fixed Table 1 preprocessing, every texel of each held-out material x its seeded 1,024
 pairs (`unibtf.evaluate.report._eval_subset`); the coefficients are projections of the
@@ -109,6 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fit-texels", type=int, default=128,
                     help="texels per training material in the universal fit (default 128)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--adapt", type=int, nargs="*", default=[], metavar="Q",
+                    help="also rows of each M adapted to the material at Q coefficients")
     args = ap.parse_args(argv)
     ref = TABLE1_PREPROCESSING
     t0 = time.process_time()
@@ -130,6 +137,15 @@ def main(argv=None) -> int:
             y_hat = universal.mean + coeffs[:, :m] @ universal.basis[:m]
             rows.setdefault(f"universal PCA, M = {m}", {})[name] = score(
                 y.reshape(shape), y_hat.reshape(shape), pairs)
+            for q in (q for q in args.adapt if q < m):
+                # the material's own principal subspace of its M coefficients (the basis
+                # is orthonormal: the decoded values' metric is the coefficients' own)
+                c = coeffs[:, :m]
+                mean = c.mean(0)
+                vt = np.linalg.svd(c - mean, full_matrices=False)[2][:q]
+                y_hat = universal.mean + (mean + (c - mean) @ vt.T @ vt) @ universal.basis[:m]
+                rows.setdefault(f"universal PCA, M = {m}, adapted to {q}", {})[name] = score(
+                    y.reshape(shape), y_hat.reshape(shape), pairs)
         own = fit_pca(y, 32)
         own_coeffs = own.project(y)
         for q in (28, 32):

@@ -131,7 +131,8 @@ def adapt_codec(codec, coefficients: np.ndarray, light_s: torch.Tensor, view_s: 
     explained = float(lam[:q].sum()) / total if total > 0 else 1.0
     scale = lam[:q].clamp_min(1e-12 * max(total, 1e-300)).sqrt()  # [q]
     latents = (u @ vecs) / scale  # [T, q], unit variance where the material varies
-    basis = torch.linalg.solve_triangular(chol.T, vecs * scale, upper=True)  # [M, q]: L^-T V sqrt(lam)
+    # [M, q]: L^-T V sqrt(lam)
+    basis = torch.linalg.solve_triangular(chol.T, vecs * scale, upper=True)
     adapted = UniversalCodec(dataclasses.replace(codec.config, latent_size=q),
                              codec.preprocessing)
     state = {k: v.clone() for k, v in codec.state_dict().items()}

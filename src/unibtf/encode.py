@@ -309,9 +309,9 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None, chunk_texels: 
     return adapted, latents, report
 
 
-def adapted_model_path(output) -> "Path":
+def adapted_model_path(output):
     """Where `encode_file` with ``adapt`` writes the material's adapted codec: beside the
-    latent maps, ``NAME.model.safetensors`` (and its ``.json``) for ``NAME.exr``."""
+    latent maps, ``NAME.model.safetensors`` (and its ``.json``) for ``NAME.exr``: a Path."""
     from pathlib import Path
 
     output = Path(output)

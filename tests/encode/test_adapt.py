@@ -70,7 +70,8 @@ def test_a_material_of_rank_q_is_reproduced_at_q(small_sampling):
     # two directions are not enough: the error is of the order of the values' spread
     _, lat2, rep2 = adapt_material(codec, btf, 2)
     assert rep2.explained < 0.95
-    assert np.abs(_decoded(*adapt_material(codec, btf, 2)[:2], small_sampling) - target).max() > 0.05
+    assert np.abs(_decoded(*adapt_material(codec, btf, 2)[:2], small_sampling)
+                  - target).max() > 0.05
 
 
 def test_the_adapted_codecs_own_encoder_gives_its_latents(small_sampling):
@@ -190,6 +191,10 @@ def test_encode_adapt_writes_a_model_that_decode_and_export_find(tmp_path, smoot
     assert main(["export", str(out), "-o", str(tmp_path / "pkg"), "--no-onnx"]) == 0
     pkg = load_material_package(tmp_path / "pkg")
     assert pkg.build_codec().latent_size == 4
+    # the latent applications decode with it too; the ones that compare latent spaces refuse
+    assert main(["mipmap", str(out), "-o", str(tmp_path / "mip")]) == 0
+    assert main(["tsne", str(out), str(out), "-o", str(tmp_path / "t.png")]) == 2
+    assert "own space" in capsys.readouterr().err
     # moved without its model: one line naming what is missing
     (tmp_path / "lat.model.safetensors").rename(tmp_path / "elsewhere.safetensors")
     capsys.readouterr()

@@ -33,14 +33,19 @@ class Blend:
 
     def main(self) -> int:
         """Run the command with these flags; returns the exit status."""
+        from ..errors import UnibtfError
         from ..latent.blend import write_blend
-        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..latent.source import codec_for_input, is_adapted_latent_file, load_material
         from ..output_paths import check_outputs
         from ..render.job import default_scene
 
         check_outputs([self.output, self.latents_out], [self.a, self.b, self.mask, self.model])
-        k = read_latent_file(self.a)[0].shape[2] if is_latent_file(self.a) else self.latent_size
-        codec = load_codec(self.model, k)
+        for spec in (self.a, self.b):
+            if is_adapted_latent_file(spec):
+                raise UnibtfError(f"{spec}: latents adapted to one material (encode --adapt) "
+                                  "live in its own space and do not blend with another's; "
+                                  "encode both with the universal model")
+        codec = codec_for_input(self.a, self.model, self.latent_size)
         a = load_material(self.a, codec).latents
         b = load_material(self.b, codec).latents
         scene = default_scene("plane", width=self.width, height=self.height, tiling=self.tiling)

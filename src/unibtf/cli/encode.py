@@ -64,11 +64,9 @@ class Encode:
 
         meta = (self.output.with_name(self.output.name + ".json")  # latent_io: beside a .npy
                 if self.output.suffix.lower() == ".npy" else None)
-        from ..refine import RefineConfig
-
         from ..encode import adapted_model_path
-
         from ..model.codec import model_paths
+        from ..refine import RefineConfig
 
         adapted = list(model_paths(adapted_model_path(self.output))) if self.adapt else []
         check_outputs([self.output, meta, *adapted], [self.btf, self.model])

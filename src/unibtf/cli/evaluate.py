@@ -36,7 +36,8 @@ class Evaluate:
     Example: unibtf evaluate --db data/db --rate-distortion --threads 1 -o rd_out
     """
 
-    parameter_flags = {"adapt_sizes": "--adapt", "refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
+    parameter_flags = {"adapt_sizes": "--adapt", "refine_steps": "--refine", "models": "--model",
+                       "out_dir": "--output"}
     """run_evaluation_command's parameters named otherwise here (its errors name them)."""
 
     btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",

@@ -27,13 +27,11 @@ class Mipmap:
     def main(self) -> int:
         """Run the command with these flags; returns the exit status."""
         from ..latent.mipmap import write_mip_report
-        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..latent.source import codec_for_input, load_material
         from ..output_paths import check_outputs
 
         check_outputs([self.output], [self.input, self.model])
-        k = read_latent_file(self.input)[0].shape[2] if is_latent_file(self.input) \
-            else self.latent_size
-        codec = load_codec(self.model, k)
+        codec = codec_for_input(self.input, self.model, self.latent_size)
         src = load_material(self.input, codec)
         paths, errors = write_mip_report(self.output, codec, src.latents, self.filter, src.name,
                                          self.write_levels)

@@ -53,7 +53,7 @@ class Render:
         """Run the command with these flags; returns the exit status."""
         import math
 
-        from ..latent.source import is_latent_file, load_codec, load_material
+        from ..latent.source import load_codec, load_material
         from ..output_paths import check_outputs
         from ..render.job import default_scene, render_material_files
 
@@ -77,12 +77,9 @@ class Render:
             codec = (package.build_codec() if self.model == "default"
                      else load_codec(self.model, package.latent_size))
         elif not self.reference:
-            k = self.latent_size
-            if is_latent_file(self.input):
-                from ..latent.source import read_latent_file
+            from ..latent.source import codec_for_input
 
-                k = read_latent_file(self.input)[0].shape[2]
-            codec = load_codec(self.model, k)
+            codec = codec_for_input(self.input, self.model, self.latent_size)
         if package is not None:
             latents, btf = package.latents, None
         else:

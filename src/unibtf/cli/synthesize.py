@@ -32,7 +32,7 @@ class Synthesize:
         """Run the command with these flags; returns the exit status."""
         from ..errors import UnibtfError
         from ..latent.quilting import write_synthesis
-        from ..latent.source import is_latent_file, load_codec, load_material, read_latent_file
+        from ..latent.source import codec_for_input, is_latent_file, load_material
         from ..output_paths import check_outputs
 
         if not 1 <= self.pixels <= 4096:
@@ -41,10 +41,8 @@ class Synthesize:
             raise UnibtfError(f"--patch must be >= 0 and --overlap >= -1 (0 and -1: "
                               f"automatic), got {self.patch} and {self.overlap}")
         check_outputs([self.output], [self.input, self.model])
-        k = read_latent_file(self.input)[0].shape[2] if is_latent_file(self.input) \
-            else self.latent_size
         need_codec = self.render or not is_latent_file(self.input)
-        codec = load_codec(self.model, k) if need_codec else None
+        codec = codec_for_input(self.input, self.model, self.latent_size) if need_codec else None
         src = load_material(self.input, codec)
         paths, res = write_synthesis(self.output, src.latents, codec if self.render else None,
                                      self.factor, self.patch or None,

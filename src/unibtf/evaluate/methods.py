@@ -41,8 +41,8 @@ from ..btf import Btf
 from ..encode import decode_at_pairs, default_chunk_texels, encode_btf
 from ..sampling import stereographic
 
-__all__ = ["UniversalMethod", "AdaptedMethod", "CustomNetworkMethod", "PcaMethod", "MeanAbrdfMethod", "MaterialPca",
-           "same_preprocessing"]
+__all__ = ["UniversalMethod", "AdaptedMethod", "CustomNetworkMethod", "PcaMethod",
+           "MeanAbrdfMethod", "MaterialPca", "same_preprocessing"]
 
 
 def same_preprocessing(a, b) -> bool:

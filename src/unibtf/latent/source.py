@@ -3,7 +3,10 @@ procedural material named ``synth:CLASS:INDEX[:TEXELS]`` (built in memory at the
 rings81 sampling), and which codec decodes them.
 
 `load_codec(model, latent_size)` (re-exported from `unibtf.model.codec`): a model path,
-or the shipped default (``load_default_codec``) when ``model`` is None / ``"default"``.
+or the shipped default (``load_default_codec``) when ``model`` is None / ``"default"``;
+`codec_for_input(spec, model, latent_size)`: the same, except that a latent-map file is
+decoded by the codec it was made with where it names one (a material-adapted codec beside
+it, ``encode --adapt``; `unibtf.encode.codec_for_latents`).
 `load_material(spec, codec)`: -> `MaterialSource` (latents, the BTF when there is one
 for reference renders, a name and a class).
 """
@@ -19,7 +22,7 @@ from ..errors import UnibtfError
 from ..model.codec import load_codec
 
 __all__ = ["MaterialSource", "load_codec", "load_material", "is_latent_file", "read_latent_file",
-           "write_latent_file"]
+           "write_latent_file", "codec_for_input", "is_adapted_latent_file"]
 
 _LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
 
@@ -52,6 +55,24 @@ def read_latent_file(path) -> tuple[np.ndarray, dict]:
             raise UnibtfError(f"{path}: cannot read latent maps (only .npy without latent_io)")
         return np.load(path, allow_pickle=False).astype(np.float32), {}
     return read_latents(path)
+
+
+def codec_for_input(spec, model=None, latent_size: int = 32):
+    """The codec for a command's input ``spec``: a latent-map file's own (`unibtf.encode.
+    codec_for_latents`: ``model`` when given, else the model its metadata names, an adapted
+    codec beside it first, else the shipped one of its k); otherwise `load_codec`."""
+    if is_latent_file(spec):
+        from ..encode import codec_for_latents
+
+        latents, meta = read_latent_file(spec)
+        return codec_for_latents(spec, meta, model, latents.shape[2])
+    return load_codec(model, latent_size)
+
+
+def is_adapted_latent_file(spec) -> bool:
+    """True for latent maps of a material-adapted codec (``encode --adapt``): their
+    latents live in that material's own space, not the universal one."""
+    return is_latent_file(spec) and bool(read_latent_file(spec)[1].get("adapted"))
 
 
 def write_latent_file(path, latents, meta: dict | None = None) -> Path:

@@ -1,0 +1,144 @@
+r"""Two probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
+
+``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
+universal coefficients and the latents all from that subset, `unibtf.encode.adapt_material`
+with ``pairs``), scored at Table 1's pairs: the paper's Fig. 7 question for the adapted
+codec.
+
+``features``: how much an adaptation in the decoder's *feature* span would add. The
+adapted codec keeps the q directions of the material's M universal coefficients; the
+decoder's output layer could instead take any q directions of its last hidden layer's
+span (hidden + 1 functions per colour channel, the M basis functions among them). This
+probe fits each texel's ABRDF by least squares in that span per channel, takes the
+material's principal subspace there (metric: the decoded values at every measured pair)
+and scores the rank-q reconstruction: the bound of such a codec, not built.
+
+Scored as README Table 1 (`unibtf evaluate --metric table1`): every texel of each
+held-out material of ``--db`` at its seeded 1,024 pairs.
+
+Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 128 --adapt 32
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 128 \
+        --adapt 16 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+FRACTIONS = (0.01, 0.05, 0.1, 0.2, 1.0)
+"""Fractions of the pairs the ``pairs`` probe encodes from."""
+
+
+def materials(db: Path):
+    """(Btf, Table 1's texels, its pairs, their values in Table 1's space) per held-out
+    material of ``db``, as `unibtf evaluate` picks them."""
+    from unibtf.evaluate.report import (
+        TABLE1_PREPROCESSING,
+        EvaluationConfig,
+        _eval_subset,
+        _ground_truth,
+        held_out_materials,
+        open_material,
+    )
+
+    config = EvaluationConfig()
+    for mi, path in enumerate(held_out_materials(db)):
+        btf = open_material(path)
+        flat, pairs = _eval_subset(btf, config, mi)
+        _, y_true = _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)
+        yield btf, flat, pairs, y_true
+
+
+def probe_pairs(codec, db: Path, q: int) -> dict:
+    """The adapted codec's error per material and fraction of pairs encoded from."""
+    from unibtf.encode import adapt_material, decode_at_pairs
+    from unibtf.evaluate.methods import stereo_pairs
+
+    rows: dict[str, dict[str, float]] = {}
+    for btf, flat, pairs, y_true in materials(db):
+        ls, vs = stereo_pairs(btf.sampling, pairs)
+        for frac in FRACTIONS:
+            idx = None if frac == 1.0 else btf.sampling.random_subset_indices(fraction=frac, rng=0)
+            adapted, latents, _ = adapt_material(codec, btf, q, pairs=idx)
+            z = torch.from_numpy(latents.reshape(-1, q)[flat])
+            y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
+            rows.setdefault(f"{100 * frac:g} % of the pairs", {})[btf.name] = \
+                float(np.mean((y - y_true) ** 2) * 1e4)
+        print(btf.name, {k: round(v[btf.name], 1) for k, v in rows.items()}, flush=True)
+    return rows
+
+
+def probe_features(codec, db: Path, qs: list[int]) -> dict:
+    """The rank-q bound in the decoder's last hidden span, per material and q."""
+    from unibtf.evaluate.methods import stereo_pairs
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING as ref
+    from unibtf.model.decoder import direction_features
+
+    dec = codec.decoder
+    rows: dict[str, dict[str, float]] = {}
+    for btf, flat, pairs, y_true in materials(db):
+        ls, vs = stereo_pairs(btf.sampling, None)
+        with torch.no_grad():
+            phi = dec.net[:-1](direction_features(ls, vs, dec.direction_encoding,
+                                                  dec.direction_frequencies)).double()
+        phi = torch.cat([phi, torch.ones(len(phi), 1, dtype=phi.dtype)], 1).numpy()  # [n, H+1]
+        texels = btf.height * btf.width
+        v = np.clip(np.asarray(btf.read_flat(np.arange(texels)), np.float32), 0.0, None)
+        y = codec.preprocess(v.astype(np.float64))  # [T, n, 3], the codec's space
+        gram = phi.T @ phi / len(phi)
+        gram += 1e-7 * np.trace(gram) / len(gram) * np.eye(len(gram))  # dead units
+        chol = np.linalg.cholesky(gram)
+        coef = np.stack([np.linalg.solve(gram, phi.T @ y[:, :, c].T / len(phi)).T
+                         for c in range(3)], 1)  # [T, 3, H+1]
+        u = np.einsum("tch,hk->tck", coef, chol).reshape(texels, -1)  # metric coordinates
+        mean = u.mean(0)
+        vt = np.linalg.svd(u - mean, full_matrices=False)[2]
+        for q in qs:
+            uh = (mean + (u - mean) @ vt[:q].T @ vt[:q]).reshape(texels, 3, -1)
+            ch = np.linalg.solve(chol.T, uh.transpose(2, 0, 1).reshape(len(gram), -1))
+            yh = np.einsum("htc,nh->tnc", ch.reshape(len(gram), texels, 3), phi)
+            yt = ref.forward(np.clip(codec.postprocess(yh[flat][:, pairs]), 0.0, None))
+            rows.setdefault(f"feature span, rank {q}", {})[btf.name] = \
+                float(np.mean((yt - y_true) ** 2) * 1e4)
+        print(btf.name, {k: round(r[btf.name], 1) for k, r in rows.items()}, flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    """Run one probe, print and write its table."""
+    from unibtf.model.codec import load_codec
+    from universal_basis import markdown_table
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("probe", choices=["pairs", "features"])
+    ap.add_argument("--db", type=Path, default=Path("data/db"), help="database folder")
+    ap.add_argument("--model", default=None, help="universal codec (default: the shipped one "
+                                                  "of --latent-size)")
+    ap.add_argument("--latent-size", type=int, default=128)
+    ap.add_argument("--adapt", type=int, nargs="+", default=[32], metavar="Q")
+    ap.add_argument("--out", type=Path, default=Path("out/adapt_probes"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    codec = load_codec(args.model, args.latent_size)
+    rows = probe_pairs(codec, args.db, args.adapt[0]) if args.probe == "pairs" else \
+        probe_features(codec, args.db, args.adapt)
+    names = list(next(iter(rows.values())))
+    table = markdown_table(args.probe, rows, names)
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{args.probe}.md").write_text(table + "\n")
+    (args.out / f"{args.probe}.json").write_text(json.dumps(
+        {"rows": rows, "model": str(getattr(codec, "source_path", args.model)),
+         "adapt": args.adapt}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
