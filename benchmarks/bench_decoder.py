@@ -62,13 +62,12 @@ def basis_models() -> dict[str, tuple[UniversalCodec, int]]:
                                          "decoder_kind": "basis", "basis_size": 512})).eval()
     k128 = UniversalCodec.load(default_weights_dir() / "cpu_k128.safetensors").eval()
     # the decoder `unibtf encode --adapt 32` makes from cpu_k128 (its cost does not depend
-    # on the material: seeded random coefficients stand in for one)
-    from unibtf.adapt import adapt_codec
+    # on the material)
+    from unibtf.adapt import adapt_material
+    from unibtf.synth import make_material
 
-    g = torch.Generator().manual_seed(2)
-    pairs = torch.rand(512, 4, generator=g) * 2 - 1
-    adapted, _, _ = adapt_codec(k128, torch.randn(256, 128, generator=g).numpy(),
-                                pairs[:, :2], pairs[:, 2:], 32)
+    material = make_material("fabric", 12, texels=16)  # a small held-out procedural one
+    adapted, _, _ = adapt_material(k128, material, 32)
     return {"shipped cpu_k32 (c = z, M = 32)": (shipped, BATCH),
             "shipped cpu_k128 (160 wide, M = 128)": (k128, BATCH),
             "cpu_k128 adapted to 32 (160 wide, M = 32)": (adapted, BATCH),

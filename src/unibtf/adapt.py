@@ -1,30 +1,36 @@
-"""Material-adapted codecs: a universal basis folded onto one material's principal subspace.
+"""Material-adapted codecs: a universal decoder's output layer refitted to one material.
 
-Beyond the paper (issue 18; docs/accuracy.md, "Session 10"). A universal codec with a
-linear basis decoder (``decoder_kind="basis"``, ``basis_size`` 0: RGB = h_0 + H(l, v) c)
-stores a texel as its M coefficients c over M universal angular functions. One material
-uses few directions of that M-dimensional space, and a texel of it can be stored by q < M
-numbers along them. `adapt_codec` finds them in closed form, with no training: the
-principal subspace of the material's coefficients in the metric of the decoded values,
+Beyond the paper (issue 18; docs/method.md, "Adapting the universal basis to a material";
+measured in docs/accuracy.md, "Session 10"). A universal codec with a linear basis decoder
+(``decoder_kind="basis"``, ``basis_size`` 0) decodes a texel as
 
-    G = (1 / n) sum over the n pairs of H(l, v)^T H(l, v)       [M, M]
-    S = cov(c) over the texels;  the top q eigenvectors of L^T S L,  G = L L^T,
+    y(l, v) = A phi(l, v)          phi = [the basis MLP's last hidden layer, 1]  (H + 1)
 
-so that c ~ mu + B z with z the whitened scores (unit variance per channel, as the shipped
-latents) and B [M, q] G-orthogonal: the decoded values' least-squares optimum over all rank-q
-affine codes of the coefficients. Then it folds mu and B into the decoder's output layer:
+with A [3, H + 1] = the output layer weighed by the texel's M coefficients. The universal
+code reaches only the A of that M-dimensional family; every A of the 3 (H + 1) dimensional
+feature span decodes just as cheaply. `adapt_material` stores a material at q floats per
+texel in closed form, with no training:
 
-    h'_0 = h_0 + H mu,        h'_i = sqrt(q) (H B)_i   (i = 1..q; the decoder scales by 1/sqrt(q))
+1. every texel's A: the universal encoder's (its M coefficients), then the least-squares
+   correction in the feature span at the texel's measured pairs, with a ridge
+   (`FEATURE_RIDGE`) towards the universal A (so that few pairs stay well posed);
+2. the material's principal subspace of those A in the metric of the decoded values
+   at its pairs, G = (1 / n) sum phi phi^T per channel (the top q eigenvectors of
+   L^T S L, G = L L^T, S their covariance): A ~ A_0 + sum_i z_i A_i, the decoded values'
+   least-squares optimum among rank-q affine codes of the A, z whitened scores (unit
+   variance per channel, as the shipped latents);
+3. the fold: A_0 and sqrt(q) A_i become the output layer of a basis decoder of q + 1
+   functions (the decoder scales by 1 / sqrt(q)).
 
-The result is an ordinary `UniversalCodec` of k = q (a linear basis decoder of q + 1
-functions and the projection encoder), so every consumer runs it unchanged: the native
-kernels, ONNX, GLSL, the material package and viewer, the Mitsuba plugin. Its hidden layers
-are the universal model's; what is the material's own is the output layer, 3 (q + 1) x
-(hidden + 1) floats (16,002 at q = 32 over a 160-wide basis MLP: 0.1 floats per texel of a
-400 x 400 material), stored beside the latents. Encoding stays one evaluation of the
-universal encoder per texel plus two M x M symmetric eigenproblems.
-`unibtf.encode.adapt_material` encodes a material and adapts in one call; ``unibtf encode
---adapt K`` and ``unibtf evaluate --adapt K`` run it.
+The result is an ordinary `UniversalCodec` of k = q (a linear basis decoder, the
+projection encoder), so every consumer runs it unchanged: the native kernels, ONNX,
+GLSL, the material package and viewer, the Mitsuba plugin. Its hidden layers are the
+universal model's; the material's own part is the output layer, 3 (q + 1) (H + 1) floats
+(16,002 at q = 32 over a 160-wide basis MLP: 0.1 floats per texel of a 400 x 400
+material), stored beside the latents (``unibtf encode --adapt``; ``unibtf evaluate
+--adapt`` scores it). Cost: one pass over the material (the universal encoder plus a
+[n, H + 1] GEMM per chunk), memory 3 (H + 1) floats per texel, and one 3 (H + 1) square
+symmetric eigenproblem.
 """
 
 from __future__ import annotations
@@ -39,33 +45,36 @@ import torch
 
 from .btf import Btf
 from .errors import UnibtfError
+from .preprocess import check_values
 
-__all__ = ["AdaptReport", "adapt_codec", "adapt_coefficients", "adapted_head_floats",
-           "check_adaptable"]
+__all__ = ["AdaptReport", "adapt_material", "adapted_head_floats", "check_adaptable",
+           "FEATURE_RIDGE"]
 
+FEATURE_RIDGE = 1e-4
+"""Ridge of the feature-span correction, relative to the mean eigenvalue of G: negligible
+where the pairs determine the H + 1 weights per channel (dense samplings), and the
+universal codec's A where they do not (a few percent of the pairs)."""
 GRAM_JITTER = 1e-9
-"""Relative ridge on the Gram matrix (times its mean eigenvalue) before its Cholesky
-factor: basis functions that coincide at the material's pairs stay factorable."""
+"""Relative jitter on G before its Cholesky factor (dead hidden units at the pairs)."""
 
 
 @dataclass
 class AdaptReport:
-    """What an adaptation did (`adapt_coefficients`, `unibtf.encode.adapt_material`)."""
+    """What `adapt_material` did."""
 
     latent_size: int
     """q, the adapted codec's latent size."""
     universal_latent_size: int
     """M, the universal codec's."""
     explained: float
-    """Fraction of the coefficients' variance (in the decoded values' metric) that the q
-    directions keep."""
+    """Fraction of the texels' decoded variance (the A's, in G's metric) the q directions
+    keep."""
     head_floats: int
     """Floats of the adapted output layer (the material's own part of the decoder)."""
     pairs: int
-    """Pairs the coefficients and the metric were taken at."""
-    seconds: dict = dataclasses.field(default_factory=dict)
-    """"fit" (the eigenproblems and the fold) and, from `unibtf.encode.adapt_material`,
-    "encode" (the universal coefficients)."""
+    """Pairs the fit and the metric were taken at."""
+    seconds: float
+    """Wall time of the whole adaptation."""
 
     def to_dict(self) -> dict:
         """JSON-ready."""
@@ -73,7 +82,7 @@ class AdaptReport:
 
 
 def adapted_head_floats(codec) -> int:
-    """Floats of a linear basis codec's output layer: the part `adapt_codec` makes per
+    """Floats of a linear basis codec's output layer: the part `adapt_material` makes per
     material (weights and biases of 3 (k + 1) outputs)."""
     last = codec.decoder.net[-1]
     return int(last.weight.numel() + last.bias.numel())
@@ -93,85 +102,106 @@ def check_adaptable(codec) -> None:
                           "(encoder_kind 'projection': the shipped weights')")
 
 
+def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+    """phi [n, H + 1] float64: the basis MLP's last hidden layer at the pairs, and 1."""
+    from .model.decoder import direction_features
+
+    feats = direction_features(light_s, view_s, decoder.direction_encoding,
+                               decoder.direction_frequencies)
+    phi = decoder.net[:-1](feats).double()
+    return torch.cat([phi, torch.ones(phi.shape[0], 1, dtype=phi.dtype, device=phi.device)], 1)
+
+
 @torch.no_grad()
-def adapt_codec(codec, coefficients: np.ndarray, light_s: torch.Tensor, view_s: torch.Tensor,
-                latent_size: int):
-    """The universal ``codec`` (linear basis decoder, M = its k) adapted to one material
-    (module docstring). ``coefficients``: the material's texels' latents from ``codec``
-    ([T, M], any T >= 2); ``light_s`` / ``view_s``: the stereographic pairs [n, 2] the metric
-    is taken at (the material's measured pairs). Returns (adapted codec, the texels' latents
-    in it [T, q] float32, the explained variance fraction)."""
+def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
+                   chunk_texels: int | None = None, progress: bool = False):
+    """The universal ``codec`` adapted to ``btf`` at ``latent_size`` = q floats per texel
+    (module docstring), fitted at ``pairs`` (pair indices; default every measured pair).
+    Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
     from .model.codec import UniversalCodec
+    from .sampling import stereographic
 
     check_adaptable(codec)
-    m = codec.latent_size
-    q = int(latent_size)
-    if not 1 <= q <= m:
-        raise UnibtfError(f"adapted latent size must be in [1, {m}] (the universal codec's k), "
-                          f"got {latent_size}")
-    c = torch.as_tensor(np.asarray(coefficients), dtype=torch.float64)
-    if c.ndim != 2 or c.shape[1] != m or c.shape[0] < 2:
-        raise UnibtfError(f"adapting needs coefficients of shape (T >= 2, {m}), got "
-                          f"{tuple(c.shape)}")
-    if not torch.isfinite(c).all():
-        raise UnibtfError("adapting needs finite coefficients (a texel's latent is NaN or inf)")
+    t0 = time.perf_counter()
     dec = codec.decoder.eval()
-    _, weights = dec.pair_weights(light_s.to(codec.device), view_s.to(codec.device))
-    w = weights.double().cpu()  # [M, 3 n], the 1/sqrt(M) scale included
-    gram = w @ w.T / max(1, light_s.shape[0])  # [M, M]
-    gram = gram + GRAM_JITTER * float(torch.trace(gram)) / m * torch.eye(m, dtype=torch.float64)
-    chol = torch.linalg.cholesky(gram)  # G = L L^T
-    mean = c.mean(0)
-    u = (c - mean) @ chol  # rows: L^T (c - mu)
-    cov = u.T @ u / c.shape[0]
+    m = codec.latent_size
+    hidden = dec.net[-1].weight.shape[1]
+    dims = 3 * (hidden + 1)
+    q = int(latent_size)
+    texels = btf.height * btf.width
+    if not 1 <= q <= min(dims, texels - 1):
+        raise UnibtfError(f"adapted latent size must be in [1, {min(dims, texels - 1)}] (the "
+                          f"decoder's feature span and the material's texels), got {latent_size}")
+    sampling = btf.sampling
+    idx = None if pairs is None else np.asarray(pairs, dtype=np.int64)
+    light = sampling.light if idx is None else sampling.light[idx]
+    view = sampling.view if idx is None else sampling.view[idx]
+    n = len(light)
+    device = codec.device
+    ls = torch.as_tensor(stereographic(light), dtype=torch.float32, device=device)
+    vs = torch.as_tensor(stereographic(view), dtype=torch.float32, device=device)
+    phi = _features(dec, ls, vs).cpu()  # [n, H + 1]
+    gram = phi.T @ phi / n
+    mean_eig = float(torch.trace(gram)) / len(gram)
+    eye = torch.eye(len(gram), dtype=torch.float64)
+    correction = torch.linalg.solve(gram + FEATURE_RIDGE * mean_eig * eye, phi.T / n)  # [H+1, n]
+    chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
+    last = dec.net[-1]
+    head = torch.cat([last.weight, last.bias[:, None]], 1).double().cpu().view(m + 1, 3, -1)
+    head[1:] /= math.sqrt(m)  # A = head[0] + sum_j c_j head[1 + j]
+    weights = codec.angular_weights(codec.direction_inputs(light, view, device))
+    chunk = chunk_texels or max(16, min(4096, (64 << 20) // max(1, n * 3 * 8)))
+    u = np.empty((texels, dims), np.float32)  # every texel's A in metric coordinates
+    starts = range(0, texels, chunk)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=f"adapt {btf.name or 'btf'}", unit="chunk")
+    for s in starts:
+        flat = np.arange(s, min(texels, s + chunk), dtype=np.int64)
+        v = torch.tensor(btf.read_flat(flat, idx), dtype=torch.float32, device=device)
+        v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}")
+        y = codec.preprocess(v).double().cpu()  # [B, n, 3]
+        c = codec.encode_linear(v, weights).double().cpu()  # [B, M]; v is overwritten
+        a = head[0][None] + torch.einsum("bj,jch->bch", c, head[1:])  # [B, 3, H + 1]
+        residual = y - torch.einsum("nh,bch->bnc", phi, a)
+        a = a + torch.einsum("hn,bnc->bch", correction, residual)
+        u[flat] = torch.einsum("bch,hk->bck", a, chol).reshape(len(flat), dims).numpy()
+    mean = torch.from_numpy(u.mean(0, dtype=np.float64))
+    cov = torch.zeros((dims, dims), dtype=torch.float64)
+    for s in range(0, texels, 16384):  # float64 in blocks: bounded memory
+        block = torch.from_numpy(u[s:s + 16384]).double() - mean
+        cov += block.T @ block
+    cov /= texels
     evals, evecs = torch.linalg.eigh(cov)  # ascending
     lam = evals.flip(0).clamp_min(0.0)
-    vecs = evecs.flip(1)[:, :q]  # [M, q]
+    vecs = evecs.flip(1)[:, :q]  # [D, q]
     total = float(lam.sum())
     explained = float(lam[:q].sum()) / total if total > 0 else 1.0
     scale = lam[:q].clamp_min(1e-12 * max(total, 1e-300)).sqrt()  # [q]
-    latents = (u @ vecs) / scale  # [T, q], unit variance where the material varies
-    # [M, q]: L^-T V sqrt(lam)
-    basis = torch.linalg.solve_triangular(chol.T, vecs * scale, upper=True)
-    adapted = UniversalCodec(dataclasses.replace(codec.config, latent_size=q),
-                             codec.preprocessing)
-    state = {k: v.clone() for k, v in codec.state_dict().items()}
-    last = f"decoder.net.{len(dec.net) - 1}"
-    hidden = dec.net[-1].weight.shape[1]
-    w_last = state[f"{last}.weight"].double().view(m + 1, 3, hidden)
-    b_last = state[f"{last}.bias"].double().view(m + 1, 3)
-    fold = basis.T * math.sqrt(q / m)  # [q, M]: h'_i = sqrt(q) (H B)_i, H = raw / sqrt(M)
-    mu_s = mean / math.sqrt(m)
-    w_new = torch.cat([(w_last[0] + torch.einsum("j,jch->ch", mu_s, w_last[1:]))[None],
-                       torch.einsum("ij,jch->ich", fold, w_last[1:])])
-    b_new = torch.cat([(b_last[0] + mu_s @ b_last[1:])[None], fold @ b_last[1:]])
-    state[f"{last}.weight"] = w_new.reshape(3 * (q + 1), hidden).float()
-    state[f"{last}.bias"] = b_new.reshape(-1).float()
+    latents = np.empty((texels, q), np.float32)  # unit variance per channel
+    for s in range(0, texels, 16384):
+        block = torch.from_numpy(u[s:s + 16384]).double() - mean
+        latents[s:s + 16384] = ((block @ vecs) / scale).float().numpy()
+    # back from metric coordinates (u = A L per channel): A^T = L^-T u^T
+    rows = torch.cat([mean[None], math.sqrt(q) * (vecs * scale).T])  # [q + 1, D]
+    rows = rows.view(q + 1, 3, hidden + 1)
+    coords = torch.linalg.solve_triangular(chol.T, rows.reshape(-1, hidden + 1).T, upper=True)
+    coords = coords.T.reshape(q + 1, 3, hidden + 1)
+    adapted = UniversalCodec(dataclasses.replace(codec.config, latent_size=q), codec.preprocessing)
+    state = {k: t.clone() for k, t in codec.state_dict().items()}
+    key = f"decoder.net.{len(dec.net) - 1}"
+    state[f"{key}.weight"] = coords[..., :hidden].reshape(3 * (q + 1), hidden).float()
+    state[f"{key}.bias"] = coords[..., hidden].reshape(-1).float()
     adapted.load_state_dict(state)
     adapted.training_record = {
         "adapted": {"universal": str(getattr(codec, "source_path", "in-memory")),
                     "universal_latent_size": m, "latent_size": q, "explained": explained,
-                    "texels": int(c.shape[0]), "pairs": int(light_s.shape[0])},
+                    "material": btf.name, "texels": texels, "pairs": n,
+                    "feature_ridge": FEATURE_RIDGE},
         "universal_training": dict(codec.training_record),
     }
-    return adapted.to(codec.device).eval(), latents.float().numpy(), explained
-
-
-def adapt_coefficients(codec, btf: Btf, coefficients: np.ndarray, latent_size: int, pairs=None):
-    """`adapt_codec` for the latent maps ``coefficients`` (H, W, M) that ``codec`` encoded
-    ``btf`` to from ``pairs`` (None: every measured pair): the metric is taken at those
-    pairs. Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
-    from .sampling import stereographic
-
-    t0 = time.perf_counter()
-    idx = slice(None) if pairs is None else np.asarray(pairs, dtype=np.int64)
-    ls, vs = (torch.as_tensor(stereographic(d[idx]), dtype=torch.float32)
-              for d in (btf.sampling.light, btf.sampling.view))
-    adapted, latents, explained = adapt_codec(
-        codec, np.asarray(coefficients).reshape(-1, codec.latent_size), ls, vs, latent_size)
-    adapted.training_record["adapted"]["material"] = btf.name
-    report = AdaptReport(latent_size=adapted.latent_size,
-                         universal_latent_size=codec.latent_size, explained=explained,
-                         head_floats=adapted_head_floats(adapted), pairs=int(ls.shape[0]),
-                         seconds={"fit": time.perf_counter() - t0})
-    return adapted, latents.reshape(btf.height, btf.width, -1), report
+    report = AdaptReport(latent_size=q, universal_latent_size=m, explained=explained,
+                         head_floats=adapted_head_floats(adapted), pairs=n,
+                         seconds=time.perf_counter() - t0)
+    return adapted.to(device).eval(), latents.reshape(btf.height, btf.width, q), report

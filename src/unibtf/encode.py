@@ -42,7 +42,7 @@ from .sampling import Sampling, stereographic
 __all__ = ["encode_btf", "decode_latents", "decode_abrdf", "decode_at_pairs", "LogFactors",
            "encode_log_factors", "encode_material", "EncodeReport", "log_factors_of",
            "default_chunk_texels", "SUBSET_FRACTION", "encode_file", "decode_file",
-           "load_codec", "adapt_material", "adapted_model_path", "codec_for_latents"]
+           "load_codec", "adapted_model_path", "codec_for_latents"]
 
 SUBSET_FRACTION = 0.10
 """Fraction of pairs the fast path gives the encoder (paper, Fig. 7: converged by 10%)."""
@@ -292,20 +292,29 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
 
 
 # ------------------------------------------------------------- file level (CLI)
-def adapt_material(codec, btf: Btf, latent_size: int, pairs=None, chunk_texels: int | None = None,
-                   progress: bool = False):
-    """Encode ``btf`` with the universal ``codec`` (from ``pairs``, default every measured
-    pair) and adapt the codec to it at ``latent_size`` = q (`unibtf.adapt`). Returns
-    (adapted codec, latent maps (H, W, q) float32, `unibtf.adapt.AdaptReport`)."""
-    from .adapt import adapt_coefficients, check_adaptable
+def _adapt_file(codec, btf: Btf, latent_size: int, mode: str, subset_fraction: float, seed: int,
+                chunk_texels, progress: bool):
+    """`encode_file`'s ``adapt``: the codec adapted to ``btf`` (`unibtf.adapt`) from the
+    pairs `encode_material` would give the encoder (every pair, or the subset path's)
+    -> (adapted codec, latents, `EncodeReport` with ``adapt``)."""
+    from .adapt import adapt_material
 
-    check_adaptable(codec)
-    t0 = time.perf_counter()
-    coefficients = encode_btf(codec, btf, chunk_texels=chunk_texels, pairs=pairs,
-                              progress=progress)
-    encode_seconds = time.perf_counter() - t0
-    adapted, latents, report = adapt_coefficients(codec, btf, coefficients, latent_size, pairs)
-    report.seconds["encode"] = encode_seconds
+    if mode not in ("auto", "full", "subset"):
+        raise ParameterError("mode", f"adapting reads the material's values: "
+                             f"{ParameterError.NAME} must be auto, full or subset, got {mode!r}")
+    n = len(btf.sampling)
+    subset = mode == "subset" or (mode == "auto" and _is_factorised(btf))
+    pairs = None
+    if subset:
+        if not 0.0 < subset_fraction <= 1.0:
+            raise UnibtfError(f"subset fraction must be in (0, 1], got {subset_fraction}")
+        pairs = btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+    adapted, latents, done = adapt_material(codec, btf, latent_size, pairs, chunk_texels,
+                                            progress)
+    report = EncodeReport("subset" if subset else "full", n if pairs is None else len(pairs), n,
+                          done.seconds, "adapted to the material (--adapt)",
+                          seed if subset else None)
+    report.adapt = done.to_dict()
     return adapted, latents, report
 
 
@@ -359,17 +368,15 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
         raise UnibtfError(f"{output}: latent maps are written as {', '.join(LATENT_SUFFIXES)}")
     codec = load_codec(model, latent_size)
     with open_btf(btf_path) as btf:
-        latents, report = encode_material(codec, btf, mode=mode, subset_fraction=subset_fraction,
-                                          seed=seed, chunk_texels=chunk_texels, progress=progress)
         if adapt:
-            from .adapt import adapt_coefficients
-
-            pairs = None if report.path != "subset" else \
-                btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
-            codec, latents, adapted = adapt_coefficients(codec, btf, latents, int(adapt), pairs)
+            codec, latents, report = _adapt_file(codec, btf, int(adapt), mode, subset_fraction,
+                                                 seed, chunk_texels, progress)
             codec.save(adapted_model_path(output))
             codec.source_path = adapted_model_path(output)
-            report.adapt = adapted.to_dict()
+        else:
+            latents, report = encode_material(codec, btf, mode=mode,
+                                              subset_fraction=subset_fraction, seed=seed,
+                                              chunk_texels=chunk_texels, progress=progress)
         if refine is not None and refine.steps > 0:
             from .refine import refine_latents
 

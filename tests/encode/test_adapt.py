@@ -1,5 +1,6 @@
 """Material-adapted codecs (`unibtf.adapt`): the fold is exact, the subspace is the decoded
-values' least-squares optimum, and the result is an ordinary codec."""
+values' least-squares optimum in the decoder's feature span, and the result is an ordinary
+codec that every command finds beside its latents."""
 
 from __future__ import annotations
 
@@ -9,18 +10,19 @@ import torch
 
 import unibtf
 from unibtf import ArrayBtf, BtfMetadata
-from unibtf.adapt import adapt_codec, adapted_head_floats
-from unibtf.encode import adapt_material, decode_at_pairs, encode_btf
+from unibtf.adapt import adapt_material, adapted_head_floats
+from unibtf.encode import decode_at_pairs, encode_btf
 from unibtf.errors import UnibtfError
 from unibtf.model.codec import CodecConfig
 from unibtf.model.projection_encoder import project_latents
 from unibtf.sampling import stereographic
 
 M = 12
+HIDDEN = 24
 
 
 def _codec(seed: int = 0, kind: str = "basis", encoder: str = "projection"):
-    cfg = CodecConfig(latent_size=M, decoder_hidden=24, decoder_layers=2, angular_width=16,
+    cfg = CodecConfig(latent_size=M, decoder_hidden=HIDDEN, decoder_layers=2, angular_width=16,
                       angular_hidden=16, encoder_hidden=16, decoder_kind=kind,
                       encoder_kind=encoder)
     torch.manual_seed(seed)
@@ -51,78 +53,91 @@ def _decoded(codec, latents, sampling) -> np.ndarray:
     return decode_at_pairs(codec.decoder, z, ls, vs).numpy().astype(np.float64)
 
 
+def _values(codec, btf) -> np.ndarray:
+    flat = np.arange(btf.height * btf.width)
+    return codec.preprocess(np.asarray(btf.read_flat(flat), np.float64))
+
+
+def _mse(a, b) -> float:
+    return float(np.mean((a - b) ** 2))
+
+
 def test_a_material_of_rank_q_is_reproduced_at_q(small_sampling):
+    """Values the decoder makes from rank-3 coefficients lie in a 3-dimensional affine
+    subspace of its feature span: adapted at q = 3 they decode exactly (the universal
+    codec's own ridge projection does not, at 169 pairs), at q = 2 they do not."""
     codec = _codec()
     rng = np.random.default_rng(1)
     directions = rng.normal(size=(3, M))
     coeffs = 0.4 + rng.normal(size=(200, 3)) @ directions  # rank 3 around a mean
     btf = _material(codec, small_sampling, coeffs)
-    # what the universal codec reconstructs (its ridge projection is not lossless here)
-    target = _decoded(codec, encode_btf(codec, btf), small_sampling)
+    target = _values(codec, btf)
     adapted, latents, report = adapt_material(codec, btf, 3)
     assert adapted.latent_size == 3 and latents.shape == (10, 20, 3)
     assert report.explained > 1 - 1e-6 and report.universal_latent_size == M
-    assert report.head_floats == adapted_head_floats(adapted) == 3 * 4 * 25
+    assert report.head_floats == adapted_head_floats(adapted) == 3 * 4 * (HIDDEN + 1)
     err = np.abs(_decoded(adapted, latents, small_sampling) - target).max()
-    assert err < 1e-4, err
-    # the latents are whitened scores: unit variance per channel
-    np.testing.assert_allclose(latents.reshape(-1, 3).std(0), 1.0, rtol=1e-3)
-    # two directions are not enough: the error is of the order of the values' spread
-    _, lat2, rep2 = adapt_material(codec, btf, 2)
+    assert err < 2e-3, err
+    universal = np.abs(_decoded(codec, encode_btf(codec, btf), small_sampling) - target).max()
+    assert universal > 10 * err
+    np.testing.assert_allclose(latents.reshape(-1, 3).std(0), 1.0, rtol=1e-3)  # whitened
+    adapted2, lat2, rep2 = adapt_material(codec, btf, 2)
     assert rep2.explained < 0.95
-    assert np.abs(_decoded(*adapt_material(codec, btf, 2)[:2], small_sampling)
-                  - target).max() > 0.05
+    assert np.abs(_decoded(adapted2, lat2, small_sampling) - target).max() > 0.05
 
 
 def test_the_adapted_codecs_own_encoder_gives_its_latents(small_sampling):
-    """The latents are the least-squares fit of the universal reconstruction through the
-    folded basis: the adapted codec's projection encoder (without its ridge prior) finds
-    them again; with the prior, nearly (it shrinks weak channels a little at 169 pairs)."""
+    """The latents are the least-squares fit of the values through the folded basis: the
+    adapted codec's projection encoder (without its ridge prior) finds them again; with
+    the prior, nearly (it shrinks weak channels a little at 169 pairs)."""
     codec = _codec(seed=3)
     rng = np.random.default_rng(2)
     coeffs = rng.normal(size=(200, M)) * np.geomspace(1.0, 0.05, M)
     btf = _material(codec, small_sampling, coeffs)
     adapted, latents, _ = adapt_material(codec, btf, 5)
-    recon = _decoded(codec, encode_btf(codec, btf), small_sampling)  # [T, n, 3]
     ls, vs = _pairs(small_sampling)
     with torch.no_grad():
         basis = adapted.angular_weights(torch.cat([ls, vs], dim=-1)).double()
-    exact = project_latents(torch.as_tensor(recon), basis, ridge=1e-9).numpy()
-    np.testing.assert_allclose(exact, latents.reshape(-1, 5), atol=1e-3)
+    exact = project_latents(torch.as_tensor(_values(codec, btf)), basis, ridge=1e-9).numpy()
+    np.testing.assert_allclose(exact, latents.reshape(-1, 5), atol=2e-3)
     again = encode_btf(adapted, btf).reshape(-1, 5)  # the codec's own encoder, ridge on
     np.testing.assert_allclose(again, latents.reshape(-1, 5), atol=0.05 * np.abs(latents).max())
 
 
-def test_full_rank_adaptation_decodes_as_the_universal_codec(small_sampling):
-    codec = _codec(seed=4)
-    rng = np.random.default_rng(3)
-    btf = _material(codec, small_sampling, rng.normal(size=(200, M)))
-    universal = encode_btf(codec, btf)
-    adapted, latents, report = adapt_material(codec, btf, M)
-    np.testing.assert_allclose(_decoded(adapted, latents, small_sampling),
-                               _decoded(codec, universal, small_sampling), atol=2e-4)
-    assert report.explained == pytest.approx(1.0)
-
-
 def test_the_subspace_is_optimal_in_the_decoded_values_metric(small_sampling):
-    """The G-metric PCA beats the plain PCA of the coefficients (which ignores how much
-    each coefficient changes the decoded values), and the error falls with q."""
+    """Against two rank-q codes of the same material: the universal codec's coefficients
+    cut to their own principal subspace (plain PCA of the coefficients, the code the
+    decoder's M functions allow), and the adapted code; the adapted one is lower at every
+    q, and the error falls with q."""
     codec = _codec(seed=5)
     rng = np.random.default_rng(4)
     btf = _material(codec, small_sampling, rng.normal(size=(200, M)) * np.geomspace(1, 0.1, M))
+    target = _values(codec, btf)
     universal = encode_btf(codec, btf).reshape(-1, M).astype(np.float64)
-    target = _decoded(codec, universal, small_sampling)
     errors = []
     for q in (2, 4, 6):
         adapted, latents, _ = adapt_material(codec, btf, q)
-        err = np.mean((_decoded(adapted, latents, small_sampling) - target) ** 2)
+        err = _mse(_decoded(adapted, latents, small_sampling), target)
         mean = universal.mean(0)
-        _, _, vt = np.linalg.svd(universal - mean, full_matrices=False)
-        plain = mean + (universal - mean) @ vt[:q].T @ vt[:q]
-        err_plain = np.mean((_decoded(codec, plain, small_sampling) - target) ** 2)
+        vt = np.linalg.svd(universal - mean, full_matrices=False)[2][:q]
+        plain = mean + (universal - mean) @ vt.T @ vt
+        err_plain = _mse(_decoded(codec, plain, small_sampling), target)
         assert err < err_plain, (q, err, err_plain)
         errors.append(err)
     assert errors[0] > errors[1] > errors[2]
+
+
+def test_a_subset_of_the_pairs_adapts_close_to_all_of_them(small_sampling):
+    codec = _codec(seed=9)
+    rng = np.random.default_rng(7)
+    btf = _material(codec, small_sampling, rng.normal(size=(200, M)) * np.geomspace(1, 0.1, M))
+    target = _values(codec, btf)
+    full = _mse(_decoded(*adapt_material(codec, btf, 4)[:2], small_sampling), target)
+    pairs = np.sort(rng.choice(len(small_sampling), 60, replace=False))
+    adapted, latents, report = adapt_material(codec, btf, 4, pairs=pairs)
+    assert report.pairs == 60
+    part = _mse(_decoded(adapted, latents, small_sampling), target)  # scored at every pair
+    assert full <= part < 3 * full + 1e-6
 
 
 def test_an_adapted_codec_saves_and_loads(small_sampling, tmp_path):
@@ -140,20 +155,20 @@ def test_an_adapted_codec_saves_and_loads(small_sampling, tmp_path):
 
 def test_bad_inputs_are_refused(small_sampling):
     codec = _codec()
-    ls, vs = _pairs(small_sampling)
-    good = np.random.default_rng(0).normal(size=(50, M))
+    btf = _material(codec, small_sampling, np.random.default_rng(0).normal(size=(200, M)))
     with pytest.raises(UnibtfError, match="latent size must be in"):
-        adapt_codec(codec, good, ls, vs, M + 1)
-    with pytest.raises(UnibtfError, match="shape"):
-        adapt_codec(codec, good[:, :5], ls, vs, 3)
-    bad = good.copy()
-    bad[3, 2] = np.nan
-    with pytest.raises(UnibtfError, match="finite"):
-        adapt_codec(codec, bad, ls, vs, 3)
+        adapt_material(codec, btf, 3 * (HIDDEN + 1) + 1)
+    with pytest.raises(UnibtfError, match="latent size must be in"):
+        adapt_material(codec, btf, 0)
     with pytest.raises(UnibtfError, match="linear in its latent"):
-        adapt_codec(_codec(kind="mlp", encoder="pooling"), good, ls, vs, 3)
+        adapt_material(_codec(kind="mlp", encoder="pooling"), btf, 3)
     with pytest.raises(UnibtfError, match="projection encoder"):
-        adapt_codec(_codec(encoder="pooling"), good, ls, vs, 3)
+        adapt_material(_codec(encoder="pooling"), btf, 3)
+    values = np.asarray(btf.values).copy()
+    values[1, 2, 5, 0] = np.nan
+    bad = ArrayBtf(values, small_sampling, BtfMetadata(name="bad"))
+    with pytest.raises(UnibtfError, match="texels 0..199 of bad"):
+        adapt_material(codec, bad, 3)
 
 
 def test_encode_adapt_writes_a_model_that_decode_and_export_find(tmp_path, smooth_btf, capsys):
@@ -183,10 +198,11 @@ def test_encode_adapt_writes_a_model_that_decode_and_export_find(tmp_path, smoot
     s = smooth_btf.sampling
     want = adapted.decode(np.repeat(lat[2, 3][None], len(s), 0), s.light, s.view)
     np.testing.assert_allclose(np.load(tmp_path / "ab.npy"), want, rtol=1e-5, atol=1e-6)
-    # the adapted latents decode close to the universal codec's own reconstruction
+    # 4 adapted floats reconstruct the texel better than the universal model's 12
     universal = encode_btf(codec, smooth_btf)
     ref = codec.decode(np.repeat(universal[2, 3][None], len(s), 0), s.light, s.view)
-    assert np.abs(np.log(want + 1e-3) - np.log(ref + 1e-3)).mean() < 0.05
+    truth = np.log(smooth_btf.values[2, 3] + 1e-3)
+    assert np.abs(np.log(want + 1e-3) - truth).mean() < np.abs(np.log(ref + 1e-3) - truth).mean()
     # export without --model: the package carries the adapted decoder
     assert main(["export", str(out), "-o", str(tmp_path / "pkg"), "--no-onnx"]) == 0
     pkg = load_material_package(tmp_path / "pkg")

@@ -89,8 +89,8 @@ class Encode:
         if report.adapt is not None:
             a = report.adapt
             print(f"adapted the k = {a['universal_latent_size']} model to the material at "
-                  f"k = {a['latent_size']} ({100 * a['explained']:.2f} % of its coefficients' "
-                  f"variance kept) in {a['seconds']['fit']:.1f} s; its model: "
+                  f"k = {a['latent_size']} ({100 * a['explained']:.2f} % of its texels' "
+                  f"variance kept) in {a['seconds']:.1f} s; its model: "
                   f"{adapted_model_path(self.output)}")
         if report.refine is not None:
             r = report.refine

@@ -125,10 +125,10 @@ class AdaptedMethod(UniversalMethod):
 
     def prepare(self, btf: Btf, **_) -> None:
         """Encode ``btf`` with the universal codec and adapt it (times each step)."""
-        from ..encode import adapt_material
+        from ..adapt import adapt_material
 
         self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size)
-        self.seconds = dict(self.report.seconds)
+        self.seconds = {"adapt": self.report.seconds}
         self.latents = latents.reshape(-1, self.latent_size)
         self._sampling = btf.sampling
 
