@@ -1,17 +1,16 @@
 r"""Two probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
 
 ``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
-universal coefficients and the latents all from that subset, `unibtf.encode.adapt_material`
-with ``pairs``), scored at Table 1's pairs: the paper's Fig. 7 question for the adapted
+fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``), scored at Table 1's pairs: the paper's Fig. 7 question for the adapted
 codec.
 
-``features``: how much an adaptation in the decoder's *feature* span would add. The
-adapted codec keeps the q directions of the material's M universal coefficients; the
-decoder's output layer could instead take any q directions of its last hidden layer's
-span (hidden + 1 functions per colour channel, the M basis functions among them). This
-probe fits each texel's ABRDF by least squares in that span per channel, takes the
-material's principal subspace there (metric: the decoded values at every measured pair)
-and scores the rank-q reconstruction: the bound of such a codec, not built.
+``features``: the bound of the adapted codec's feature-span fit, without its ridge and
+without the universal encoder's start: each texel's ABRDF fitted by least squares in the
+last hidden layer's span per channel (hidden + 1 functions), the material's principal
+subspace there (metric: the decoded values at every measured pair), the rank-q
+reconstruction scored. It measured the gain that made `unibtf.adapt` fit in the feature
+span rather than in the span of the M universal coefficients (session 10: 220 vs 236 at
+q = 32 from the shipped k = 128).
 
 Scored as README Table 1 (`unibtf evaluate --metric table1`): every texel of each
 held-out material of ``--db`` at its seeded 1,024 pairs.
@@ -57,7 +56,8 @@ def materials(db: Path):
 
 def probe_pairs(codec, db: Path, q: int) -> dict:
     """The adapted codec's error per material and fraction of pairs encoded from."""
-    from unibtf.encode import adapt_material, decode_at_pairs
+    from unibtf.adapt import adapt_material
+    from unibtf.encode import decode_at_pairs
     from unibtf.evaluate.methods import stereo_pairs
 
     rows: dict[str, dict[str, float]] = {}

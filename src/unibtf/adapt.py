@@ -13,7 +13,7 @@ texel in closed form, with no training:
 
 1. every texel's A: the universal encoder's (its M coefficients), then the least-squares
    correction in the feature span at the texel's measured pairs, with a ridge
-   (`FEATURE_RIDGE`) towards the universal A (so that few pairs stay well posed);
+   (`feature_ridge`) towards the universal A (so that few pairs stay well posed);
 2. the material's principal subspace of those A in the metric of the decoded values
    at its pairs, G = (1 / n) sum phi phi^T per channel (the top q eigenvectors of
    L^T S L, G = L L^T, S their covariance): A ~ A_0 + sum_i z_i A_i, the decoded values'
@@ -48,12 +48,17 @@ from .errors import UnibtfError
 from .preprocess import check_values
 
 __all__ = ["AdaptReport", "adapt_material", "adapted_head_floats", "check_adaptable",
-           "FEATURE_RIDGE"]
+           "feature_ridge"]
 
-FEATURE_RIDGE = 1e-4
-"""Ridge of the feature-span correction, relative to the mean eigenvalue of G: negligible
-where the pairs determine the H + 1 weights per channel (dense samplings), and the
-universal codec's A where they do not (a few percent of the pairs)."""
+
+def feature_ridge(features: int, pairs: int) -> float:
+    """The feature-span correction's ridge, relative to G's mean eigenvalue, for
+    ``features`` = H + 1 weights per channel fitted at ``pairs`` pairs:
+    ``(features / pairs)^2 / 6``. Negligible where the pairs determine the weights, the
+    universal codec's A where they do not: on Table 1's materials from the shipped k = 128
+    (H + 1 = 161) the best ridge measured 1e-4 at all 6,561 pairs, 1e-2 at 10 % and
+    0.1-1 at 1 % (docs/accuracy.md, "Session 10"), which this rule gives."""
+    return (features / max(1, pairs)) ** 2 / 6.0
 GRAM_JITTER = 1e-9
 """Relative jitter on G before its Cholesky factor (dead hidden units at the pairs)."""
 
@@ -114,9 +119,12 @@ def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Ten
 
 @torch.no_grad()
 def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
-                   chunk_texels: int | None = None, progress: bool = False):
+                   chunk_texels: int | None = None, progress: bool = False,
+                   ridge: float | None = None):
     """The universal ``codec`` adapted to ``btf`` at ``latent_size`` = q floats per texel
-    (module docstring), fitted at ``pairs`` (pair indices; default every measured pair).
+    (module docstring), fitted at ``pairs`` (pair indices; default every measured pair);
+    ``ridge``: the feature-span correction's, relative to G's mean eigenvalue (default
+    `feature_ridge`).
     Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
     from .model.codec import UniversalCodec
     from .sampling import stereographic
@@ -144,7 +152,9 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     gram = phi.T @ phi / n
     mean_eig = float(torch.trace(gram)) / len(gram)
     eye = torch.eye(len(gram), dtype=torch.float64)
-    correction = torch.linalg.solve(gram + FEATURE_RIDGE * mean_eig * eye, phi.T / n)  # [H+1, n]
+    if ridge is None:
+        ridge = feature_ridge(hidden + 1, n)
+    correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
     chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
     last = dec.net[-1]
     head = torch.cat([last.weight, last.bias[:, None]], 1).double().cpu().view(m + 1, 3, -1)
@@ -198,7 +208,7 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         "adapted": {"universal": str(getattr(codec, "source_path", "in-memory")),
                     "universal_latent_size": m, "latent_size": q, "explained": explained,
                     "material": btf.name, "texels": texels, "pairs": n,
-                    "feature_ridge": FEATURE_RIDGE},
+                    "feature_ridge": ridge},
         "universal_training": dict(codec.training_record),
     }
     report = AdaptReport(latent_size=q, universal_latent_size=m, explained=explained,

@@ -72,12 +72,15 @@ def test_a_material_of_rank_q_is_reproduced_at_q(small_sampling):
     coeffs = 0.4 + rng.normal(size=(200, 3)) @ directions  # rank 3 around a mean
     btf = _material(codec, small_sampling, coeffs)
     target = _values(codec, btf)
-    adapted, latents, report = adapt_material(codec, btf, 3)
+    adapted, latents, report = adapt_material(codec, btf, 3, ridge=1e-9)  # exact fit
     assert adapted.latent_size == 3 and latents.shape == (10, 20, 3)
     assert report.explained > 1 - 1e-6 and report.universal_latent_size == M
     assert report.head_floats == adapted_head_floats(adapted) == 3 * 4 * (HIDDEN + 1)
     err = np.abs(_decoded(adapted, latents, small_sampling) - target).max()
     assert err < 2e-3, err
+    # the default ridge (towards the universal code, for sparse pairs) costs little here
+    default = _decoded(*adapt_material(codec, btf, 3)[:2], small_sampling)
+    assert np.abs(default - target).max() < 0.01
     universal = np.abs(_decoded(codec, encode_btf(codec, btf), small_sampling) - target).max()
     assert universal > 10 * err
     np.testing.assert_allclose(latents.reshape(-1, 3).std(0), 1.0, rtol=1e-3)  # whitened
@@ -94,7 +97,7 @@ def test_the_adapted_codecs_own_encoder_gives_its_latents(small_sampling):
     rng = np.random.default_rng(2)
     coeffs = rng.normal(size=(200, M)) * np.geomspace(1.0, 0.05, M)
     btf = _material(codec, small_sampling, coeffs)
-    adapted, latents, _ = adapt_material(codec, btf, 5)
+    adapted, latents, _ = adapt_material(codec, btf, 5, ridge=1e-9)
     ls, vs = _pairs(small_sampling)
     with torch.no_grad():
         basis = adapted.angular_weights(torch.cat([ls, vs], dim=-1)).double()
@@ -125,6 +128,14 @@ def test_the_subspace_is_optimal_in_the_decoded_values_metric(small_sampling):
         assert err < err_plain, (q, err, err_plain)
         errors.append(err)
     assert errors[0] > errors[1] > errors[2]
+
+
+def test_the_ridge_rule_follows_the_pairs():
+    from unibtf.adapt import feature_ridge
+
+    assert feature_ridge(161, 6561) == pytest.approx(1.0e-4, rel=0.01)  # measured best
+    assert feature_ridge(161, 656) == pytest.approx(1.0e-2, rel=0.01)
+    assert 0.1 <= feature_ridge(161, 66) <= 1.1
 
 
 def test_a_subset_of_the_pairs_adapts_close_to_all_of_them(small_sampling):

@@ -25,11 +25,12 @@ class Encode:
     texels (docs/accuracy.md has the measured trade-off).
 
     --adapt K adapts the universal model to the material at K floats per texel (beyond
-    the paper, no training): the material's principal subspace of its universal
-    coefficients, folded into the decoder's output layer, written beside the maps as
-    NAME.model.safetensors (decode, export and info find it there). Start from a large
-    universal model: the shipped k = 128 adapted to 32 scores 236 on README Table 1's
-    materials where the shipped k = 32 scores 360 (docs/accuracy.md).
+    the paper, no training): each texel refitted in the decoder's feature span, the
+    material's principal subspace folded into the decoder's output layer, written beside
+    the maps as NAME.model.safetensors (decode, render, mipmap, synthesize and export find
+    it there). Start from a large universal model: the shipped k = 128 adapted to 32
+    scores 224 on README Table 1's materials where the shipped k = 32 scores 360
+    (docs/accuracy.md).
 
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --latent-size 128 --adapt 32
