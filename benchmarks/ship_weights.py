@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from unibtf.model.codec import model_paths, read_codec_record  # noqa: E402
 from unibtf.train.model_card import write_model_card  # noqa: E402
 
-SIZES = (8, 16, 32, 64, 128)
+SIZES = (8, 16, 32, 64, 128, 256)
 
 
 def main(argv=None) -> int:

@@ -17,14 +17,18 @@ export OMP_NUM_THREADS=1
 U=.venv/bin/unibtf
 O=${1:-eval}
 mkdir -p "$O"
-# Table 1: the 7 procedural held-out materials at rings81, every shipped k, Fig. 7
-$U evaluate --db data/db -o "$O/db" --metric table1 --threads 1 ${CUSTOM:---no-custom}
+# Table 1: the 7 procedural held-out materials at rings81, every shipped k, Fig. 7, and
+# the shipped k = 128 and 256 adapted to each material (encode --adapt) at 16, 32 and 64
+$U evaluate --db data/db -o "$O/db" --metric table1 --threads 1 ${CUSTOM:---no-custom} \
+    --adapt 16 32 64 --adapt-from 128 256
 # the same materials rendered at Bonn Dome 1 (22,801 pairs): k = 32 against PCA at 22 components
 $U evaluate data/world/{wood,wallpaper,stone,leather,felt,carpet,fabric}12-ubo2014.h5 \
-    -o "$O/dome1" --metric table1 --threads 1 --latent-sizes 32 --no-custom --fig7-texels 64
+    -o "$O/dome1" --metric table1 --threads 1 --latent-sizes 32 128 256 --no-custom \
+    --fig7-texels 64 --adapt 32 --adapt-from 128 256
 # the path-traced held-out materials (Mitsuba 3, rings81)
 $U evaluate data/pt/{wood,wallpaper,stone,leather,felt,carpet,fabric}12-mitsuba \
-    -o "$O/pt" --metric table1 --threads 1 --latent-sizes 32 --no-custom --fig7-texels 64
+    -o "$O/pt" --metric table1 --threads 1 --latent-sizes 32 128 256 --no-custom \
+    --fig7-texels 64 --adapt 32 --adapt-from 128 256
 # encode-time refinement, k = 32 (Table 1's "+ refine 50" row)
 $U evaluate --db data/db -o "$O/refine" --metric table1 --threads 1 --latent-sizes 32 \
     --no-custom --refine 50 --fig7-texels 16

@@ -257,3 +257,14 @@ def test_evaluate_adds_an_adapted_row_equal_to_a_direct_computation(tmp_path, sm
     with pytest.raises(ParameterError, match="below the largest evaluated codec"):
         evaluate_materials([btf], [codec], tmp_path, replace(cfg, adapt_sizes=(12,)),
                            log=lambda s: None)
+    # --adapt-from: a row per source codec and size below its k
+    small = CodecConfig(**{**codec.config.to_dict(), "latent_size": 6})
+    other = unibtf.UniversalCodec(small, codec.preprocessing).eval()
+    both = evaluate_materials([btf], [other, codec], tmp_path / "b",
+                              replace(cfg, adapt_sizes=(4, 8), adapt_from=(6, 12)),
+                              log=lambda s: None)
+    assert {x["method"] for x in both.records if x["family"] == "universal_adapted"} == {
+        "Universal (6) adapted to 4", "Universal (12) adapted to 4", "Universal (12) adapted to 8"}
+    with pytest.raises(ParameterError, match="not evaluated adaptable codecs"):
+        evaluate_materials([btf], [codec], tmp_path, replace(cfg, adapt_from=(7,)),
+                           log=lambda s: None)

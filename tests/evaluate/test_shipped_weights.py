@@ -10,10 +10,10 @@ import pytest
 from unibtf.evaluate.report import HELD_OUT_CLASSES, EvaluationConfig, evaluate_materials
 from unibtf.model.codec import default_weights_dir, load_default_codec
 
-SHIPPED = [k for k in (8, 16, 32, 64, 128)
+SHIPPED = [k for k in (8, 16, 32, 64, 128, 256)
            if (default_weights_dir() / f"cpu_k{k}.safetensors").is_file()]
 
-CLAIMED = (32, 64, 128)
+CLAIMED = (32, 64, 128, 256)
 """Latent sizes for which the claim holds with the shipped weights (README Table 1: at
 k = 32, the default, 360 vs 1,808 mean MSE x 1e4; at k = 64, 278 vs 844; at k = 128, 214
 vs 401: the universal-basis generation of issue 18; the previous one, 611 at k = 128,
@@ -47,7 +47,7 @@ def test_shipped_weights_beat_pca_at_equal_storage_on_the_held_out_set(tmp_path,
         assert np.isfinite(uni).all() and (uni > 0).all()
         # 32 x 32 texels x k floats hold PCA's basis of 6561 x 3 floats per component only
         # from k = 64 on (k = 8, 16: not even the mean; k = 32: the mean ABRDF alone)
-        assert pca[0]["components"] == {8: None, 16: None, 32: 0, 64: 2, 128: 5}[k]
+        assert pca[0]["components"] == {8: None, 16: None, 32: 0, 64: 2, 128: 5, 256: 11}[k]
         fits = [(m, u, p["mse_x1e4"]) for m, u, p in zip(names, uni, pca)
                 if p["mse_x1e4"] is not None]
         if not fits:

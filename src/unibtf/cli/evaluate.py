@@ -27,17 +27,18 @@ class Evaluate:
     --eval-pairs (default 128), --max-texels (default 1024), --metric and --threads;
     --no-baselines leaves PCA and DFMF out.
 
-    --adapt 32 adds a row for the largest evaluated universal codec (k = 128 by default)
-    adapted to each material at 32 floats per texel: the material's principal subspace of
-    its universal coefficients, folded into the decoder's output layer (no training).
+    --adapt 32 adds a row for the largest evaluated universal codec (k = 256 by default;
+    --adapt-from 128 256: each of those) adapted to each material at 32 floats per texel:
+    each texel refitted in the decoder's feature span and the material's principal
+    subspace folded into the decoder's output layer (encode --adapt; no training).
 
     Example: unibtf evaluate --db data/db -o eval_out
     Example: unibtf evaluate --db data/db --metric table1 --no-custom --adapt 16 32 -o eval_out
     Example: unibtf evaluate --db data/db --rate-distortion --threads 1 -o rd_out
     """
 
-    parameter_flags = {"adapt_sizes": "--adapt", "refine_steps": "--refine", "models": "--model",
-                       "out_dir": "--output"}
+    parameter_flags = {"adapt_sizes": "--adapt", "adapt_from": "--adapt-from",
+                       "refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
     """run_evaluation_command's parameters named otherwise here (its errors name them)."""
 
     btfs: list[Path] = arg([], help="BTF files to evaluate (instead of --db/--synth)",
@@ -47,7 +48,8 @@ class Evaluate:
     synth_texels: int = arg(32, help="texel grid side of --synth materials")
     model: list[Path] = arg([], help="universal model file(s); default: the shipped weights "
                                      "of --latent-sizes")
-    latent_sizes: list[int] = arg([8, 16, 32, 64, 128], help="shipped latent sizes to score")
+    latent_sizes: list[int] = arg([8, 16, 32, 64, 128, 256],
+                                  help="shipped latent sizes to score")
     output: Path = arg(Path("eval_out"), help="output folder", short="-o")
     quick: bool = arg(False, help="small, fast run (64 texels x 512 pairs, 30 custom steps)")
     custom: bool = arg(True, help="train and score the custom network")
@@ -64,6 +66,8 @@ class Evaluate:
     adapt: list[int] = arg([], help="also score the largest evaluated codec adapted to each "
                                     "material at these latent sizes (encode --adapt), a row "
                                     "per size", metavar="K")
+    adapt_from: list[int] = arg([], help="with --adapt: start from the evaluated codecs of these "
+                                         "latent sizes (default: the largest)", metavar="K")
     metric: str = arg("model", help="the preprocessing the MSE is measured in: 'model' (the "
                                     "k = 32 codec's own) or 'table1' (README Table 1's fixed "
                                     "space, comparable across weights)",
@@ -89,7 +93,8 @@ class Evaluate:
             quick=self.quick, custom=self.custom, custom_steps=self.custom_steps,
             eval_pairs=self.eval_pairs, max_texels=self.max_texels,
             fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress,
-            refine_steps=self.refine, metric=self.metric, adapt_sizes=self.adapt)
+            refine_steps=self.refine, metric=self.metric, adapt_sizes=self.adapt,
+            adapt_from=self.adapt_from)
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():

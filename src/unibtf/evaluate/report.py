@@ -100,6 +100,9 @@ class EvaluationConfig:
     adapt_sizes: tuple[int, ...] = ()
     """A row per size q: the largest universal codec with a linear basis (M > q functions)
     adapted to each material at q floats per texel (`unibtf.adapt`, ``encode --adapt``)."""
+    adapt_from: tuple[int, ...] = ()
+    """The latent sizes of the evaluated codecs the adapted rows start from (empty: the
+    largest adaptable one)."""
     refine_steps: int = 0
     """With > 0: a row per latent size for the encoder's latents refined this many steps
     against each material, decoder frozen (`unibtf.refine`, default pairs and rate)."""
@@ -169,23 +172,29 @@ def _pick_codec(codecs: dict, k: int):
     return codecs[best]
 
 
-def _adaptable_codec(codecs: dict, sizes) -> object | None:
-    """The codec the adapted rows start from: the largest one with a linear basis decoder
-    and the projection encoder, larger than every size asked (None when none is asked)."""
+def _adaptable_codecs(codecs: dict, sizes, sources=()) -> list:
+    """The codecs the adapted rows start from: those of latent sizes ``sources`` (default:
+    the largest one with a linear basis decoder and the projection encoder), each larger
+    than some size asked (none when no size is asked)."""
     if not sizes:
-        return None
-    linear = [c for c in codecs.values() if c.config.decoder_kind == "basis"
-              and not c.config.basis_size and c.config.encoder_kind == "projection"]
+        return []
+    linear = {k: c for k, c in codecs.items() if c.config.decoder_kind == "basis"
+              and not c.config.basis_size and c.config.encoder_kind == "projection"}
     if not linear:
         raise UnibtfError("adapted rows need a universal codec with a linear basis decoder and "
                           "the projection encoder (the shipped weights'); none is evaluated")
-    source = max(linear, key=lambda c: c.latent_size)
-    bad = [q for q in sizes if not 1 <= int(q) < source.latent_size]
+    missing = [k for k in sources if int(k) not in linear]
+    if missing:
+        raise ParameterError("adapt_from", f"{ParameterError.NAME} names latent sizes that are "
+                             f"not evaluated adaptable codecs: {missing} (evaluated: "
+                             f"{sorted(linear)})")
+    chosen = [linear[int(k)] for k in sources] or [linear[max(linear)]]
+    top = max(c.latent_size for c in chosen)
+    bad = [q for q in sizes if not 1 <= int(q) < top]
     if bad:
-        raise ParameterError("adapt_sizes", f"{ParameterError.NAME} must be in 1 .. "
-                             f"{source.latent_size - 1} (below the largest evaluated codec's "
-                             f"k = {source.latent_size}), got {bad}")
-    return source
+        raise ParameterError("adapt_sizes", f"{ParameterError.NAME} must be in 1 .. {top - 1} "
+                             f"(below the largest evaluated codec's k = {top}), got {bad}")
+    return chosen
 
 
 def _eval_subset(btf: Btf, config: EvaluationConfig, salt: int):
@@ -266,7 +275,7 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
         raise ParameterError("metric", f"{ParameterError.NAME} must be one of "
                              f"{', '.join(METRICS)}, got {config.metric!r}")
     reference = TABLE1_PREPROCESSING if config.metric == "table1" else main_codec.preprocessing
-    adapt_source = _adaptable_codec(codecs, config.adapt_sizes)
+    adapt_sources = _adaptable_codecs(codecs, config.adapt_sizes, config.adapt_from)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -295,7 +304,8 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
 
             refine = RefineConfig(steps=int(config.refine_steps), seed=config.seed)
             methods += [UniversalMethod(c, reference, refine) for c in codecs.values()]
-        methods += [AdaptedMethod(adapt_source, q, reference) for q in config.adapt_sizes]
+        methods += [AdaptedMethod(src, q, reference) for src in adapt_sources
+                    for q in config.adapt_sizes if q < src.latent_size]
         pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
         if pca_rows:
             pca_rows.insert(0, MeanAbrdfMethod())
@@ -429,12 +439,13 @@ HELD_OUT_CLASSES = ("wood", "wallpaper", "stone", "leather", "felt", "carpet", "
 # one branch per CLI option that it maps onto EvaluationConfig; not split this round
 def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
                            synth_texels: int = 32,
-                           models=(), latent_sizes=(8, 16, 32, 64, 128), out_dir="eval_out",
+                           models=(), latent_sizes=(8, 16, 32, 64, 128, 256),
+                           out_dir="eval_out",
                            quick: bool = False, custom: bool = True, custom_steps=None,
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
                            progress: bool = False, log: Callable[[str], None] = print,
                            refine_steps=None, metric: str | None = None,
-                           adapt_sizes=()) -> EvaluationResult:
+                           adapt_sizes=(), adapt_from=()) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
@@ -497,5 +508,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
     if metric is not None:
         config = replace(config, metric=str(metric))
     if adapt_sizes:
-        config = replace(config, adapt_sizes=tuple(int(q) for q in adapt_sizes))
+        config = replace(config, adapt_sizes=tuple(int(q) for q in adapt_sizes),
+                         adapt_from=tuple(int(k) for k in adapt_from))
     return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)

@@ -44,7 +44,7 @@ class CodecConfig:
     """Architecture of a universal codec (docs/method.md, Model)."""
 
     latent_size: int = 32
-    """k: floats per texel in the latent maps (8, 16, 32, 64, 128 all work)."""
+    """k: floats per texel in the latent maps (8, 16, 32, 64, 128, 256 are shipped)."""
     angular_width: int = 800
     """m: pooled features per channel; the angular MLP outputs 3m weights per pair."""
     angular_hidden: int = 128
