@@ -31,7 +31,7 @@ _LAZY = {
     "read_latents": ("unibtf.latent_io", "read_latents"),
     "write_latents": ("unibtf.latent_io", "write_latents"),
 }
-_SUBMODULES = ("synth", "model", "train", "encode", "latent", "render", "export",
+_SUBMODULES = ("synth", "model", "train", "encode", "adapt", "latent", "render", "export",
                "evaluate", "baselines", "formats")
 
 __all__ = [
