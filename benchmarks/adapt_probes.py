@@ -37,21 +37,12 @@ FRACTIONS = (0.01, 0.05, 0.1, 0.2, 1.0)
 def materials(db: Path):
     """(Btf, Table 1's texels, its pairs, their values in Table 1's space) per held-out
     material of ``db``, as `unibtf evaluate` picks them."""
-    from unibtf.evaluate.report import (
-        TABLE1_PREPROCESSING,
-        EvaluationConfig,
-        _eval_subset,
-        _ground_truth,
-        held_out_materials,
-        open_material,
-    )
+    from universal_basis import held_out_subsets
 
-    config = EvaluationConfig()
-    for mi, path in enumerate(held_out_materials(db)):
-        btf = open_material(path)
-        flat, pairs = _eval_subset(btf, config, mi)
-        _, y_true = _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)
-        yield btf, flat, pairs, y_true
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING, _ground_truth
+
+    for _, btf, flat, pairs in held_out_subsets(db):
+        yield btf, flat, pairs, _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)[1]
 
 
 def probe_pairs(codec, db: Path, q: int) -> dict:

@@ -65,10 +65,9 @@ def training_matrix(db: Path, fit_texels: int, seed: int, reference) -> tuple[np
     return np.concatenate(rows), count
 
 
-def held_out_texels(db: Path, reference):
-    """Per held-out material of ``db``: (name, its Table 1 texels' preprocessed ABRDFs
-    ``(T, n, 3)`` float64, the scored pairs), exactly as `unibtf evaluate` picks them
-    (`unibtf.evaluate.report._eval_subset`)."""
+def held_out_subsets(db: Path):
+    """Per held-out material of ``db``: (its name, its Btf, Table 1's texels, the scored
+    pairs), exactly as `unibtf evaluate` picks them (`unibtf.evaluate.report._eval_subset`)."""
     from unibtf.evaluate.report import (
         EvaluationConfig,
         _eval_subset,
@@ -79,9 +78,15 @@ def held_out_texels(db: Path, reference):
     config = EvaluationConfig()
     for mi, path in enumerate(held_out_materials(db)):
         btf = open_material(path)
-        flat, pairs = _eval_subset(btf, config, mi)
+        yield (btf.name or Path(path).stem, btf, *_eval_subset(btf, config, mi))
+
+
+def held_out_texels(db: Path, reference):
+    """Per held-out material of ``db``: (name, its Table 1 texels' preprocessed ABRDFs
+    ``(T, n, 3)`` float64, the scored pairs) (`held_out_subsets`)."""
+    for name, btf, flat, pairs in held_out_subsets(db):
         v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        yield btf.name or Path(path).stem, reference.forward(v).astype(np.float64), pairs
+        yield name, reference.forward(v).astype(np.float64), pairs
 
 
 def markdown_table(first: str, rows: dict[str, dict[str, float]], names: list[str]) -> str:
