@@ -1,8 +1,8 @@
 r"""Two probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
 
 ``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
-fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``), scored at Table 1's pairs: the paper's Fig. 7 question for the adapted
-codec.
+fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``),
+scored at Table 1's pairs: the paper's Fig. 7 question for the adapted codec.
 
 ``features``: the bound of the adapted codec's feature-span fit, without its ridge and
 without the universal encoder's start: each texel's ABRDF fitted by least squares in the
@@ -37,9 +37,8 @@ FRACTIONS = (0.01, 0.05, 0.1, 0.2, 1.0)
 def materials(db: Path):
     """(Btf, Table 1's texels, its pairs, their values in Table 1's space) per held-out
     material of ``db``, as `unibtf evaluate` picks them."""
-    from universal_basis import held_out_subsets
-
     from unibtf.evaluate.report import TABLE1_PREPROCESSING, _ground_truth
+    from universal_basis import held_out_subsets
 
     for _, btf, flat, pairs in held_out_subsets(db):
         yield btf, flat, pairs, _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)[1]
