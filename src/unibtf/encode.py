@@ -329,8 +329,8 @@ def adapted_model_path(output):
 
 def codec_for_latents(latents_path, meta: dict, model=None, latent_size: int | None = None):
     """The codec that decodes a latent-map file: ``model`` when given (not None or
-    ``"default"``); else the model its metadata names, looked up beside the file first (an
-    adapted codec, `adapted_model_path`) then as recorded; else the shipped codec of
+    ``"default"``); else the model its metadata names (an adapted codec beside the file,
+    `adapted_model_path`; another at its recorded path); else the shipped codec of
     ``latent_size`` (default: the maps' k from ``meta``)."""
     from pathlib import Path
 
@@ -338,7 +338,8 @@ def codec_for_latents(latents_path, meta: dict, model=None, latent_size: int | N
         return load_codec(model)
     named = meta.get("model")
     if named:
-        for candidate in (Path(latents_path).parent / Path(str(named)).name, Path(str(named))):
+        beside = [Path(latents_path).parent / Path(str(named)).name] if meta.get("adapted") else []
+        for candidate in (*beside, Path(str(named))):
             if candidate.is_file():
                 return load_codec(candidate)
         if meta.get("adapted"):

@@ -5,8 +5,9 @@ reconstructs any texels at any of its measured pairs in the table's preprocessed
   from all pairs, `decode_at_pairs`; with a `RefineConfig`, the latents are then refined
   against the material with the decoder frozen (`unibtf.refine`, ``encode --refine``).
 - `AdaptedMethod`: a universal codec with a linear basis adapted to the material at a
-  smaller latent size (`unibtf.adapt`, ``encode --adapt``): the material's principal
-  subspace of the universal coefficients folded into the decoder's output layer, closed form.
+  smaller latent size (`unibtf.adapt`, ``encode --adapt``): each texel refitted in the
+  decoder's feature span, the material's principal subspace folded into the decoder's
+  output layer, closed form.
 - `CustomNetworkMethod`: the Rainer et al. 2019 baseline, trained on the material (with a
   ``cache_dir``, a trained network and its latents are kept there and reused by a rerun
   on the same file with the same settings: the slowest row is trained once).
@@ -124,7 +125,7 @@ class AdaptedMethod(UniversalMethod):
         self.report = None
 
     def prepare(self, btf: Btf, **_) -> None:
-        """Encode ``btf`` with the universal codec and adapt it (times each step)."""
+        """Adapt the universal codec to ``btf`` (timed)."""
         from ..adapt import adapt_material
 
         self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size)
