@@ -171,6 +171,8 @@ def test_bad_inputs_are_refused(small_sampling):
         adapt_material(codec, btf, 3 * (HIDDEN + 1) + 1)
     with pytest.raises(UnibtfError, match="latent size must be in"):
         adapt_material(codec, btf, 0)
+    with pytest.raises(UnibtfError, match="indices into the 169 pairs of lowrank"):
+        adapt_material(codec, btf, 3, pairs=[0, 169])
     with pytest.raises(UnibtfError, match="linear in its latent"):
         adapt_material(_codec(kind="mlp", encoder="pooling"), btf, 3)
     with pytest.raises(UnibtfError, match="projection encoder"):
