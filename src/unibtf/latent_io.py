@@ -34,11 +34,13 @@ LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
 IMAGE_SUFFIXES = (".exr", ".png", ".npy")
 _META_KEY = "unibtf"
 LATENT_LIMIT = 1e4
-"""Largest |z| a latent map may hold. The shipped encoders (k = 8..128) give |z| < 1 on
-all 84 procedural materials and at most 8.2 for constant radiance 1e6 (k = 8; 4.8 at
-k = 32), and mipmaps, blends and quilts only average or copy latents, so 1e4 is three
-orders of magnitude above anything an encoder makes, yet far below where the float32
-decoder overflows (1e30 decodes to Inf). Values beyond it are damage, not a material."""
+"""Largest |z| a latent map may hold. The shipped encoders (k = 8..256, whitened
+universal-PCA coefficients; measured 2026-12-18) give |z| <= 15.6 on all 84 procedural
+materials of data/db (3.7 at k = 8, 12.1 at k = 32) and at most 20.4 for constant
+radiance 1e6, and mipmaps, blends and quilts only average or copy latents, so 1e4 is
+over two orders of magnitude above anything an encoder makes, yet far below where the
+float32 decoder overflows (1e30 decodes to Inf). Values beyond it are damage, not a
+material."""
 _CHANNEL_PREFIX = "latent."
 
 
