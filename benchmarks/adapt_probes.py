@@ -1,4 +1,4 @@
-r"""Two probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
+r"""Three probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
 
 ``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
 fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``),
@@ -12,6 +12,9 @@ reconstruction scored. It measured the gain that made `unibtf.adapt` fit in the 
 span rather than in the span of the M universal coefficients (session 10: 220 vs 236 at
 q = 32 from the shipped k = 128).
 
+``formats``: the adapted latents stored in every latent format of the material package
+(`unibtf.export.latent_formats`: float32, float16, uint8, uint4, bc7) and decoded back.
+
 Scored as README Table 1 (`unibtf evaluate --metric table1`): every texel of each
 held-out material of ``--db`` at its seeded 1,024 pairs.
 
@@ -19,6 +22,8 @@ Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 128 --adapt 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 128 \
         --adapt 16 32
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py formats --latent-size 256 \
+        --adapt 32
 """
 
 from __future__ import annotations
@@ -60,6 +65,27 @@ def probe_pairs(codec, db: Path, q: int) -> dict:
             y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
             rows.setdefault(f"{100 * frac:g} % of the pairs", {})[btf.name] = \
                 float(np.mean((y - y_true) ** 2) * 1e4)
+        print(btf.name, {k: round(v[btf.name], 1) for k, v in rows.items()}, flush=True)
+    return rows
+
+
+def probe_formats(codec, db: Path, q: int) -> dict:
+    """The adapted codec's error per material and latent storage format."""
+    from unibtf.adapt import adapt_material
+    from unibtf.encode import decode_at_pairs
+    from unibtf.evaluate.methods import stereo_pairs
+    from unibtf.export.latent_formats import LATENT_FORMATS, decode_latents, encode_latents
+
+    rows: dict[str, dict[str, float]] = {}
+    for btf, flat, pairs, y_true in materials(db):
+        ls, vs = stereo_pairs(btf.sampling, pairs)
+        adapted, latents, _ = adapt_material(codec, btf, q)
+        for name in LATENT_FORMATS:
+            data, meta = encode_latents(latents, name)
+            back = decode_latents(data, meta).reshape(-1, q)[flat].astype(np.float32)
+            y = decode_at_pairs(adapted.decoder, torch.from_numpy(back), ls, vs).numpy()
+            rows.setdefault(name, {})[btf.name] = \
+                float(np.mean((y.astype(np.float64) - y_true) ** 2) * 1e4)
         print(btf.name, {k: round(v[btf.name], 1) for k, v in rows.items()}, flush=True)
     return rows
 
@@ -107,7 +133,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=["pairs", "features"])
+    ap.add_argument("probe", choices=["pairs", "features", "formats"])
     ap.add_argument("--db", type=Path, default=Path("data/db"), help="database folder")
     ap.add_argument("--model", default=None, help="universal codec (default: the shipped one "
                                                   "of --latent-size)")
@@ -117,8 +143,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     codec = load_codec(args.model, args.latent_size)
-    rows = probe_pairs(codec, args.db, args.adapt[0]) if args.probe == "pairs" else \
-        probe_features(codec, args.db, args.adapt)
+    if args.probe == "pairs":
+        rows = probe_pairs(codec, args.db, args.adapt[0])
+    elif args.probe == "formats":
+        rows = probe_formats(codec, args.db, args.adapt[0])
+    else:
+        rows = probe_features(codec, args.db, args.adapt)
     names = list(next(iter(rows.values())))
     table = markdown_table(args.probe, rows, names)
     print(table)
