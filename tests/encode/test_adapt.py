@@ -230,9 +230,13 @@ def test_encode_adapt_writes_a_model_that_decode_and_export_find(tmp_path, smoot
     assert main(["decode", str(out), "-o", str(tmp_path / "img.exr")]) == 2
     assert "lat.model.safetensors" in capsys.readouterr().err
     # a source model too small for the size asked: the flag is named
-    assert main(["encode", str(src), "--adapt", "32", "-o", str(tmp_path / "b.exr"),
-                 "--no-progress"]) == 2
-    assert "--latent-size 128" in capsys.readouterr().err
+    assert main(["encode", str(src), "--latent-size", "32", "--adapt", "32", "-o",
+                 str(tmp_path / "b.exr"), "--no-progress"]) == 2
+    assert "--latent-size 128 or 256" in capsys.readouterr().err
+    # without --model or --latent-size, --adapt starts from the shipped k = 256
+    assert main(["encode", str(src), "--adapt", "8", "-o", str(tmp_path / "c.npy"),
+                 "--no-progress"]) == 0
+    assert read_latents(tmp_path / "c.npy")[1]["encode"]["adapt"]["universal_latent_size"] == 256
 
 
 def test_evaluate_adds_an_adapted_row_equal_to_a_direct_computation(tmp_path, small_sampling):

@@ -28,12 +28,12 @@ class Encode:
     the paper, no training): each texel refitted in the decoder's feature span, the
     material's principal subspace folded into the decoder's output layer, written beside
     the maps as NAME.model.safetensors (decode, render, mipmap, synthesize and export find
-    it there). Start from a large universal model: the shipped k = 128 adapted to 32
-    scores 224 on README Table 1's materials where the shipped k = 32 scores 360
-    (docs/accuracy.md).
+    it there). It starts from the shipped k = 256 unless --latent-size or --model says
+    otherwise: adapted to 32 it scores 205 on README Table 1's materials (k = 128: 224, at
+    2.4x the decoding speed) where the universal k = 32 scores 360 (docs/accuracy.md).
 
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr
-    Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --latent-size 128 --adapt 32
+    Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --adapt 32
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --refine 50
     """
 
@@ -41,7 +41,8 @@ class Encode:
     output: Path = arg(help="latent-map file to write (.exr, .npy or .safetensors)", short="-o")
     model: Path | None = arg(None, help="universal model (.safetensors/.json); default: the "
                                         "shipped weights of --latent-size")
-    latent_size: int = arg(32, help="latent size k of the shipped weights (without --model)")
+    latent_size: int | None = arg(None, help="latent size k of the shipped weights (without "
+                                             "--model; default 32, with --adapt 256)")
     mode: str = arg("auto", help="encode path", choices=["auto", "full", "subset", "compressed"])
     subset_fraction: float = arg(0.1, help="fraction of pairs the subset path gives the encoder")
     seed: int = arg(0, help="seed of the subset path's random pairs")
@@ -73,15 +74,16 @@ class Encode:
         check_outputs([self.output, meta, *adapted], [self.btf, self.model])
         if self.adapt < 0:
             raise UnibtfError(f"--adapt must be a latent size >= 1 (0: off), got {self.adapt}")
-        if self.adapt and self.model is None and self.adapt >= self.latent_size:
+        latent_size = self.latent_size or (256 if self.adapt else 32)
+        if self.adapt and self.model is None and self.adapt >= latent_size:
             raise UnibtfError(f"--adapt {self.adapt} needs a larger universal model than "
-                              f"k = {self.latent_size}: pass --latent-size 128 (or --model)")
+                              f"k = {latent_size}: pass --latent-size 128 or 256 (or --model)")
         if not 0 <= self.refine <= 100000:
             raise UnibtfError(f"--refine must be 0 .. 100000 steps, got {self.refine}")
         refine = RefineConfig(steps=self.refine, pairs_per_step=self.refine_pairs,
                               lr=self.refine_lr, seed=self.seed) if self.refine else None
         out, report = encode_file(self.btf, self.output, model=self.model,
-                                  latent_size=self.latent_size, mode=self.mode,
+                                  latent_size=latent_size, mode=self.mode,
                                   subset_fraction=self.subset_fraction, seed=self.seed,
                                   chunk_texels=self.chunk_texels, progress=self.progress,
                                   refine=refine, adapt=self.adapt or None)
