@@ -140,14 +140,7 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     if not 1 <= q <= min(dims, texels - 1):
         raise UnibtfError(f"adapted latent size must be in [1, {min(dims, texels - 1)}] (the "
                           f"decoder's feature span and the material's texels), got {latent_size}")
-    sampling = btf.sampling
-    idx = None if pairs is None else np.asarray(pairs, dtype=np.int64)
-    if idx is not None and (idx.ndim != 1 or idx.size == 0 or idx.min() < 0
-                            or idx.max() >= len(sampling)):
-        raise UnibtfError(f"pairs must be a non-empty 1-D list of indices into the "
-                          f"{len(sampling)} pairs of {btf.name or 'the BTF'}")
-    light = sampling.light if idx is None else sampling.light[idx]
-    view = sampling.view if idx is None else sampling.view[idx]
+    idx, light, view = btf.sampling.directions_at(pairs, btf.name or "the BTF")
     n = len(light)
     device = codec.device
     ls = torch.as_tensor(stereographic(light), dtype=torch.float32, device=device)

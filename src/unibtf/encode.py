@@ -72,13 +72,7 @@ def encode_btf(codec, btf: Btf, chunk_texels: int | None = None, pairs=None,
     once, for the pairs used, and shared by every chunk.
     """
     sampling = btf.sampling
-    idx = None if pairs is None else np.asarray(pairs, dtype=np.int64)
-    if idx is not None and (idx.ndim != 1 or idx.size == 0 or idx.min() < 0
-                            or idx.max() >= len(sampling)):
-        raise UnibtfError(f"pairs must be a non-empty 1-D list of indices into the "
-                          f"{len(sampling)} pairs of {btf.name or 'the BTF'}")
-    light = sampling.light if idx is None else sampling.light[idx]
-    view = sampling.view if idx is None else sampling.view[idx]
+    idx, light, view = sampling.directions_at(pairs, btf.name or "the BTF")
     if chunk_texels is None:
         chunk_texels = default_chunk_texels(len(sampling))
     device = codec.device

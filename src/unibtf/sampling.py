@@ -354,6 +354,19 @@ class Sampling:
             raise SamplingError(f"subset indices out of range for a sampling of {len(self)} pairs")
         return Sampling(self.light[idx], self.view[idx], name=name or f"{self.name}[subset]")
 
+    def directions_at(self, pairs, owner: str = "the BTF"
+                      ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """(pair indices as int64 or None, light, view) of the pairs ``pairs`` selects
+        (None: every pair); `SamplingError` naming ``owner`` unless they are a non-empty
+        1-D list of indices into this sampling."""
+        if pairs is None:
+            return None, self.light, self.view
+        idx = np.asarray(pairs, dtype=np.int64)
+        if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= len(self):
+            raise SamplingError(f"pairs must be a non-empty 1-D list of indices into the "
+                                f"{len(self)} pairs of {owner}")
+        return idx, self.light[idx], self.view[idx]
+
     def random_subset_indices(self, fraction: float | None = None, count: int | None = None,
                               rng: np.random.Generator | int | Sequence[int] | None = None,
                               ) -> np.ndarray:
