@@ -48,7 +48,7 @@ from .errors import UnibtfError
 from .preprocess import check_values
 
 __all__ = ["AdaptReport", "adapt_material", "adapted_head_floats", "check_adaptable",
-           "feature_ridge"]
+           "feature_ridge", "is_adaptable"]
 
 
 def feature_ridge(features: int, pairs: int) -> float:
@@ -86,25 +86,36 @@ class AdaptReport:
         return dataclasses.asdict(self)
 
 
-def adapted_head_floats(codec) -> int:
-    """Floats of a linear basis codec's output layer: the part `adapt_material` makes per
-    material (weights and biases of 3 (k + 1) outputs)."""
-    last = codec.decoder.net[-1]
-    return int(last.weight.numel() + last.bias.numel())
+def adapted_head_floats(codec, latent_size: int | None = None) -> int:
+    """Floats of a linear basis codec's output layer adapted to ``latent_size`` = q
+    (default: the codec's own k): the part `adapt_material` makes per material, the weights
+    and biases of 3 (q + 1) outputs on the H hidden units."""
+    q = codec.latent_size if latent_size is None else int(latent_size)
+    return 3 * (q + 1) * (codec.decoder.net[-1].in_features + 1)
+
+
+def _not_adaptable(config) -> str | None:
+    """Why a codec of this `CodecConfig` cannot be adapted, or None."""
+    if config.decoder_kind != "basis" or config.basis_size:
+        return ("adapting needs a codec whose decoder is linear in its latent (decoder_kind "
+                "'basis' with basis_size 0: the shipped weights'); this one is not")
+    if config.encoder_kind != "projection":
+        return ("adapting needs a codec with the projection encoder (encoder_kind "
+                "'projection': the shipped weights')")
+    return None
+
+
+def is_adaptable(config) -> bool:
+    """Whether a codec of this `CodecConfig` can be adapted: a basis decoder linear in its
+    latent (``basis_size`` 0) and the projection encoder (the shipped weights')."""
+    return _not_adaptable(config) is None
 
 
 def check_adaptable(codec) -> None:
-    """Raise `UnibtfError` unless ``codec`` can be adapted: a basis decoder linear in its
-    latent and the projection encoder (the shipped weights')."""
-    from .model.basis_decoder import BasisDecoder
-
-    if not isinstance(codec.decoder, BasisDecoder) or codec.decoder.coefficients is not None:
-        raise UnibtfError("adapting needs a codec whose decoder is linear in its latent "
-                          "(decoder_kind 'basis' with basis_size 0: the shipped weights'); "
-                          "this one is not")
-    if codec.config.encoder_kind != "projection":
-        raise UnibtfError("adapting needs a codec with the projection encoder "
-                          "(encoder_kind 'projection': the shipped weights')")
+    """Raise `UnibtfError` unless ``codec`` can be adapted (`is_adaptable`), naming why."""
+    why = _not_adaptable(codec.config)
+    if why:
+        raise UnibtfError(why)
 
 
 def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
@@ -168,8 +179,9 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         flat = np.arange(s, min(texels, s + chunk), dtype=np.int64)
         v = torch.tensor(btf.read_flat(flat, idx), dtype=torch.float32, device=device)
         v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}")
-        y = codec.preprocess(v).double().cpu()  # [B, n, 3]
-        c = codec.encode_linear(v, weights).double().cpu()  # [B, M]; v is overwritten
+        y = codec.preprocess(v)  # [B, n, 3]
+        c = codec.encode_preprocessed(y, weights).double().cpu()  # [B, M]
+        y = y.double().cpu()
         a = head[0][None] + torch.einsum("bj,jch->bch", c, head[1:])  # [B, 3, H + 1]
         residual = y - torch.einsum("nh,bch->bnc", phi, a)
         a = a + torch.einsum("hn,bnc->bch", correction, residual)

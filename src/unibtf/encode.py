@@ -178,6 +178,16 @@ class EncodeReport:
         return dict(self.__dict__)
 
 
+def _subset_pairs(btf: Btf, mode: str, subset_fraction: float, seed: int) -> np.ndarray | None:
+    """The subset path's seeded random pair indices where ``mode`` takes it (``subset``, or
+    ``auto`` on a factorised file: the paper's fast path), else None."""
+    if not (mode == "subset" or (mode == "auto" and _is_factorised(btf))):
+        return None
+    if not 0.0 < subset_fraction <= 1.0:
+        raise UnibtfError(f"subset fraction must be in (0, 1], got {subset_fraction}")
+    return btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+
+
 def encode_material(codec, btf: Btf, mode: str = "auto", subset_fraction: float = SUBSET_FRACTION,
                     seed: int = 0, chunk_texels: int | None = None, progress: bool = False
                     ) -> tuple[np.ndarray, EncodeReport]:
@@ -200,10 +210,8 @@ def encode_material(codec, btf: Btf, mode: str = "auto", subset_fraction: float 
         lat = encode_log_factors(codec, factors, progress=progress)
         reason = f"log-domain factors with the model's eps ({factors.eps:g})"
         return lat, EncodeReport("compressed", n, n, time.perf_counter() - t0, reason)
-    if mode == "subset" or (mode == "auto" and _is_factorised(btf)):
-        if not 0.0 < subset_fraction <= 1.0:
-            raise UnibtfError(f"subset fraction must be in (0, 1], got {subset_fraction}")
-        idx = btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+    idx = _subset_pairs(btf, mode, subset_fraction, seed)
+    if idx is not None:
         lat = encode_btf(codec, btf, chunk_texels=chunk_texels, pairs=idx, progress=progress)
         reason = ("factors not in the model's input space: the paper's fast path"
                   if mode == "auto" else "requested")
@@ -297,17 +305,12 @@ def _adapt_file(codec, btf: Btf, latent_size: int, mode: str, subset_fraction: f
         raise ParameterError("mode", f"adapting reads the material's values: "
                              f"{ParameterError.NAME} must be auto, full or subset, got {mode!r}")
     n = len(btf.sampling)
-    subset = mode == "subset" or (mode == "auto" and _is_factorised(btf))
-    pairs = None
-    if subset:
-        if not 0.0 < subset_fraction <= 1.0:
-            raise UnibtfError(f"subset fraction must be in (0, 1], got {subset_fraction}")
-        pairs = btf.sampling.random_subset_indices(fraction=subset_fraction, rng=seed)
+    pairs = _subset_pairs(btf, mode, subset_fraction, seed)
     adapted, latents, done = adapt_material(codec, btf, latent_size, pairs, chunk_texels,
                                             progress)
-    report = EncodeReport("subset" if subset else "full", n if pairs is None else len(pairs), n,
-                          done.seconds, "adapted to the material (--adapt)",
-                          seed if subset else None)
+    report = EncodeReport("full" if pairs is None else "subset",
+                          n if pairs is None else len(pairs), n, done.seconds,
+                          "adapted to the material (--adapt)", None if pairs is None else seed)
     report.adapt = done.to_dict()
     return adapted, latents, report
 

@@ -35,19 +35,19 @@ class Blend:
         """Run the command with these flags; returns the exit status."""
         from ..errors import UnibtfError
         from ..latent.blend import write_blend
-        from ..latent.source import codec_for_input, is_adapted_latent_file, load_material
+        from ..latent.source import codec_for_input, load_material
         from ..output_paths import check_outputs
         from ..render.job import default_scene
 
         check_outputs([self.output, self.latents_out], [self.a, self.b, self.mask, self.model])
-        for spec in (self.a, self.b):
-            if is_adapted_latent_file(spec):
+        codec = codec_for_input(self.a, self.model, self.latent_size)
+        sources = {spec: load_material(spec, codec) for spec in (self.a, self.b)}
+        for spec, src in sources.items():
+            if src.meta.get("adapted"):
                 raise UnibtfError(f"{spec}: latents adapted to one material (encode --adapt) "
                                   "live in its own space and do not blend with another's; "
                                   "encode both with the universal model")
-        codec = codec_for_input(self.a, self.model, self.latent_size)
-        a = load_material(self.a, codec).latents
-        b = load_material(self.b, codec).latents
+        a, b = sources[self.a].latents, sources[self.b].latents
         scene = default_scene("plane", width=self.width, height=self.height, tiling=self.tiling)
         for p in write_blend(self.output, codec, a, b, self.t, self.mask, scene,
                              self.latents_out, self.strip):

@@ -28,26 +28,20 @@ class Tsne:
         """Run the command with these flags; returns the exit status."""
         from ..errors import UnibtfError
         from ..latent.embedding import write_latent_map
-        from ..latent.source import (
-            is_adapted_latent_file,
-            is_latent_file,
-            load_codec,
-            load_material,
-        )
+        from ..latent.source import is_latent_file, load_codec, load_material
         from ..output_paths import check_outputs
 
         check_outputs([self.output, self.output.with_suffix(".json")], [*self.inputs, self.model])
-        adapted = [s for s in self.inputs if is_adapted_latent_file(s)]
-        if adapted:
-            raise UnibtfError(f"{adapted[0]}: latents adapted to one material (encode --adapt) "
-                              "live in its own space, not the shared one the map compares; "
-                              "encode with the universal model")
         codec = None
         if not all(is_latent_file(s) for s in self.inputs):
             codec = load_codec(self.model, self.latent_size)
         maps, classes = {}, {}
         for spec in self.inputs:
             src = load_material(spec, codec)
+            if src.meta.get("adapted"):
+                raise UnibtfError(f"{spec}: latents adapted to one material (encode --adapt) "
+                                  "live in its own space, not the shared one the map compares; "
+                                  "encode with the universal model")
             name = src.name or Path(spec).stem
             maps[name] = src.latents
             classes[name] = src.material_class or name.rstrip("0123456789") or name

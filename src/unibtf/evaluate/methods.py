@@ -113,14 +113,14 @@ class AdaptedMethod(UniversalMethod):
     family = "universal_adapted"
 
     def __init__(self, codec, latent_size: int, reference):
-        from ..adapt import check_adaptable
+        from ..adapt import adapted_head_floats, check_adaptable
 
         check_adaptable(codec)
         super().__init__(codec, reference)
         self.universal = codec
         self.latent_size = int(latent_size)
         self.label = f"Universal ({codec.latent_size}) adapted to {self.latent_size}"
-        head = 3 * (self.latent_size + 1) * (codec.decoder.net[-1].weight.shape[1] + 1)
+        head = adapted_head_floats(codec, self.latent_size)
         self.floats_per_texel = round(self.latent_size + head / REFERENCE_TEXELS, 2)
         self.report = None
 

@@ -176,10 +176,11 @@ def _adaptable_codecs(codecs: dict, sizes, sources=()) -> list:
     """The codecs the adapted rows start from: those of latent sizes ``sources`` (default:
     the largest one with a linear basis decoder and the projection encoder), each larger
     than some size asked (none when no size is asked)."""
+    from ..adapt import is_adaptable
+
     if not sizes:
         return []
-    linear = {k: c for k, c in codecs.items() if c.config.decoder_kind == "basis"
-              and not c.config.basis_size and c.config.encoder_kind == "projection"}
+    linear = {k: c for k, c in codecs.items() if is_adaptable(c.config)}
     if not linear:
         raise UnibtfError("adapted rows need a universal codec with a linear basis decoder and "
                           "the projection encoder (the shipped weights'); none is evaluated")

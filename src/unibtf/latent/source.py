@@ -22,7 +22,7 @@ from ..errors import UnibtfError
 from ..model.codec import load_codec
 
 __all__ = ["MaterialSource", "load_codec", "load_material", "is_latent_file", "read_latent_file",
-           "write_latent_file", "codec_for_input", "is_adapted_latent_file"]
+           "write_latent_file", "codec_for_input"]
 
 _LATENT_SUFFIXES = (".exr", ".npy", ".safetensors")
 
@@ -67,12 +67,6 @@ def codec_for_input(spec, model=None, latent_size: int = 32):
         latents, meta = read_latent_file(spec)
         return codec_for_latents(spec, meta, model, latents.shape[2])
     return load_codec(model, latent_size)
-
-
-def is_adapted_latent_file(spec) -> bool:
-    """True for latent maps of a material-adapted codec (``encode --adapt``): their
-    latents live in that material's own space, not the universal one."""
-    return is_latent_file(spec) and bool(read_latent_file(spec)[1].get("adapted"))
 
 
 def write_latent_file(path, latents, meta: dict | None = None) -> Path:
