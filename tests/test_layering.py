@@ -1,7 +1,7 @@
 """Imports point one way: no lower layer of unibtf imports a higher one.
 
 The pipeline, lowest first: errors and small helpers -> samplings, preprocessing and
-latent files -> Btf -> formats -> synth -> model -> train / baselines / refine / adapt ->
+latent files -> Btf -> formats -> synth -> model -> adapt -> train / baselines / refine ->
 package reading -> encode -> render -> latent / export -> evaluate -> demo -> the
 package root -> cli. `LAYERS` lists every unit of ``src/unibtf`` (a top-level module or
 package, or a module placed apart from its package) in that order; a module may import
@@ -37,7 +37,10 @@ LAYERS: list[tuple[str, ...]] = [
     # PCA of ABRDF matrices (numpy): the PCA baseline's and the training's universal-PCA
     # initialisation (train.pca_init), placed below both, apart from the rest of baselines/
     ("baselines.pca",),
-    ("train", "baselines", "refine", "adapt"),
+    # the material-adapted codec (closed form on a codec): below train, whose span
+    # training refits the universal head with it (train.span)
+    ("adapt",),
+    ("train", "baselines", "refine"),
     ("package_io",),
     ("encode",),
     ("render",),

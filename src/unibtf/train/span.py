@@ -1,0 +1,474 @@
+"""Training the universal basis MLP's feature span for material-adapted codecs (issue 18).
+
+A material-adapted codec (`unibtf.adapt`, ``unibtf encode --adapt``) keeps the universal
+codec's hidden layers and refits its output layer to one material: each texel is stored
+by q coordinates in the material's own principal subspace of the *feature span* of the
+basis MLP's last hidden layer, phi(l, v) = [h_1 .. h_H, 1] per RGB channel. How well
+that span holds a material's ABRDFs bounds the adapted codec from below, and ordinary
+training (`unibtf.train.trainer`) fits only the M-dimensional universal code inside it.
+This module trains the hidden layers for the span itself and then refits the universal
+output layer in closed form, so that one codec serves both uses:
+
+1. `span_loss`: a batch of training texels (``materials_per_step`` materials of
+   ``batch / materials_per_step`` texels each) at ``pairs`` random measured pairs; every
+   texel's least-squares weights in the span (a ridge of ``ridge`` x the Gram matrix's
+   mean eigenvalue), then (``rank`` q > 0) each material's fits cut to their own rank-q
+   principal subspace, the adapted codec's own step; the loss is the mean squared
+   residual, differentiated through the solve. The residual of the cut splits into two
+   orthogonal parts, the fit's (y - fit, orthogonal to the span) and the cut's (the
+   fits' part outside their subspace); the subspace is found on detached values, and
+   since it minimises the second part (it is those fits' PCA), that gives the exact
+   gradient (the envelope theorem).
+2. `refit_universal_head`: the pooled training texels' best whitened rank-M affine code
+   in the trained span (`unibtf.adapt.adapt_material` on them as one BTF at q = M)
+   becomes the output layer: an ordinary universal codec of k = M with the projection
+   encoder, whose own (non-adapted) code is the training set's optimum in that span.
+
+`train_span` runs both with validation (the validation split's rank-q span error per
+material, `span_validation`), a progress bar, and a checkpoint every few minutes from
+which ``resume`` continues bit-identically; ``unibtf train-span`` is its command line.
+Measured (docs/accuracy.md, "Session 11"): from the shipped k = 256, 6,000 steps
+(30 CPU-minutes) take Table 1's adapted-to-32 bound from 201 to 178.
+
+The span is fitted at one pair set (the training materials of the most common sampling,
+as `unibtf.train.pca_init` does); the MLP carries it to other directions.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import UnibtfError
+from ..sampling import Sampling, stereographic
+
+__all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "SpanTrainingSet", "refit_universal_head",
+           "span_loss", "span_training_set", "span_validation", "train_span",
+           "universal_validation"]
+
+SPAN_CHECKPOINT_NAME = "span_checkpoint.pt"
+CHECKPOINT_SECONDS = 300.0
+"""Wall time between checkpoints (and one at the end)."""
+
+
+@dataclass(frozen=True)
+class SpanRecipe:
+    """The span training's settings (module docstring); defaults: the measured recipe."""
+
+    steps: int = 6000
+    """Adam steps (the cosine schedule's horizon)."""
+    lr: float = 1e-3
+    """Peak learning rate (cosine decay to ``lr_floor`` x it)."""
+    lr_floor: float = 0.05
+    """Final learning rate as a fraction of ``lr``."""
+    pairs: int = 2048
+    """Measured pairs per step (a random subset, drawn every step)."""
+    batch: int = 512
+    """Texels per step."""
+    rank: int = 0
+    """Cut each material's fits to this rank before the loss (0: the whole span)."""
+    materials_per_step: int = 4
+    """With ``rank``: materials per batch, ``batch / materials_per_step`` texels each."""
+    texels_per_material: int = 256
+    """Seeded texels of each training material held in memory."""
+    ridge: float = 1e-3
+    """Least-squares ridge relative to the Gram matrix' mean eigenvalue."""
+    grad_clip: float = 1.0
+    """Gradient norm clip."""
+    validation_interval: int = 500
+    """Steps between validations."""
+    validation_rank: int = 32
+    """The rank q the validation cuts each material's fits to."""
+    validation_texels: int = 256
+    """Seeded texels of each validation material."""
+
+    def __post_init__(self):
+        for name in ("steps", "pairs", "batch", "materials_per_step", "texels_per_material",
+                     "validation_interval", "validation_rank", "validation_texels"):
+            if int(getattr(self, name)) < 1:
+                raise UnibtfError(f"span recipe: {name} must be at least 1, got "
+                                  f"{getattr(self, name)}")
+        if self.rank < 0 or self.lr <= 0 or self.ridge < 0:
+            raise UnibtfError("span recipe: rank and ridge must be >= 0 and lr > 0")
+        if self.rank and self.batch // self.materials_per_step <= self.rank:
+            raise UnibtfError(f"span recipe: with rank {self.rank}, each material needs more "
+                              f"than {self.rank} texels per step (batch {self.batch} / "
+                              f"{self.materials_per_step} materials)")
+
+
+@dataclass
+class SpanTrainingSet:
+    """Seeded texels of a database's materials at one common sampling."""
+
+    values: np.ndarray
+    """[T, n, 3] float32 linear values (clipped at 0)."""
+    owner: np.ndarray
+    """[T] the material (index into ``paths``) of each row; rows grouped by material."""
+    sampling: Sampling
+    paths: list[str]
+    sampling_name: str | None
+    """The entries' sampling label (None where the database does not name one)."""
+
+    @property
+    def starts(self) -> np.ndarray:
+        """First row of each material."""
+        return np.flatnonzero(np.r_[True, self.owner[1:] != self.owner[:-1]])
+
+
+def span_training_set(database, split: str, texels_per_material: int, seed: int = 0,
+                      sampling: str | None = None) -> SpanTrainingSet:
+    """``texels_per_material`` seeded texels of every ``split`` material of ``database``
+    with ``sampling`` (default: the split's most common one)."""
+    from ..formats import open as open_btf
+    from ..synth import load_database
+
+    entries = [e for e in load_database(database) if e.get("split") == split]
+    if not entries:
+        raise UnibtfError(f"{database}: the database lists no {split} materials")
+    counts = collections.Counter(e.get("sampling") for e in entries)
+    chosen = sampling or counts.most_common(1)[0][0]
+    entries = [e for e in entries if e.get("sampling") == chosen]
+    if not entries:
+        raise UnibtfError(f"{database}: no {split} material has sampling {chosen!r} "
+                          f"(it has {dict(counts)})")
+    rows, owner, pairs = [], [], None
+    for i, e in enumerate(entries):
+        btf = open_btf(e["path"])
+        if pairs is None:
+            pairs = btf.sampling
+        elif len(btf.sampling) != len(pairs) or not np.allclose(btf.sampling.light,
+                                                                pairs.light):
+            raise UnibtfError(f"{e['path']}: its pairs differ from the other {chosen!r} "
+                              f"materials'; the span is fitted at one pair set")
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        rows.append(np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None))
+        owner.append(np.full(len(flat), i))
+    assert pairs is not None
+    return SpanTrainingSet(np.concatenate(rows), np.concatenate(owner), pairs,
+                           [str(e["path"]) for e in entries], chosen)
+
+
+def _with_constant(phi: torch.Tensor) -> torch.Tensor:
+    return torch.cat([phi, torch.ones(len(phi), 1, dtype=phi.dtype, device=phi.device)], 1)
+
+
+def span_loss(hidden, x: torch.Tensor, y: torch.Tensor, ridge: float, rank: int = 0,
+              groups: int = 1) -> torch.Tensor:
+    """``hidden``: the basis MLP without its output layer; x [P, F] direction features;
+    y [B, P, 3] preprocessed values -> the mean squared residual of every texel's
+    least-squares fit in [hidden(x), 1] per channel; with ``rank`` q > 0, after cutting the
+    fits of each of ``groups`` equal consecutive blocks of texels (one material each) to
+    their own rank-q principal subspace (module docstring, step 1): the fit's residual
+    plus the part of the fits the cut drops, which is the cut's residual where the fits
+    are exact least squares (the two are orthogonal)."""
+    phi = _with_constant(hidden(x))  # [P, H + 1]
+    p = len(phi)
+    gram = phi.T @ phi / p
+    lam = ridge * torch.trace(gram).detach() / len(gram)
+    rhs = phi.T @ y.permute(1, 0, 2).reshape(p, -1) / p  # [H + 1, 3 B]
+    eye = torch.eye(len(gram), dtype=gram.dtype, device=gram.device)
+    coef = torch.linalg.solve(gram + lam * eye, rhs)
+    fit = (phi @ coef).view(p, y.shape[0], 3).permute(1, 0, 2)  # [B, P, 3]
+    if rank <= 0:
+        return (fit - y).square().mean()
+    if y.shape[0] % groups:
+        raise UnibtfError(f"span loss: {y.shape[0]} texels do not split into {groups} "
+                          f"equal groups")
+    flat = fit.reshape(groups, -1, p * 3)  # [groups, b, 3 P]
+    mean = flat.mean(1, keepdim=True)
+    centred = flat - mean
+    with torch.no_grad():  # the fits' PCA, detached (module docstring)
+        _, evecs = torch.linalg.eigh(centred @ centred.transpose(1, 2))  # ascending
+        v = centred.transpose(1, 2) @ evecs[..., -rank:]  # [groups, 3 P, q], orthogonal
+        v = v / v.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    dropped = centred - (centred @ v) @ v.transpose(1, 2)  # the fits' part the cut drops
+    return ((fit - y).square().sum() + dropped.square().sum()) / y.numel()
+
+
+def _direction_inputs(decoder, sampling: Sampling) -> torch.Tensor:
+    from ..model.decoder import direction_features
+
+    ls = torch.as_tensor(stereographic(sampling.light), dtype=torch.float32)
+    vs = torch.as_tensor(stereographic(sampling.view), dtype=torch.float32)
+    return direction_features(ls, vs, decoder.direction_encoding, decoder.direction_frequencies)
+
+
+@torch.no_grad()
+def span_validation(codec, data: SpanTrainingSet, rank: int) -> dict[str, float]:
+    """Per material of ``data``: MSE x 1e4 (the codec's preprocessed space) of its texels
+    fitted in the span at every pair and cut to their own rank ``rank`` (the adapted
+    codec's error at q = ``rank`` on those texels, without its ridge)."""
+    hidden = codec.decoder.net[:-1]
+    x = _direction_inputs(codec.decoder, data.sampling)
+    out: dict[str, float] = {}
+    bounds = np.r_[data.starts, len(data.owner)]
+    for m, (s, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+        y = codec.preprocess(torch.from_numpy(data.values[s:e])).float()
+        q = min(rank, e - s - 1)
+        out[Path(data.paths[m]).stem] = float(span_loss(hidden, x, y, 1e-7, q)) * 1e4
+    return out
+
+
+def refit_universal_head(codec, data: SpanTrainingSet, latent_size: int | None = None):
+    """The universal codec of k = ``latent_size`` (default: the codec's) whose output layer
+    is ``data``'s best whitened rank-k code in ``codec``'s feature span (module docstring,
+    step 2). Returns (codec, the fraction of the texels' decoded variance kept)."""
+    from ..adapt import adapt_material
+    from ..btf import ArrayBtf, BtfMetadata
+
+    pooled = ArrayBtf(data.values[None], data.sampling, BtfMetadata(name="training texels"))
+    k = codec.latent_size if latent_size is None else int(latent_size)
+    refit, _, report = adapt_material(codec, pooled, k)
+    return refit, report.explained
+
+
+def _cosine(recipe: SpanRecipe, step: int) -> float:
+    f = 0.5 * (1.0 + math.cos(math.pi * min(step, recipe.steps) / recipe.steps))
+    return recipe.lr * (recipe.lr_floor + (1.0 - recipe.lr_floor) * f)
+
+
+def _batch_rows(data: SpanTrainingSet, recipe: SpanRecipe, g: torch.Generator):
+    """(row indices, groups) of one step's texels."""
+    if not recipe.rank:
+        return torch.randint(0, len(data.owner), (recipe.batch,), generator=g), 1
+    starts = data.starts
+    counts = np.diff(np.r_[starts, len(data.owner)])
+    groups = min(recipe.materials_per_step, len(starts))
+    each = recipe.batch // recipe.materials_per_step
+    if counts.min() < each:
+        raise UnibtfError(f"span training: {each} texels per material per step, but a "
+                          f"material holds only {counts.min()} (texels_per_material)")
+    picked = torch.randperm(len(starts), generator=g)[:groups].tolist()
+    rows = [int(starts[m]) + torch.randperm(int(counts[m]), generator=g)[:each]
+            for m in picked]
+    return torch.cat(rows), groups
+
+
+class _SpanRun:
+    """One span training's state: the trained hidden layers, the optimiser, the batch
+    generator, the counters and the validation history (what the checkpoint holds)."""
+
+    def __init__(self, codec, recipe: SpanRecipe, seed: int, data: SpanTrainingSet,
+                 held: SpanTrainingSet, path: Path):
+        self.codec, self.recipe, self.seed, self.data, self.held = codec, recipe, seed, data, held
+        self.path = path
+        self.hidden = codec.decoder.net[:-1]
+        self.params = list(self.hidden.parameters())
+        for p in codec.parameters():
+            p.requires_grad_(False)
+        for p in self.params:
+            p.requires_grad_(True)
+        self.opt = torch.optim.Adam(self.params, lr=recipe.lr)
+        self.g = torch.Generator().manual_seed(seed)
+        self.x = _direction_inputs(codec.decoder, data.sampling)
+        self.y = codec.preprocess(torch.from_numpy(data.values)).float()  # [T, n, 3]
+        self.config = codec.config.to_dict()
+        self.step, self.seconds = 0, 0.0
+        self.ema: float | None = None
+        self.history: list[dict] = []
+
+    def restore(self) -> None:
+        """Continue from the checkpoint at ``path`` (same settings, else refused)."""
+        from .checkpoint import _safe_load
+
+        if not self.path.is_file():
+            raise UnibtfError(f"{self.path}: no span checkpoint to resume from (start "
+                              f"without --resume)")
+        state = _safe_load(self.path)
+        if not isinstance(state, dict) or state.get("format") != "unibtf-span-checkpoint":
+            raise UnibtfError(f"{self.path}: not a unibtf span-training checkpoint")
+        for key, want in (("config", self.config), ("recipe", dataclasses.asdict(self.recipe)),
+                          ("seed", self.seed)):
+            if state.get(key) != want:
+                raise UnibtfError(f"{self.path}: the checkpoint's {key} differs from this "
+                                  f"run's ({state.get(key)} vs {want}); resume with the same "
+                                  f"settings or use another run folder")
+        self.hidden.load_state_dict(state["hidden"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.g.set_state(state["generator"])
+        self.step, self.seconds = int(state["step"]), float(state["seconds"])
+        self.history, self.ema = list(state["history"]), state["loss_ema"]
+
+    def save(self) -> None:
+        """Write the checkpoint atomically."""
+        from .checkpoint import save_checkpoint
+
+        save_checkpoint(self.path, {
+            "format": "unibtf-span-checkpoint", "step": self.step, "seconds": self.seconds,
+            "history": self.history, "loss_ema": self.ema, "hidden": self.hidden.state_dict(),
+            "optimizer": self.opt.state_dict(), "generator": self.g.get_state(),
+            "config": self.config, "recipe": dataclasses.asdict(self.recipe),
+            "seed": self.seed})
+
+    def validate(self) -> dict:
+        """Append the validation at this step to the history; returns it."""
+        per = span_validation(self.codec, self.held, self.recipe.validation_rank)
+        entry = {"step": self.step, "train_loss_ema": self.ema,
+                 "validation_mse_x1e4": float(np.mean(list(per.values()))),
+                 "per_material": per, "seconds": round(self.seconds, 1)}
+        self.history.append(entry)
+        return entry
+
+    def train_step(self) -> None:
+        """One Adam step on `span_loss` of a fresh batch."""
+        r = self.recipe
+        for group in self.opt.param_groups:
+            group["lr"] = _cosine(r, self.step)
+        pairs = torch.randperm(self.x.shape[0], generator=self.g)[:r.pairs]
+        rows, groups = _batch_rows(self.data, r, self.g)
+        loss = span_loss(self.hidden, self.x[pairs], self.y[rows][:, pairs], r.ridge, r.rank,
+                         groups)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, r.grad_clip)
+        self.opt.step()
+        self.step += 1
+        value = float(loss.detach())
+        self.ema = value if self.ema is None else 0.98 * self.ema + 0.02 * value
+
+
+@torch.no_grad()
+def universal_validation(codec, data: SpanTrainingSet) -> dict[str, dict[str, float]]:
+    """Per material of ``data``: the universal code's {"l1", "mse_x1e4"} (preprocessed
+    values at every measured pair; the latents from the codec's projection encoder), the
+    trainer's validation metric (`unibtf.train.loop.validate`)."""
+    ls = torch.as_tensor(stereographic(data.sampling.light), dtype=torch.float32)
+    vs = torch.as_tensor(stereographic(data.sampling.view), dtype=torch.float32)
+    basis = codec.decoder.basis(ls, vs)  # [n, k + 1, 3]
+    weights = codec.angular_weights(codec.direction_inputs(data.sampling.light,
+                                                           data.sampling.view, codec.device))
+    out: dict[str, dict[str, float]] = {}
+    bounds = np.r_[data.starts, len(data.owner)]
+    for m, (s, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+        y = codec.preprocess(torch.from_numpy(data.values[s:e])).float()
+        z = codec.encode_preprocessed(y, weights)  # [t, k]
+        err = basis[None, :, 0] + torch.einsum("tk,nkc->tnc", z, basis[:, 1:]) - y
+        out[Path(data.paths[m]).stem] = {"l1": float(err.abs().mean()),
+                                         "mse_x1e4": float(err.square().mean()) * 1e4}
+    return out
+
+
+def _refitted(run: _SpanRun, parent_summary: dict, database):
+    """The trained run's codec with its output layer refitted, and its training record
+    (the trainer's fields, so that the model card reads it: `unibtf.train.model_card`)."""
+    import datetime
+    import sys
+
+    from ..record_paths import portable_path
+    from .trainer import _hardware, _main_package, recorded_command
+
+    codec, data, recipe, history = run.codec.eval(), run.data, run.recipe, run.history
+    for p in codec.parameters():
+        p.requires_grad_(False)
+    refit, explained = refit_universal_head(codec, data)
+    final = universal_validation(refit, run.held)
+    mean = {key: float(np.mean([v[key] for v in final.values()])) for key in ("l1", "mse_x1e4")}
+    refit.training_record = {
+        "recipe": "span (unibtf train-span)", "recipe_fields": dataclasses.asdict(recipe),
+        "made_by": "span training (unibtf.train.span)",
+        "database": portable_path(str(database)), "sampling": data.sampling_name,
+        "materials": len(data.paths), "texels": int(len(data.owner)), "seed": run.seed,
+        "steps": run.step, "planned_steps": recipe.steps, "epochs": 0.0,
+        "train_seconds": round(run.seconds, 1),
+        "stopped_by_time_budget": run.step < recipe.steps,
+        "loss": "l2", "final_train_loss": run.ema,
+        "head_refit_explained": explained,
+        "span_validation_history": history,
+        "final_span_validation_mse_x1e4": history[-1]["validation_mse_x1e4"],
+        "span_validation_rank": recipe.validation_rank,
+        "final_validation_l1": mean["l1"], "final_validation_mse_x1e4": mean["mse_x1e4"],
+        "validation_mse_x1e4": {k: v["mse_x1e4"] for k, v in final.items()},
+        "validation_texels_per_material": recipe.validation_texels,
+        "parent": parent_summary,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "hardware": _hardware(torch.device("cpu"), 1),
+        "command": recorded_command(sys.argv, _main_package())}
+    return refit
+
+
+def _validation_line(entry: dict) -> str:
+    return (f"step {entry['step']}: validation rank-q span MSE x1e4 "
+            f"{entry['validation_mse_x1e4']:.3f} ({entry['seconds']:.0f} s)")
+
+
+def train_span(database, run_dir, init="default", latent_size: int = 256,
+               recipe: SpanRecipe | None = None, minutes: float | None = None,
+               resume: bool = False, seed: int = 0, progress: bool = True,
+               out=None, stop_at: int | None = None, log=print):
+    """Train ``init``'s hidden layers for the feature span and refit its output layer
+    (module docstring) on ``database``'s train split, validating on its validation split.
+    Writes ``run_dir``/span_checkpoint.pt (every few minutes and at the end) and
+    ``run_dir``/model.safetensors (+ .json, with the training record), and ``out`` when
+    given. ``init``: 'default' (the shipped codec of ``latent_size``), a model path or a
+    `UniversalCodec` (copied, not changed). ``minutes`` / ``stop_at``: stop cleanly after
+    this wall time / at this step (the schedule's horizon stays ``recipe.steps``; resume
+    goes on). ``log``: takes each validation's line (None: silent). Returns the refitted
+    codec."""
+    from ..adapt import check_adaptable
+    from .trainer import _parent_codec
+
+    recipe = recipe or SpanRecipe()
+    run_dir = Path(run_dir)
+    codec, parent_summary = _parent_codec(init, latent_size)
+    check_adaptable(codec)
+    codec = copy.deepcopy(codec).cpu().train()
+    torch.manual_seed(seed)
+    data = span_training_set(database, "train", recipe.texels_per_material, seed)
+    held = span_training_set(database, "validation", recipe.validation_texels, seed + 1,
+                             data.sampling_name)
+    run = _SpanRun(codec, recipe, seed, data, held, run_dir / SPAN_CHECKPOINT_NAME)
+    if resume:
+        run.restore()
+    elif run.path.exists():
+        raise UnibtfError(f"{run.path} exists: pass --resume to continue it, or choose "
+                          f"another run folder")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=recipe.steps, initial=run.step, desc="span", unit="step")
+    say = (bar.write if bar is not None else log) if log is not None else None
+    if not run.history:
+        entry = run.validate()
+        if say:
+            say(_validation_line(entry))
+    t_start = last_ckpt = time.perf_counter()
+    base_seconds = run.seconds
+    while run.step < recipe.steps:
+        if (minutes is not None and time.perf_counter() - t_start > 60.0 * minutes) or (
+                stop_at is not None and run.step >= stop_at):
+            break
+        run.train_step()
+        run.seconds = base_seconds + time.perf_counter() - t_start
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{run.ema:.4g}",
+                            val=f"{run.history[-1]['validation_mse_x1e4']:.4g}")
+        if run.step % recipe.validation_interval == 0 or run.step == recipe.steps:
+            entry = run.validate()
+            if say:
+                say(_validation_line(entry))
+        if time.perf_counter() - last_ckpt > CHECKPOINT_SECONDS:
+            run.save()
+            last_ckpt = time.perf_counter()
+    if bar is not None:
+        bar.close()
+    if run.history[-1]["step"] != run.step:
+        run.validate()
+    run.save()
+    refit = _refitted(run, parent_summary, database)
+    refit.save(run_dir / "model.safetensors")
+    if out is not None:
+        refit.save(out)
+    return refit

@@ -1,0 +1,187 @@
+"""Span training (`unibtf.train.span`, ``unibtf train-span``): the loss is the least-squares
+residual in the feature span (and its rank-q cut per material), its gradient is exact
+through the detached subspace, training lowers the validation span error and resumes
+bit-identically, the refitted universal head beats the parent's on its training texels,
+and the command line's defaults are the recipe's."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from unibtf.adapt import is_adaptable
+from unibtf.cli import main
+from unibtf.errors import UnibtfError
+from unibtf.model import UniversalCodec
+from unibtf.model.codec import CodecConfig
+from unibtf.preprocess import LogStandardize
+from unibtf.train.pca_init import pca_initialised_codec
+from unibtf.train.span import (
+    SpanRecipe,
+    refit_universal_head,
+    span_loss,
+    span_training_set,
+    span_validation,
+    train_span,
+)
+
+PRE = LogStandardize(eps=1e-3, mu=-3.0, sigma=1.2)
+SMALL = CodecConfig(latent_size=4, angular_width=16, angular_hidden=32, angular_layers=2,
+                    encoder_hidden=32, decoder_hidden=24, decoder_layers=2)
+TINY = SpanRecipe(steps=30, pairs=40, batch=24, rank=3, materials_per_step=2,
+                  texels_per_material=36, validation_interval=10, validation_rank=3,
+                  validation_texels=36, lr=3e-3)
+
+
+def _hidden(seed=0, dtype=torch.float64, act=nn.ReLU):
+    torch.manual_seed(seed)
+    return nn.Sequential(nn.Linear(4, 7), act(), nn.Linear(7, 6), act()).to(dtype)
+
+
+def _numpy_residual(phi, y, rank=0, groups=1):
+    phi = np.concatenate([phi, np.ones((len(phi), 1))], 1)
+    fit = np.stack([phi @ np.linalg.lstsq(phi, y[:, :, c].T, rcond=None)[0]
+                    for c in range(3)], -1).transpose(1, 0, 2)  # [B, P, 3]
+    if rank:
+        out = []
+        for block in np.split(fit.reshape(len(fit), -1), groups):
+            mean = block.mean(0)
+            vt = np.linalg.svd(block - mean, full_matrices=False)[2][:rank]
+            out.append(mean + (block - mean) @ vt.T @ vt)
+        fit = np.concatenate(out).reshape(fit.shape)
+    return float(np.mean((fit - y) ** 2))
+
+
+@pytest.mark.parametrize("rank,groups", [(0, 1), (2, 1), (3, 2)])
+def test_the_loss_is_the_least_squares_residual(rank, groups):
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(30, 4, generator=g, dtype=torch.float64)
+    y = torch.randn(8, 30, 3, generator=g, dtype=torch.float64)
+    hidden = _hidden()
+    got = float(span_loss(hidden, x, y, 1e-12, rank, groups).detach())
+    with torch.no_grad():
+        want = _numpy_residual(hidden(x).numpy(), y.numpy(), rank, groups)
+    assert got == pytest.approx(want, rel=1e-6)
+    assert got < float(y.square().mean())  # the span holds part of y
+
+
+def test_the_rank_cut_gradient_is_exact():
+    """The subspace is detached, yet autograd's derivative equals the finite difference of
+    the loss with the subspace re-found at every point (the envelope theorem). Smooth
+    units and no ridge (the ridge's scale is detached: a constant of the step)."""
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(40, 4, generator=g, dtype=torch.float64)
+    y = torch.randn(10, 40, 3, generator=g, dtype=torch.float64)
+    hidden = _hidden(3, act=nn.Tanh)
+    direction = [torch.randn(p.shape, generator=g, dtype=p.dtype) for p in hidden.parameters()]
+    loss = span_loss(hidden, x, y, 0.0, 3, 2)
+    grads = torch.autograd.grad(loss, list(hidden.parameters()))
+    analytic = sum(float((gr * d).sum()) for gr, d in zip(grads, direction))
+    h = 1e-6
+    values = []
+    for sign in (1, -1):
+        with torch.no_grad():
+            for p, d in zip(hidden.parameters(), direction):
+                p.add_(sign * h * d)
+            values.append(float(span_loss(hidden, x, y, 0.0, 3, 2)))
+            for p, d in zip(hidden.parameters(), direction):
+                p.sub_(sign * h * d)
+    assert analytic == pytest.approx((values[0] - values[1]) / (2 * h), rel=1e-6)
+
+
+@pytest.fixture(scope="module")
+def start_codec(tiny_database):
+    torch.set_num_threads(1)
+    return pca_initialised_codec(tiny_database, PRE, 4, model=SMALL, texels_per_material=36,
+                                 decoder_steps=60, lr=3e-3)
+
+
+def test_training_lowers_the_validation_error_and_resumes_exactly(tiny_database, tmp_path,
+                                                                  start_codec):
+    torch.set_num_threads(1)
+    whole = train_span(tiny_database, tmp_path / "a", init=start_codec, recipe=TINY,
+                       progress=False)
+    rec = whole.training_record
+    history = rec["span_validation_history"]
+    assert [h["step"] for h in history] == [0, 10, 20, 30]
+    assert history[-1]["validation_mse_x1e4"] < 0.9 * history[0]["validation_mse_x1e4"]
+    assert rec["steps"] == 30 and rec["materials"] == 4 and rec["texels"] == 4 * 36
+    assert is_adaptable(whole.config) and whole.latent_size == 4
+    # the start is copied, not trained in place
+    assert span_validation(start_codec, span_training_set(tiny_database, "validation", 36,
+                                                          1), 3) == pytest.approx(
+        history[0]["per_material"])
+    train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=TINY, progress=False,
+               stop_at=13)
+    with pytest.raises(UnibtfError, match="span_checkpoint.pt exists: pass --resume"):
+        train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=TINY,
+                   progress=False)
+    with pytest.raises(UnibtfError, match="recipe differs"):
+        train_span(tiny_database, tmp_path / "b", init=start_codec,
+                   recipe=dataclasses.replace(TINY, lr=1e-3), progress=False, resume=True)
+    resumed = train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=TINY,
+                         progress=False, resume=True)
+    for (name, a), (_, b) in zip(whole.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), name
+    back = UniversalCodec.load(tmp_path / "b" / "model.safetensors")
+    assert back.training_record["steps"] == 30
+    # the universal code's own validation, in the trainer's fields: the model card reads it
+    per = back.training_record["validation_mse_x1e4"]
+    assert len(per) == 2 and back.training_record["final_validation_mse_x1e4"] == \
+        pytest.approx(np.mean(list(per.values())))
+    from unibtf.train.model_card import model_card_markdown
+
+    card = model_card_markdown([tmp_path / "b" / "model.safetensors"])
+    assert "span (unibtf train-span)" in card and "steps 30" in card
+
+
+def test_the_refitted_head_is_the_training_texels_optimum(tiny_database, start_codec):
+    """The universal code of the refit (the projection encoder through the new output
+    layer) fits the training texels at least as well as the parent's own, at the same k."""
+    from unibtf.encode import decode_at_pairs
+    from unibtf.sampling import stereographic
+
+    data = span_training_set(tiny_database, "train", 36)
+    refit, explained = refit_universal_head(start_codec, data)
+    assert 0.0 < explained <= 1.0 and refit.latent_size == 4
+
+    def error(codec):
+        s = data.sampling
+        z = codec.encode(data.values, s.light, s.view)
+        ls = torch.as_tensor(stereographic(s.light), dtype=torch.float32)
+        vs = torch.as_tensor(stereographic(s.view), dtype=torch.float32)
+        with torch.no_grad():
+            y = decode_at_pairs(codec.decoder, torch.from_numpy(z), ls, vs).numpy()
+        return float(np.mean((y - PRE.forward(data.values)) ** 2)), z
+
+    parent, _ = error(start_codec)
+    mine, _ = error(refit)
+    assert mine <= parent * 1.0001
+
+
+def test_the_command_line(tiny_database, tmp_path, start_codec, capsys):
+    start_codec.save(tmp_path / "start.safetensors")
+    argv = ["train-span", str(tiny_database), "--init", str(tmp_path / "start.safetensors"),
+            "--run-dir", str(tmp_path / "run"), "--steps", "4", "--pairs", "30",
+            "--batch", "12", "--texels-per-material", "36", "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "validation rank-32 span MSE x1e4" in out and "(4 steps" in out
+    assert "universal code:" in out
+    assert UniversalCodec.load(tmp_path / "run" / "model.safetensors").latent_size == 4
+    assert main(argv) == 2  # the checkpoint exists: refused with one line
+    assert "pass --resume" in capsys.readouterr().err
+
+
+def test_the_command_line_defaults_are_the_recipe():
+    from unibtf.cli.train_span import TrainSpan
+
+    flags = {f.name: f.default for f in dataclasses.fields(TrainSpan)}
+    recipe = dataclasses.asdict(SpanRecipe())
+    shared = set(flags) & set(recipe)
+    assert len(shared) == 9
+    assert {name: flags[name] for name in shared} == {name: recipe[name] for name in shared}
