@@ -73,7 +73,7 @@ class TrainSpan:
         codec = train_span(self.database, self.run_dir, init=self.init,
                            latent_size=self.latent_size, recipe=recipe, minutes=self.minutes,
                            resume=self.resume, seed=self.seed, progress=self.progress,
-                           out=self.out)
+                           out=self.out, log=lambda line: print(line, flush=True))
         rec = codec.training_record
         print(f"model: {self.run_dir / 'model.safetensors'} (+ .json)")
         if self.out:

@@ -39,7 +39,6 @@ enter steps 1-3; the decoder's MLP carries the basis to other directions.
 
 from __future__ import annotations
 
-import collections
 import math
 import time
 from dataclasses import dataclass, replace
@@ -78,55 +77,23 @@ class UniversalPca:
     """Texels fitted."""
 
 
-def _training_entries(database) -> list[dict]:
-    from ..synth import load_database
-
-    entries = [e for e in load_database(database) if e.get("split") == "train"]
-    if not entries:
-        raise UnibtfError(f"{database}: the database lists no training materials")
-    return entries
-
-
 def fit_universal_pca(database, preprocessing: LogStandardize, components: int,
                       texels_per_material: int = 128, sampling: str | None = None,
                       seed: int = 0) -> UniversalPca:
     """Step 1 of the module docstring; ``sampling`` names the database entries' sampling
     to fit (default: the most common one)."""
-    from ..formats import open as open_btf
+    from .texel_sample import sample_texels
 
-    entries = _training_entries(database)
-    counts = collections.Counter(e.get("sampling") for e in entries)
-    chosen = sampling or counts.most_common(1)[0][0]
-    entries = [e for e in entries if e.get("sampling") == chosen]
-    if not entries:
-        raise UnibtfError(f"{database}: no training material has sampling {chosen!r} "
-                          f"(it has {dict(counts)})")
-    rows: list[np.ndarray] = []
-    pairs: Sampling | None = None
-    for i, e in enumerate(entries):
-        btf = open_btf(e["path"])
-        if pairs is None:
-            pairs = btf.sampling
-        elif len(btf.sampling) != len(pairs) or not np.allclose(
-                btf.sampling.light, pairs.light) or not np.allclose(btf.sampling.view,
-                                                                      pairs.view):
-            raise UnibtfError(f"{e['path']}: its pairs differ from the other "
-                              f"{chosen!r} materials'; the PCA needs one pair set")
-        total = btf.height * btf.width
-        rng = np.random.default_rng([seed, i])
-        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
-        v = np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None)
-        rows.append(preprocessing.forward(v).reshape(len(flat), -1).astype(np.float32))
-    assert pairs is not None  # entries is not empty
-    y = np.concatenate(rows)
+    sample = sample_texels(database, "train", texels_per_material, seed, sampling)
+    y = preprocessing.forward(sample.values).reshape(len(sample.values), -1).astype(np.float32)
     pca = fit_pca(y, components)
     if pca.components < components:
         raise UnibtfError(f"{database}: {y.shape[0]} fitted texels give only "
                           f"{pca.components} components, fewer than the {components} "
                           f"asked for")
     scale = pca.project(y).std(axis=0)
-    return UniversalPca(pca.mean, pca.basis, np.maximum(scale, 1e-6), pairs, str(chosen),
-                        [e["path"] for e in entries], int(y.shape[0]))
+    return UniversalPca(pca.mean, pca.basis, np.maximum(scale, 1e-6), sample.sampling,
+                        str(sample.sampling_name), sample.paths, int(y.shape[0]))
 
 
 def _decoder_targets(pca: UniversalPca, k: int) -> torch.Tensor:

@@ -36,7 +36,6 @@ as `unibtf.train.pca_init` does); the MLP carries it to other directions.
 
 from __future__ import annotations
 
-import collections
 import copy
 import dataclasses
 import math
@@ -49,6 +48,7 @@ import torch
 
 from ..errors import UnibtfError
 from ..sampling import Sampling, stereographic
+from .texel_sample import TexelSample, sample_texels
 
 __all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "SpanTrainingSet", "refit_universal_head",
            "span_loss", "span_training_set", "span_validation", "train_span",
@@ -104,58 +104,16 @@ class SpanRecipe:
                               f"{self.materials_per_step} materials)")
 
 
-@dataclass
-class SpanTrainingSet:
-    """Seeded texels of a database's materials at one common sampling."""
-
-    values: np.ndarray
-    """[T, n, 3] float32 linear values (clipped at 0)."""
-    owner: np.ndarray
-    """[T] the material (index into ``paths``) of each row; rows grouped by material."""
-    sampling: Sampling
-    paths: list[str]
-    sampling_name: str | None
-    """The entries' sampling label (None where the database does not name one)."""
-
-    @property
-    def starts(self) -> np.ndarray:
-        """First row of each material."""
-        return np.flatnonzero(np.r_[True, self.owner[1:] != self.owner[:-1]])
+SpanTrainingSet = TexelSample
+"""The span training's texels (`unibtf.train.texel_sample.TexelSample`)."""
 
 
 def span_training_set(database, split: str, texels_per_material: int, seed: int = 0,
-                      sampling: str | None = None) -> SpanTrainingSet:
+                      sampling: str | None = None) -> TexelSample:
     """``texels_per_material`` seeded texels of every ``split`` material of ``database``
-    with ``sampling`` (default: the split's most common one)."""
-    from ..formats import open as open_btf
-    from ..synth import load_database
-
-    entries = [e for e in load_database(database) if e.get("split") == split]
-    if not entries:
-        raise UnibtfError(f"{database}: the database lists no {split} materials")
-    counts = collections.Counter(e.get("sampling") for e in entries)
-    chosen = sampling or counts.most_common(1)[0][0]
-    entries = [e for e in entries if e.get("sampling") == chosen]
-    if not entries:
-        raise UnibtfError(f"{database}: no {split} material has sampling {chosen!r} "
-                          f"(it has {dict(counts)})")
-    rows, owner, pairs = [], [], None
-    for i, e in enumerate(entries):
-        btf = open_btf(e["path"])
-        if pairs is None:
-            pairs = btf.sampling
-        elif len(btf.sampling) != len(pairs) or not np.allclose(btf.sampling.light,
-                                                                pairs.light):
-            raise UnibtfError(f"{e['path']}: its pairs differ from the other {chosen!r} "
-                              f"materials'; the span is fitted at one pair set")
-        total = btf.height * btf.width
-        rng = np.random.default_rng([seed, i])
-        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
-        rows.append(np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None))
-        owner.append(np.full(len(flat), i))
-    assert pairs is not None
-    return SpanTrainingSet(np.concatenate(rows), np.concatenate(owner), pairs,
-                           [str(e["path"]) for e in entries], chosen)
+    with ``sampling`` (default: the split's most common one;
+    `unibtf.train.texel_sample.sample_texels`)."""
+    return sample_texels(database, split, texels_per_material, seed, sampling)
 
 
 def _with_constant(phi: torch.Tensor) -> torch.Tensor:
@@ -404,7 +362,7 @@ def _validation_line(entry: dict) -> str:
 def train_span(database, run_dir, init="default", latent_size: int = 256,
                recipe: SpanRecipe | None = None, minutes: float | None = None,
                resume: bool = False, seed: int = 0, progress: bool = True,
-               out=None, stop_at: int | None = None, log=print):
+               out=None, stop_at: int | None = None, log=None):
     """Train ``init``'s hidden layers for the feature span and refit its output layer
     (module docstring) on ``database``'s train split, validating on its validation split.
     Writes ``run_dir``/span_checkpoint.pt (every few minutes and at the end) and
@@ -412,8 +370,8 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     given. ``init``: 'default' (the shipped codec of ``latent_size``), a model path or a
     `UniversalCodec` (copied, not changed). ``minutes`` / ``stop_at``: stop cleanly after
     this wall time / at this step (the schedule's horizon stays ``recipe.steps``; resume
-    goes on). ``log``: takes each validation's line (None: silent). Returns the refitted
-    codec."""
+    goes on). ``log``: takes each validation's line where there is no progress bar (the
+    bar prints them otherwise); None: silent. Returns the refitted codec."""
     from ..adapt import check_adaptable
     from .trainer import _parent_codec
 
@@ -438,7 +396,7 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
         from tqdm import tqdm
 
         bar = tqdm(total=recipe.steps, initial=run.step, desc="span", unit="step")
-    say = (bar.write if bar is not None else log) if log is not None else None
+    say = bar.write if bar is not None else log
     if not run.history:
         entry = run.validate()
         if say:

@@ -1,0 +1,81 @@
+"""Seeded texels of a database split at one common sampling, held in memory.
+
+The closed-form starts and fits of the universal basis need every material's ABRDFs at
+one pair set: the universal PCA (`unibtf.train.pca_init`) and the span training with its
+head refit (`unibtf.train.span`). `sample_texels` reads them: ``texels_per_material``
+seeded random texels (``numpy.random.default_rng([seed, i])`` for the i-th material, the
+same draw in both) of every material of a split with one sampling label (default: the
+split's most common), refusing materials whose pairs differ.
+"""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import UnibtfError
+from ..sampling import Sampling
+
+__all__ = ["TexelSample", "sample_texels"]
+
+_SPLIT_WORDS = {"train": "training", "validation": "validation"}
+
+
+@dataclass
+class TexelSample:
+    """Seeded texels of a database's materials at one common sampling."""
+
+    values: np.ndarray
+    """[T, n, 3] float32 linear values (clipped at 0)."""
+    owner: np.ndarray
+    """[T] the material (index into ``paths``) of each row; rows grouped by material."""
+    sampling: Sampling
+    """The pairs every row is measured at."""
+    paths: list[str]
+    """The materials' files."""
+    sampling_name: str | None
+    """The entries' sampling label (None where the database does not name one)."""
+
+    @property
+    def starts(self) -> np.ndarray:
+        """First row of each material."""
+        return np.flatnonzero(np.r_[True, self.owner[1:] != self.owner[:-1]])
+
+
+def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
+                  sampling: str | None = None) -> TexelSample:
+    """The module docstring's texels of ``database``'s ``split`` materials with
+    ``sampling`` (default: the split's most common one)."""
+    from ..formats import open as open_btf
+    from ..synth import load_database
+
+    word = _SPLIT_WORDS.get(split, split)
+    entries = [e for e in load_database(database) if e.get("split") == split]
+    if not entries:
+        raise UnibtfError(f"{database}: the database lists no {word} materials")
+    counts = collections.Counter(e.get("sampling") for e in entries)
+    chosen = sampling or counts.most_common(1)[0][0]
+    entries = [e for e in entries if e.get("sampling") == chosen]
+    if not entries:
+        raise UnibtfError(f"{database}: no {word} material has sampling {chosen!r} "
+                          f"(it has {dict(counts)})")
+    rows, owner, pairs = [], [], None
+    for i, e in enumerate(entries):
+        btf = open_btf(e["path"])
+        if pairs is None:
+            pairs = btf.sampling
+        elif len(btf.sampling) != len(pairs) or not np.allclose(
+                btf.sampling.light, pairs.light) or not np.allclose(btf.sampling.view,
+                                                                      pairs.view):
+            raise UnibtfError(f"{e['path']}: its pairs differ from the other {chosen!r} "
+                              f"materials'; the fit needs one pair set")
+        total = btf.height * btf.width
+        rng = np.random.default_rng([seed, i])
+        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
+        rows.append(np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None))
+        owner.append(np.full(len(flat), i))
+    assert pairs is not None  # entries is not empty
+    return TexelSample(np.concatenate(rows), np.concatenate(owner), pairs,
+                       [str(e["path"]) for e in entries], chosen)
