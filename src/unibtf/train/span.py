@@ -27,8 +27,9 @@ output layer in closed form, so that one codec serves both uses:
 `train_span` runs both with validation (the validation split's rank-q span error per
 material, `span_validation`), a progress bar, and a checkpoint every few minutes from
 which ``resume`` continues bit-identically; ``unibtf train-span`` is its command line.
-Measured (docs/accuracy.md, "Session 11"): from the shipped k = 256, 6,000 steps
-(30 CPU-minutes) take Table 1's adapted-to-32 bound from 201 to 178.
+Measured (docs/accuracy.md, "Session 11"): from the fine-tuned k = 256, 6,000 steps (36
+minutes on one shared AVX2 core) take Table 1's k = 256 adapted to 32 from 205 to 182, and
+its universal code from 176 to 148.
 
 The span is fitted at one pair set (the training materials of the most common sampling,
 as `unibtf.train.pca_init` does); the MLP carries it to other directions.
