@@ -12,8 +12,12 @@ feature span decodes just as cheaply. `adapt_material` stores a material at q fl
 texel in closed form, with no training:
 
 1. every texel's A: the universal encoder's (its M coefficients), then the least-squares
-   correction in the feature span at the texel's measured pairs, with a ridge
-   (`feature_ridge`) towards the universal A (so that few pairs stay well posed);
+   correction in the feature span at the texel's measured pairs, with a ridge towards the
+   universal A (so that few pairs stay well posed): the material's generalised
+   cross-validation choice (`_gcv_ridge`, one pass over 4,096 seeded texels), capped by
+   the pair-count rule `feature_ridge` (the step after pools the texels, which GCV's
+   per-texel view does not see, so uncapped it over-shrinks; docs/accuracy.md,
+   "Session 11");
 2. the material's principal subspace of those A in the metric of the decoded values
    at its pairs, G = (1 / n) sum phi phi^T per channel (the top q eigenvectors of
    L^T S L, G = L L^T, S their covariance): A ~ A_0 + sum_i z_i A_i, the decoded values'
@@ -128,14 +132,54 @@ def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Ten
     return torch.cat([phi, torch.ones(phi.shape[0], 1, dtype=phi.dtype, device=phi.device)], 1)
 
 
+GCV_GRID = tuple(float(r) for r in np.logspace(-6, 1, 29))
+"""The ridges (relative to G's mean eigenvalue) ``ridge="gcv"`` chooses among."""
+GCV_TEXELS = 4096
+"""Seeded texels the choice is measured on (all of a smaller material)."""
+
+
+def _gcv_ridge(gram: torch.Tensor, phi: torch.Tensor, fit, texels: int, chunk: int) -> float:
+    """The ridge of `GCV_GRID` minimising the generalised cross-validation score of the
+    texels' feature-span corrections (each texel's residual after its universal A, fitted
+    by ridge regression on the shared features phi), summed over `GCV_TEXELS` seeded
+    texels and RGB: GCV = (RSS / n) / (1 - df / n)^2, df = sum_i g_i / (g_i + lambda), with
+    G = U diag(g) U^T, so that one pass over the texels (the residual's norm and its
+    coordinates beta = U^T phi^T r / n) gives the score of every ridge."""
+    n = phi.shape[0]
+    g, vecs = torch.linalg.eigh(gram)
+    g = g.clamp_min(0.0)
+    mean_eig = float(g.mean())
+    proj = (vecs.T @ phi.T) / n  # [H + 1, n]
+    rng = np.random.default_rng(0)
+    flat_all = np.sort(rng.choice(texels, min(GCV_TEXELS, texels), replace=False))
+    rr = 0.0
+    bsq = torch.zeros(len(g), dtype=torch.float64)
+    for s in range(0, len(flat_all), chunk):
+        _, r = fit(flat_all[s:s + chunk])  # [B, n, 3]
+        rr += float(r.square().sum()) / n
+        bsq += torch.einsum("hn,bnc->bch", proj, r).square().sum((0, 1))
+    best, best_score = GCV_GRID[0], math.inf
+    for rel in GCV_GRID:
+        lam = rel * mean_eig
+        rss = rr - float((bsq * (2.0 / (g + lam) - g / (g + lam) ** 2)).sum())
+        dof = float((g / (g + lam)).sum())
+        if dof >= n:
+            continue
+        score = rss / (1.0 - dof / n) ** 2
+        if score < best_score:
+            best, best_score = rel, score
+    return best
+
+
 @torch.no_grad()
 def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
                    chunk_texels: int | None = None, progress: bool = False,
-                   ridge: float | None = None):
+                   ridge: float | str | None = None):
     """The universal ``codec`` adapted to ``btf`` at ``latent_size`` = q floats per texel
     (module docstring), fitted at ``pairs`` (pair indices; default every measured pair);
-    ``ridge``: the feature-span correction's, relative to G's mean eigenvalue (default
-    `feature_ridge`).
+    ``ridge``: the feature-span correction's, relative to G's mean eigenvalue (default:
+    the material's generalised cross-validation choice `_gcv_ridge`, capped by the
+    pair-count rule `feature_ridge`; ``"rule"``: the rule alone).
     Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
     from .model.codec import UniversalCodec
     from .sampling import stereographic
@@ -160,15 +204,32 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     gram = phi.T @ phi / n
     mean_eig = float(torch.trace(gram)) / len(gram)
     eye = torch.eye(len(gram), dtype=torch.float64)
-    if ridge is None:
-        ridge = feature_ridge(hidden + 1, n)
-    correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
-    chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
     last = dec.net[-1]
     head = torch.cat([last.weight, last.bias[:, None]], 1).double().cpu().view(m + 1, 3, -1)
     head[1:] /= math.sqrt(m)  # A = head[0] + sum_j c_j head[1 + j]
     weights = codec.angular_weights(codec.direction_inputs(light, view, device))
     chunk = chunk_texels or max(16, min(4096, (64 << 20) // max(1, n * 3 * 8)))
+
+    def fit(flat: np.ndarray):
+        """The texels' universal A [B, 3, H + 1] and its residual at the pairs [B, n, 3]."""
+        v = torch.tensor(btf.read_flat(flat, idx), dtype=torch.float32, device=device)
+        v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}")
+        y = codec.preprocess(v)  # [B, n, 3]
+        c = codec.encode_preprocessed(y, weights).double().cpu()  # [B, M]
+        a = head[0][None] + torch.einsum("bj,jch->bch", c, head[1:])  # [B, 3, H + 1]
+        return a, y.double().cpu() - torch.einsum("nh,bch->bnc", phi, a)
+
+    rule = {None: "gcv, capped by feature_ridge", "rule": "feature_ridge"}.get(
+        ridge if isinstance(ridge, str) or ridge is None else "", "given")
+    if ridge is None:
+        ridge = min(_gcv_ridge(gram, phi, fit, texels, chunk), feature_ridge(hidden + 1, n))
+    elif ridge == "rule":
+        ridge = feature_ridge(hidden + 1, n)
+    elif isinstance(ridge, str):
+        raise UnibtfError(f"ridge must be a number, 'rule' or None, got {ridge!r}")
+    ridge = float(ridge)
+    correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
+    chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
     u = np.empty((texels, dims), np.float32)  # every texel's A in metric coordinates
     starts = range(0, texels, chunk)
     if progress:
@@ -177,13 +238,7 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         starts = tqdm(starts, desc=f"adapt {btf.name or 'btf'}", unit="chunk")
     for s in starts:
         flat = np.arange(s, min(texels, s + chunk), dtype=np.int64)
-        v = torch.tensor(btf.read_flat(flat, idx), dtype=torch.float32, device=device)
-        v = check_values(v, f"texels {flat[0]}..{flat[-1]} of {btf.name or 'the BTF'}")
-        y = codec.preprocess(v)  # [B, n, 3]
-        c = codec.encode_preprocessed(y, weights).double().cpu()  # [B, M]
-        y = y.double().cpu()
-        a = head[0][None] + torch.einsum("bj,jch->bch", c, head[1:])  # [B, 3, H + 1]
-        residual = y - torch.einsum("nh,bch->bnc", phi, a)
+        a, residual = fit(flat)
         a = a + torch.einsum("hn,bnc->bch", correction, residual)
         u[flat] = torch.einsum("bch,hk->bck", a, chol).reshape(len(flat), dims).numpy()
     mean = torch.from_numpy(u.mean(0, dtype=np.float64))
@@ -217,7 +272,7 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         "adapted": {"universal": str(getattr(codec, "source_path", "in-memory")),
                     "universal_latent_size": m, "latent_size": q, "explained": explained,
                     "material": btf.name, "texels": texels, "pairs": n,
-                    "feature_ridge": ridge},
+                    "feature_ridge": ridge, "ridge_rule": rule},
         "universal_training": dict(codec.training_record),
     }
     report = AdaptReport(latent_size=q, universal_latent_size=m, explained=explained,

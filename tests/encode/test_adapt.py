@@ -274,3 +274,48 @@ def test_evaluate_adds_an_adapted_row_equal_to_a_direct_computation(tmp_path, sm
     with pytest.raises(ParameterError, match="not evaluated adaptable codecs"):
         evaluate_materials([btf], [codec], tmp_path, replace(cfg, adapt_from=(7,)),
                            log=lambda s: None)
+
+
+def test_gcv_chooses_a_ridge_that_predicts_unseen_pairs():
+    """`_gcv_ridge` scores every ridge of its grid from one pass over the texels' residuals;
+    on a noisy linear problem its choice predicts fresh pairs (drawn like the fitted ones)
+    within 10 % of the grid's best ridge, and neither shrinks everything nor nothing."""
+    from unibtf.adapt import GCV_GRID, _gcv_ridge
+
+    rng = np.random.default_rng(4)
+    n, p, texels = 150, 30, 300
+    phi = torch.from_numpy(rng.normal(size=(n, p)))
+    fresh = torch.from_numpy(rng.normal(size=(2000, p)))
+    w = torch.from_numpy(rng.normal(size=(texels, 3, p)) * np.geomspace(1.0, 0.01, p))
+    truth = torch.einsum("nh,bch->bnc", phi, w)
+    r = truth + 0.3 * torch.from_numpy(rng.normal(size=truth.shape))
+    gram = phi.T @ phi / n
+    chosen = _gcv_ridge(gram, phi, lambda flat: (None, r[flat]), texels, 64)
+    mean_eig = float(torch.trace(gram)) / p
+
+    def unseen_error(rel: float) -> float:
+        c = torch.linalg.solve(gram + rel * mean_eig * torch.eye(p),
+                               torch.einsum("nh,bnc->hbc", phi, r).reshape(p, -1) / n)
+        pred = torch.einsum("mh,hbc->bmc", fresh, c.reshape(p, texels, 3))
+        return float((pred - torch.einsum("mh,bch->bmc", fresh, w)).square().mean())
+
+    errors = {rel: unseen_error(rel) for rel in GCV_GRID}
+    assert GCV_GRID[0] < chosen < GCV_GRID[-1]
+    assert errors[chosen] <= 1.1 * min(errors.values()), (chosen, min(errors, key=errors.get))
+
+
+def test_the_default_ridge_is_the_capped_gcv_choice(small_sampling):
+    codec = _codec(seed=5)
+    rng = np.random.default_rng(6)
+    btf = _material(codec, small_sampling, rng.normal(size=(200, M)))
+    from unibtf.adapt import feature_ridge
+
+    adapted, _, _ = adapt_material(codec, btf, 4)
+    rec = adapted.training_record["adapted"]
+    assert rec["ridge_rule"] == "gcv, capped by feature_ridge"
+    assert 0 < rec["feature_ridge"] <= feature_ridge(HIDDEN + 1, len(small_sampling))
+    ruled, _, _ = adapt_material(codec, btf, 4, ridge="rule")
+    assert ruled.training_record["adapted"]["feature_ridge"] == feature_ridge(
+        HIDDEN + 1, len(small_sampling))
+    with pytest.raises(UnibtfError, match="ridge must be a number, 'rule' or None"):
+        adapt_material(codec, btf, 4, ridge="gvc")
