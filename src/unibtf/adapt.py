@@ -33,8 +33,9 @@ universal model's; the material's own part is the output layer, 3 (q + 1) (H + 1
 (16,002 at q = 32 over a 160-wide basis MLP: 0.1 floats per texel of a 400 x 400
 material), stored beside the latents (``unibtf encode --adapt``; ``unibtf evaluate
 --adapt`` scores it). Cost: one pass over the material (the universal encoder plus a
-[n, H + 1] GEMM per chunk), memory 3 (H + 1) floats per texel, and one 3 (H + 1) square
-symmetric eigenproblem.
+[n, H + 1] GEMM per chunk) and one over at most 4,096 of its texels for the ridge, memory
+3 (H + 1) floats per texel, and one 3 (H + 1) square symmetric eigenproblem (and one
+H + 1 square for the ridge).
 """
 
 from __future__ import annotations
@@ -133,7 +134,8 @@ def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Ten
 
 
 GCV_GRID = tuple(float(r) for r in np.logspace(-6, 1, 29))
-"""The ridges (relative to G's mean eigenvalue) ``ridge="gcv"`` chooses among."""
+"""The ridges (relative to G's mean eigenvalue) the default choice (`_gcv_ridge`) is made
+among."""
 GCV_TEXELS = 4096
 """Seeded texels the choice is measured on (all of a smaller material)."""
 
