@@ -44,7 +44,8 @@ def main(argv=None) -> int:
     from unibtf.model.codec import load_codec
     from unibtf.model.decoder import direction_features
     from unibtf.sampling import stereographic
-    from unibtf.train.span import refit_universal_head, span_loss, span_training_set
+    from unibtf.train.span import refit_universal_head, span_loss
+    from unibtf.train.texel_sample import sample_texels
 
     sys_path_fix()
     from adapt_probes import probe_features
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     codec = load_codec(args.model, args.latent_size)
     dec = codec.decoder
-    data = span_training_set(args.db, "train", args.texels_per_material, args.seed)
+    data = sample_texels(args.db, "train", args.texels_per_material, args.seed)
     raw, owner, sampling = data.values, data.owner, data.sampling
     starts = data.starts
     counts = np.diff(np.r_[starts, len(owner)])

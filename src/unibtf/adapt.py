@@ -221,15 +221,15 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         a = head[0][None] + torch.einsum("bj,jch->bch", c, head[1:])  # [B, 3, H + 1]
         return a, y.double().cpu() - torch.einsum("nh,bch->bnc", phi, a)
 
-    rule = {None: "gcv, capped by feature_ridge", "rule": "feature_ridge"}.get(
-        ridge if isinstance(ridge, str) or ridge is None else "", "given")
     if ridge is None:
+        rule = "gcv, capped by feature_ridge"
         ridge = min(_gcv_ridge(gram, phi, fit, texels, chunk), feature_ridge(hidden + 1, n))
     elif ridge == "rule":
-        ridge = feature_ridge(hidden + 1, n)
+        rule, ridge = "feature_ridge", feature_ridge(hidden + 1, n)
     elif isinstance(ridge, str):
         raise UnibtfError(f"ridge must be a number, 'rule' or None, got {ridge!r}")
-    ridge = float(ridge)
+    else:
+        rule, ridge = "given", float(ridge)
     correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
     chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
     u = np.empty((texels, dims), np.float32)  # every texel's A in metric coordinates

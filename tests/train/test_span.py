@@ -24,10 +24,10 @@ from unibtf.train.span import (
     SpanRecipe,
     refit_universal_head,
     span_loss,
-    span_training_set,
     span_validation,
     train_span,
 )
+from unibtf.train.texel_sample import sample_texels
 
 PRE = LogStandardize(eps=1e-3, mu=-3.0, sigma=1.2)
 SMALL = CodecConfig(latent_size=4, angular_width=16, angular_hidden=32, angular_layers=2,
@@ -112,7 +112,7 @@ def test_training_lowers_the_validation_error_and_resumes_exactly(tiny_database,
     assert rec["steps"] == 30 and rec["materials"] == 4 and rec["texels"] == 4 * 36
     assert is_adaptable(whole.config) and whole.latent_size == 4
     # the start is copied, not trained in place
-    assert span_validation(start_codec, span_training_set(tiny_database, "validation", 36,
+    assert span_validation(start_codec, sample_texels(tiny_database, "validation", 36,
                                                           1), 3) == pytest.approx(
         history[0]["per_material"])
     train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=TINY, progress=False,
@@ -145,7 +145,7 @@ def test_the_refitted_head_is_the_training_texels_optimum(tiny_database, start_c
     from unibtf.encode import decode_at_pairs
     from unibtf.sampling import stereographic
 
-    data = span_training_set(tiny_database, "train", 36)
+    data = sample_texels(tiny_database, "train", 36)
     refit, explained = refit_universal_head(start_codec, data)
     assert 0.0 < explained <= 1.0 and refit.latent_size == 4
 

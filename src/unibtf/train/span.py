@@ -51,9 +51,8 @@ from ..errors import UnibtfError
 from ..sampling import Sampling, stereographic
 from .texel_sample import TexelSample, sample_texels
 
-__all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "SpanTrainingSet", "refit_universal_head",
-           "span_loss", "span_training_set", "span_validation", "train_span",
-           "universal_validation"]
+__all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "refit_universal_head", "span_loss",
+           "span_validation", "train_span", "universal_validation"]
 
 SPAN_CHECKPOINT_NAME = "span_checkpoint.pt"
 CHECKPOINT_SECONDS = 300.0
@@ -105,18 +104,6 @@ class SpanRecipe:
                               f"{self.materials_per_step} materials)")
 
 
-SpanTrainingSet = TexelSample
-"""The span training's texels (`unibtf.train.texel_sample.TexelSample`)."""
-
-
-def span_training_set(database, split: str, texels_per_material: int, seed: int = 0,
-                      sampling: str | None = None) -> TexelSample:
-    """``texels_per_material`` seeded texels of every ``split`` material of ``database``
-    with ``sampling`` (default: the split's most common one;
-    `unibtf.train.texel_sample.sample_texels`)."""
-    return sample_texels(database, split, texels_per_material, seed, sampling)
-
-
 def _with_constant(phi: torch.Tensor) -> torch.Tensor:
     return torch.cat([phi, torch.ones(len(phi), 1, dtype=phi.dtype, device=phi.device)], 1)
 
@@ -163,22 +150,21 @@ def _direction_inputs(decoder, sampling: Sampling) -> torch.Tensor:
 
 
 @torch.no_grad()
-def span_validation(codec, data: SpanTrainingSet, rank: int) -> dict[str, float]:
+def span_validation(codec, data: TexelSample, rank: int) -> dict[str, float]:
     """Per material of ``data``: MSE x 1e4 (the codec's preprocessed space) of its texels
     fitted in the span at every pair and cut to their own rank ``rank`` (the adapted
     codec's error at q = ``rank`` on those texels, without its ridge)."""
     hidden = codec.decoder.net[:-1]
     x = _direction_inputs(codec.decoder, data.sampling)
     out: dict[str, float] = {}
-    bounds = np.r_[data.starts, len(data.owner)]
-    for m, (s, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+    for m, (s, e) in enumerate(data.slices()):
         y = codec.preprocess(torch.from_numpy(data.values[s:e])).float()
         q = min(rank, e - s - 1)
         out[Path(data.paths[m]).stem] = float(span_loss(hidden, x, y, 1e-7, q)) * 1e4
     return out
 
 
-def refit_universal_head(codec, data: SpanTrainingSet, latent_size: int | None = None):
+def refit_universal_head(codec, data: TexelSample, latent_size: int | None = None):
     """The universal codec of k = ``latent_size`` (default: the codec's) whose output layer
     is ``data``'s best whitened rank-k code in ``codec``'s feature span (module docstring,
     step 2). Returns (codec, the fraction of the texels' decoded variance kept)."""
@@ -196,19 +182,19 @@ def _cosine(recipe: SpanRecipe, step: int) -> float:
     return recipe.lr * (recipe.lr_floor + (1.0 - recipe.lr_floor) * f)
 
 
-def _batch_rows(data: SpanTrainingSet, recipe: SpanRecipe, g: torch.Generator):
+def _batch_rows(data: TexelSample, recipe: SpanRecipe, g: torch.Generator):
     """(row indices, groups) of one step's texels."""
     if not recipe.rank:
         return torch.randint(0, len(data.owner), (recipe.batch,), generator=g), 1
-    starts = data.starts
-    counts = np.diff(np.r_[starts, len(data.owner)])
-    groups = min(recipe.materials_per_step, len(starts))
+    slices = data.slices()
+    groups = min(recipe.materials_per_step, len(slices))
     each = recipe.batch // recipe.materials_per_step
-    if counts.min() < each:
+    fewest = min(e - s for s, e in slices)
+    if fewest < each:
         raise UnibtfError(f"span training: {each} texels per material per step, but a "
-                          f"material holds only {counts.min()} (texels_per_material)")
-    picked = torch.randperm(len(starts), generator=g)[:groups].tolist()
-    rows = [int(starts[m]) + torch.randperm(int(counts[m]), generator=g)[:each]
+                          f"material holds only {fewest} (texels_per_material)")
+    picked = torch.randperm(len(slices), generator=g)[:groups].tolist()
+    rows = [slices[m][0] + torch.randperm(slices[m][1] - slices[m][0], generator=g)[:each]
             for m in picked]
     return torch.cat(rows), groups
 
@@ -217,8 +203,8 @@ class _SpanRun:
     """One span training's state: the trained hidden layers, the optimiser, the batch
     generator, the counters and the validation history (what the checkpoint holds)."""
 
-    def __init__(self, codec, recipe: SpanRecipe, seed: int, data: SpanTrainingSet,
-                 held: SpanTrainingSet, path: Path):
+    def __init__(self, codec, recipe: SpanRecipe, seed: int, data: TexelSample,
+                 held: TexelSample, path: Path):
         self.codec, self.recipe, self.seed, self.data, self.held = codec, recipe, seed, data, held
         self.path = path
         self.hidden = codec.decoder.net[:-1]
@@ -297,20 +283,17 @@ class _SpanRun:
 
 
 @torch.no_grad()
-def universal_validation(codec, data: SpanTrainingSet) -> dict[str, dict[str, float]]:
+def universal_validation(codec, data: TexelSample) -> dict[str, dict[str, float]]:
     """Per material of ``data``: the universal code's {"l1", "mse_x1e4"} (preprocessed
     values at every measured pair; the latents from the codec's projection encoder), the
-    trainer's validation metric (`unibtf.train.loop.validate`)."""
-    ls = torch.as_tensor(stereographic(data.sampling.light), dtype=torch.float32)
-    vs = torch.as_tensor(stereographic(data.sampling.view), dtype=torch.float32)
-    basis = codec.decoder.basis(ls, vs)  # [n, k + 1, 3]
-    weights = codec.angular_weights(codec.direction_inputs(data.sampling.light,
-                                                           data.sampling.view, codec.device))
-    out: dict[str, dict[str, float]] = {}
-    bounds = np.r_[data.starts, len(data.owner)]
-    for m, (s, e) in enumerate(zip(bounds[:-1], bounds[1:])):
+    trainer's validation metric (`unibtf.train.loop.validate`). The projection encoder's
+    angular weights are the decoder's basis at the pairs: one evaluation serves both."""
+    basis = codec.angular_weights(codec.direction_inputs(data.sampling.light,
+                                                         data.sampling.view, codec.device))
+    out: dict[str, dict[str, float]] = {}  # basis: [n, k + 1, 3]
+    for m, (s, e) in enumerate(data.slices()):
         y = codec.preprocess(torch.from_numpy(data.values[s:e])).float()
-        z = codec.encode_preprocessed(y, weights)  # [t, k]
+        z = codec.encode_preprocessed(y, basis)  # [t, k]
         err = basis[None, :, 0] + torch.einsum("tk,nkc->tnc", z, basis[:, 1:]) - y
         out[Path(data.paths[m]).stem] = {"l1": float(err.abs().mean()),
                                          "mse_x1e4": float(err.square().mean()) * 1e4}
@@ -382,9 +365,9 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     check_adaptable(codec)
     codec = copy.deepcopy(codec).cpu().train()
     torch.manual_seed(seed)
-    data = span_training_set(database, "train", recipe.texels_per_material, seed)
-    held = span_training_set(database, "validation", recipe.validation_texels, seed + 1,
-                             data.sampling_name)
+    data = sample_texels(database, "train", recipe.texels_per_material, seed)
+    held = sample_texels(database, "validation", recipe.validation_texels, seed + 1,
+                         data.sampling_name)
     run = _SpanRun(codec, recipe, seed, data, held, run_dir / SPAN_CHECKPOINT_NAME)
     if resume:
         run.restore()

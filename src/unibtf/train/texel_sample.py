@@ -43,6 +43,11 @@ class TexelSample:
         """First row of each material."""
         return np.flatnonzero(np.r_[True, self.owner[1:] != self.owner[:-1]])
 
+    def slices(self) -> list[tuple[int, int]]:
+        """(first row, end row) of each material, in ``paths`` order."""
+        bounds = np.r_[self.starts, len(self.owner)]
+        return [(int(s), int(e)) for s, e in zip(bounds[:-1], bounds[1:])]
+
 
 def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
                   sampling: str | None = None) -> TexelSample:
