@@ -10,7 +10,9 @@ last hidden layer's span per channel (hidden + 1 functions), the material's prin
 subspace there (metric: the decoded values at every measured pair), the rank-q
 reconstruction scored. It measured the gain that made `unibtf.adapt` fit in the feature
 span rather than in the span of the M universal coefficients (session 10: 220 vs 236 at
-q = 32 from the shipped k = 128).
+q = 32 from the shipped k = 128). ``--span-layers L``: the same bound in the span of the last L
+hidden layers concatenated (the span an output layer reading them all would have; session
+12), beside per-material PCA at 28 and 32 components.
 
 ``formats``: the adapted latents stored in every latent format of the material package
 (`unibtf.export.latent_formats`: float32, float16, uint8, uint4, bc7) and decoded back.
@@ -22,6 +24,8 @@ Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 128 --adapt 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 128 \
         --adapt 16 32
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 256 \
+        --adapt 32 64 2307 --span-layers 1 2 3
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py formats --latent-size 256 \
         --adapt 32
 """
@@ -90,38 +94,69 @@ def probe_formats(codec, db: Path, q: int) -> dict:
     return rows
 
 
-def probe_features(codec, db: Path, qs: list[int]) -> dict:
-    """The rank-q bound in the decoder's last hidden span, per material and q."""
+def span_features(dec, ls: torch.Tensor, vs: torch.Tensor, layers: int) -> np.ndarray:
+    """[n, layers x H + 1] float64: the basis MLP's last ``layers`` hidden layers (after
+    their ReLU) at the pairs, concatenated, and 1 (``layers`` = 1: the adapted codec's
+    span, `unibtf.adapt`)."""
+    from unibtf.model.decoder import direction_features
+
+    relus = [i for i, m in enumerate(dec.net) if isinstance(m, torch.nn.ReLU)]
+    if not 1 <= layers <= len(relus):
+        raise SystemExit(f"--span-layers must be in [1, {len(relus)}], got {layers}")
+    keep = relus[-layers:]
+    acts = []
+    with torch.no_grad():
+        h = direction_features(ls, vs, dec.direction_encoding, dec.direction_frequencies)
+        for i, module in enumerate(dec.net[:-1]):
+            h = module(h)
+            if i in keep:
+                acts.append(h.double())
+    acts.append(torch.ones(len(ls), 1, dtype=torch.float64))
+    return torch.cat(acts, 1).numpy()
+
+
+def probe_features(codec, db: Path, qs: list[int], span_layers: tuple[int, ...] = (1,)) -> dict:
+    """The rank-q bound in the span of the decoder's last hidden layer(s), per material,
+    q and span (``span_layers``: how many of the last hidden layers span it), beside
+    per-material PCA at 28 and 32 components fitted in the codec's space."""
     from unibtf.evaluate.methods import stereo_pairs
     from unibtf.evaluate.report import TABLE1_PREPROCESSING as ref
-    from unibtf.model.decoder import direction_features
 
     dec = codec.decoder
     rows: dict[str, dict[str, float]] = {}
+
+    def score(btf, flat, pairs, y_true, yh, key):
+        yt = ref.forward(np.clip(codec.postprocess(yh[flat][:, pairs]), 0.0, None))
+        rows.setdefault(key, {})[btf.name] = float(np.mean((yt - y_true) ** 2) * 1e4)
+
     for btf, flat, pairs, y_true in materials(db):
         ls, vs = stereo_pairs(btf.sampling, None)
-        with torch.no_grad():
-            phi = dec.net[:-1](direction_features(ls, vs, dec.direction_encoding,
-                                                  dec.direction_frequencies)).double()
-        phi = torch.cat([phi, torch.ones(len(phi), 1, dtype=phi.dtype)], 1).numpy()  # [n, H+1]
         texels = btf.height * btf.width
         v = np.clip(np.asarray(btf.read_flat(np.arange(texels)), np.float32), 0.0, None)
         y = codec.preprocess(v.astype(np.float64))  # [T, n, 3], the codec's space
-        gram = phi.T @ phi / len(phi)
-        gram += 1e-7 * np.trace(gram) / len(gram) * np.eye(len(gram))  # dead units
-        chol = np.linalg.cholesky(gram)
-        coef = np.stack([np.linalg.solve(gram, phi.T @ y[:, :, c].T / len(phi)).T
-                         for c in range(3)], 1)  # [T, 3, H+1]
-        u = np.einsum("tch,hk->tck", coef, chol).reshape(texels, -1)  # metric coordinates
-        mean = u.mean(0)
-        vt = np.linalg.svd(u - mean, full_matrices=False)[2]
-        for q in qs:
-            uh = (mean + (u - mean) @ vt[:q].T @ vt[:q]).reshape(texels, 3, -1)
-            ch = np.linalg.solve(chol.T, uh.transpose(2, 0, 1).reshape(len(gram), -1))
-            yh = np.einsum("htc,nh->tnc", ch.reshape(len(gram), texels, 3), phi)
-            yt = ref.forward(np.clip(codec.postprocess(yh[flat][:, pairs]), 0.0, None))
-            rows.setdefault(f"feature span, rank {q}", {})[btf.name] = \
-                float(np.mean((yt - y_true) ** 2) * 1e4)
+        flat_y = y.reshape(texels, -1)
+        mean_y = flat_y.mean(0)
+        vt_y = np.linalg.svd(flat_y - mean_y, full_matrices=False)[2]
+        for q in (28, 32):
+            yh = mean_y + (flat_y - mean_y) @ vt_y[:q].T @ vt_y[:q]
+            score(btf, flat, pairs, y_true, yh.reshape(y.shape), f"per-material PCA, {q}")
+        for layers in span_layers:
+            phi = span_features(dec, ls, vs, layers)  # [n, F]
+            gram = phi.T @ phi / len(phi)
+            gram += 1e-7 * np.trace(gram) / len(gram) * np.eye(len(gram))  # dead units
+            chol = np.linalg.cholesky(gram)
+            coef = np.stack([np.linalg.solve(gram, phi.T @ y[:, :, c].T / len(phi)).T
+                             for c in range(3)], 1)  # [T, 3, F]
+            u = np.einsum("tch,hk->tck", coef, chol).reshape(texels, -1)  # metric coords
+            mean = u.mean(0)
+            vt = np.linalg.svd(u - mean, full_matrices=False)[2]
+            span = "feature span" if layers == 1 else f"last {layers} hidden layers' span"
+            for q in qs:
+                q = min(q, u.shape[1])
+                uh = (mean + (u - mean) @ vt[:q].T @ vt[:q]).reshape(texels, 3, -1)
+                ch = np.linalg.solve(chol.T, uh.transpose(2, 0, 1).reshape(len(gram), -1))
+                yh = np.einsum("htc,nh->tnc", ch.reshape(len(gram), texels, 3), phi)
+                score(btf, flat, pairs, y_true, yh, f"{span}, rank {q}")
         print(btf.name, {k: round(r[btf.name], 1) for k, r in rows.items()}, flush=True)
     return rows
 
@@ -139,6 +174,9 @@ def main(argv=None) -> int:
                                                   "of --latent-size)")
     ap.add_argument("--latent-size", type=int, default=128)
     ap.add_argument("--adapt", type=int, nargs="+", default=[32], metavar="Q")
+    ap.add_argument("--span-layers", type=int, nargs="+", default=[1], metavar="L",
+                    help="features: spans of the last L hidden layers, concatenated (1: the "
+                         "adapted codec's own span)")
     ap.add_argument("--out", type=Path, default=Path("out/adapt_probes"))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -148,7 +186,7 @@ def main(argv=None) -> int:
     elif args.probe == "formats":
         rows = probe_formats(codec, args.db, args.adapt[0])
     else:
-        rows = probe_features(codec, args.db, args.adapt)
+        rows = probe_features(codec, args.db, args.adapt, tuple(args.span_layers))
     names = list(next(iter(rows.values())))
     table = markdown_table(args.probe, rows, names)
     print(table)

@@ -17,9 +17,13 @@ class TrainSpan:
     subspace (the adapted codec's step). Validation: the validation split's rank-32
     span error per material. Writes RUN_DIR/span_checkpoint.pt (every 5 minutes and at
     the end; --resume continues it exactly) and RUN_DIR/model.safetensors (+ .json).
-    Starts from a linear basis codec with the projection encoder (the shipped weights).
-    Method and measurements: docs/method.md and docs/accuracy.md.
+    Starts from a linear basis codec with the projection encoder: the shipped weights, or
+    (how the shipped k = 128 and 256 were made, and better than from a fine-tuned model)
+    a universal-PCA start of benchmarks/basis_init.py. Method and measurements:
+    docs/method.md and docs/accuracy.md.
 
+    Example: unibtf train-span data/db --init out/binit/init_k256_h256.safetensors
+    --run-dir runs/span_k256
     Example: unibtf train-span data/db --init default --latent-size 256 --run-dir
     runs/span_k256 --minutes 30
     Example: unibtf train-span data/db --run-dir runs/span_k256 --resume
