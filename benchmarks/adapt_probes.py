@@ -98,21 +98,13 @@ def span_features(dec, ls: torch.Tensor, vs: torch.Tensor, layers: int) -> np.nd
     """[n, layers x H + 1] float64: the basis MLP's last ``layers`` hidden layers (after
     their ReLU) at the pairs, concatenated, and 1 (``layers`` = 1: the adapted codec's
     span, `unibtf.adapt`)."""
+    from dense_span_training import LastLayers
     from unibtf.model.decoder import direction_features
 
-    relus = [i for i, m in enumerate(dec.net) if isinstance(m, torch.nn.ReLU)]
-    if not 1 <= layers <= len(relus):
-        raise SystemExit(f"--span-layers must be in [1, {len(relus)}], got {layers}")
-    keep = relus[-layers:]
-    acts = []
     with torch.no_grad():
-        h = direction_features(ls, vs, dec.direction_encoding, dec.direction_frequencies)
-        for i, module in enumerate(dec.net[:-1]):
-            h = module(h)
-            if i in keep:
-                acts.append(h.double())
-    acts.append(torch.ones(len(ls), 1, dtype=torch.float64))
-    return torch.cat(acts, 1).numpy()
+        feats = direction_features(ls, vs, dec.direction_encoding, dec.direction_frequencies)
+        phi = LastLayers(dec.net, layers)(feats).double()
+    return torch.cat([phi, torch.ones(len(ls), 1, dtype=torch.float64)], 1).numpy()
 
 
 def probe_features(codec, db: Path, qs: list[int], span_layers: tuple[int, ...] = (1,)) -> dict:

@@ -48,7 +48,8 @@ class LastLayers(torch.nn.Module):
         self.body = net[:-1]
         relus = [i for i, m in enumerate(self.body) if isinstance(m, torch.nn.ReLU)]
         if not 1 <= layers <= len(relus):
-            raise SystemExit(f"--layers must be in [1, {len(relus)}], got {layers}")
+            raise SystemExit(f"the span of the last {layers} hidden layers: this basis MLP "
+                             f"has {len(relus)}")
         self.keep = set(relus[-layers:])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

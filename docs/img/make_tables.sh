@@ -10,7 +10,7 @@
 # material until converged (up to 10,000 steps; measured 2026-12-18: 5,000-8,250 steps,
 # 7-14 minutes per material on one shared AVX2 core, 67 minutes for the 7); its fits are
 # cached in $O/db/custom_cache, so a rerun with new weights does not retrain them.
-# Measured 2026-12-18 (session 11), one shared core each: 262 s, 273 s and 95 s for the first
+# Measured 2026-12-18 (session 12), one shared core each: 237 s, 315 s and 116 s for the first
 # three commands (the custom network's fits cached).
 set -e
 cd "$(dirname "$0")/../.."
