@@ -111,6 +111,7 @@ def probe_features(codec, db: Path, qs: list[int], span_layers: tuple[int, ...] 
     """The rank-q bound in the span of the decoder's last hidden layer(s), per material,
     q and span (``span_layers``: how many of the last hidden layers span it), beside
     per-material PCA at 28 and 32 components fitted in the codec's space."""
+    from unibtf.baselines.pca import fit_pca
     from unibtf.evaluate.methods import stereo_pairs
     from unibtf.evaluate.report import TABLE1_PREPROCESSING as ref
 
@@ -127,11 +128,10 @@ def probe_features(codec, db: Path, qs: list[int], span_layers: tuple[int, ...] 
         v = np.clip(np.asarray(btf.read_flat(np.arange(texels)), np.float32), 0.0, None)
         y = codec.preprocess(v.astype(np.float64))  # [T, n, 3], the codec's space
         flat_y = y.reshape(texels, -1)
-        mean_y = flat_y.mean(0)
-        vt_y = np.linalg.svd(flat_y - mean_y, full_matrices=False)[2]
         for q in (28, 32):
-            yh = mean_y + (flat_y - mean_y) @ vt_y[:q].T @ vt_y[:q]
-            score(btf, flat, pairs, y_true, yh.reshape(y.shape), f"per-material PCA, {q}")
+            pca = fit_pca(flat_y, q, gram_dtype=np.float64)
+            yh = pca.reconstruct(pca.project(flat_y)).reshape(y.shape)
+            score(btf, flat, pairs, y_true, yh, f"per-material PCA, {q}")
         for layers in span_layers:
             phi = span_features(dec, ls, vs, layers)  # [n, F]
             gram = phi.T @ phi / len(phi)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
 from unibtf.model.codec import load_codec  # noqa: E402
-from unibtf.train.span import _direction_inputs, span_loss  # noqa: E402
+from unibtf.train.span import SpanRecipe, _batch_rows, _cosine, _direction_inputs, span_loss  # noqa: E402
 from unibtf.train.texel_sample import sample_texels  # noqa: E402
 
 
@@ -98,8 +97,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     codec = load_codec(a.model, None).cpu()
-    data = sample_texels(a.db, "train", 256, 0)
-    held = sample_texels(a.db, "validation", 256, 1, data.sampling_name)
+    recipe = SpanRecipe(steps=a.steps, lr=a.lr)  # the rest as `unibtf train-span`'s
+    data = sample_texels(a.db, "train", recipe.texels_per_material, 0)
+    held = sample_texels(a.db, "validation", recipe.validation_texels, 1, data.sampling_name)
     hiddens = {1: LastLayers(codec.decoder.net, 1), a.layers: LastLayers(codec.decoder.net,
                                                                           a.layers)}
     hidden = hiddens[a.layers]
@@ -123,15 +123,14 @@ def main(argv=None) -> int:
 
     record(0)
     for step in range(a.steps):
-        f = 0.5 * (1.0 + math.cos(math.pi * step / a.steps))
         for group in opt.param_groups:
-            group["lr"] = a.lr * (0.05 + 0.95 * f)
-        pairs = torch.randperm(x.shape[0], generator=g)[:2048]
-        rows = torch.randint(0, len(y), (512,), generator=g)
-        loss = span_loss(hidden, x[pairs], y[rows][:, pairs], 1e-3)
+            group["lr"] = _cosine(recipe, step)
+        pairs = torch.randperm(x.shape[0], generator=g)[:recipe.pairs]
+        rows, _ = _batch_rows(data, recipe, g)
+        loss = span_loss(hidden, x[pairs], y[rows][:, pairs], recipe.ridge)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        torch.nn.utils.clip_grad_norm_(params, recipe.grad_clip)
         opt.step()
         if (step + 1) % a.every == 0 or step + 1 == a.steps:
             record(step + 1)

@@ -24,11 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from adapt_probes import materials, span_features
+from adapt_probes import span_features
+from universal_basis import held_out_subsets
 
 
 def residual_bins(codec, btf, layers: tuple[int, ...], pca: int) -> dict:
     """{bin label: {span or PCA label: MSE x 1e4}} for one material (module docstring)."""
+    from unibtf.baselines.pca import fit_pca
     from unibtf.evaluate.methods import stereo_pairs
 
     ls, vs = stereo_pairs(btf.sampling, None)
@@ -42,9 +44,8 @@ def residual_bins(codec, btf, layers: tuple[int, ...], pca: int) -> dict:
         fit = (phi @ coef).reshape(len(phi), texels, 3).transpose(1, 0, 2)
         per_pair[f"span of {n_layers} layer(s)"] = ((fit - y) ** 2).mean((0, 2))
     flat = y.reshape(texels, -1)
-    mean = flat.mean(0)
-    vt = np.linalg.svd(flat - mean, full_matrices=False)[2][:pca]
-    rec = (mean + (flat - mean) @ vt.T @ vt).reshape(y.shape)
+    model = fit_pca(flat, pca, gram_dtype=np.float64)
+    rec = model.reconstruct(model.project(flat)).reshape(y.shape)
     per_pair[f"PCA-{pca}"] = ((rec - y) ** 2).mean((0, 2))
     light, view = btf.sampling.light, btf.sampling.view
     half = light + view
@@ -82,7 +83,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     codec = load_codec(a.model, 256)
     result = {}
-    for btf, *_ in materials(a.db):
+    for _, btf, _, _ in held_out_subsets(a.db):  # the Btf alone: every texel and pair
         if a.materials and btf.name not in a.materials:
             continue
         bins = residual_bins(codec, btf, tuple(a.span_layers), a.pca)
