@@ -77,6 +77,25 @@ def test_until_converged_stops_on_a_plateau_and_says_so(random_btf):
     assert fixed["steps"] == 30 and fixed["stopped_by"] == "steps"
 
 
+def test_a_collapsed_run_is_not_called_converged_and_starts_again(random_btf):
+    # at lr 0.3 Adam diverges at once: a plateau no better than each pair's mean
+    s = random_btf.sampling
+    rng = np.random.default_rng(2)
+    albedo = rng.uniform(0.05, 0.8, size=(6, 5, 1, 3))
+    btf = unibtf.ArrayBtf((albedo * (0.2 + s.light[:, 2])[None, None, :, None]).astype(
+        np.float32), s)
+    pre = LogStandardize.fit([btf.values])
+    cfg = CustomNetworkConfig(batch=8, loss_pairs=64, lr=0.3, check_every=20, patience=1,
+                              lr_drops=1, lr_decay=1e-2, max_steps=3000, restarts=0)
+    _, dead = train_custom_network(btf, pre, cfg)
+    assert dead["stopped_by"] == "collapsed" and dead["restarts"] == 0
+    assert dead["final_loss_mse"] >= dead["per_pair_mean_loss_mse"] > 0
+    # with a restart (at lr 0.3 * 1e-2 = 3e-3) it trains and converges below that mean
+    _, again = train_custom_network(btf, pre, replace(cfg, restarts=1))
+    assert again["restarts"] == 1 and again["stopped_by"] == "converged", again
+    assert again["final_loss_mse"] < again["per_pair_mean_loss_mse"]
+
+
 def test_plateau_rule_drops_the_rate_then_stops():
     from unibtf.baselines.custom_network import _Plateau
 

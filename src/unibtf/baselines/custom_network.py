@@ -11,7 +11,8 @@ latent + s(light) + s(view) -> 4 x 106 ReLU -> RGB), so the decoding budget is e
 Training: on that material alone, L2 loss on preprocessed values (as Rainer et al.),
 Adam; per step a batch of texels is encoded from all its pairs and the loss is taken on
 a fresh random subset of pairs (``loss_pairs``). By default until converged (the rate
-drops on each plateau of the loss; a fair baseline, not a fixed budget); with a fixed
+drops on each plateau of the loss; a fair baseline, not a fixed budget; a run whose
+plateau is no better than each pair's mean has collapsed and starts again), with a fixed
 ``steps`` a cosine decay over them instead (500 steps: about a minute on 2 cores).
 The record states the steps taken, why it stopped and its seconds
 (`CustomNetworkConfig`).
@@ -76,6 +77,13 @@ class CustomNetworkConfig:
     """Factor of each rate drop."""
     lr_drops: int = 3
     """Rate drops after which a run until convergence stops (converged)."""
+    restarts: int = 2
+    """A run until convergence whose plateau is no lower than the per-pair mean
+    predictor's training loss has collapsed (dead ReLUs from the start: seen on stone12
+    of the path-traced set, which stopped at step 2,500 with loss 0.41): it starts again
+    from a new seed at ``lr_decay`` times the rate, at most this many times, within the
+    same ``max_steps``; the record counts them and says ``collapsed`` if the last one
+    collapsed too."""
     batch: int = 32
     """Texels per step."""
     loss_pairs: int = 128
@@ -165,14 +173,10 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
         _, values = material_training_values(btf, preprocessing, c.max_texels, c.seed)
     y_all = torch.from_numpy(np.ascontiguousarray(values))  # [T, n, 3]
     t_count, n = y_all.shape[0], y_all.shape[1]
-    net = CustomNetwork(n, c)
     dirs_l = torch.as_tensor(stereographic(btf.sampling.light), dtype=torch.float32)  # [n, 2]
     dirs_v = torch.as_tensor(stereographic(btf.sampling.view), dtype=torch.float32)
-    opt = torch.optim.Adam(net.parameters(), lr=c.lr)
     converge = c.steps is None
     total = c.max_steps if c.steps is None else int(c.steps)
-    sched = None if converge else torch.optim.lr_scheduler.CosineAnnealingLR(
-        opt, T_max=max(1, total), eta_min=0.05 * c.lr)
     loss_pairs = min(c.loss_pairs, n)
     t0 = time.perf_counter()
     losses: list[float] = []
@@ -181,12 +185,19 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc=f"custom network {btf.name or ''}".strip(), unit="step")
-    net.train()
     threads_before = torch.get_num_threads()
     if c.train_threads:
         torch.set_num_threads(int(c.train_threads))
-    plateau = _Plateau(c) if converge else None
+    mean_loss = per_pair_mean_loss(y_all) if converge else None
     stopped_by = "steps"
+    restarts = run_start = 0
+    lr = c.lr
+    net = CustomNetwork(n, c)
+    net.train()
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    sched = None if converge else torch.optim.lr_scheduler.CosineAnnealingLR(
+        opt, T_max=max(1, total), eta_min=0.05 * c.lr)
+    plateau = _Plateau(c) if converge else None
     try:
         while len(losses) < total:
             chunk = min(c.check_every if converge else total, total - len(losses))
@@ -194,14 +205,30 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
                          loss_pairs, losses)
             if bar is not None:
                 bar.update(chunk)
-            if plateau is not None and plateau.check(float(np.mean(losses[-chunk:])), opt):
+            if plateau is None or not plateau.check(float(np.mean(losses[-chunk:])), opt):
+                continue
+            assert mean_loss is not None
+            if plateau.best < mean_loss:
                 stopped_by = "converged"
                 break
+            stopped_by = "collapsed"  # no better than each pair's mean: start again
+            if restarts >= c.restarts:
+                break
+            restarts += 1
+            lr *= c.lr_decay
+            torch.manual_seed(c.seed + restarts)
+            net = CustomNetwork(n, c)
+            net.train()
+            opt = torch.optim.Adam(net.parameters(), lr=lr)
+            plateau = _Plateau(c)
+            stopped_by = "steps"
+            run_start = len(losses)
     finally:
         torch.set_num_threads(threads_before)
         if bar is not None:
             bar.close()
     net.eval()
+    last = losses[run_start:]  # the last run's (after any restart)
     record = {
         "config": c.to_dict(),
         "material": btf.name,
@@ -209,10 +236,27 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
         "pairs": int(n),
         "steps": len(losses),
         "stopped_by": stopped_by,
+        "restarts": restarts,
+        "per_pair_mean_loss_mse": mean_loss,
         "seconds": round(time.perf_counter() - t0, 2),
-        "final_loss_mse": float(np.mean(losses[-max(1, len(losses) // 10):])) if losses else None,
+        "final_loss_mse": float(np.mean(last[-max(1, len(last) // 10):])) if last else None,
     }
     return net, record
+
+
+def per_pair_mean_loss(y_all: torch.Tensor, chunk: int = 256) -> float:
+    """The training loss (mean squared error, preprocessed) of predicting every pair by
+    its mean over the texels: what a collapsed network reaches. Summed ``chunk`` texels
+    at a time (bounded memory at 22,801 pairs)."""
+    t = y_all.shape[0]
+    mean = torch.zeros(y_all.shape[1:], dtype=torch.float64)
+    for a in range(0, t, chunk):
+        mean += y_all[a:a + chunk].double().sum(dim=0)
+    mean /= max(1, t)
+    total = 0.0
+    for a in range(0, t, chunk):
+        total += float(((y_all[a:a + chunk].double() - mean) ** 2).sum())
+    return total / max(1, y_all.numel())
 
 
 class _Plateau:
