@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from unibtf.cli import main
-from unibtf.evaluate.report import evaluate_materials, quick_config
+from unibtf.evaluate.report import custom_training_summary, evaluate_materials, quick_config
 from unibtf.evaluate.tables import table_markdown
 from unibtf.formats.container import write_container
 from unibtf.latent_io import read_latents
@@ -107,6 +107,18 @@ def test_evaluate_command_on_files(tmp_path, two_materials, random_codecs, capsy
     assert (out / "table1.md").is_file() and (out / "comparison.png").is_file()
     assert main(["evaluate", "-o", str(out)]) == 2
     assert "name the materials" in capsys.readouterr().err
+
+
+def test_custom_summary_says_why_each_fit_stopped():
+    s = custom_training_summary({
+        "a": {"steps": 5000, "seconds": 400, "stopped_by": "converged", "restarts": 0},
+        "b": {"steps": 7250, "seconds": 600, "stopped_by": "converged", "restarts": 1},
+        "c": {"steps": 2500, "seconds": 90, "stopped_by": "collapsed", "restarts": 2},
+        "d": {"steps": 500, "seconds": 60, "stopped_by": "steps"}})
+    assert "a 5000 steps / 400 s," in s
+    assert "b 7250 steps / 600 s (converged, 1 restart)" in s
+    assert "c 2500 steps / 90 s (collapsed: no better than the per-pair mean, 2 restarts)" in s
+    assert "d 500 steps / 60 s (budget, not converged)" in s
 
 
 def test_markdown_marks_missing_cells():

@@ -117,9 +117,19 @@ class EvaluationConfig:
 
 def custom_training_summary(trainings: dict[str, dict]) -> str:
     """One sentence: how long the custom network trained on each material, and why it
-    stopped (converged or its step budget)."""
-    parts = [f"{name} {t.get('steps', '?')} steps / {t.get('seconds', 0):.0f} s"
-             f"{'' if t.get('stopped_by') == 'converged' else ' (budget, not converged)'}"
+    stopped (converged, collapsed even after its restarts, or its step budget), with the
+    restarts after a collapse."""
+    def why(t: dict) -> str:
+        restarts = int(t.get("restarts") or 0)
+        again = f", {restarts} restart{'s' if restarts > 1 else ''}" if restarts else ""
+        stopped = t.get("stopped_by")
+        if stopped == "converged":
+            return f" (converged{again})" if again else ""
+        if stopped == "collapsed":
+            return f" (collapsed: no better than the per-pair mean{again})"
+        return f" (budget, not converged{again})"
+
+    parts = [f"{name} {t.get('steps', '?')} steps / {t.get('seconds', 0):.0f} s{why(t)}"
              for name, t in trainings.items()]
     return "Custom network trained on each material: " + ", ".join(parts) + "."
 
