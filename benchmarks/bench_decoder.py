@@ -20,7 +20,15 @@ decoder ``encode --adapt 32`` makes of cpu_k128 (`unibtf.adapt`), at batch 65,53
 (``native=False``), interleaved with the same roofline; ``--sweep`` adds native chunk
 sizes (how `NATIVE_BASIS_CHUNK` was chosen).
 
+``--direction-encoding half --direction-frequencies 2`` (or ``fourier``) adds a basis
+decoder of the shipped k = 256 shape (src/unibtf/weights/cpu_k256: 4 x 256, M = 256;
+random weights) whose directions enter under that encoding (the native path computes
+its features in torch, `FEATURE_BLOCK` rows at a time, and runs op
+``unibtf::decode_basis_features``) beside the shipped stereographic cpu_k256, both at
+batch 65,536, native vs torch; ``--direction-only`` times just those two.
+
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
+        [--direction-encoding half --direction-frequencies 2 [--direction-only]]
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from timing import (
     write_json,
 )
 from unibtf.model import CodecConfig, UniversalCodec, model_preset
-from unibtf.model.basis_decoder import NATIVE_BASIS_CHUNK
+from unibtf.model.basis_decoder import FEATURE_BLOCK, NATIVE_BASIS_CHUNK
 from unibtf.model.codec import default_weights_dir
 from unibtf.model.decoder import FAST_CHUNK, NATIVE_CHUNK
 from unibtf.model.native import native_kernels, native_unavailable_reason
@@ -54,8 +62,27 @@ BASIS_512_BATCH = 16384
 BASIS_SWEEP = (64, 128, 256, 512, 1024)
 
 
-def basis_models() -> dict[str, tuple[UniversalCodec, int]]:
-    """The basis decoders timed: name -> (codec, rows per call)."""
+def encoded_k256_models(encoding: str, frequencies: int) -> dict[str, tuple[UniversalCodec, int]]:
+    """The shipped cpu_k256 (stereographic) and a codec of its configuration with the
+    directions under ``encoding`` (random weights, seed 0): name -> (codec, rows)."""
+    shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").eval()
+    cfg = CodecConfig(**{**shipped.config.to_dict(), "direction_encoding": encoding,
+                         "direction_frequencies": frequencies})
+    torch.manual_seed(0)
+    encoded = UniversalCodec(cfg).eval()
+    width = encoded.decoder.direction_width
+    return {"shipped cpu_k256 (256 wide, M = 256, stereographic: 4 inputs)": (shipped, BATCH),
+            f"cpu_k256 shape, {encoding} L = {frequencies} ({width} inputs; random weights)":
+                (encoded, BATCH)}
+
+
+def basis_models(encoding: str | None = None, frequencies: int = 2,
+                 only_encoded: bool = False) -> dict[str, tuple[UniversalCodec, int]]:
+    """The basis decoders timed: name -> (codec, rows per call); with ``encoding`` also
+    `encoded_k256_models` (``only_encoded``: only those)."""
+    encoded = encoded_k256_models(encoding, frequencies) if encoding else {}
+    if only_encoded:
+        return encoded
     shipped = UniversalCodec.load(default_weights_dir() / "cpu_k32.safetensors").eval()
     torch.manual_seed(0)
     wide = UniversalCodec(CodecConfig(**{**model_preset("cpu", 32).to_dict(),
@@ -71,14 +98,15 @@ def basis_models() -> dict[str, tuple[UniversalCodec, int]]:
     return {"shipped cpu_k32 (c = z, M = 32)": (shipped, BATCH),
             "shipped cpu_k128 (160 wide, M = 128)": (k128, BATCH),
             "cpu_k128 adapted to 32 (160 wide, M = 32)": (adapted, BATCH),
-            "basis_size 512 (random weights)": (wide, BASIS_512_BATCH)}
+            "basis_size 512 (random weights)": (wide, BASIS_512_BATCH), **encoded}
 
 
-def measure_basis(repeats: int, sweep: bool, roofline: Roofline) -> dict:
+def measure_basis(repeats: int, sweep: bool, roofline: Roofline,
+                  models: dict[str, tuple[UniversalCodec, int]]) -> dict:
     """Time the basis decoders' native and torch paths (the caller set the threads)."""
     out = {}
     native_ok = native_unavailable_reason() is None
-    for name, (codec, batch) in basis_models().items():
+    for name, (codec, batch) in models.items():
         dec = codec.decoder
         g = torch.Generator().manual_seed(1)
         z = torch.randn(batch, codec.latent_size, generator=g) * 0.3
@@ -98,6 +126,9 @@ def measure_basis(repeats: int, sweep: bool, roofline: Roofline) -> dict:
             err = float((codec.decode_preprocessed(z, ls, vs)
                          - dec._forward_reference(z, ls, vs)).abs().max())
         rec = {"batch": batch, "basis_size": dec.basis_size,
+               "direction_encoding": dec.direction_encoding,
+               "direction_frequencies": dec.direction_frequencies,
+               "direction_inputs": dec.direction_width, "feature_block": FEATURE_BLOCK,
                "macs_per_eval": dec.macs_per_eval(), "native_chunk": NATIVE_BASIS_CHUNK,
                "max_abs_diff_default_vs_reference": err, "kernels": {}}
         for kname, t in times.seconds.items():
@@ -109,7 +140,21 @@ def measure_basis(repeats: int, sweep: bool, roofline: Roofline) -> dict:
     return out
 
 
-def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
+def measure_encoded_only(threads: int, repeats: int, sweep: bool, encoding: str,
+                         frequencies: int) -> dict:
+    """``--direction-only``: only `encoded_k256_models` on ``threads`` threads."""
+    torch.set_num_threads(threads)
+    roofline = Roofline()
+    with torch.inference_mode():
+        basis = measure_basis(repeats, sweep, roofline,
+                              basis_models(encoding, frequencies, only_encoded=True))
+    return {"machine": machine(threads), "native": native_unavailable_reason() or "loaded",
+            "native_isa": None if native_kernels() is None else native_kernels().isa,
+            "roofline": roofline.describe(), "basis": basis}
+
+
+def measure(threads: int, repeats: int, sweep: bool, compile_: bool,
+            encoding: str | None = None, frequencies: int = 2) -> dict:
     """Time the decoder paths on ``threads`` threads; one run's record."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -147,7 +192,7 @@ def measure(threads: int, repeats: int, sweep: bool, compile_: bool) -> dict:
         times = interleaved(kernels, repeats, roofline)
         err = float((codec.decode_preprocessed(z, ls, vs)
                      - dec._forward_reference(z, ls, vs)).abs().max())
-        basis = measure_basis(repeats, sweep, roofline)
+        basis = measure_basis(repeats, sweep, roofline, basis_models(encoding, frequencies))
     roof = stats(times.all_roofline())
     res = {
         "machine": machine(threads),
@@ -181,23 +226,31 @@ def main():
     common_arguments(ap, repeats=11)
     ap.add_argument("--sweep", action="store_true", help="also time several chunk sizes")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
+    ap.add_argument("--direction-encoding", choices=["half", "fourier"], default=None,
+                    help="also time a basis decoder of the shipped k = 256 shape with this "
+                         "direction encoding beside the stereographic cpu_k256")
+    ap.add_argument("--direction-frequencies", type=int, default=2,
+                    help="L of --direction-encoding (default 2)")
+    ap.add_argument("--direction-only", action="store_true",
+                    help="time only the two k = 256 decoders of --direction-encoding")
     args = ap.parse_args()
+    if args.direction_only and not args.direction_encoding:
+        ap.error("--direction-only needs --direction-encoding")
     repeats = args.repeats or (3 if args.quick else 11)
-    runs = [measure(t, repeats, args.sweep, args.compile) for t in args.threads]
+    if args.direction_only:
+        runs = [measure_encoded_only(t, repeats, args.sweep, args.direction_encoding,
+                                     args.direction_frequencies) for t in args.threads]
+    else:
+        runs = [measure(t, repeats, args.sweep, args.compile, args.direction_encoding,
+                        args.direction_frequencies) for t in args.threads]
     for r in runs:
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        print(f"native kernels: {r['native_isa'] or r['native']}; roofline "
-              f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; batch {BATCH}, "
-              f"{r['macs_per_eval']} MACs/eval; fast vs reference max |diff| "
-              f"{r['max_abs_diff_fast_vs_reference']:.2e}")
-        for name, k in r["kernels"].items():
-            print(f"  {name:28s} {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 2)}  "
-                  f"{k['flops']['median'] / 1e9:6.1f} GFLOP/s  ratio {k['ratio_to_roofline']:.2f} "
-                  f"(upper quartile {k['ratio_upper_quartile']:.2f})")
-        if "compile_seconds" in r:
-            print(f"  torch.compile: {r['compile_seconds']}")
+        if "kernels" not in r:  # --direction-only
+            print(f"native kernels: {r['native_isa'] or r['native']}")
+        else:
+            print_concatenating(r)
         isa = r["native_isa"] or "no native kernels"
         for name, b in r["basis"].items():
             print(f"basis decoder, {name}: batch {b['batch']}, {b['macs_per_eval']} MACs/eval; "
@@ -208,6 +261,20 @@ def main():
                       f"{where} {m['threads']} threads  ratio {k['ratio_to_roofline']:.2f} "
                       f"(upper quartile {k['ratio_upper_quartile']:.2f})")
     write_json(args.json, {"runs": runs})
+
+
+def print_concatenating(r: dict) -> None:
+    """Print one run's concatenating-decoder figures."""
+    print(f"native kernels: {r['native_isa'] or r['native']}; roofline "
+          f"{fmt_rate(r['roofline_flops'], 'GFLOP/s', 1e9, 1)}; batch {BATCH}, "
+          f"{r['macs_per_eval']} MACs/eval; fast vs reference max |diff| "
+          f"{r['max_abs_diff_fast_vs_reference']:.2e}")
+    for name, k in r["kernels"].items():
+        print(f"  {name:28s} {fmt_rate(k['evals_per_s'], 'M evals/s', 1e6, 2)}  "
+              f"{k['flops']['median'] / 1e9:6.1f} GFLOP/s  ratio {k['ratio_to_roofline']:.2f} "
+              f"(upper quartile {k['ratio_upper_quartile']:.2f})")
+    if "compile_seconds" in r:
+        print(f"  torch.compile: {r['compile_seconds']}")
 
 
 if __name__ == "__main__":

@@ -8,8 +8,15 @@ are documented in `unibtf.export.package` (and for users in ``docs/viewer.md``).
 
 Two decoder kinds: the concatenating MLP (no ``decoder_kind`` key, or ``"mlp"``) and the
 basis decoder (``"decoder_kind": "basis"``, ``basis_size`` M, each layer's ``part``
-``"basis"`` (first: s(light), s(view) -> 3 (M + 1)) or ``"coefficients"`` (latent -> M;
-none when c = latent); `unibtf.model.basis_decoder`).
+``"basis"`` (first: the F direction features -> 3 (M + 1)) or ``"coefficients"``
+(latent -> M; none when c = latent); `unibtf.model.basis_decoder`).
+
+The direction encoding (``direction_encoding``, absent in packages written before it:
+``"stereographic"``; ``direction_frequencies`` L for ``"fourier"`` and ``"half"``): how
+the decoder's direction inputs follow from s(light), s(view)
+(`unibtf.model.decoder.direction_features`, docs/method.md "Direction features"). The
+basis decoder takes every encoding, the concatenating MLP only the stereographic one;
+the reader checks the first layer's width against it and decodes with it.
 """
 
 from __future__ import annotations
@@ -94,6 +101,31 @@ class MaterialPackage:
         """M, the basis decoder's number of basis functions (0 for the concatenating one)."""
         return int(self.manifest["basis_size"]) if self.decoder_kind == "basis" else 0
 
+    @property
+    def direction_encoding(self) -> str:
+        """How the decoder's direction inputs are computed (from the manifest; packages
+        written before the key: ``"stereographic"``)."""
+        return str(self.manifest.get("direction_encoding", "stereographic"))
+
+    @property
+    def direction_frequencies(self) -> int:
+        """L of the ``fourier`` / ``half`` encodings (from the manifest; the stereographic
+        one has none and gives `CodecConfig`'s default, 4, which it does not use)."""
+        return int(self.manifest.get("direction_frequencies", 4))
+
+    def direction_features(self, light_s: np.ndarray, view_s: np.ndarray) -> np.ndarray:
+        """[N, 2] stereographic light and view -> [N, F] float32: the decoder's direction
+        inputs under the package's encoding (`unibtf.model.decoder.direction_features`)."""
+        import torch
+
+        from .model.decoder import direction_features
+
+        with torch.no_grad():
+            return direction_features(
+                torch.from_numpy(np.ascontiguousarray(light_s, np.float32)),
+                torch.from_numpy(np.ascontiguousarray(view_s, np.float32)),
+                self.direction_encoding, self.direction_frequencies).numpy()
+
     def build_decoder(self):
         """A torch decoder holding the package's weights: `unibtf.model.decoder.Decoder`
         or `unibtf.model.basis_decoder.BasisDecoder`."""
@@ -107,6 +139,8 @@ class MaterialPackage:
         if self.decoder_kind == "basis":
             own = n_net < len(self.layers)  # a coefficient MLP of its own
             dec = BasisDecoder(self.latent_size, hidden, n_net - 1,
+                               direction_encoding=self.direction_encoding,
+                               direction_frequencies=self.direction_frequencies,
                                basis_size=self.basis_size if own else 0)
         else:
             dec = Decoder(self.latent_size, hidden, len(self.layers) - 1)
@@ -135,14 +169,20 @@ class MaterialPackage:
                                 decoder_hidden=int(self.layers[0][0].shape[0]),
                                 decoder_layers=(self.basis_layers or len(self.layers)) - 1,
                                 decoder_kind=self.decoder_kind,
+                                direction_encoding=self.direction_encoding,
+                                direction_frequencies=self.direction_frequencies,
                                 basis_size=self.basis_size
                                 if len(self.layers) > self.basis_layers > 0 else 0))
-        if cfg.latent_size != self.latent_size or cfg.direction_encoding != "stereographic" \
+        enc, freq = self.direction_encoding, self.direction_frequencies
+        if cfg.latent_size != self.latent_size or cfg.direction_encoding != enc \
+                or (enc != "stereographic" and cfg.direction_frequencies != freq) \
                 or cfg.decoder_kind != self.decoder_kind:
-            raise UnibtfError(f"{mpath}: codec.config (k = {cfg.latent_size}, "
-                              f"{cfg.direction_encoding}, {cfg.decoder_kind}) does not describe "
-                              f"the package's stereographic {self.decoder_kind} decoder of "
-                              f"k = {self.latent_size}")
+            cfg_enc = cfg.direction_encoding if cfg.direction_encoding == "stereographic" \
+                else f"{cfg.direction_encoding}, L = {cfg.direction_frequencies}"
+            pkg_enc = enc if enc == "stereographic" else f"{enc} (L = {freq})"
+            raise UnibtfError(f"{mpath}: codec.config (k = {cfg.latent_size}, {cfg_enc}, "
+                              f"{cfg.decoder_kind}) does not describe the package's {pkg_enc} "
+                              f"{self.decoder_kind} decoder of k = {self.latent_size}")
         codec = UniversalCodec(cfg).eval()
         src = self.build_decoder().state_dict()
         dst = codec.decoder.state_dict()
@@ -164,7 +204,9 @@ class MaterialPackage:
             x = _mlp(self.layers, np.concatenate([lat, *dirs], axis=1))  # [N, k + 4] -> [N, 3]
         else:
             m = self.basis_size
-            h = _mlp(self.layers[:n_net], np.concatenate(dirs, axis=1)).reshape(-1, m + 1, 3)
+            feats = np.concatenate(dirs, axis=1) if self.direction_encoding == "stereographic" \
+                else self.direction_features(*dirs)  # [N, F]
+            h = _mlp(self.layers[:n_net], feats).reshape(-1, m + 1, 3)
             c = _mlp(self.layers[n_net:], lat) if len(self.layers) > n_net else lat  # [N, M]
             x = h[:, 0] + np.einsum("nm,nmc->nc", c, h[:, 1:]) / np.float32(np.sqrt(m))
         return self.preprocessing.inverse(x.astype(np.float32))
@@ -288,11 +330,25 @@ def _check_manifest_fields(m: dict, mpath: Path) -> None:
 
 
 def _check_decoder_kind(m: dict, mpath: Path) -> None:
-    """``decoder_kind`` (absent: the concatenating MLP) and a basis decoder's
-    ``basis_size`` and layer parts."""
+    """``decoder_kind`` (absent: the concatenating MLP), the direction encoding, and a
+    basis decoder's ``basis_size`` and layer parts."""
+    from .model.decoder import DIRECTION_ENCODINGS
+
     kind = m.get("decoder_kind", "mlp")
     if kind not in ("mlp", "basis"):
         raise UnibtfError(f"{mpath}: decoder_kind must be 'mlp' or 'basis', got {kind!r:.40}")
+    enc = m.get("direction_encoding", "stereographic")
+    if not isinstance(enc, str) or enc not in DIRECTION_ENCODINGS:
+        raise UnibtfError(f"{mpath}: direction_encoding must be one of "
+                          f"{sorted(DIRECTION_ENCODINGS)}, got {enc!r:.40}")
+    if enc != "stereographic":
+        freq = m.get("direction_frequencies")
+        if isinstance(freq, bool) or not isinstance(freq, int) or not 0 <= freq <= 16:
+            raise UnibtfError(f"{mpath}: direction_frequencies must be an integer in [0, 16] "
+                              f"for the {enc!r} encoding, got {freq!r:.40}")
+        if kind != "basis":
+            raise UnibtfError(f"{mpath}: the concatenating 'mlp' decoder takes only the "
+                              f"'stereographic' direction encoding, not {enc!r}")
     if kind == "basis":
         _count(m.get("basis_size"), "basis_size", mpath)
         parts = [layer.get("part") for layer in m["layers"]]
@@ -343,14 +399,21 @@ def load_material_package(path: str | os.PathLike) -> MaterialPackage:
 
 
 def _check_basis_layers(m: dict, layers: list, k: int, mpath: Path) -> None:
-    """A basis decoder's layer shapes: the basis MLP 4 -> 3 (M + 1), the coefficient MLP
-    k -> M (or none, with M = k)."""
+    """A basis decoder's layer shapes: the basis MLP F -> 3 (M + 1) (F the direction
+    features of its encoding: 4 for the stereographic one), the coefficient MLP k -> M
+    (or none, with M = k)."""
+    from .model.decoder import direction_feature_count
+
     size = int(m["basis_size"])
+    enc = m.get("direction_encoding", "stereographic")
+    inputs = direction_feature_count(enc, m.get("direction_frequencies", 0))
     n_net = sum(1 for r in m["layers"] if r.get("part") == "basis")
     net, coef = layers[:n_net], layers[n_net:]
-    if net[0][0].shape[1] != 4 or net[-1][0].shape[0] != 3 * (size + 1):
-        raise UnibtfError(f"{mpath}: the basis MLP's layers do not take 4 inputs to "
-                          f"3 (M + 1) = {3 * (size + 1)} outputs (M = {size})")
+    if net[0][0].shape[1] != inputs or net[-1][0].shape[0] != 3 * (size + 1):
+        words = "" if enc == "stereographic" else \
+            f" (the {enc!r} encoding's, L = {m.get('direction_frequencies')})"
+        raise UnibtfError(f"{mpath}: the basis MLP's layers do not take {inputs} inputs"
+                          f"{words} to 3 (M + 1) = {3 * (size + 1)} outputs (M = {size})")
     if coef and (coef[0][0].shape[1] != k or coef[-1][0].shape[0] != size):
         raise UnibtfError(f"{mpath}: the coefficient MLP's layers do not take the k = {k} "
                           f"latent channels to M = {size} coefficients")

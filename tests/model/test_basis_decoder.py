@@ -2,8 +2,9 @@
 latent (M = k) over an angular basis; its three evaluation forms agree (per row, per
 texel x own pairs, per texel x shared pairs / decode_at_pairs); the default config's
 records are unchanged; it trains (with the loss on every pair), saves and loads; the
-exporters and the native decode kernel run it, the native training pass refuses it by
-name, and every consumer refuses a direction encoding other than the stereographic one."""
+exporters and the native decode kernel run it, with every direction encoding, the native
+training pass refuses it by name, and the consumers refuse the concatenating decoder with a
+direction encoding other than the stereographic one."""
 
 from __future__ import annotations
 
@@ -134,12 +135,14 @@ def test_trains_saves_and_loads(tmp_path, tiny_train_database, loss_pairs):
                                rtol=1e-6)
 
 
-def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
-    """The exporters run the basis kind (their parity tests: tests/export/test_basis_exports.py,
-    tests/render/test_mitsuba_basis.py); `require_stereographic` still refuses it for a
-    consumer that does not say it runs it (the native training pass: the native decode
-    kernel runs it, tests/model/test_native_basis.py), and every consumer refuses
-    a basis decoder whose directions are not s(light), s(view)."""
+def test_consumers_run_it_with_every_direction_encoding(tmp_path):
+    """The exporters run the basis kind, with every direction encoding (their parity tests:
+    tests/export/test_basis_exports.py, tests/render/test_mitsuba_basis.py and the
+    test_*_direction_encodings.py beside them); `require_stereographic` still refuses it
+    for a consumer that does not say it runs it (the native training pass: the native
+    decode kernel runs it, tests/model/test_native_basis.py), and the exporters refuse the
+    concatenating decoder whose directions are not s(light), s(view)
+    (`require_consumable`)."""
     from unibtf.export.glsl import generate_glsl
     from unibtf.export.onnx import export_onnx
     from unibtf.export.package import export_material
@@ -157,13 +160,19 @@ def test_consumers_run_it_and_refuse_other_direction_encodings(tmp_path):
     require_stereographic(codec.decoder, "an exporter", basis=True)  # no error
     fourier = UniversalCodec(CodecConfig(**{**_config().to_dict(),
                                             "direction_encoding": "fourier"})).eval()
+    assert "unibtf_sincospi" in generate_glsl(fourier)
+    assert export_onnx(fourier, tmp_path / "f.onnx").is_file()
+    assert export_material(fourier, np.zeros((4, 4, 8), np.float32), tmp_path / "f_pkg",
+                           onnx=False).is_dir()
+    mlp = UniversalCodec(CodecConfig(**{**model_preset("cpu", 8).to_dict(),
+                                        "direction_encoding": "fourier"})).eval()
     with pytest.raises(UnibtfError, match="ONNX export .*'fourier'"):
-        export_onnx(fourier, tmp_path / "f.onnx")
-    assert not (tmp_path / "f.onnx").exists()
+        export_onnx(mlp, tmp_path / "m.onnx")
+    assert not (tmp_path / "m.onnx").exists()
     with pytest.raises(UnibtfError, match="GLSL .*'fourier'"):
-        generate_glsl(fourier)
+        generate_glsl(mlp)
     with pytest.raises(UnibtfError, match="material-package export .*'fourier'"):
-        export_material(fourier, np.zeros((4, 4, 8), np.float32), tmp_path / "pkg")
+        export_material(mlp, np.zeros((4, 4, 8), np.float32), tmp_path / "pkg")
     assert not (tmp_path / "pkg").exists()
 
 

@@ -1,9 +1,13 @@
-"""The basis decoder's native kernel (op ``unibtf::decode_basis``): on every variant this
-CPU runs it equals the torch definition (`BasisDecoder._forward_reference`) for c = z and
-for a coefficient MLP, at row counts off the vector width and the chunk, on 1 and 2
-threads, NaN rows included; `BasisDecoder` takes it in inference only (training stays on
-autograd); `UniversalCodec.decode` of the shipped k = 32 weights runs it and equals the
-torch path; its fake kernel gives the shapes; bad inputs are refused with the reason."""
+"""The basis decoder's native kernels (ops ``unibtf::decode_basis`` on s(light), s(view)
+and ``unibtf::decode_basis_features`` on another direction encoding's features): on every
+variant this CPU runs they equal the torch definition (`BasisDecoder._forward_reference`)
+for c = z and for a coefficient MLP, at row counts off the vector width and the chunk,
+on 1 and 2 threads, NaN rows included, for the stereographic, "half" (L = 2) and
+"fourier" (L = 3) encodings, the latter over several feature blocks; `BasisDecoder`
+takes them in inference only (training stays on autograd), by default for every
+encoding; `UniversalCodec.decode` of the shipped k = 32 weights and of a half-encoded
+codec of the shipped k = 256 shape runs them and equals the torch path; their fake
+kernels give the shapes; bad inputs are refused with the reason."""
 
 import copy
 import pickle
@@ -15,17 +19,19 @@ from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from unibtf.errors import UnibtfError
-from unibtf.model import CodecConfig, UniversalCodec, model_preset
+from unibtf.model import CodecConfig, UniversalCodec, basis_decoder, model_preset
 from unibtf.model.basis_decoder import BasisDecoder
 from unibtf.model.codec import default_weights_dir
-from unibtf.model.decoder import require_stereographic
+from unibtf.model.decoder import direction_features, require_consumable, require_stereographic
 from unibtf.model.native import NativeKernels
+from unibtf.sampling import stereographic
 
 
-def _decoder(k=8, basis_size=0, seed=0, encoding="stereographic"):
+def _decoder(k=8, basis_size=0, seed=0, encoding="stereographic", frequencies=4):
     torch.manual_seed(seed)
     cfg = CodecConfig(**{**model_preset("cpu", k).to_dict(), "decoder_kind": "basis",
-                         "basis_size": basis_size, "direction_encoding": encoding})
+                         "basis_size": basis_size, "direction_encoding": encoding,
+                         "direction_frequencies": frequencies})
     dec = UniversalCodec(cfg).eval().decoder
     with torch.no_grad():  # non-zero biases, so that h_0's and the padding's are exercised
         for layer in dec.linear_layers():
@@ -37,6 +43,21 @@ def _rows(n, k=8, seed=0):
     g = torch.Generator().manual_seed(seed)
     return (torch.randn(n, k, generator=g), torch.rand(n, 2, generator=g) * 2 - 1,
             torch.rand(n, 2, generator=g) * 2 - 1)
+
+
+def _hemisphere(n, g):
+    """n unit vectors of the upper hemisphere (up to ~87 degrees), [n, 3]."""
+    d = torch.randn(n, 3, generator=g)
+    d[:, 2] = d[:, 2].abs() + 0.05
+    return torch.nn.functional.normalize(d, dim=1)
+
+
+def _hemisphere_rows(n, k=8, seed=0):
+    """Latents [n, k] and the stereographic coordinates of random upper-hemisphere light
+    and view directions [n, 2] each (where the encodings' features are defined)."""
+    g = torch.Generator().manual_seed(seed)
+    z = torch.randn(n, k, generator=g)
+    return z, stereographic(_hemisphere(n, g)), stereographic(_hemisphere(n, g))
 
 
 def _close(a, b):
@@ -132,9 +153,10 @@ def test_inference_takes_the_native_kernel_and_training_autograd(native_kernels,
     assert len(calls) == 2
 
 
-def test_the_cached_weights_follow_parameter_writes_and_copies(native_kernels):
-    dec = _decoder(8, 0)
-    z, ls, vs = _rows(50)
+@pytest.mark.parametrize("encoding", ["stereographic", "half"])
+def test_the_cached_weights_follow_parameter_writes_and_copies(native_kernels, encoding):
+    dec = _decoder(8, 0, encoding=encoding, frequencies=2)
+    z, ls, vs = _hemisphere_rows(50)
     with torch.inference_mode():
         before = dec(z, ls, vs)
     assert dec._native_weights() is dec._native_weights()  # cached
@@ -150,19 +172,140 @@ def test_the_cached_weights_follow_parameter_writes_and_copies(native_kernels):
             torch.testing.assert_close(clone(z, ls, vs), after, rtol=0, atol=0)
 
 
-def test_native_true_and_false_semantics(native_kernels):
-    fourier = _decoder(8, 0, encoding="fourier")
-    z, ls, vs = _rows(40)
+def test_native_true_and_false_semantics(native_kernels, monkeypatch):
+    """native=True runs every encoding (the features computed in torch), the default takes
+    the native kernels for them too, native=False the torch definition bit for bit."""
+    calls = []
+    original = NativeKernels.decode_basis_features
+
+    def counting(self, *args, **kwargs):
+        calls.append(kwargs.get("threads"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    fourier = _decoder(8, 0, encoding="fourier", frequencies=3)
+    z, ls, vs = _hemisphere_rows(40)
     with torch.inference_mode():
-        with pytest.raises(UnibtfError, match="native decoder kernels .*'fourier'"):
-            fourier._forward_fast(z, ls, vs, native=True)
-        # the default takes the torch definition for another encoding
-        torch.testing.assert_close(fourier(z, ls, vs), fourier._forward_reference(z, ls, vs),
+        ref = fourier._forward_reference(z, ls, vs)
+        _close(fourier._forward_fast(z, ls, vs, native=True), ref)
+        assert len(calls) == 1
+        _close(fourier(z, ls, vs), ref)  # the default: native too
+        assert len(calls) == 2
+        torch.testing.assert_close(fourier._forward_fast(z, ls, vs, native=False), ref,
                                    rtol=0, atol=0)
+        assert len(calls) == 2
     dec = _decoder(8, 0)
     require_stereographic(dec, "the native decoder kernels", basis=True)  # no error
+    require_consumable(fourier, "the native decoder kernels")  # no error: the basis kind
     with pytest.raises(UnibtfError, match="native training pass .*'basis' kind"):
         require_stereographic(dec, "the native training pass")
+
+
+ENCODINGS = [("half", 2), ("fourier", 3)]
+"""The other direction encodings the native path is tested on, (name, L): F = 40, 28."""
+
+
+@pytest.mark.parametrize("encoding,frequencies", ENCODINGS, ids=["half-L2", "fourier-L3"])
+@pytest.mark.parametrize("basis_size", [0, 20], ids=["c=z", "coefficient-mlp-20"])
+def test_every_encoding_on_every_variant_equals_the_reference(variant, native_kernels,
+                                                               monkeypatch, encoding,
+                                                               frequencies, basis_size):
+    """The basis MLP on F = 40 (half) or 28 (fourier) inputs: the first layer's W^T has F
+    rows, unpadded; 1, 7 and 4099 rows at random upper-hemisphere directions through
+    `_forward_fast` on 1 and 2 threads, 4099 rows also in feature blocks of 1,000 (five
+    blocks, the last of 99 rows), and the operator with odd chunks on 2 threads."""
+    width = {"generic": 4, "avx2": 8, "avx512": 16}[variant]
+    dec = _decoder(8, basis_size, encoding=encoding, frequencies=frequencies)
+    f = dec.direction_width
+    assert f == {"half": 40, "fourier": 28}[encoding]
+    w = dec._native_weights()
+    assert w.vector_width == width and w.kin[0] == f and w.weights_t[0].shape[0] == f
+    for n in (1, 7, 4099):
+        z, ls, vs = _hemisphere_rows(n, seed=n)
+        feats = direction_features(ls, vs, encoding, frequencies)
+        with torch.inference_mode():
+            ref = dec._forward_reference(z, ls, vs)
+            for workers in (1, 2):
+                _close(dec._forward_fast(z, ls, vs, native=True, workers=workers), ref)
+            _close(dec._forward_fast(z, ls, vs, native=True, chunk=5), ref)
+            for chunk in (3, 64):
+                _close(native_kernels.decode_basis_features(w, z, feats, chunk=chunk,
+                                                            threads=2), ref)
+    blocks = []
+    original = NativeKernels.decode_basis_features
+
+    def counting(self, weights, latents, features, **kwargs):
+        blocks.append(features.shape[0])
+        return original(self, weights, latents, features, **kwargs)
+
+    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    monkeypatch.setattr(basis_decoder, "FEATURE_BLOCK", 1000)
+    with torch.inference_mode():
+        _close(dec._forward_fast(z, ls, vs, native=True, workers=2), ref)
+    assert blocks == [1000] * 4 + [99]
+    # the comparison can fail: the same features in another column order decode otherwise
+    perm = torch.randperm(f, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        wrong = native_kernels.decode_basis_features(w, z, feats[:, perm].contiguous())
+    assert float((wrong - ref).abs().max()) > 1e-2 * float(ref.abs().max())
+
+
+@pytest.mark.parametrize("encoding,frequencies", ENCODINGS, ids=["half-L2", "fourier-L3"])
+def test_a_nan_direction_decodes_to_nan_in_its_row_under_every_encoding(
+        variant, native_kernels, encoding, frequencies):
+    dec = _decoder(8, 20, encoding=encoding, frequencies=frequencies)
+    z, ls, vs = _hemisphere_rows(5000, seed=4)
+    z[10, 0] = float("nan")
+    ls[4000, 1] = float("nan")
+    vs[4999, 0] = float("nan")
+    with torch.inference_mode():
+        ref = dec._forward_reference(z, ls, vs)
+        fast = dec._forward_fast(z, ls, vs, native=True, workers=2)
+    bad = torch.zeros(5000, dtype=torch.bool)
+    bad[[10, 4000, 4999]] = True
+    assert torch.isnan(ref[bad]).all() and torch.isnan(fast[bad]).all()
+    assert torch.isfinite(fast[~bad]).all()
+    _close(fast[~bad], ref[~bad])
+
+
+def test_a_half_encoded_codec_of_the_shipped_k256_shape_decodes_natively(native_kernels,
+                                                                         monkeypatch):
+    """UniversalCodec.decode of a basis codec with the shipped cpu_k256 configuration
+    (4 x 256, M = 256) but the half encoding, L = 2 (random weights, biases N(0, 0.1^2)),
+    on two threads: the native op, and the values of the torch definition."""
+    shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").config
+    cfg = CodecConfig(**{**shipped.to_dict(), "direction_encoding": "half",
+                         "direction_frequencies": 2})
+    torch.manual_seed(1)
+    codec = UniversalCodec(cfg).eval()
+    assert codec.decoder.direction_width == 40 and codec.decoder.basis_size == 256
+    with torch.no_grad():
+        for layer in codec.decoder.linear_layers():
+            layer.bias.normal_(0.0, 0.1)
+    calls = []
+    original = NativeKernels.decode_basis_features
+
+    def counting(self, *args, **kwargs):
+        calls.append(kwargs.get("threads"))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    g = torch.Generator().manual_seed(2)
+    n = 4500
+    z = torch.randn(n, 256, generator=g) * 0.3
+    light, view = _hemisphere(n, g), _hemisphere(n, g)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        native = codec.decode(z, light, view)
+    finally:
+        torch.set_num_threads(threads)
+    assert calls == [2]
+    with torch.inference_mode():
+        ref = codec.postprocess(codec.decoder._forward_reference(
+            z, stereographic(light), stereographic(view)))
+    assert torch.isfinite(native).all() and float(native.std()) > 1e-2
+    torch.testing.assert_close(native, ref, rtol=2e-5, atol=1e-6)
 
 
 def test_the_shipped_k32_decodes_natively_as_on_the_torch_path(native_kernels, monkeypatch):
@@ -250,3 +393,46 @@ def test_bad_inputs_are_refused_with_the_reason(native_kernels):
     with pytest.raises(ValueError, match="shapes"):
         with torch.inference_mode():
             dec._forward_fast(z, ls, vs, native=True)
+
+
+def test_the_features_op_fake_kernel_and_its_refusals(native_kernels):
+    """op ``unibtf::decode_basis_features``: shapes under FakeTensorMode and make_fx,
+    opcheck, and the refusals of features of the wrong width (each op reads its own
+    first-layer width: 4 for decode_basis, F for decode_basis_features)."""
+    dec = _decoder(8, 20, encoding="half", frequencies=2)
+    w = dec._native_weights()
+    z, ls, vs = _hemisphere_rows(301)
+    x = direction_features(ls, vs, "half", 2)
+    nb, nc = len(w.weights_t), len(w.coef_weights_t)
+    params = (*w.weights_t, *w.biases, *w.coef_weights_t, *w.coef_biases)
+
+    def run(z, x, *p):
+        return torch.ops.unibtf.decode_basis_features(
+            z, x, list(p[:nb]), list(p[nb:2 * nb]), w.kin, list(p[2 * nb:2 * nb + nc]),
+            list(p[2 * nb + nc:]), w.coef_kin, w.basis_size, 64, 2)
+
+    with FakeTensorMode() as mode:
+        out = run(*(mode.from_tensor(t) for t in (z, x, *params)))
+        assert out.shape == (301, 3) and out.dtype == torch.float32
+    eager = run(z, x, *params)
+    graph = make_fx(run, tracing_mode="fake")(z, x, *params)
+    assert "unibtf.decode_basis_features" in graph.code
+    torch.testing.assert_close(graph(z, x, *params), eager, rtol=0, atol=0)
+    with torch.inference_mode():
+        _close(eager, dec._forward_reference(z, ls, vs))
+    torch.library.opcheck(torch.ops.unibtf.decode_basis_features.default,
+                          (z, x, w.weights_t, w.biases, w.kin, w.coef_weights_t,
+                           w.coef_biases, w.coef_kin, w.basis_size, 64, 1))
+    with pytest.raises(ValueError, match="k = 8 basis decoder of 40 direction inputs"):
+        native_kernels.decode_basis_features(w, z, x[:, :28].contiguous())
+    with pytest.raises(ValueError, match="features .* must be \\[301, F >= 1\\]"):
+        torch.ops.unibtf.decode_basis_features(z, x[:300], w.weights_t, w.biases, w.kin,
+                                               w.coef_weights_t, w.coef_biases, w.coef_kin,
+                                               20, 64, 1)
+    with pytest.raises(ValueError, match="the basis MLP reads 40 inputs, not 4"):
+        native_kernels.decode_basis(w, z, ls, vs)  # s(l), s(v) into a half decoder
+    plain = _decoder(8, 20)._native_weights()
+    with pytest.raises(ValueError, match="the basis MLP reads 4 inputs, not 40"):
+        torch.ops.unibtf.decode_basis_features(z, x, plain.weights_t, plain.biases, plain.kin,
+                                               plain.coef_weights_t, plain.coef_biases,
+                                               plain.coef_kin, 20, 64, 1)

@@ -9,7 +9,8 @@ defines
   hand with 4 ``texelFetch`` per layer, so that it is exact on every GPU (hardware
   bilinear weights are low precision, and RGBA32F needs an extension to be filtered);
 - ``unibtf_decode_preprocessed(vec4 z[..], vec2 light_s, vec2 view_s) -> vec3``: the
-  decoder MLP in the model's value space;
+  decoder MLP in the model's value space, on the stereographic light and view (a basis
+  decoder's other direction encodings compute their features inside);
 - ``unibtf_decode(vec4 z[..], vec3 light, vec3 view) -> vec3``: stereographic inputs,
   the MLP and the inverse preprocessing, i.e. linear RGB, as `UniversalCodec.decode`.
 
@@ -23,24 +24,35 @@ guarantees 224 vec4 uniforms, and 16 KB per uniform block, less than a layer), a
 does.
 
 The basis decoder (``decoder_kind = "basis"``, `unibtf.model.basis_decoder`): the same
-three functions, ``unibtf_decode_preprocessed`` running the basis MLP on the one input
-vec4 (s(light), s(view)), the coefficient MLP on the latent (or c = z when ``basis_size``
-is 0) and returning ``h_0 + (1 / sqrt M) sum_j c_j h_j``. Its texture (`decoder_layout`
-names the parts): the basis MLP's layers, the first of 4 inputs, the last with its
-3 (M + 1) outputs stored one basis function per 4 rows (row 4j + c holds output 3j + c,
-row 4j + 3 zeros, so that basis function j is ``h[j].rgb``); then the coefficient MLP's,
-the first taking the latent padded to 4L inputs. Each layer's record says its ``part``
-(``"basis"`` or ``"coefficients"``).
+three functions, ``unibtf_decode_preprocessed`` running the basis MLP on the direction
+features, the coefficient MLP on the latent (or c = z when ``basis_size`` is 0) and
+returning ``h_0 + (1 / sqrt M) sum_j c_j h_j``. The features are computed in the shader
+from (s(light), s(view)), exactly as `unibtf.model.decoder.direction_features` (every
+``direction_encoding``; docs/method.md "Direction features"): the stereographic one vec4
+(s(light), s(view)); ``fourier`` with L frequencies that vec4, then sin and cos of
+2^j pi times it (1 + 2L vec4s); ``half`` the two vec4s (s(light), s(view)) and
+(s(h), s(d)) of the half and difference vectors (``unibtf_half_difference``), then their
+sin and cos (2 (1 + 2L) vec4s: 40 inputs at L = 2), all sines and cosines from
+``unibtf_sincospi`` (`_sincospi_glsl`: float32-accurate, where GPUs' built-in sin / cos
+need not be). Its texture (`decoder_layout` names
+the parts): the basis MLP's layers, the first of F inputs (F = 4 for the stereographic
+encoding), the last with its 3 (M + 1) outputs stored one basis function per 4 rows
+(row 4j + c holds output 3j + c, row 4j + 3 zeros, so that basis function j is
+``h[j].rgb``); then the coefficient MLP's, the first taking the latent padded to 4L
+inputs. Each layer's record says its ``part`` (``"basis"`` or ``"coefficients"``). The
+concatenating MLP takes only the stereographic encoding (`require_consumable`).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from ..model.decoder import require_stereographic
+from ..model.decoder import require_consumable
 
 __all__ = ["generate_glsl", "decoder_weight_texture", "decoder_layer_arrays",
-           "decoder_layout", "WEIGHT_TEXTURE_WIDTH"]
+           "decoder_layout", "direction_encoding_of", "WEIGHT_TEXTURE_WIDTH"]
 
 WEIGHT_TEXTURE_WIDTH = 1024
 """Width in texels of the weight texture (well under the 4096 every WebGL2 GPU offers)."""
@@ -52,7 +64,7 @@ def _pad4(n: int) -> int:
 
 def decoder_layer_arrays(codec) -> list[tuple[np.ndarray, np.ndarray]]:
     """The decoder's Linear layers as float32 (weight [out, in], bias [out]) pairs."""
-    require_stereographic(codec.decoder, "the GLSL / material-package export", basis=True)
+    require_consumable(codec.decoder, "the GLSL / material-package export")
     return [(l.weight.detach().cpu().numpy().astype(np.float32),
              l.bias.detach().cpu().numpy().astype(np.float32))
             for l in codec.decoder.linear_layers()]
@@ -68,17 +80,27 @@ def decoder_layout(codec) -> tuple[int, int] | None:
     return int(dec.basis_size), sum(1 for m in dec.net if hasattr(m, "weight"))
 
 
+def direction_encoding_of(codec) -> tuple[str, int]:
+    """(``direction_encoding``, L = ``direction_frequencies``) of the codec's decoder: the
+    direction features that the GLSL, the package's readers and the Mitsuba plugin compute
+    (L is unused by the stereographic encoding)."""
+    dec = codec.decoder
+    return (str(getattr(dec, "direction_encoding", "stereographic")),
+            int(getattr(dec, "direction_frequencies", 0)))
+
+
 def _padded_layer_dims(layers, latent_size: int, basis=None) -> list[tuple[int, int]]:
     """(in, out) of each layer after padding: the first layer's input is the latent
     padded to 4L channels followed by one vec4 (s(light), s(view)). The basis decoder
-    (``basis`` = `decoder_layout`): the basis MLP's first layer takes the one vec4, its
-    last gives 4 (M + 1) rows; the coefficient MLP's first takes the latent's 4L."""
+    (``basis`` = `decoder_layout`): the basis MLP's first layer takes the F direction
+    features (4, 4 (1 + 2L) or 8 (1 + 2L): a multiple of 4), its last gives 4 (M + 1)
+    rows; the coefficient MLP's first takes the latent's 4L."""
     if basis is not None:
         m, n_net = basis
         dims = []
         for n, (w, _) in enumerate(layers):
             out_f, in_f = w.shape
-            in_p = 4 if n == 0 else _pad4(latent_size) if n == n_net else _pad4(in_f)
+            in_p = _pad4(latent_size) if n == n_net else _pad4(in_f)
             dims.append((in_p, 4 * (m + 1) if n == n_net - 1 else _pad4(out_f)))
         return dims
     dims = []
@@ -153,7 +175,7 @@ def generate_glsl(codec, width: int = WEIGHT_TEXTURE_WIDTH) -> str:
                                     + [str(d["out"]) for d in info[:basis[1]]])
          + ("" if len(info) == basis[1] else ", coefficient MLP " + " -> ".join(
              [str(info[basis[1]]["in"])] + [str(d["out"]) for d in info[basis[1]:]]))
-         + "."),
+         + f"; direction features {_encoding_words(*direction_encoding_of(codec))}."),
         "// Weight texture layout: see unibtf/export/glsl.py (4x4 blocks of 4 texels, then bias).",
         f"#define UNIBTF_LATENT_SIZE {k}",
         f"#define UNIBTF_LAYERS {n_layers}",
@@ -191,7 +213,8 @@ def generate_glsl(codec, width: int = WEIGHT_TEXTURE_WIDTH) -> str:
         "    }",
         "}",
         "",
-    ] + (_mlp_body(info) if basis is None else _basis_body(info, basis, n_layers)) + [
+    ] + (_mlp_body(info) if basis is None
+         else _basis_body(info, basis, n_layers, *direction_encoding_of(codec))) + [
         "",
         "// Preprocessed -> linear RGB: exp(y * sigma + mu) - eps.",
         "highp vec3 unibtf_postprocess(highp vec3 y) {",
@@ -250,20 +273,110 @@ def _mlp_body(info: list[dict]) -> list[str]:
     return lines + [f"    return {out_arr}[0].rgb;", "}"]
 
 
-def _basis_body(info: list[dict], basis: tuple[int, int], n_latent: int) -> list[str]:
-    """``unibtf_decode_preprocessed`` of the basis decoder: the basis MLP on the
-    directions (arrays a / h, basis function j = its output's [j].rgb), the coefficient
-    MLP on the latent (arrays p / q; c = z without one), then h_0 + sum_j c_j h_j / sqrt M."""
+def _encoding_words(encoding: str, frequencies: int) -> str:
+    """The direction encoding as the generated source's first line names it."""
+    if encoding == "stereographic":
+        return "stereographic (s(light), s(view))"
+    return f"{encoding}, L = {frequencies} (docs/method.md \"Direction features\")"
+
+
+_HALF_DIFFERENCE_GLSL = [
+    "// Inverse stereographic: the unit vector d of the upper hemisphere with s(d) = s.",
+    "highp vec3 unibtf_unit(highp vec2 s) {",
+    "    highp float r2 = s.x * s.x + s.y * s.y;",
+    "    return vec3(2.0 * s, 1.0 - r2) / (1.0 + r2);",
+    "}",
+    "",
+    "// (s(h), s(d)) of the half vector h and the difference vector d (the light in the",
+    "// frame where h is the pole: rotated by -phi_h about z, then by -theta_h about y),",
+    "// as unibtf.model.decoder._half_difference, with its guards.",
+    "highp vec4 unibtf_half_difference(highp vec2 light_s, highp vec2 view_s) {",
+    "    highp vec3 l = unibtf_unit(light_s);",
+    "    highp vec3 h = l + unibtf_unit(view_s);",
+    "    h = h / max(sqrt(h.x * h.x + h.y * h.y + h.z * h.z), 1e-12);",
+    "    highp float r = sqrt(h.x * h.x + h.y * h.y);  // sin theta_h",
+    "    highp vec2 cs = r > 1e-9 ? h.xy / r : vec2(1.0, 0.0);  // (cos phi_h, sin phi_h)",
+    "    highp vec2 p = vec2(cs.x * l.x + cs.y * l.y, cs.x * l.y - cs.y * l.x);",
+    "    highp vec3 d = vec3(h.z * p.x - r * l.z, p.y, r * p.x + h.z * l.z);",
+    "    return vec4(h.xy / (1.0 + h.z), d.xy / max(1.0 + d.z, 1e-6));",
+    "}",
+    "",
+]
+"""GLSL of `unibtf.model.decoder._half_difference` (before the ``half`` decoder's body)."""
+
+
+def _sincospi_glsl() -> list[str]:
+    """GLSL of ``unibtf_sincospi(t, out s, out c)``: sin(pi t) and cos(pi t) of every
+    component to float32 rounding, on every GPU. The built-in sin / cos are not (GLSL ES
+    leaves their precision open): headless chromium's (SwiftShader) err by up to 1.9e-4
+    (measured; cos by 1.6e-4 already at |angle| <= 0.1), which a random basis MLP turned
+    into 1e-3 in RGB. t is reduced exactly to r = t - q / 2, |r| <= 1/4 (q the
+    nearest multiple of a quarter turn; Sterbenz), then Taylor polynomials in r of degree
+    11 and 10 (truncation below 1e-10 at |pi r| <= pi / 4), then the quadrant q mod 4."""
+    sin_c = [math.pi ** (2 * n + 1) * (-1) ** n / math.factorial(2 * n + 1) for n in range(6)]
+    cos_c = [math.pi ** (2 * n) * (-1) ** n / math.factorial(2 * n) for n in range(1, 6)]
+
+    def horner(coeffs: list[float]) -> str:
+        out = _glsl_float(coeffs[-1])
+        for c in reversed(coeffs[:-1]):
+            out = f"{_glsl_float(c)} + r2 * ({out})"
+        return out
+
+    return [
+        "// sin(pi t), cos(pi t) per component, to float32 rounding on every GPU (the",
+        "// built-in sin / cos are approximations: SwiftShader's err by 2e-4).",
+        "void unibtf_sincospi(highp vec4 t, out highp vec4 s, out highp vec4 c) {",
+        "    highp vec4 q = floor(2.0 * t + 0.5);  // the nearest quarter turn",
+        "    highp vec4 r = t - 0.5 * q;  // exact, |r| <= 1/4",
+        "    highp vec4 r2 = r * r;",
+        f"    highp vec4 sr = r * ({horner(sin_c)});",
+        f"    highp vec4 cr = 1.0 + r2 * ({horner(cos_c)});",
+        "    ivec4 k = ivec4(q) & 3;  // q mod 4, negative q included (two's complement)",
+        "    bvec4 odd = equal(k & 1, ivec4(1));",
+        "    s = mix(sr, cr, odd);",
+        "    s = mix(s, -s, greaterThanEqual(k, ivec4(2)));  // quarter turns 2, 3",
+        "    c = mix(cr, sr, odd);",
+        "    c = mix(c, -c, equal((k + 1) & 2, ivec4(2)));  // quarter turns 1, 2",
+        "}",
+        "",
+    ]
+
+
+def _direction_lines(encoding: str, frequencies: int) -> list[str]:
+    """GLSL filling ``a[0 ..]`` with the direction features of ``encoding`` (the order of
+    `unibtf.model.decoder.direction_features`: the c = 1 or 2 vec4s of coordinates x, then
+    per frequency j the c vec4s sin(2^j pi x) and the c of cos(2^j pi x), as
+    ``unibtf_sincospi`` of 2^j x, an exact product)."""
+    lines = ["    a[0] = vec4(light_s, view_s);"]
+    if encoding == "stereographic":
+        return lines
+    if encoding == "half":
+        lines.append("    a[1] = unibtf_half_difference(light_s, view_s);")
+    c = 2 if encoding == "half" else 1
+    for j in range(int(frequencies)):
+        for i in range(c):
+            lines.append(f"    unibtf_sincospi({_glsl_float(2.0 ** j)} * a[{i}], "
+                         f"a[{c + 2 * j * c + i}], a[{c + 2 * j * c + c + i}]);")
+    return lines
+
+
+def _basis_body(info: list[dict], basis: tuple[int, int], n_latent: int,
+                encoding: str = "stereographic", frequencies: int = 0) -> list[str]:
+    """``unibtf_decode_preprocessed`` of the basis decoder: the direction features of
+    ``encoding`` (`_direction_lines`), the basis MLP on them (arrays a / h, basis function
+    j = its output's [j].rgb), the coefficient MLP on the latent (arrays p / q; c = z
+    without one), then h_0 + sum_j c_j h_j / sqrt M."""
     m, n_net = basis
-    lines = [
-        "// Basis decoder: h(s(light), s(view)) -> M + 1 RGB basis functions, coefficients",
-        "// c(latent); preprocessed RGB = h_0 + (1 / sqrt M) sum_j c_j h_j.",
+    lines = (_HALF_DIFFERENCE_GLSL if encoding == "half" else []) + (
+        _sincospi_glsl() if encoding != "stereographic" and frequencies else []) + [
+        "// Basis decoder: h(direction features of s(light), s(view)) -> M + 1 RGB basis",
+        "// functions, coefficients c(latent);",
+        "// preprocessed RGB = h_0 + (1 / sqrt M) sum_j c_j h_j.",
         "highp vec3 unibtf_decode_preprocessed(highp vec4 z[UNIBTF_LAYERS], highp vec2 light_s,",
         "                                      highp vec2 view_s) {",
         "    highp vec4 a[UNIBTF_WIDEST];",
         "    highp vec4 h[UNIBTF_WIDEST];",
-        "    a[0] = vec4(light_s, view_s);",
-    ]
+    ] + _direction_lines(encoding, frequencies)
     for n, d in enumerate(info[:n_net]):
         src, dst = ("a", "h") if n % 2 == 0 else ("h", "a")
         lines += _layer_lines(n, d, src, dst, n == n_net - 1)

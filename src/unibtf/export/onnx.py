@@ -1,7 +1,8 @@
 """The decoder as ONNX: ``latents [N, k], light [N, 3], view [N, 3] -> rgb [N, 3]``.
 
 The exported graph is `UniversalCodec.decode` without its chunking: stereographic
-inputs, the decoder MLP and the inverse preprocessing, so an engine gets linear RGB
+inputs (and from them the decoder's direction features), the decoder MLP and the
+inverse preprocessing, so an engine gets linear RGB
 out. A second output, ``preprocessed``, is the MLP's raw output. N is dynamic.
 `export_onnx` checks the file with onnxruntime against torch on random inputs.
 
@@ -13,11 +14,17 @@ the inverse preprocessing, with the output's own magnitude (a fixed bound of 1e-
 relative to max(1, |rgb|) tripped at 1.5e-5 on the shipped k = 32 weights with the
 AVX2 native decoder).
 
-The basis decoder (``decoder_kind = "basis"``, `unibtf.model.basis_decoder`) exports too:
-the graph runs its basis MLP on every row's directions (no de-duplication: the
-``torch.unique`` of `BasisDecoder.basis` has no plain ONNX form), the coefficient MLP
-(or c = z) and the weighted sum ``h_0 + (1 / sqrt M) sum_j c_j h_j``; the rounding model
-follows that form (`float32_rounding_sd`), so the same `ONNX_TOLERANCE` applies.
+The basis decoder (``decoder_kind = "basis"``, `unibtf.model.basis_decoder`) exports too,
+with every direction encoding: the graph computes the encoding's direction features from
+s(light), s(view) (`direction_features`, traced: for "fourier" and "half" Sin / Cos, and
+for "half" the half and difference vectors' Sqrt / ReduceL2 / Where / Max, the guards of
+docs/method.md "Direction features" included), runs the basis MLP on every row's features
+(no de-duplication: the ``torch.unique`` of `BasisDecoder.basis` has no plain ONNX
+form), the coefficient MLP (or c = z) and the weighted sum
+``h_0 + (1 / sqrt M) sum_j c_j h_j``; the rounding model follows that form
+(`float32_rounding_sd`; the features' own rounding by Monte Carlo arithmetic,
+`_feature_rounding`), so the same `ONNX_TOLERANCE` applies. The concatenating decoder
+exports with the stereographic inputs only (`require_consumable`).
 """
 
 from __future__ import annotations
@@ -30,10 +37,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from ..atomic import atomic_output
 from ..errors import UnibtfError
-from ..model.decoder import direction_features, require_stereographic
+from ..model.decoder import direction_features, require_consumable
 
 __all__ = ["export_onnx", "check_onnx", "float32_rounding_sd", "DecodeGraph",
            "ONNX_TOLERANCE"]
@@ -53,7 +61,7 @@ class DecodeGraph(nn.Module):
 
     def __init__(self, codec):
         super().__init__()
-        require_stereographic(codec.decoder, "the ONNX export", basis=True)
+        require_consumable(codec.decoder, "the ONNX export")
         self.decoder = codec.decoder
         self.eps = float(codec.preprocessing.eps)
         self.mu = float(codec.preprocessing.mu)
@@ -104,8 +112,10 @@ def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.nda
     the variance of the units it lets through. The rgb output adds the slope of the
     inverse preprocessing, (rgb + eps) sigma, and a few roundings of the exponential.
 
-    The basis decoder: the basis MLP (from the 4 direction inputs) and the coefficient
-    MLP (from the latent; c = z, one rounding, without one) as above, then the scaling
+    The basis decoder: the basis MLP (from its direction features: the 4 stereographic
+    inputs as above, another encoding's with the rounding variance `_feature_rounding`
+    estimates) and the coefficient MLP (from the latent; c = z, one rounding, without one)
+    as above, then the scaling
     by 1 / sqrt(M) (one rounding) and the weighted sum y = h_0 + sum_j c_j g_j, a dot
     product of M + 1 terms: var(h_0) + sum_j (c_j^2 var(g_j) + g_j^2 var(c_j)) plus
     (M + 1) unit-roundoff^2 x its squared terms.
@@ -118,7 +128,11 @@ def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.nda
     layers = dec.linear_layers()
     if getattr(dec, "kind", "mlp") == "basis":
         n_net = sum(isinstance(m, nn.Linear) for m in dec.net)
-        hb, var_hb = _layers_rounding(layers[:n_net], dirs, (_U * dirs) ** 2)
+        if dec.direction_encoding == "stereographic":
+            feats, var_feats = dirs, (_U * dirs) ** 2
+        else:
+            feats, var_feats = _feature_rounding(dec, light, view)
+        hb, var_hb = _layers_rounding(layers[:n_net], feats, var_feats)
         if n_net < len(layers):
             c, var_c = _layers_rounding(layers[n_net:], lat, (_U * lat) ** 2)
         else:
@@ -143,6 +157,63 @@ def float32_rounding_sd(codec, latents, light, view) -> tuple[np.ndarray, np.nda
     sd_rgb = np.sqrt((shifted * pre.sigma * sd_y) ** 2 + 4 * (_U * shifted) ** 2
                      + (_U * pre.eps) ** 2)
     return sd_y, sd_rgb
+
+
+_ROUNDING_OPS = frozenset({"add", "sub", "rsub", "mul", "div", "sqrt", "rsqrt", "sin", "cos",
+                           "sum", "linalg_vector_norm", "norm", "pow", "reciprocal", "exp",
+                           "log"})
+"""The aten ops whose results float32 rounds (`_FloatRounding`); the others (cat, stack,
+where, comparisons, clamps, views) return their inputs' values exactly."""
+
+FEATURE_ROUNDING_DRAWS = 32
+"""Monte Carlo draws of `_feature_rounding` (the variance estimate's relative spread is
+about sqrt(2 / 32) = 0.25, well inside `ONNX_TOLERANCE`)."""
+
+
+class _FloatRounding(TorchDispatchMode):
+    """Under this mode every float64 result of a rounding op (`_ROUNDING_OPS`) is
+    multiplied by (1 + u xi), xi ~ N(0, 1) from ``generator``, u float32's unit roundoff:
+    one simulated float32 rounding per operation (Monte Carlo arithmetic, Parker 1997)."""
+
+    def __init__(self, generator: torch.Generator):
+        super().__init__()
+        self.generator = generator
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        if func.overloadpacket.__name__.rstrip("_") in _ROUNDING_OPS and \
+                isinstance(out, torch.Tensor) and out.dtype == torch.float64:
+            noise = torch.randn(out.shape, dtype=out.dtype, generator=self.generator)
+            out = out * (1.0 + _U * noise)
+        return out
+
+
+def _feature_rounding(dec, light: np.ndarray, view: np.ndarray,
+                      draws: int = FEATURE_ROUNDING_DRAWS,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(direction features [N, F] in float64, the variance of their float32 rounding) for
+    ``dec``'s encoding from unit light / view [N, 3]: the mean squared deviation from the
+    exact features over ``draws`` evaluations of the stereographic projection and
+    `direction_features` with one simulated rounding per operation (`_FloatRounding`,
+    seeded: the same inputs give the same estimate). It follows each operation's
+    conditioning (the sin / cos of 2^j pi x carry 2^j pi x's error; the half vector's
+    azimuth near the pole amplifies its inputs' error) without a formula per encoding."""
+    lt = torch.from_numpy(np.asarray(light, np.float64))
+    vw = torch.from_numpy(np.asarray(view, np.float64))
+
+    def features() -> torch.Tensor:
+        ls = lt[:, :2] / (1 + lt[:, 2:3])
+        vs = vw[:, :2] / (1 + vw[:, 2:3])
+        return direction_features(ls, vs, dec.direction_encoding, dec.direction_frequencies)
+
+    with torch.no_grad():
+        exact = features()
+        g = torch.Generator().manual_seed(seed)
+        var = torch.zeros_like(exact)
+        for _ in range(draws):
+            with _FloatRounding(g):
+                var += (features() - exact) ** 2
+    return exact.numpy(), (var / draws).numpy()
 
 
 def _layers_rounding(layers, h: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,9 @@ lives in `unibtf.package_io`, a layer below both this exporter and the Mitsuba p
 its names are re-exported here). Layout
 (documented for users in ``docs/viewer.md``)::
 
-    package.json              manifest: sizes, layer dims, preprocessing, conventions, files
+    package.json              manifest: sizes, layer dims, preprocessing, conventions
+                              (direction_encoding: how the decoder's direction inputs are
+                              computed from s(light), s(view)), files
     latents_FMT.bin           latent maps: L = ceil(k/4) RGBA layers of H x W in one storage
                               format (latents_f32 / _f16 / _u8 / _u4 / _bc7.bin,
                               `unibtf.export.latent_formats`; package.json's latent_format
@@ -61,6 +63,7 @@ from .glsl import (
     decoder_layer_arrays,
     decoder_layout,
     decoder_weight_texture,
+    direction_encoding_of,
     generate_glsl,
 )
 from .latent_formats import DEFAULT_LATENT_FORMAT, decode_latents, encode_latents
@@ -250,7 +253,8 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             "stereographic": "s(d) = (d.x, d.y) / (1 + d.z), d a unit vector in the material "
                              "frame (z = normal, x = texture u)",
             "decoder_input": "concat(latent[0:k], s(light), s(view))",
-            **({} if basis is None else _basis_manifest(basis)),
+            **_direction_manifest(*direction_encoding_of(codec)),
+            **({} if basis is None else _basis_manifest(basis, *direction_encoding_of(codec))),
             "layers": layer_records,
             "decoder_texture": {"file": "decoder_texture_f32.bin", "width": int(tex.shape[1]),
                                 "height": int(tex.shape[0]), "format": "RGBA32F",
@@ -273,14 +277,43 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
     return out_dir
 
 
-def _basis_manifest(basis: tuple[int, int]) -> dict:
+DIRECTION_FEATURES_WORDS = (
+    "x = (s(light), s(view)), and for 'half' then (s(h), s(d)): h = (l + v) / |l + v|, d = "
+    "the light l in the frame where h is the pole: r = sqrt(h.x^2 + h.y^2), (c, s) = "
+    "(h.x, h.y) / r, or (1, 0) where r <= 1e-9, p = (c l.x + s l.y, c l.y - s l.x, l.z), "
+    "d = (h.z p.x - r p.z, p.y, r p.x + h.z p.z), s(d) dividing by max(1 + d.z, 1e-6) (l, v "
+    "the unit vectors of s(light), s(view)); the inputs are [x, sin(pi x), cos(pi x), "
+    "sin(2 pi x), cos(2 pi x), ..., cos(2^(L-1) pi x)], L = direction_frequencies "
+    "(docs/method.md \"Direction features\")")
+"""The manifest's ``direction_features`` for the ``fourier`` and ``half`` encodings."""
+
+
+def _direction_manifest(encoding: str, frequencies: int) -> dict:
+    """The manifest keys of the decoder's direction encoding
+    (`unibtf.model.decoder.direction_features`): ``direction_encoding`` in every package
+    (absent in packages written before it: ``"stereographic"``); the other encodings add
+    L and the formula."""
+    if encoding == "stereographic":
+        return {"direction_encoding": encoding}
+    return {"direction_encoding": encoding, "direction_frequencies": int(frequencies),
+            "direction_features": DIRECTION_FEATURES_WORDS}
+
+
+def _basis_manifest(basis: tuple[int, int], encoding: str = "stereographic",
+                    frequencies: int = 0) -> dict:
     """The manifest keys of a basis decoder (`unibtf.model.basis_decoder`); a package of
     the concatenating MLP has none of them."""
+    from ..model.decoder import direction_feature_count
+
     m, _ = basis
+    inputs = "s(light), s(view)" if encoding == "stereographic" else (
+        f"the {direction_feature_count(encoding, frequencies)} direction features of "
+        f"s(light), s(view) (direction_encoding {encoding!r}, L = {frequencies}: "
+        "direction_features)")
     return {
         "decoder_kind": "basis",
         "basis_size": m,
-        "decoder_input": "basis MLP (the layers of part 'basis'): s(light), s(view); "
+        "decoder_input": f"basis MLP (the layers of part 'basis'): {inputs}; "
                          "coefficient MLP (part 'coefficients', absent when c = latent): "
                          "latent[0:k]",
         "decoder_output": f"h = basis MLP output viewed as [M + 1][3] (M = {m}), c = "

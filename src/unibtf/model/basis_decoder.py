@@ -22,10 +22,14 @@ decoded with one GEMM per chunk of texels (`pair_weights`). The torch paths run 
 (inference, and training through autograd), and so do the exporters: ONNX, GLSL and the
 material package (hence the viewer), and the Mitsuba plugin, each parity-tested against
 `UniversalCodec.decode` (docs/viewer.md, docs/mitsuba.md). In inference on the CPU the
-native kernels run it (op ``unibtf::decode_basis``, `_forward_fast`; training stays on
-autograd): the shipped k = 32 at 0.46 M evaluations/s on one AVX2 thread against the
-torch definition's 0.145 M (`benchmarks/bench_decoder.py --threads 1 2`; figures in
-benchmarks/README.md).
+native kernels run it, under every direction encoding (`_forward_fast`; training stays on
+autograd): op ``unibtf::decode_basis`` on s(light), s(view) as they are, or, for
+"fourier" and "half", op ``unibtf::decode_basis_features`` on the features this module
+computes in torch, `FEATURE_BLOCK` rows at a time. The shipped k = 32 at 0.46 M
+evaluations/s on one AVX2 thread against the torch definition's 0.145 M; a half-encoded
+(L = 2) decoder of the shipped k = 256 shape at about 0.91x the stereographic one's rate
+on one AVX-512 thread (`benchmarks/bench_decoder.py --threads 1 [--direction-encoding
+half]`; figures in benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ from .decoder import (
     direction_features,
     fast_path_applies,
     parameter_snapshot,
-    require_stereographic,
+    require_consumable,
     snapshot_matches,
 )
 from .native import (
@@ -55,11 +59,16 @@ from .native import (
     native_unavailable_reason,
 )
 
-__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "NATIVE_BASIS_CHUNK"]
+__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "FEATURE_BLOCK", "NATIVE_BASIS_CHUNK"]
 
 DEDUPLICATE_MIN_ROWS = 1024
 """From this many rows on, the basis MLP runs once per distinct direction pair when at
 most half of the rows' pairs are distinct."""
+
+FEATURE_BLOCK = 16384
+"""Rows whose direction features (another encoding than the stereographic one) the
+native path computes at a time, in torch, before op ``unibtf::decode_basis_features``
+decodes them: 16,384 x F floats (2.6 MB at the half encoding's F = 40) instead of N x F."""
 
 NATIVE_BASIS_CHUNK = 256
 """Rows per chunk of the native path, in each thread: a chunk's hidden activations
@@ -189,18 +198,18 @@ class BasisDecoder(nn.Module):
         """Inference only; the values of `_forward_reference` to float rounding.
 
         ``native`` as in `Decoder._forward_fast`: None (default) takes the native kernels
-        (op ``unibtf::decode_basis``) where they load (CPU) and the encoding is the
-        stereographic one, else the torch definition; False the torch definition; True
-        requires them (RuntimeError where unavailable, UnibtfError for another encoding).
+        where they load (CPU), for every direction encoding, else the torch definition;
+        False the torch definition; True requires them (RuntimeError where unavailable).
+        The stereographic encoding runs op ``unibtf::decode_basis`` on s(light), s(view)
+        as they are; another encoding's features (`direction_features`) are computed here
+        in torch, `FEATURE_BLOCK` rows at a time (memory bounded by the block, not N), and
+        each block runs op ``unibtf::decode_basis_features`` on them.
         Native: ``workers`` (default: torch's intra-op thread count) contiguous row parts
         (at most one per `NATIVE_MIN_ROWS_PER_THREAD` rows), ``chunk`` (default
         `NATIVE_BASIS_CHUNK`) rows at a time in each. A NaN input decodes to NaN in its
-        row, as in the torch definition."""
-        plain = self.direction_encoding == "stereographic"
-        if native and not plain:
-            require_stereographic(self, "the native decoder kernels", basis=True)
+        row, as in the torch definition (a NaN direction gives NaN features)."""
         deep = self._basis_layer_count() > MAX_LAYERS
-        kernels = native_kernels() if native is not False and plain \
+        kernels = native_kernels() if native is not False \
             and latents.device.type == "cpu" and (native or not deep) else None
         if native and kernels is None:
             raise RuntimeError(f"native decoder kernels unavailable: "
@@ -210,9 +219,31 @@ class BasisDecoder(nn.Module):
         weights = self._native_weights(kernels)
         n = latents.shape[0]
         workers = torch.get_num_threads() if workers is None else max(1, int(workers))
-        parts = max(1, min(workers, n // NATIVE_MIN_ROWS_PER_THREAD))
-        return kernels.decode_basis(weights, latents, light_s, view_s,
-                                    chunk=int(chunk or NATIVE_BASIS_CHUNK), threads=parts)
+        chunk = int(chunk or NATIVE_BASIS_CHUNK)
+
+        def parts(rows: int) -> int:
+            return max(1, min(workers, rows // NATIVE_MIN_ROWS_PER_THREAD))
+
+        if self.direction_encoding == "stereographic":
+            return kernels.decode_basis(weights, latents, light_s, view_s, chunk=chunk,
+                                        threads=parts(n))
+        if n <= FEATURE_BLOCK:
+            return kernels.decode_basis_features(weights, latents,
+                                                 self._features(light_s, view_s),
+                                                 chunk=chunk, threads=parts(n))
+        out = torch.empty((n, 3), dtype=torch.float32, device=latents.device)  # [N, 3]
+        for s in range(0, n, FEATURE_BLOCK):
+            e = min(n, s + FEATURE_BLOCK)
+            kernels.decode_basis_features(weights, latents[s:e],
+                                          self._features(light_s[s:e], view_s[s:e]),
+                                          out=out[s:e], chunk=chunk, threads=parts(e - s))
+        return out
+
+    def _features(self, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
+        """[n, 2] stereographic light and view -> the basis MLP's inputs [n, F]
+        (`direction_features` under this decoder's encoding)."""
+        return direction_features(light_s, view_s, self.direction_encoding,
+                                  self.direction_frequencies)
 
     def _native_weights(self, kernels: NativeKernels | None = None) -> BasisKernelWeights:
         """The layers as `NativeKernels.decode_basis` reads them, for the running
@@ -220,8 +251,10 @@ class BasisDecoder(nn.Module):
         basis MLP's last layer's columns reordered to [h_0 | h_1..h_M of r | of g | of b]
         (each block padded to the vector width) with the 1 / sqrt(M) scale folded into
         h_1..h_M's weights and biases. Cached against a snapshot of the parameters' values
-        (`snapshot_matches`, as `Decoder._fast_weights`)."""
-        require_stereographic(self, "the native decoder kernels", basis=True)
+        (`snapshot_matches`, as `Decoder._fast_weights`). The first layer's W^T has one
+        row per direction input (4, or F of another encoding: unpadded, the kernels read
+        exactly that many)."""
+        require_consumable(self, "the native decoder kernels")
         kernels = kernels or native_kernels()
         vw = kernels.vector_width if kernels is not None else PAD_TO
         layers = self.linear_layers()

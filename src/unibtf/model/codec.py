@@ -59,9 +59,10 @@ class CodecConfig:
     """Number of hidden layers of the decoder."""
     direction_encoding: str = "stereographic"
     """How light and view enter the decoder (`unibtf.model.decoder.DIRECTION_ENCODINGS`):
-    ``"stereographic"`` (s(light), s(view): the shipped models, and the only one the native
-    kernels, ONNX, GLSL, the viewer and the Mitsuba plugin take), ``"fourier"`` (plus
-    sin/cos at L octave frequencies) or ``"half"`` (plus the half and difference vectors)."""
+    ``"stereographic"`` (s(light), s(view)), ``"fourier"`` (plus sin/cos at L octave
+    frequencies) or ``"half"`` (plus the half and difference vectors; docs/method.md,
+    "Direction features"). The native kernels, ONNX, GLSL, the viewer and the Mitsuba
+    plugin run all three for the basis decoder, only the first for the concatenating one."""
     direction_frequencies: int = 4
     """L: octave frequencies of the ``fourier`` / ``half`` encodings (unused by
     ``stereographic``)."""

@@ -10,9 +10,12 @@ How the directions enter (`DIRECTION_ENCODINGS`, `direction_features`): the ship
 ablations add ``"fourier"`` (those 4 coordinates and sin/cos of 2^j pi times each,
 j < L: NeRF's positional encoding) and ``"half"`` (the same of the half vector's and the
 Rusinkiewicz difference vector's stereographic coordinates too). The encodings have no
-weights; only the first layer's input width changes. The torch paths below run every
-encoding; the native kernels and the exporters take only the stereographic inputs and
-refuse the others (`require_stereographic`).
+weights; only the first layer's input width changes (formulas: docs/method.md, "Direction
+features"). The torch paths below run every encoding. For the basis decoder
+(`unibtf.model.basis_decoder`) so do the native decode kernels and the exporters (ONNX,
+GLSL / material package, Mitsuba), each computing the features itself
+(`require_consumable`); for this concatenating decoder they, and the native training
+pass, take only the stereographic inputs and refuse the others (`require_stereographic`).
 
 Implementations of one function:
 
@@ -63,7 +66,8 @@ from .native import (
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
 __all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
-           "fast_path_applies", "parameter_snapshot", "require_stereographic", "snapshot_matches"]
+           "fast_path_applies", "parameter_snapshot", "require_consumable", "require_stereographic",
+           "snapshot_matches"]
 
 DIRECTION_ENCODINGS = {
     "stereographic": "s(light), s(view): 4 inputs (the shipped model)",
@@ -153,6 +157,17 @@ def fast_path_applies(decoder: nn.Module, *inputs: torch.Tensor) -> bool:
     w = net[0].weight
     return all(t.dtype == torch.float32 and t.device == w.device and t.ndim == 2
                for t in inputs) and w.dtype == torch.float32
+
+
+def require_consumable(decoder: "Decoder", consumer: str) -> None:
+    """Refuse a decoder that a consumer running both decoder kinds cannot run (the native
+    decode kernels, op ``unibtf::decode_basis``, and the ONNX, GLSL / package and Mitsuba
+    exports): the concatenating MLP only with the stereographic inputs; the basis decoder
+    with every direction encoding (each consumer computes `direction_features` itself,
+    docs/method.md "Direction features")."""
+    if getattr(decoder, "kind", "mlp") == "basis":
+        return
+    require_stereographic(decoder, consumer, basis=True)
 
 
 def require_stereographic(decoder: "Decoder", consumer: str, basis: bool = False) -> None:

@@ -6,12 +6,14 @@ machine through ``torch.utils.cpp_extension`` into a cache directory (at install
 torch operators in the ``unibtf`` namespace, registering their fake (meta) kernels and
 the training loss's autograd formula, choosing the instruction-set variant, and the
 typed calls the model's hot paths use: the decoder (`NativeKernels.decode`, op
-``unibtf::decode``), the basis decoder (`NativeKernels.decode_basis`, op
-``unibtf::decode_basis``: inference only), the decoder's training loss and gradients
-(`NativeKernels.decoder_loss`, op ``unibtf::decoder_loss``), and a GEMM with bias and
-ReLU fused (`NativeKernels.gemm`, ops ``unibtf::gemm`` / ``unibtf::gemm_into``: the
-angular MLP, `unibtf.model.dense_mlp`, and the encoder's pooling), plus the FMA peak
-loop for the benchmarks.
+``unibtf::decode``), the basis decoder (inference only: `NativeKernels.decode_basis`, op
+``unibtf::decode_basis``, on s(light), s(view); `NativeKernels.decode_basis_features`,
+op ``unibtf::decode_basis_features``, on a feature matrix [N, F] the caller computed for
+any direction encoding, `unibtf.model.decoder.direction_features`), the decoder's
+training loss and gradients (`NativeKernels.decoder_loss`, op ``unibtf::decoder_loss``),
+and a GEMM with bias and ReLU fused (`NativeKernels.gemm`, ops ``unibtf::gemm`` /
+``unibtf::gemm_into``: the angular MLP, `unibtf.model.dense_mlp`, and the encoder's
+pooling), plus the FMA peak loop for the benchmarks.
 
 One build runs on every x86-64 CPU: the kernels are compiled once per instruction set
 (``generic``: the baseline; ``avx2``: AVX2 + FMA, 16 ymm registers; ``avx512``: 32 zmm
@@ -192,6 +194,11 @@ def _register_python_parts() -> None:
           coef_biases, coef_in_features, basis_size, chunk=256, threads=1):
         return latents.new_empty((latents.shape[0], 3))
 
+    @lib.register_fake("unibtf::decode_basis_features")
+    def _(latents, features, weights_t, biases, in_features, coef_weights_t, coef_biases,
+          coef_in_features, basis_size, chunk=256, threads=1):
+        return latents.new_empty((latents.shape[0], 3))
+
     @lib.register_fake("unibtf::decoder_loss")
     def _(latents, light_s, view_s, targets, weights, biases, normaliser, loss, chunk, threads):
         return (latents.new_empty(()), latents.new_empty(latents.shape),
@@ -242,7 +249,9 @@ class DecoderKernelWeights:
 
 @dataclass
 class BasisKernelWeights:
-    """A basis decoder as `NativeKernels.decode_basis` reads it: the basis MLP's layers
+    """A basis decoder as `NativeKernels.decode_basis` (``kin[0]`` = 4: s(light), s(view))
+    or `NativeKernels.decode_basis_features` (``kin[0]`` = F, the width of its feature
+    rows) reads it: the basis MLP's layers
     (W^T [K', NP], bias [NP], real input width; the last layer's NP = vector width + 3 x
     (``basis_size`` rounded up to the vector width), laid out as the kernel reads it,
     csrc/kernels.h) and the coefficient MLP's (none: c = z), each NP a multiple of the
@@ -332,6 +341,34 @@ class NativeKernels:
                                      weights.coef_weights_t, weights.coef_biases,
                                      weights.coef_kin, weights.basis_size, int(chunk),
                                      int(threads))
+        if out is None:
+            return res
+        with torch.inference_mode(out.is_inference()):
+            return out.copy_(res)
+
+    def decode_basis_features(self, weights: BasisKernelWeights, latents: torch.Tensor,
+                              features: torch.Tensor, out: torch.Tensor | None = None,
+                              chunk: int = 256, threads: int = 1) -> torch.Tensor:
+        """The basis decoder on latents [N, k] and its direction features [N, F] (the
+        first layer's inputs, ``F = weights.kin[0]``: `direction_features` of any
+        encoding) -> RGB [N, 3] (copied into ``out`` where given), ``chunk`` rows at a
+        time in each thread."""
+        z, x = self._rows(latents, "latents"), self._rows(features, "features")
+        n = z.shape[0]
+        if z.shape[1] != weights.latent_size or x.shape != (n, weights.kin[0]) \
+                or (out is not None and out.shape != (n, 3)):
+            raise ValueError(f"decode_basis_features: shapes {tuple(z.shape)}, "
+                             f"{tuple(x.shape)} -> {None if out is None else tuple(out.shape)} "
+                             f"do not match a k = {weights.latent_size} basis decoder of "
+                             f"{weights.kin[0]} direction inputs")
+        if weights.vector_width != self.vector_width:
+            raise ValueError(f"decode_basis_features: weights laid out for "
+                             f"{weights.vector_width}-lane vectors; the {self.isa} kernels "
+                             f"run {self.vector_width}")
+        res = self._ops.decode_basis_features(z, x, weights.weights_t, weights.biases,
+                                              weights.kin, weights.coef_weights_t,
+                                              weights.coef_biases, weights.coef_kin,
+                                              weights.basis_size, int(chunk), int(threads))
         if out is None:
             return res
         with torch.inference_mode(out.is_inference()):

@@ -11,12 +11,16 @@ are swapped for ``eval`` and the sampling falls back to cosine sampling.
 
 Both decoder kinds run: the concatenating MLP (one ``drjit.nn`` network on the latent,
 s(light), s(view)) and the basis decoder (`unibtf.model.basis_decoder`: a network on
-s(light), s(view) giving the M + 1 RGB basis functions, the coefficient network on the
-latent or c = z, and ``h_0 + (1 / sqrt M) sum_j c_j h_j``).
+the direction features of s(light), s(view) giving the M + 1 RGB basis functions, the
+coefficient network on the latent or c = z, and ``h_0 + (1 / sqrt M) sum_j c_j h_j``).
+The basis decoder takes every direction encoding: `direction_features` computes
+`unibtf.model.decoder.direction_features` in Dr.Jit (docs/method.md "Direction
+features"); the concatenating MLP only the stereographic one.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import drjit as dr
@@ -26,29 +30,36 @@ import numpy as np
 
 from .mitsuba_sampling import LightTable, mixture_pdf, mixture_sample, table_directions
 
-__all__ = ["NeuralBtfBSDF", "decoder_properties", "load_latents"]
+__all__ = ["NeuralBtfBSDF", "decoder_properties", "direction_features", "load_latents"]
 
 
 def decoder_properties(codec) -> dict:
-    """Plugin properties that carry a codec's decoder: weights as tensors + preprocessing."""
-    from ..model.decoder import require_stereographic
+    """Plugin properties that carry a codec's decoder: weights as tensors, preprocessing
+    and (other than stereographic) its direction encoding."""
+    from ..model.decoder import require_consumable
 
     dec = codec.decoder
-    require_stereographic(dec, "the Mitsuba plugin", basis=True)
+    require_consumable(dec, "the Mitsuba plugin")
     layers = [(l.weight.detach().cpu().numpy(), l.bias.detach().cpu().numpy())
               for l in dec.linear_layers()]
     basis = None
     if getattr(dec, "kind", "mlp") == "basis":
         basis = (int(dec.basis_size), sum(1 for m in dec.net if hasattr(m, "weight")))
-    return _layer_properties(layers, codec.preprocessing, basis)
+    return _layer_properties(layers, codec.preprocessing, basis,
+                             (dec.direction_encoding, dec.direction_frequencies))
 
 
-def _layer_properties(layers, pre, basis: tuple[int, int] | None = None) -> dict:
+def _layer_properties(layers, pre, basis: tuple[int, int] | None = None,
+                      encoding: tuple[str, int] = ("stereographic", 0)) -> dict:
     """[(weight [out, in], bias [out]), ...] + LogStandardize -> plugin properties; a
-    basis decoder's ``basis`` = (M, how many of the layers are the basis MLP's, first)."""
-    props = {"decoder_layers": len(layers)}
+    basis decoder's ``basis`` = (M, how many of the layers are the basis MLP's, first);
+    ``encoding`` = (direction encoding, L), given as properties unless stereographic."""
+    props: dict = {"decoder_layers": len(layers)}
     if basis is not None:
         props.update(decoder_basis_size=int(basis[0]), decoder_basis_layers=int(basis[1]))
+    if encoding[0] != "stereographic":
+        props.update(decoder_direction_encoding=str(encoding[0]),
+                     decoder_direction_frequencies=int(encoding[1]))
     for i, (w, b) in enumerate(layers):
         # one (in + 1, out) tensor per layer, [weight^T; bias]: a tensor whose first
         # dimension is 3 makes Mitsuba's parser try (and loudly fail) to read a colour
@@ -99,7 +110,9 @@ class NeuralBtfBSDF(mi.BSDF):
       tensors of `decoder_properties` (``decoder_layers``, ``decoder_layer_{i}``
       = [weight^T; bias] (in + 1, out), ``pre_eps``, ``pre_mu``, ``pre_sigma``; a basis
       decoder adds ``decoder_basis_size`` M and ``decoder_basis_layers``, the number of
-      its first layers that form the basis MLP, the rest the coefficient MLP).
+      its first layers that form the basis MLP, the rest the coefficient MLP, and for a
+      direction encoding other than the stereographic one ``decoder_direction_encoding``
+      (``"fourier"``, ``"half"``) and ``decoder_direction_frequencies`` L).
     - ``tiling_u``, ``tiling_v`` (float, 1): uv multipliers before the lookup.
     - ``flip_v`` (bool, true): the shape's Mitsuba uv has v pointing down the image, as
       Mitsuba's OBJ/PLY loaders store it (they write 1 - v of the file); set false for
@@ -164,8 +177,9 @@ class NeuralBtfBSDF(mi.BSDF):
             package = load_material_package(props.get("material"))
             basis = None if package.decoder_kind != "basis" else (package.basis_size,
                                                                   package.basis_layers)
+            encoding = (package.direction_encoding, package.direction_frequencies)
             for k, v in _layer_properties(package.layers, package.preprocessing,
-                                          basis).items():
+                                          basis, encoding).items():
                 props[k] = v
             if "latents" not in props:
                 props["latents"] = mi.TensorXf(package.latents)
@@ -188,6 +202,7 @@ class NeuralBtfBSDF(mi.BSDF):
         n_net = int(props.get("decoder_basis_layers", 0))
         self.basis_size = int(props.get("decoder_basis_size", 0)) if n_net else 0
         self.coefficients = None
+        self.encoding = self._direction_encoding(props, basis=bool(n_net))
         if not n_net:
             self.net = _drjit_mlp(weights, biases)
             self.latent_size = int(weights[0].shape[1]) - 4
@@ -196,10 +211,14 @@ class NeuralBtfBSDF(mi.BSDF):
                                  f"{weights[-1].shape[0]}")
             return
         m = self.basis_size
-        if not 0 < n_net <= n or int(weights[0].shape[1]) != 4 \
+        from ..model.decoder import direction_feature_count
+
+        inputs = direction_feature_count(*self.encoding)
+        if not 0 < n_net <= n or int(weights[0].shape[1]) != inputs \
                 or int(weights[n_net - 1].shape[0]) != 3 * (m + 1):
             raise ValueError(f"unibtf BSDF: the basis MLP (decoder_basis_layers {n_net} of "
-                             f"{n}) must take 4 inputs to 3 (M + 1) outputs, M = {m}")
+                             f"{n}) must take {inputs} inputs (direction encoding "
+                             f"{self.encoding[0]!r}) to 3 (M + 1) outputs, M = {m}")
         self.net = _drjit_mlp(weights[:n_net], biases[:n_net])
         if n_net < n:
             if int(weights[-1].shape[0]) != m:
@@ -209,6 +228,28 @@ class NeuralBtfBSDF(mi.BSDF):
             self.latent_size = int(weights[n_net].shape[1])
         else:
             self.latent_size = m  # c = z
+
+    @staticmethod
+    def _direction_encoding(props, basis: bool) -> tuple[str, int]:
+        """(encoding, L) of the properties ``decoder_direction_encoding`` and
+        ``decoder_direction_frequencies`` (absent: stereographic); only the basis decoder
+        takes another encoding than the stereographic one."""
+        from ..model.decoder import DIRECTION_ENCODINGS
+
+        enc = str(props.get("decoder_direction_encoding", "stereographic"))
+        if enc not in DIRECTION_ENCODINGS:
+            raise ValueError(f"unibtf BSDF: decoder_direction_encoding must be one of "
+                             f"{sorted(DIRECTION_ENCODINGS)}, got {enc!r:.40}")
+        if enc == "stereographic":
+            return enc, 0
+        if not basis:
+            raise ValueError(f"unibtf BSDF: the concatenating decoder takes only the "
+                             f"'stereographic' direction encoding, not {enc!r}")
+        freq = props.get("decoder_direction_frequencies", None)
+        if isinstance(freq, bool) or not isinstance(freq, int) or not 0 <= freq <= 16:
+            raise ValueError(f"unibtf BSDF: decoder_direction_frequencies must be an integer "
+                             f"in [0, 16] for the {enc!r} encoding, got {freq!r:.40}")
+        return enc, int(freq)
 
     def _rebuild_table(self):
         if self.table_weight <= 0:
@@ -241,7 +282,8 @@ class NeuralBtfBSDF(mi.BSDF):
         ls = mi.Vector2f(light.x, light.y) / (1.0 + light.z)
         vs = mi.Vector2f(view.x, view.y) / (1.0 + view.z)
         if self.basis_size:
-            h = list(self.net(nn.CoopVec(ls.x, ls.y, vs.x, vs.y)))  # [3 (M + 1)]
+            feats = direction_features(ls, vs, *self.encoding)  # [F]
+            h = list(self.net(nn.CoopVec(*feats)))  # [3 (M + 1)]
             c = list(z) if self.coefficients is None else \
                 list(self.coefficients(nn.CoopVec(*z)))
             y = [h[ch] + (1.0 / float(np.sqrt(self.basis_size))) * sum(
@@ -321,6 +363,49 @@ class NeuralBtfBSDF(mi.BSDF):
         h, w, k = self.latents.shape
         return (f"NeuralBtfBSDF[latents={h}x{w}x{k}, tiling=({self.tiling_u}, {self.tiling_v}), "
                 f"includes_cosine={self.includes_cosine}, table_weight={self.table_weight}]")
+
+
+def _half_difference(ls: mi.Vector2f, vs: mi.Vector2f) -> list:
+    """s(h), s(d) (4 Floats) of the half and difference vectors: Dr.Jit's
+    `unibtf.model.decoder._half_difference`, with its guards. Every division is one of
+    Floats, as torch's: a vector divided by a Float multiplies by its reciprocal (one more
+    rounding), which the cancellation in l + v near the pole amplifies (measured: 1e-5 in
+    a feature at sin theta_h = 0.17, against 1e-6 with these)."""
+    def unit(s):  # inverse stereographic
+        r2 = s.x * s.x + s.y * s.y
+        q = 1.0 + r2
+        return mi.Vector3f(2.0 * s.x / q, 2.0 * s.y / q, (1.0 - r2) / q)
+
+    lt = unit(ls)
+    h = lt + unit(vs)
+    norm = dr.maximum(dr.sqrt(h.x * h.x + h.y * h.y + h.z * h.z), 1e-12)
+    h = mi.Vector3f(h.x / norm, h.y / norm, h.z / norm)
+    r = dr.sqrt(h.x * h.x + h.y * h.y)  # sin theta_h
+    safe = r > 1e-9
+    cos_p = dr.select(safe, h.x / dr.maximum(r, 1e-9), 1.0)
+    sin_p = dr.select(safe, h.y / dr.maximum(r, 1e-9), 0.0)
+    px, py = cos_p * lt.x + sin_p * lt.y, cos_p * lt.y - sin_p * lt.x  # rotated by -phi_h
+    dx, dy, dz = h.z * px - r * lt.z, py, r * px + h.z * lt.z  # then by -theta_h
+    dd = dr.maximum(1.0 + dz, 1e-6)
+    return [h.x / (1.0 + h.z), h.y / (1.0 + h.z), dx / dd, dy / dd]
+
+
+def direction_features(ls: mi.Vector2f, vs: mi.Vector2f, encoding: str,
+                       frequencies: int) -> list:
+    """Stereographic light and view -> the decoder's F direction inputs (Floats), in
+    Dr.Jit: `unibtf.model.decoder.direction_features` (docs/method.md "Direction
+    features"): the coordinates x, then per frequency j < L sin(2^j pi x), cos(2^j pi x)."""
+    x = [ls.x, ls.y, vs.x, vs.y]
+    if encoding == "stereographic":
+        return x
+    if encoding == "half":
+        x += _half_difference(ls, vs)
+    feats = list(x)
+    for j in range(int(frequencies)):
+        w = float(np.float32(math.pi * 2.0 ** j))
+        a = [c * w for c in x]
+        feats += [dr.sin(t) for t in a] + [dr.cos(t) for t in a]
+    return feats
 
 
 def _drjit_mlp(weights: list[np.ndarray], biases: list[np.ndarray]):

@@ -56,7 +56,10 @@ struct TrainArgs {
 
 /* The basis decoder's inference (unibtf/model/basis_decoder.py) on rows [0, n):
  *   rgb = h_0(l, v) + sum_j c_j(z) h_j(l, v),
- * h = the basis MLP on [light, view] (the `basis` layers: ReLU after all but the last),
+ * h = the basis MLP on the direction features (the `basis` layers: ReLU after all but
+ * the last): [light, view] (4 inputs: the stereographic encoding) where x is null, else
+ * the rows of x [n, nx] (any encoding's features, computed by the caller; the first
+ * layer reads nx inputs, so its W^T has nx rows: no padding of the input width),
  * c = z (ncoef 0: M = k) or the coefficient MLP on z (the `coef` layers, ReLU after all
  * but the last; its last layer's padded width is mp). The basis MLP's last layer has
  * np = vw + 3 mp columns: [h_0 r, g, b, zeros to the vector width | h_1..h_M of r,
@@ -76,6 +79,7 @@ struct BasisDecodeArgs {
     const float *z; int64_t ldz;
     const float *ls; int64_t ldl;
     const float *vs; int64_t ldv;
+    const float *x; int64_t ldx; int nx;  /* the features [n, nx], or null: ls, vs */
     LayerStack basis, coef;  /* coef.nlayers 0: c = z */
     float *out; int64_t ldo;  /* [n, 3] */
     int64_t chunk;

@@ -15,8 +15,9 @@
  * dimension (KC) so that a block of A stays in L2 and a panel of B in L1. The ReLU is
  * NaN-propagating (x < 0 ? 0 : x), as torch's: a NaN input decodes to NaN.
  * Decoder: each call runs all layers of a chunk of rows whose activations stay in L2.
- * Basis decoder: the same layers for the basis MLP (and the coefficient MLP), then the
- * coefficient-weighted sum of the basis per row.
+ * Basis decoder: the same layers for the basis MLP (on s(l), s(v), or on a feature
+ * matrix the caller computed for another direction encoding) and the coefficient MLP,
+ * then the coefficient-weighted sum of the basis per row.
  * Training: the same forward on one ABRDF's rows at a time, then the loss gradient and
  * the backward through the same buffers.
  */
@@ -203,34 +204,37 @@ int widest(const LayerStack &s) {
 }
 
 /* The basis decoder (BasisDecodeArgs) on rows [r0, r1), a chunk at a time: the basis MLP
- * on [light, view] and the coefficients c(z) through the same layer code (`run_layers`),
- * then rgb_c = h_0c + sum_j c_j h_jc, VW coefficients at a time. */
+ * on the direction features (the chunk's rows of x read in place, or [light, view]
+ * gathered into a 4-wide buffer) and the coefficients c(z) through the same layer code
+ * (`run_layers`), then rgb_c = h_0c + sum_j c_j h_jc, VW coefficients at a time. */
 int decode_basis(const BasisDecodeArgs &d, int64_t r0, int64_t r1) {
     int64_t n = r1 - r0;
     if (n <= 0) return 0;
     const int k = d.k, mp = d.mp, wb = widest(d.basis);
     const int wc = d.coef.nlayers ? widest(d.coef) : mp;
     const int64_t chunk = d.chunk < 1 ? 1 : min64(d.chunk, n);
-    float *x = alloc_floats(chunk * 4), *h0 = alloc_floats(chunk * wb),
+    float *x = d.x ? nullptr : alloc_floats(chunk * 4), *h0 = alloc_floats(chunk * wb),
           *h1 = alloc_floats(chunk * wb), *c0 = alloc_floats(chunk * wc),
           *c1 = d.coef.nlayers ? alloc_floats(chunk * wc) : nullptr;
     int status = 0;
-    if (!x || !h0 || !h1 || !c0 || (d.coef.nlayers && !c1)) {
+    if ((!d.x && !x) || !h0 || !h1 || !c0 || (d.coef.nlayers && !c1)) {
         status = -1;
         goto done;
     }
     if (!d.coef.nlayers) __builtin_memset(c0, 0, sizeof(float) * chunk * mp);  /* the padding */
     for (int64_t s = r0; s < r1; s += chunk) {
         int64_t rows = min64(r1 - s, chunk);
-        for (int64_t r = 0; r < rows; r++) {
-            float *xr = x + r * 4;
-            xr[0] = d.ls[(s + r) * d.ldl];
-            xr[1] = d.ls[(s + r) * d.ldl + 1];
-            xr[2] = d.vs[(s + r) * d.ldv];
-            xr[3] = d.vs[(s + r) * d.ldv + 1];
-        }
-        int64_t ldh = 4;
-        const float *h = run_layers(x, ldh, rows, d.basis.nlayers, d.basis.kin, d.basis.np,
+        const float *feats = d.x ? d.x + s * d.ldx : x;
+        int64_t ldh = d.x ? d.ldx : 4;
+        if (!d.x)
+            for (int64_t r = 0; r < rows; r++) {
+                float *xr = x + r * 4;
+                xr[0] = d.ls[(s + r) * d.ldl];
+                xr[1] = d.ls[(s + r) * d.ldl + 1];
+                xr[2] = d.vs[(s + r) * d.ldv];
+                xr[3] = d.vs[(s + r) * d.ldv + 1];
+            }
+        const float *h = run_layers(feats, ldh, rows, d.basis.nlayers, d.basis.kin, d.basis.np,
                                     d.basis.wt, d.basis.ldw, d.basis.bias, h0, h1);
         const float *c = c0;
         int64_t ldc = mp;

@@ -259,43 +259,60 @@ int64_t layer_stack(LayerStack &st, at::TensorList weights_t, at::TensorList bia
     return prev;
 }
 
-at::Tensor decode_basis(const at::Tensor &latents, const at::Tensor &light_s,
-                        const at::Tensor &view_s, at::TensorList weights_t,
-                        at::TensorList biases, at::IntArrayRef in_features,
-                        at::TensorList coef_weights_t, at::TensorList coef_biases,
-                        at::IntArrayRef coef_in_features, int64_t basis_size, int64_t chunk,
-                        int64_t threads) {
+/* The basis decoder on latents and either light_s, view_s [n, 2] (the stereographic
+ * inputs; `features` undefined) or `features` [n, F] (any direction encoding's, computed
+ * by the caller; light_s, view_s undefined): the checks, then the rows in `threads`
+ * parts. `op` names the operator in the errors. */
+at::Tensor basis_rows(const char *op, const at::Tensor &latents, const at::Tensor &light_s,
+                      const at::Tensor &view_s, const at::Tensor &features,
+                      at::TensorList weights_t, at::TensorList biases,
+                      at::IntArrayRef in_features, at::TensorList coef_weights_t,
+                      at::TensorList coef_biases, at::IntArrayRef coef_in_features,
+                      int64_t basis_size, int64_t chunk, int64_t threads) {
     const IsaKernels &kern = active();
     const int64_t vw = kern.vector_width;
-    at::Tensor z = rows_of(latents, "decode_basis: latents"),
-               ls = rows_of(light_s, "decode_basis: light_s"),
-               vs = rows_of(view_s, "decode_basis: view_s");
-    int64_t n = z.size(0), k = z.size(1), m = basis_size, mp = round_up(m, vw);
-    TORCH_CHECK_VALUE(ls.size(0) == n && ls.size(1) == 2 && vs.size(0) == n && vs.size(1) == 2,
-                      "decode_basis: light_s ", ls.sizes(), " and view_s ", vs.sizes(),
-                      " must be [", n, ", 2]");
-    TORCH_CHECK_VALUE(m >= 1 && k >= 1, "decode_basis: basis size ", m, ", latent size ", k);
+    at::Tensor z = rows_of(latents, "decode_basis: latents"), ls, vs, x;
+    int64_t n = z.size(0), k = z.size(1), m = basis_size, mp = round_up(m, vw), inputs = 4;
+    if (features.defined()) {
+        x = rows_of(features, "decode_basis_features: features");
+        inputs = x.size(1);
+        TORCH_CHECK_VALUE(x.size(0) == n && inputs >= 1 && inputs <= INT32_MAX,
+                          op, ": features ", x.sizes(), " must be [", n, ", F >= 1]");
+    } else {
+        ls = rows_of(light_s, "decode_basis: light_s");
+        vs = rows_of(view_s, "decode_basis: view_s");
+        TORCH_CHECK_VALUE(ls.size(0) == n && ls.size(1) == 2 && vs.size(0) == n &&
+                              vs.size(1) == 2,
+                          op, ": light_s ", ls.sizes(), " and view_s ", vs.sizes(),
+                          " must be [", n, ", 2]");
+    }
+    TORCH_CHECK_VALUE(m >= 1 && k >= 1, op, ": basis size ", m, ", latent size ", k);
     BasisDecodeArgs d{};
-    TORCH_CHECK_VALUE(!weights_t.empty(), "decode_basis: no basis layers");
-    int64_t last = layer_stack(d.basis, weights_t, biases, in_features, 4, "the basis MLP", vw);
-    TORCH_CHECK_VALUE(last == vw + 3 * mp, "decode_basis: the basis MLP's last layer is ",
+    TORCH_CHECK_VALUE(!weights_t.empty(), op, ": no basis layers");
+    int64_t last = layer_stack(d.basis, weights_t, biases, in_features, inputs,
+                               "the basis MLP", vw);
+    TORCH_CHECK_VALUE(last == vw + 3 * mp, op, ": the basis MLP's last layer is ",
                       last, " wide; a basis of ", m, " functions takes ", vw + 3 * mp,
                       " (h_0, then M = ", m, " rounded up to ", mp, " per channel)");
     if (coef_weights_t.empty()) {
-        TORCH_CHECK_VALUE(k == m, "decode_basis: latents ", z.sizes(), " for c = z with M = ",
+        TORCH_CHECK_VALUE(k == m, op, ": latents ", z.sizes(), " for c = z with M = ",
                           m, " (a k = ", m, " decoder)");
         d.coef.nlayers = 0;
     } else {
         int64_t cw = layer_stack(d.coef, coef_weights_t, coef_biases, coef_in_features, k,
                                  "the coefficient MLP (latents)", vw);
-        TORCH_CHECK_VALUE(cw == mp, "decode_basis: the coefficient MLP gives ", cw,
+        TORCH_CHECK_VALUE(cw == mp, op, ": the coefficient MLP gives ", cw,
                           " columns for M = ", m, " (padded: ", mp, ")");
     }
     at::Tensor out = at::empty({n, 3}, z.options());
     d.n = n; d.k = (int)k; d.m = (int)m; d.mp = (int)mp; d.chunk = chunk;
     d.z = z.data_ptr<float>(); d.ldz = z.stride(0);
-    d.ls = ls.data_ptr<float>(); d.ldl = ls.stride(0);
-    d.vs = vs.data_ptr<float>(); d.ldv = vs.stride(0);
+    if (x.defined()) {
+        d.x = x.data_ptr<float>(); d.ldx = x.stride(0); d.nx = (int)inputs;
+    } else {
+        d.ls = ls.data_ptr<float>(); d.ldl = ls.stride(0);
+        d.vs = vs.data_ptr<float>(); d.ldv = vs.stride(0);
+    }
     d.out = out.data_ptr<float>(); d.ldo = out.stride(0);
     if (n == 0) return out;
     bool ok = run_row_parts(n, threads, [&](int64_t r0, int64_t r1) {
@@ -303,6 +320,27 @@ at::Tensor decode_basis(const at::Tensor &latents, const at::Tensor &light_s,
     });
     TORCH_CHECK(ok, "native basis decode of ", n, " rows: out of memory");
     return out;
+}
+
+at::Tensor decode_basis(const at::Tensor &latents, const at::Tensor &light_s,
+                        const at::Tensor &view_s, at::TensorList weights_t,
+                        at::TensorList biases, at::IntArrayRef in_features,
+                        at::TensorList coef_weights_t, at::TensorList coef_biases,
+                        at::IntArrayRef coef_in_features, int64_t basis_size, int64_t chunk,
+                        int64_t threads) {
+    return basis_rows("decode_basis", latents, light_s, view_s, at::Tensor(), weights_t,
+                      biases, in_features, coef_weights_t, coef_biases, coef_in_features,
+                      basis_size, chunk, threads);
+}
+
+at::Tensor decode_basis_features(const at::Tensor &latents, const at::Tensor &features,
+                                 at::TensorList weights_t, at::TensorList biases,
+                                 at::IntArrayRef in_features, at::TensorList coef_weights_t,
+                                 at::TensorList coef_biases, at::IntArrayRef coef_in_features,
+                                 int64_t basis_size, int64_t chunk, int64_t threads) {
+    return basis_rows("decode_basis_features", latents, at::Tensor(), at::Tensor(), features,
+                      weights_t, biases, in_features, coef_weights_t, coef_biases,
+                      coef_in_features, basis_size, chunk, threads);
 }
 
 /* ------------------------------------------------------------- decoder training */
@@ -452,6 +490,9 @@ TORCH_LIBRARY(unibtf, m) {
     m.def("decode_basis(Tensor latents, Tensor light_s, Tensor view_s, Tensor[] weights_t, "
           "Tensor[] biases, int[] in_features, Tensor[] coef_weights_t, Tensor[] coef_biases, "
           "int[] coef_in_features, int basis_size, int chunk=256, int threads=1) -> Tensor");
+    m.def("decode_basis_features(Tensor latents, Tensor features, Tensor[] weights_t, "
+          "Tensor[] biases, int[] in_features, Tensor[] coef_weights_t, Tensor[] coef_biases, "
+          "int[] coef_in_features, int basis_size, int chunk=256, int threads=1) -> Tensor");
     m.def("decoder_loss(Tensor latents, Tensor light_s, Tensor view_s, Tensor targets, "
           "Tensor[] weights, Tensor[] biases, float normaliser, str loss, int chunk, int threads) "
           "-> (Tensor, Tensor, Tensor[], Tensor[])");  /* no defaults: autograd's input spec */
@@ -462,5 +503,6 @@ TORCH_LIBRARY_IMPL(unibtf, CPU, m) {
     m.impl("gemm_into", &unibtf::gemm_into);
     m.impl("decode", &unibtf::decode);
     m.impl("decode_basis", &unibtf::decode_basis);
+    m.impl("decode_basis_features", &unibtf::decode_basis_features);
     m.impl("decoder_loss", &unibtf::decoder_loss);
 }
