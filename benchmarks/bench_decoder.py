@@ -20,12 +20,13 @@ decoder ``encode --adapt 32`` makes of cpu_k128 (`unibtf.adapt`), at batch 65,53
 (``native=False``), interleaved with the same roofline; ``--sweep`` adds native chunk
 sizes (how `NATIVE_BASIS_CHUNK` was chosen).
 
-``--direction-encoding half --direction-frequencies 2`` (or ``fourier``) adds a basis
-decoder of the shipped k = 256 shape (src/unibtf/weights/cpu_k256: 4 x 256, M = 256;
-random weights) whose directions enter under that encoding (the native path computes
-its features in torch, `FEATURE_BLOCK` rows at a time, and runs op
-``unibtf::decode_basis_features``) beside the shipped stereographic cpu_k256, both at
-batch 65,536, native vs torch; ``--direction-only`` times just those two.
+``--direction-encoding half --direction-frequencies 2`` (or ``fourier``) adds basis
+decoders of the shipped k = 256 shape (src/unibtf/weights/cpu_k256: 4 x 256, M = 256;
+random weights) whose directions enter as s(light), s(view) and under that encoding
+(where the shipped one's is another; the native path computes the features in torch,
+`FEATURE_BLOCK` rows at a time, and runs op ``unibtf::decode_basis_features``) beside the
+shipped cpu_k256 (half-vector features since session 13), all at batch 65,536, native
+vs torch; ``--direction-only`` times just those.
 
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
         [--direction-encoding half --direction-frequencies 2 [--direction-only]]
@@ -63,17 +64,29 @@ BASIS_SWEEP = (64, 128, 256, 512, 1024)
 
 
 def encoded_k256_models(encoding: str, frequencies: int) -> dict[str, tuple[UniversalCodec, int]]:
-    """The shipped cpu_k256 (stereographic) and a codec of its configuration with the
-    directions under ``encoding`` (random weights, seed 0): name -> (codec, rows)."""
+    """The shipped cpu_k256 (since session 13 on the half-vector features), and codecs of
+    its configuration with random weights (seed 0) whose directions enter as s(light),
+    s(view) and under ``encoding`` (where that is not the shipped one's): name ->
+    (codec, rows). Each name says its encoding and input count."""
     shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").eval()
-    cfg = CodecConfig(**{**shipped.config.to_dict(), "direction_encoding": encoding,
-                         "direction_frequencies": frequencies})
-    torch.manual_seed(0)
-    encoded = UniversalCodec(cfg).eval()
-    width = encoded.decoder.direction_width
-    return {"shipped cpu_k256 (256 wide, M = 256, stereographic: 4 inputs)": (shipped, BATCH),
-            f"cpu_k256 shape, {encoding} L = {frequencies} ({width} inputs; random weights)":
-                (encoded, BATCH)}
+
+    def words(codec: UniversalCodec) -> str:
+        dec = codec.decoder
+        enc = dec.direction_encoding
+        return (f"{enc}{'' if enc == 'stereographic' else f' L = {dec.direction_frequencies}'}"
+                f": {dec.direction_width} inputs")
+
+    out = {f"shipped cpu_k256 (256 wide, M = 256, {words(shipped)})": (shipped, BATCH)}
+    ours = (shipped.decoder.direction_encoding, shipped.decoder.direction_frequencies)
+    for enc, freq in (("stereographic", 0), (encoding, frequencies)):
+        if (enc, freq) == ours or (enc == "stereographic" and ours[0] == enc):
+            continue
+        cfg = CodecConfig(**{**shipped.config.to_dict(), "direction_encoding": enc,
+                             "direction_frequencies": freq or 4})
+        torch.manual_seed(0)
+        codec = UniversalCodec(cfg).eval()
+        out[f"cpu_k256 shape, {words(codec)}; random weights"] = (codec, BATCH)
+    return out
 
 
 def basis_models(encoding: str | None = None, frequencies: int = 2,
@@ -232,7 +245,7 @@ def main():
     ap.add_argument("--direction-frequencies", type=int, default=2,
                     help="L of --direction-encoding (default 2)")
     ap.add_argument("--direction-only", action="store_true",
-                    help="time only the two k = 256 decoders of --direction-encoding")
+                    help="time only the k = 256 decoders of --direction-encoding")
     args = ap.parse_args()
     if args.direction_only and not args.direction_encoding:
         ap.error("--direction-only needs --direction-encoding")

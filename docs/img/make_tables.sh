@@ -10,8 +10,8 @@
 # material until converged (up to 10,000 steps; measured 2026-12-18: 5,000-8,250 steps,
 # 7-14 minutes per material on one shared AVX2 core, 67 minutes for the 7); its fits are
 # cached in $O/db/custom_cache, so a rerun with new weights does not retrain them.
-# Measured 2026-12-18 (session 12), one shared core each: 237 s, 315 s and 116 s for the first
-# three commands (the custom network's fits cached).
+# Measured 2026-12-25 (session 13, AVX-512), one shared core each: 267 s, 407 s and 149 s for
+# the first three commands (the custom network's fits cached), 4 processes on 2 cores.
 set -e
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1

@@ -17,11 +17,16 @@ class TrainSpan:
     subspace (the adapted codec's step). Validation: the validation split's rank-32
     span error per material. Writes RUN_DIR/span_checkpoint.pt (every 5 minutes and at
     the end; --resume continues it exactly) and RUN_DIR/model.safetensors (+ .json).
-    Starts from a linear basis codec with the projection encoder: the shipped weights, or
-    (how the shipped k = 128 and 256 were made, and better than from a fine-tuned model)
-    a universal-PCA start of benchmarks/basis_init.py. Method and measurements:
-    docs/method.md and docs/accuracy.md.
+    Starts from a linear basis codec with the projection encoder: the shipped weights, a
+    universal-PCA start of benchmarks/basis_init.py (better than a fine-tuned model), or
+    a random one of benchmarks/random_basis_codec.py (how the shipped k = 128 and 256
+    were made, with the half-vector direction features: Table 1 universal k = 256 124,
+    adapted to 32 170). Method and measurements: docs/method.md and docs/accuracy.md.
 
+    Example: python benchmarks/random_basis_codec.py --latent-size 256
+    --direction-encoding half --direction-frequencies 2 --out out/rand_half_k256.safetensors
+    && unibtf train-span data/db --init out/rand_half_k256.safetensors --run-dir
+    runs/span_k256
     Example: unibtf train-span data/db --init out/binit/init_k256_h256.safetensors
     --run-dir runs/span_k256
     Example: unibtf train-span data/db --init default --latent-size 256 --run-dir
