@@ -205,6 +205,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def _write_plot(path: Path, means: list[dict], title: str) -> None:
+    import textwrap
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -234,7 +236,7 @@ def _write_plot(path: Path, means: list[dict], title: str) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("bits per texel (incl. per-material storage at 400 x 400 texels)")
     ax.set_ylabel("MSE x 1e4 (preprocessed), mean over materials")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 110), fontsize=9)  # long material lists wrap
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
