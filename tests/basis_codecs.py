@@ -3,6 +3,7 @@ importable from every test folder (tests/ is on sys.path through its conftest.py
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 import unibtf
@@ -29,13 +30,40 @@ def small_basis_codec(basis_size: int, k: int, seed: int, mu: float, sigma: floa
     return codec
 
 
-def reference_decode(codec: unibtf.UniversalCodec, latents, light, view):
-    """Linear RGB (N, 3) float32 of the torch definition (`_forward_reference`, then the
-    inverse preprocessing) at latents (N, k) and unit light / view (N, 3): what the
-    consumers' parity tests compare against, whichever fast path `UniversalCodec.decode`
-    takes."""
+def encoded_basis_codec(encoding: str, frequencies: int, basis_size: int, k: int, seed: int,
+                        mu: float, sigma: float) -> unibtf.UniversalCodec:
+    """`small_basis_codec` whose decoder reads another direction encoding's features
+    (``encoding`` at L = ``frequencies``), with the projection encoder: the codec of the
+    consumers' parity tests of the "half" and "fourier" encodings."""
+    return small_basis_codec(basis_size, k, seed, mu=mu, sigma=sigma,
+                             direction_encoding=encoding, direction_frequencies=frequencies,
+                             encoder_kind="projection")
+
+
+def hemisphere(rng: np.random.Generator, n: int, lift: float) -> np.ndarray:
+    """n random unit directions of the upper hemisphere, float32 [n, 3]: normal draws
+    whose z is made |z| + ``lift`` (none at the horizon), normalised."""
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2]) + lift
+    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+
+def reference_preprocessed(codec: unibtf.UniversalCodec, latents, light,
+                           view) -> torch.Tensor:
+    """The torch definition (`_forward_reference`) at latents (N, k) and unit light / view
+    (N, 3), before the inverse preprocessing: (N, 3) float32, whichever fast path
+    `UniversalCodec.decode_preprocessed` takes."""
     with torch.no_grad():
         z = torch.as_tensor(latents, dtype=torch.float32)
         ls, vs = (unibtf.stereographic(torch.as_tensor(d, dtype=torch.float32))
                   for d in (light, view))
-        return codec.postprocess(codec.decoder._forward_reference(z, ls, vs)).numpy()
+        return codec.decoder._forward_reference(z, ls, vs)
+
+
+def reference_decode(codec: unibtf.UniversalCodec, latents, light, view):
+    """Linear RGB (N, 3) float32 of the torch definition (`reference_preprocessed`, then
+    the inverse preprocessing) at latents (N, k) and unit light / view (N, 3): what the
+    consumers' parity tests compare against, whichever fast path `UniversalCodec.decode`
+    takes."""
+    with torch.no_grad():
+        return codec.postprocess(reference_preprocessed(codec, latents, light, view)).numpy()

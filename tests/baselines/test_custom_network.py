@@ -56,13 +56,17 @@ def test_training_on_one_material_reduces_its_error(random_btf):
     assert record["texels"] == 30 and record["pairs"] == 169 and record["seconds"] > 0
 
 
+def _albedo_btf(sampling, seed):
+    """A 6 x 5 material of random albedos lit by 0.2 + cos(light): a learnable signal, and
+    its fitted preprocessing."""
+    albedo = np.random.default_rng(seed).uniform(0.05, 0.8, size=(6, 5, 1, 3))
+    btf = unibtf.ArrayBtf((albedo * (0.2 + sampling.light[:, 2])[None, None, :, None]).astype(
+        np.float32), sampling)
+    return btf, LogStandardize.fit([btf.values])
+
+
 def test_until_converged_stops_on_a_plateau_and_says_so(random_btf):
-    s = random_btf.sampling
-    rng = np.random.default_rng(1)
-    albedo = rng.uniform(0.05, 0.8, size=(6, 5, 1, 3))
-    btf = unibtf.ArrayBtf((albedo * (0.2 + s.light[:, 2])[None, None, :, None]).astype(
-        np.float32), s)
-    pre = LogStandardize.fit([btf.values])
+    btf, pre = _albedo_btf(random_btf.sampling, 1)
     cfg = CustomNetworkConfig(batch=8, loss_pairs=64, lr=3e-3, check_every=20, patience=1,
                               lr_drops=2, plateau_tolerance=0.05, max_steps=4000)
     assert cfg.steps is None  # the default: until converged
@@ -79,12 +83,7 @@ def test_until_converged_stops_on_a_plateau_and_says_so(random_btf):
 
 def test_a_collapsed_run_is_not_called_converged_and_starts_again(random_btf):
     # at lr 0.3 Adam diverges at once: a plateau no better than each pair's mean
-    s = random_btf.sampling
-    rng = np.random.default_rng(2)
-    albedo = rng.uniform(0.05, 0.8, size=(6, 5, 1, 3))
-    btf = unibtf.ArrayBtf((albedo * (0.2 + s.light[:, 2])[None, None, :, None]).astype(
-        np.float32), s)
-    pre = LogStandardize.fit([btf.values])
+    btf, pre = _albedo_btf(random_btf.sampling, 2)
     cfg = CustomNetworkConfig(batch=8, loss_pairs=64, lr=0.3, check_every=20, patience=1,
                               lr_drops=1, lr_decay=1e-2, max_steps=3000, restarts=0)
     _, dead = train_custom_network(btf, pre, cfg)

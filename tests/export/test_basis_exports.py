@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import unibtf
-from basis_codecs import small_basis_codec
+from basis_codecs import encoded_basis_codec, small_basis_codec
 from unibtf.errors import UnibtfError
 from unibtf.export.glsl import (
     decoder_layer_arrays,
@@ -26,11 +26,20 @@ from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx, float32_
 from unibtf.export.package import export_material, load_material_package
 
 K = 10  # not a multiple of 4: the latent's padding is exercised
+ENCODED_CASES = [("half", 2, 0), ("half", 2, 6), ("fourier", 3, 0)]
+"""(direction encoding, L, basis_size) of the exporters' tests of the other encodings."""
 
 
 def basis_codec(basis_size: int, k: int = K, seed: int = 0) -> unibtf.UniversalCodec:
     """A small random basis codec whose outputs vary (`basis_codecs.small_basis_codec`)."""
     return small_basis_codec(basis_size, k, seed + 7 * basis_size, mu=-1.2, sigma=1.1)
+
+
+def encoded_codec(encoding: str, frequencies: int, basis_size: int = 0, k: int = K,
+                  seed: int = 0) -> unibtf.UniversalCodec:
+    """The same with another direction encoding (`basis_codecs.encoded_basis_codec`),
+    seeded by ``seed`` alone."""
+    return encoded_basis_codec(encoding, frequencies, basis_size, k, seed, mu=-1.2, sigma=1.1)
 
 
 def _inputs(n: int, k: int, seed: int):
@@ -42,11 +51,14 @@ def _inputs(n: int, k: int, seed: int):
     return lat, d[0].astype(np.float32), d[1].astype(np.float32)
 
 
-def _preprocessed(codec, lat, light, view):
+def _preprocessed(codec, lat, light, view, reference: bool = False):
+    """`decode_preprocessed` (``reference``: the torch definition, `_forward_reference`)
+    at the float32 s(light), s(view)."""
     with torch.no_grad():
         ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:]))
         vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:]))
-        return codec.decode_preprocessed(torch.from_numpy(lat), ls, vs).numpy()
+        run = codec.decoder._forward_reference if reference else codec.decode_preprocessed
+        return run(torch.from_numpy(lat), ls, vs).numpy()
 
 
 @pytest.mark.parametrize("basis_size", [0, 6])
@@ -72,18 +84,15 @@ def test_onnx_runs_the_basis_decoder(tmp_path, basis_size):
     assert check_onnx(other, path) > 100 * ONNX_TOLERANCE  # a different decoder is caught
 
 
-def test_rounding_model_of_the_basis_form_is_close_to_measured():
-    """float32_rounding_sd on the basis form: the float32 decode's error against float64
-    is of its order (neither far above nor far below the model)."""
-    codec = basis_codec(0, k=32)
-    lat, light, view = _inputs(4000, 32, seed=1)
+def assert_rounding_model_is_close_to_measured(codec, lat, light, view, ls64, vs64):
+    """float32_rounding_sd against the float32 decode's error (`decode_preprocessed`)
+    from the decoder run in float64 on s(light), s(view) = ``ls64``, ``vs64``: of the
+    model's order, neither far above nor far below it."""
     got = _preprocessed(codec, lat, light, view)
     dec64 = codec.decoder.double()
     try:
         with torch.no_grad():
-            ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:])).double()
-            vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:])).double()
-            exact = dec64(torch.from_numpy(lat).double(), ls, vs).numpy()
+            exact = dec64(torch.from_numpy(lat).double(), ls64, vs64).numpy()
     finally:
         codec.decoder.float()
     sd, _ = float32_rounding_sd(codec, lat, light, view)
@@ -92,9 +101,19 @@ def test_rounding_model_of_the_basis_form_is_close_to_measured():
     assert 0.05 < np.sqrt(np.mean(ratio ** 2)) < 3.0
 
 
-def _texture_forward(tex, info, layout, z, ls, vs):
+def test_rounding_model_of_the_basis_form_is_close_to_measured():
+    """float32_rounding_sd on the basis form: the float32 decode's error against float64
+    (on the same float32 s(light), s(view)) is of its order."""
+    codec = basis_codec(0, k=32)
+    lat, light, view = _inputs(4000, 32, seed=1)
+    ls, vs = (torch.from_numpy(d[:, :2] / (1 + d[:, 2:])).double() for d in (light, view))
+    assert_rounding_model_is_close_to_measured(codec, lat, light, view, ls, vs)
+
+
+def _texture_forward(tex, info, layout, z, inputs):
     """The basis shader's arithmetic in numpy, reading the weights only from the texture
-    through the records, as unibtf_decode_preprocessed does."""
+    through the records, as unibtf_decode_preprocessed does, on the basis MLP's
+    ``inputs`` [N, F] (s(light), s(view), or another encoding's features)."""
     flat = tex.reshape(-1, 4)
     m, n_net = layout
 
@@ -111,7 +130,7 @@ def _texture_forward(tex, info, layout, z, ls, vs):
     k4 = (z.shape[1] + 3) // 4 * 4
     zp = np.zeros((len(z), k4), np.float32)
     zp[:, :z.shape[1]] = z
-    h = run(info[:n_net], np.concatenate([ls, vs], axis=1)).reshape(len(z), m + 1, 4)
+    h = run(info[:n_net], inputs).reshape(len(z), m + 1, 4)
     c = run(info[n_net:], zp) if len(info) > n_net else zp
     assert np.all(h[:, :, 3] == 0)  # the 4th row of every basis function is padding
     return h[:, 0, :3] + np.einsum("nm,nmc->nc", c[:, :m], h[:, 1:, :3]) / np.sqrt(m)
@@ -128,7 +147,8 @@ def test_weight_texture_and_glsl_of_the_basis_decoder(basis_size):
     assert info[0]["in_padded"] == 4 and info[2]["out_padded"] == 4 * (m + 1)
     lat, light, view = _inputs(50, K, seed=2)
     ls, vs = (d[:, :2] / (1 + d[:, 2:]) for d in (light, view))
-    np.testing.assert_allclose(_texture_forward(tex, info, layout, lat, ls, vs),
+    np.testing.assert_allclose(_texture_forward(tex, info, layout, lat,
+                                                np.concatenate([ls, vs], axis=1)),
                                _preprocessed(codec, lat, light, view), atol=2e-5)
     src = generate_glsl(codec)
     assert f"#define UNIBTF_LAYERS {(K + 3) // 4}" in src
@@ -138,11 +158,16 @@ def test_weight_texture_and_glsl_of_the_basis_decoder(basis_size):
     assert ("    for (int i = 0; i < 3; ++i) p[i] = z[i];" in src) == bool(basis_size)
 
 
+def export_package(tmp_path, codec, name="pkg"):
+    """``codec``'s package (no ONNX) of a random 5 x 6 latent map, in tmp_path / name."""
+    maps = np.random.default_rng(4).normal(0, 1, (5, 6, K)).astype(np.float32)
+    return export_material(codec, maps, tmp_path / name, onnx=False)
+
+
 @pytest.mark.parametrize("basis_size", [0, 6])
 def test_package_of_the_basis_decoder_round_trips(tmp_path, basis_size):
     codec = basis_codec(basis_size)
-    maps = np.random.default_rng(4).normal(0, 1, (5, 6, K)).astype(np.float32)
-    out = export_material(codec, maps, tmp_path / "pkg", onnx=False)
+    out = export_package(tmp_path, codec)
     m = json.loads((out / "package.json").read_text())
     size = basis_size or K
     assert (m["decoder_kind"], m["basis_size"]) == ("basis", size)
@@ -171,6 +196,25 @@ def test_package_of_the_mlp_decoder_has_no_basis_keys(tmp_path, codec8, latents8
     assert load_material_package(out).decoder_kind == "mlp"
 
 
+def edit_manifest(out, edit):
+    """The package.json of the package folder ``out`` rewritten through ``edit(manifest)``
+    (in place); its path."""
+    mpath = out / "package.json"
+    manifest = json.loads(mpath.read_text())
+    edit(manifest)
+    mpath.write_text(json.dumps(manifest))
+    return mpath
+
+
+def assert_damage_is_refused(out, damage, message):
+    """The package ``out``, its manifest edited by ``damage``, does not load: an error
+    matching ``message``, in one line that names the manifest."""
+    mpath = edit_manifest(out, damage)
+    with pytest.raises(UnibtfError, match=message) as e:
+        load_material_package(out)
+    assert str(mpath) in str(e.value) and "\n" not in str(e.value)
+
+
 @pytest.mark.parametrize("damage, message", [
     (lambda m: m.update(decoder_kind="fancy"), "decoder_kind must be 'mlp' or 'basis'"),
     (lambda m: m.update(basis_size=7), r"3 \(M \+ 1\) = 24 outputs \(M = 7\)"),
@@ -181,13 +225,7 @@ def test_package_of_the_mlp_decoder_has_no_basis_keys(tmp_path, codec8, latents8
 def test_malformed_basis_package_is_an_error_naming_it(tmp_path, damage, message):
     out = export_material(basis_codec(0), np.zeros((2, 3, K), np.float32), tmp_path / "pkg",
                           onnx=False)
-    mpath = out / "package.json"
-    manifest = json.loads(mpath.read_text())
-    damage(manifest)
-    mpath.write_text(json.dumps(manifest))
-    with pytest.raises(UnibtfError, match=message) as e:
-        load_material_package(out)
-    assert str(mpath) in str(e.value) and "\n" not in str(e.value)
+    assert_damage_is_refused(out, damage, message)
 
 
 def test_cli_decodes_a_basis_package(tmp_path):

@@ -8,13 +8,15 @@ tests/viewer/test_parity_direction_encodings.py (chromium)."""
 
 from __future__ import annotations
 
+import functools
 import re
 
 import numpy as np
 import pytest
+import test_basis_exports as exports
 import torch
+from test_basis_exports import ENCODED_CASES, K, _preprocessed, _texture_forward, basis_codec
 
-from basis_codecs import small_basis_codec
 from unibtf.errors import UnibtfError
 from unibtf.export.glsl import (
     decoder_layer_arrays,
@@ -24,23 +26,12 @@ from unibtf.export.glsl import (
 )
 from unibtf.model.decoder import _half_difference, direction_feature_count, direction_features
 
-K = 10  # not a multiple of 4: the latent's padding is exercised
-CASES = [("half", 2, 0), ("half", 2, 6), ("fourier", 3, 0)]
-
-
-def encoded_codec(encoding: str, frequencies: int, basis_size: int = 0, seed: int = 3):
-    return small_basis_codec(basis_size, K, seed, mu=-1.2, sigma=1.1,
-                             direction_encoding=encoding, direction_frequencies=frequencies,
-                             encoder_kind="projection")
+encoded_codec = functools.partial(exports.encoded_codec, seed=3)
 
 
 def _inputs(n: int, seed: int):
-    rng = np.random.default_rng(seed)
-    lat = rng.normal(0, 1.5, (n, K)).astype(np.float32)
-    d = rng.normal(size=(2, n, 3))
-    d[..., 2] = np.abs(d[..., 2]) + 0.02
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    light, view = d[0].astype(np.float32), d[1].astype(np.float32)
+    """test_basis_exports' inputs with the r <= 1e-9 guard's directions among them."""
+    lat, light, view = exports._inputs(n, K, seed)
     light[:2] = view[:2] = [0.0, 0.0, 1.0]  # h at the pole: the r <= 1e-9 guard
     view[2] = [-light[2, 0], -light[2, 1], light[2, 2]]  # mirrored: r = 0 again
     return lat, light, view
@@ -70,30 +61,7 @@ def _glsl_features(src: str, ls: np.ndarray, vs: np.ndarray) -> np.ndarray:
     return np.concatenate([a[i] for i in range(len(a))], axis=1)
 
 
-def _texture_forward(tex, info, layout, z, feats):
-    """The basis shader's layers in numpy, weights read only from the texture."""
-    flat = tex.reshape(-1, 4)
-    m, n_net = layout
-
-    def run(records, x):
-        for n, d in enumerate(records):
-            ip, op = d["in_padded"], d["out_padded"]
-            w = flat[d["weight_texel"]:d["weight_texel"] + op * ip // 4]
-            w = w.reshape(op // 4, ip // 4, 4, 4).transpose(0, 2, 1, 3).reshape(op, ip)
-            x = x @ w.T + flat[d["bias_texel"]:d["bias_texel"] + op // 4].reshape(-1)
-            if n < len(records) - 1:
-                x = np.maximum(x, 0)
-        return x
-
-    zp = np.zeros((len(z), (K + 3) // 4 * 4), np.float32)
-    zp[:, :K] = z
-    h = run(info[:n_net], feats).reshape(len(z), m + 1, 4)
-    c = run(info[n_net:], zp) if len(info) > n_net else zp
-    assert np.all(h[:, :, 3] == 0)
-    return h[:, 0, :3] + np.einsum("nm,nmc->nc", c[:, :m], h[:, 1:, :3]) / np.sqrt(m)
-
-
-@pytest.mark.parametrize("encoding,frequencies,basis_size", CASES)
+@pytest.mark.parametrize("encoding,frequencies,basis_size", ENCODED_CASES)
 def test_glsl_features_and_texture_equal_the_torch_definition(encoding, frequencies,
                                                               basis_size):
     codec = encoded_codec(encoding, frequencies, basis_size)
@@ -113,8 +81,7 @@ def test_glsl_features_and_texture_equal_the_torch_definition(encoding, frequenc
     with torch.no_grad():
         want_feats = direction_features(torch.from_numpy(ls), torch.from_numpy(vs),
                                         encoding, frequencies).numpy()
-        want = codec.decoder._forward_reference(torch.from_numpy(lat), torch.from_numpy(ls),
-                                                torch.from_numpy(vs)).numpy()
+    want = _preprocessed(codec, lat, light, view, reference=True)
     assert feats.shape == (300, width)
     np.testing.assert_allclose(feats, want_feats, atol=2e-6)
     got = _texture_forward(tex, info, layout, lat, feats)
@@ -123,9 +90,7 @@ def test_glsl_features_and_texture_equal_the_torch_definition(encoding, frequenc
     # the texture of another encoding's decoder is caught
     other = encoded_codec("fourier" if encoding == "half" else "half", frequencies,
                           basis_size, seed=9)
-    with torch.no_grad():
-        other_out = other.decoder._forward_reference(
-            torch.from_numpy(lat), torch.from_numpy(ls), torch.from_numpy(vs)).numpy()
+    other_out = _preprocessed(other, lat, light, view, reference=True)
     assert np.abs(other_out - got).max() > 1e-2
 
 
@@ -141,7 +106,7 @@ def test_glsl_features_use_exact_octaves_and_no_builtin_trigonometry():
 
 def test_stereographic_basis_glsl_is_unchanged():
     """The shipped encoding keeps its one input vec4 and no feature code."""
-    src = generate_glsl(small_basis_codec(0, K, 3, mu=-1.2, sigma=1.1))
+    src = generate_glsl(basis_codec(0, seed=3))
     assert "    a[0] = vec4(light_s, view_s);" in src
     assert "unibtf_sincospi" not in src and "unibtf_half_difference" not in src
     assert "direction features stereographic (s(light), s(view))" in src.splitlines()[0]

@@ -9,11 +9,14 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from test_basis_exports import (
+    ENCODED_CASES,
+    _preprocessed,
+    assert_rounding_model_is_close_to_measured,
+    encoded_codec,
+)
 
-import unibtf
 from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx, float32_rounding_sd
-from unibtf.model import model_preset
-from unibtf.model.codec import CodecConfig
 
 
 def _inputs(rng, n, k):
@@ -22,6 +25,24 @@ def _inputs(rng, n, k):
     dirs[..., 2] = np.abs(dirs[..., 2]) + 0.02
     dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
     return lat, dirs[0].astype(np.float32), dirs[1].astype(np.float32)
+
+
+def _run_and_compare(sess, codec, lat, light, view):
+    """onnxruntime's outputs (rgb, preprocessed) at (lat, light, view), compared with
+    `UniversalCodec.decode` and ``decode_preprocessed``: within float32 rounding (units of
+    its estimated spread, as the export's own check), not a fixed 1e-5 that one CPU's
+    kernels round past and another's not, and small in absolute terms. Returns rgb, pre
+    and decode's rgb."""
+    rgb, pre = sess.run(None, {"latents": lat, "light": light, "view": view})
+    want = codec.decode(lat, light, view)
+    want_pre = _preprocessed(codec, lat, light, view)
+    sd_pre, sd_rgb = float32_rounding_sd(codec, lat, light, view)
+    tiny = np.finfo(np.float64).tiny
+    assert np.max(np.abs(rgb - want) / np.maximum(np.sqrt(2) * sd_rgb, tiny)) <= ONNX_TOLERANCE
+    assert np.max(np.abs(pre - want_pre) / np.maximum(np.sqrt(2) * sd_pre, tiny)) \
+        <= ONNX_TOLERANCE
+    assert np.abs(pre - want_pre).max() <= 1e-4  # and small in absolute terms
+    return rgb, pre, want
 
 
 @pytest.mark.parametrize("k", [8, 32])
@@ -35,21 +56,8 @@ def test_onnx_matches_torch_on_random_inputs(tmp_path, k, codec_factory):
     rng = np.random.default_rng(5)
     for n in (1, 1000):  # the batch axis is dynamic
         lat, light, view = _inputs(rng, n, k)
-        rgb, pre = sess.run(None, {"latents": lat, "light": light, "view": view})
-        want = codec.decode(lat, light, view)
+        rgb, _, want = _run_and_compare(sess, codec, lat, light, view)
         assert rgb.shape == (n, 3)
-        with torch.no_grad():
-            ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:]))
-            vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:]))
-            want_pre = codec.decode_preprocessed(torch.from_numpy(lat), ls, vs).numpy()
-        # within float32 rounding (units of its estimated spread, as the export's own
-        # check), not a fixed 1e-5 that one CPU's kernels round past and another's not
-        sd_pre, sd_rgb = float32_rounding_sd(codec, lat, light, view)
-        tiny = np.finfo(np.float64).tiny
-        assert np.max(np.abs(rgb - want) / np.maximum(np.sqrt(2) * sd_rgb, tiny)) <= ONNX_TOLERANCE
-        assert np.max(np.abs(pre - want_pre) / np.maximum(np.sqrt(2) * sd_pre, tiny)) \
-            <= ONNX_TOLERANCE
-        assert np.abs(pre - want_pre).max() <= 1e-4  # and small in absolute terms
     assert want.std() > 1e-3  # the comparison is over a varied signal
 
 
@@ -61,29 +69,7 @@ def test_check_onnx_catches_a_different_decoder(tmp_path, codec_factory):
     assert check_onnx(other, path) > 1e-2
 
 
-def _encoded_basis_codec(encoding: str, frequencies: int, basis_size: int = 0, k: int = 10,
-                         seed: int = 0) -> unibtf.UniversalCodec:
-    """A small basis codec (projection encoder, 2 x 24 basis MLP of the encoding's F
-    inputs) with random weights, biases N(0, 0.3^2) and non-trivial preprocessing."""
-    cfg = CodecConfig(**{**model_preset("cpu", k).to_dict(), "decoder_hidden": 24,
-                         "decoder_layers": 2, "angular_width": 16, "angular_hidden": 16,
-                         "encoder_hidden": 16, "decoder_kind": "basis",
-                         "encoder_kind": "projection", "basis_size": basis_size,
-                         "direction_encoding": encoding,
-                         "direction_frequencies": frequencies})
-    torch.manual_seed(seed)
-    codec = unibtf.UniversalCodec(cfg).eval()
-    codec.preprocessing = unibtf.LogStandardize(eps=1e-3, mu=-1.2, sigma=1.1)
-    with torch.no_grad():
-        for layer in codec.decoder.linear_layers():
-            layer.bias.normal_(0, 0.3)
-    return codec
-
-
-ENCODINGS = [("half", 2, 0), ("half", 2, 6), ("fourier", 3, 0)]
-
-
-@pytest.mark.parametrize("encoding,frequencies,basis_size", ENCODINGS,
+@pytest.mark.parametrize("encoding,frequencies,basis_size", ENCODED_CASES,
                          ids=["half-L2", "half-L2-coefficient-mlp", "fourier-L3"])
 def test_onnx_runs_a_basis_decoder_of_another_direction_encoding(tmp_path, encoding,
                                                                  frequencies, basis_size):
@@ -94,7 +80,7 @@ def test_onnx_runs_a_basis_decoder_of_another_direction_encoding(tmp_path, encod
     the same weights read with another encoding's features, is caught."""
     import onnxruntime as ort
 
-    codec = _encoded_basis_codec(encoding, frequencies, basis_size)
+    codec = encoded_codec(encoding, frequencies, basis_size)
     assert codec.decoder.direction_width == {"half": 40, "fourier": 28}[encoding]
     path = export_onnx(codec, tmp_path / "decoder.onnx")  # its own check passed
     model = onnx.load(str(path))
@@ -106,28 +92,17 @@ def test_onnx_runs_a_basis_decoder_of_another_direction_encoding(tmp_path, encod
     rng = np.random.default_rng(7)
     for n in (1, 1500):
         lat, light, view = _inputs(rng, n, codec.latent_size)
-        rgb, pre = sess.run(None, {"latents": lat, "light": light, "view": view})
-        want = codec.decode(lat, light, view)
-        with torch.no_grad():
-            ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:]))
-            vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:]))
-            want_pre = codec.decode_preprocessed(torch.from_numpy(lat), ls, vs).numpy()
-            ref_pre = codec.decoder._forward_reference(torch.from_numpy(lat), ls, vs).numpy()
-        sd_pre, sd_rgb = float32_rounding_sd(codec, lat, light, view)
-        tiny = np.finfo(np.float64).tiny
-        assert np.max(np.abs(rgb - want) / np.maximum(np.sqrt(2) * sd_rgb, tiny)) <= ONNX_TOLERANCE
-        assert np.max(np.abs(pre - want_pre) / np.maximum(np.sqrt(2) * sd_pre, tiny)) \
-            <= ONNX_TOLERANCE
-        assert np.abs(pre - want_pre).max() <= 1e-4
+        _, pre, want = _run_and_compare(sess, codec, lat, light, view)
+        ref_pre = _preprocessed(codec, lat, light, view, reference=True)
         assert np.abs(pre - ref_pre).max() <= 1e-4  # the torch definition too
     assert want.std() > 1e-2
     assert check_onnx(codec, path) <= ONNX_TOLERANCE
-    other = _encoded_basis_codec(encoding, frequencies, basis_size, seed=5)
+    other = encoded_codec(encoding, frequencies, basis_size, seed=5)
     assert check_onnx(other, path) > 100 * ONNX_TOLERANCE
     # features in the wrong places are caught: the same weights with their columns of
     # s(h) and s(d) (half) or of s(l) and s(v) (fourier) swapped in every block
     order = {"half": [0, 1, 2, 3, 6, 7, 4, 5], "fourier": [2, 3, 0, 1]}[encoding]
-    swapped = _encoded_basis_codec(encoding, frequencies, basis_size)
+    swapped = encoded_codec(encoding, frequencies, basis_size)
     with torch.no_grad():
         w = swapped.decoder.net[0].weight  # [hidden, F]: x, sin(pi x), cos(pi x), ...
         cols = torch.arange(w.shape[1]).view(-1, len(order))  # one row per block
@@ -139,22 +114,9 @@ def test_the_rounding_model_of_the_half_features_is_close_to_measured():
     """float32_rounding_sd with the half encoding's features (`_feature_rounding`): the
     float32 decode's error against float64 is of the model's order, neither far above
     nor far below it."""
-    codec = _encoded_basis_codec("half", 2, k=32)
+    codec = encoded_codec("half", 2, k=32)
     lat, light, view = _inputs(np.random.default_rng(1), 4000, 32)
-    with torch.no_grad():
-        ls = torch.from_numpy(light[:, :2] / (1 + light[:, 2:]))
-        vs = torch.from_numpy(view[:, :2] / (1 + view[:, 2:]))
-        got = codec.decode_preprocessed(torch.from_numpy(lat), ls, vs).numpy()
-    dec64 = codec.decoder.double()
-    try:
-        with torch.no_grad():
-            light64, view64 = torch.from_numpy(light).double(), torch.from_numpy(view).double()
-            exact = dec64(torch.from_numpy(lat).double(),
-                          light64[:, :2] / (1 + light64[:, 2:]),
-                          view64[:, :2] / (1 + view64[:, 2:])).numpy()
-    finally:
-        codec.decoder.float()
-    sd, _ = float32_rounding_sd(codec, lat, light, view)
-    ratio = np.abs(got - exact) / sd
-    assert ratio.max() <= ONNX_TOLERANCE
-    assert 0.05 < np.sqrt(np.mean(ratio ** 2)) < 3.0
+    light64, view64 = torch.from_numpy(light).double(), torch.from_numpy(view).double()
+    assert_rounding_model_is_close_to_measured(  # s(light), s(view) in float64 too
+        codec, lat, light, view, light64[:, :2] / (1 + light64[:, 2:]),
+        view64[:, :2] / (1 + view64[:, 2:]))

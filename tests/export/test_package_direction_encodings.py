@@ -8,41 +8,33 @@ it) is stereographic."""
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
 import pytest
+import test_basis_exports as exports
+from test_basis_exports import (
+    ENCODED_CASES,
+    K,
+    assert_damage_is_refused,
+    basis_codec,
+    edit_manifest,
+    export_package,
+)
 
-from basis_codecs import reference_decode, small_basis_codec
+from basis_codecs import hemisphere, reference_decode
 from unibtf.errors import UnibtfError
 from unibtf.export.package import export_material, load_material_package
 
-K = 10
-CASES = [("half", 2, 0), ("half", 2, 6), ("fourier", 3, 0)]
+encoded_codec = functools.partial(exports.encoded_codec, seed=5)
 
 
-def encoded_codec(encoding: str, frequencies: int, basis_size: int = 0, seed: int = 5):
-    return small_basis_codec(basis_size, K, seed, mu=-1.2, sigma=1.1,
-                             direction_encoding=encoding, direction_frequencies=frequencies,
-                             encoder_kind="projection")
-
-
-def _dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    d[:, 2] = np.abs(d[:, 2]) + 0.02
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
-
-def _export(tmp_path, codec, name="pkg"):
-    maps = np.random.default_rng(4).normal(0, 1, (5, 6, K)).astype(np.float32)
-    return export_material(codec, maps, tmp_path / name, onnx=False)
-
-
-@pytest.mark.parametrize("encoding,frequencies,basis_size", CASES)
+@pytest.mark.parametrize("encoding,frequencies,basis_size", ENCODED_CASES)
 def test_package_records_the_encoding_and_decodes_with_it(tmp_path, encoding, frequencies,
                                                           basis_size):
     codec = encoded_codec(encoding, frequencies, basis_size)
-    out = _export(tmp_path, codec)
+    out = export_package(tmp_path, codec)
     m = json.loads((out / "package.json").read_text())
     width = (8 if encoding == "half" else 4) * (1 + 2 * frequencies)
     assert (m["direction_encoding"], m["direction_frequencies"]) == (encoding, frequencies)
@@ -53,7 +45,7 @@ def test_package_records_the_encoding_and_decodes_with_it(tmp_path, encoding, fr
     assert (pkg.direction_encoding, pkg.direction_frequencies) == (encoding, frequencies)
     rng = np.random.default_rng(7)
     lat = rng.normal(0, 1.5, (400, K)).astype(np.float32)
-    light, view = _dirs(rng, 400), _dirs(rng, 400)
+    light, view = hemisphere(rng, 400, 0.02), hemisphere(rng, 400, 0.02)
     light[0] = view[0] = [0, 0, 1]  # the r <= 1e-9 guard
     want = reference_decode(codec, lat, light, view)
     assert want.std() > 0.05
@@ -70,7 +62,7 @@ def test_package_records_the_encoding_and_decodes_with_it(tmp_path, encoding, fr
 
 
 def test_stereographic_packages_say_so_and_old_ones_still_load(tmp_path, codec8, latents8):
-    basis = _export(tmp_path, small_basis_codec(0, K, 5, mu=-1.2, sigma=1.1), "basis")
+    basis = export_package(tmp_path, basis_codec(0, seed=5), "basis")
     mlp = export_material(codec8, latents8, tmp_path / "mlp", onnx=False)
     for out in (basis, mlp):
         mpath = out / "package.json"
@@ -96,33 +88,21 @@ def test_stereographic_packages_say_so_and_old_ones_still_load(tmp_path, codec8,
     (lambda m: m.update(direction_frequencies=True), "direction_frequencies must be an integer"),
 ])
 def test_damaged_encoding_record_is_an_error_naming_the_manifest(tmp_path, damage, message):
-    out = _export(tmp_path, encoded_codec("half", 2))
-    mpath = out / "package.json"
-    m = json.loads(mpath.read_text())
-    damage(m)
-    mpath.write_text(json.dumps(m))
-    with pytest.raises(UnibtfError, match=message) as e:
-        load_material_package(out)
-    assert str(mpath) in str(e.value) and "\n" not in str(e.value)
+    assert_damage_is_refused(export_package(tmp_path, encoded_codec("half", 2)), damage,
+                             message)
 
 
 def test_concatenating_decoder_with_another_encoding_is_refused(tmp_path, codec8, latents8):
     out = export_material(codec8, latents8, tmp_path / "pkg", onnx=False)
-    mpath = out / "package.json"
-    m = json.loads(mpath.read_text())
-    m.update(direction_encoding="half", direction_frequencies=2)
-    mpath.write_text(json.dumps(m))
+    edit_manifest(out, lambda m: m.update(direction_encoding="half", direction_frequencies=2))
     with pytest.raises(UnibtfError, match="the concatenating 'mlp' decoder takes only the "
                                           "'stereographic' direction encoding, not 'half'"):
         load_material_package(out)
 
 
 def test_codec_config_of_another_encoding_is_refused(tmp_path):
-    out = _export(tmp_path, encoded_codec("half", 2))
-    mpath = out / "package.json"
-    m = json.loads(mpath.read_text())
-    m["codec"]["config"]["direction_frequencies"] = 3
-    mpath.write_text(json.dumps(m))
+    out = export_package(tmp_path, encoded_codec("half", 2))
+    edit_manifest(out, lambda m: m["codec"]["config"].update(direction_frequencies=3))
     with pytest.raises(UnibtfError, match=r"codec.config \(k = 10, half, L = 3, basis\) does "
                                           r"not describe the package's half \(L = 2\) basis"
                        ) as e:
@@ -135,7 +115,7 @@ def test_cli_decodes_a_half_encoded_package(tmp_path):
     from unibtf.sampling import directions_from_degrees
 
     codec = encoded_codec("half", 2)
-    out = _export(tmp_path, codec)
+    out = export_package(tmp_path, codec)
     assert main(["decode", str(out), "--light", "45", "0", "--view", "30", "90",
                  "-o", str(tmp_path / "img.npy")]) == 0
     got = np.load(tmp_path / "img.npy").reshape(30, 3)

@@ -67,6 +67,22 @@ def _close(a, b):
     torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5 * scale, equal_nan=True)
 
 
+def _fast_paths_equal_the_reference(dec, rows, op, chunks):
+    """1, 7 and 4099 rows (``rows(n, seed=n)``) through `_forward_fast` on 1 and 2 threads
+    and in chunks of 5, and through ``op(z, ls, vs, chunk=, threads=2)`` at ``chunks``,
+    against `_forward_reference`: the last rows and their reference."""
+    for n in (1, 7, 4099):
+        z, ls, vs = rows(n, seed=n)
+        with torch.inference_mode():
+            ref = dec._forward_reference(z, ls, vs)
+            for workers in (1, 2):
+                _close(dec._forward_fast(z, ls, vs, native=True, workers=workers), ref)
+            _close(dec._forward_fast(z, ls, vs, native=True, chunk=5), ref)
+            for chunk in chunks:
+                _close(op(z, ls, vs, chunk=chunk, threads=2), ref)
+    return z, ls, vs, ref
+
+
 @pytest.mark.parametrize("basis_size", [0, 20], ids=["c=z", "coefficient-mlp-20"])
 def test_every_variant_equals_the_reference(variant, native_kernels, basis_size):
     """M = k = 8 and M = 20 (not a multiple of 8 or 16: padded blocks); 1, 7 and 4099
@@ -78,15 +94,9 @@ def test_every_variant_equals_the_reference(variant, native_kernels, basis_size)
     dec = _decoder(8, basis_size)
     w = dec._native_weights()
     assert w.vector_width == width and w.weights_t[-1].shape[1] % width == 0
-    for n in (1, 7, 4099):
-        z, ls, vs = _rows(n, seed=n)
-        with torch.inference_mode():
-            ref = dec._forward_reference(z, ls, vs)
-            for workers in (1, 2):
-                _close(dec._forward_fast(z, ls, vs, native=True, workers=workers), ref)
-            _close(dec._forward_fast(z, ls, vs, native=True, chunk=5), ref)
-            for chunk in (3, 7, 64):
-                _close(native_kernels.decode_basis(w, z, ls, vs, chunk=chunk, threads=2), ref)
+    _fast_paths_equal_the_reference(
+        dec, _rows, lambda z, ls, vs, **kw: native_kernels.decode_basis(w, z, ls, vs, **kw),
+        chunks=(3, 7, 64))
     z, ls, vs = _rows(14, seed=3)
     with torch.inference_mode():
         ref = dec._forward_reference(z, ls, vs)
@@ -96,32 +106,40 @@ def test_every_variant_equals_the_reference(variant, native_kernels, basis_size)
     _close(one, ref)
 
 
+def _nan_stays_in_its_row(dec, z, ls, vs):
+    """NaN put in rows 10 (latent), 4000 (light) and 4999 (view) of 5000: NaN in those
+    rows of the reference and of `_forward_fast` on 2 threads, the other rows finite and
+    equal."""
+    z[10, 0] = float("nan")
+    ls[4000, 1] = float("nan")
+    vs[4999, 0] = float("nan")
+    with torch.inference_mode():
+        ref = dec._forward_reference(z, ls, vs)
+        fast = dec._forward_fast(z, ls, vs, native=True, workers=2)
+    bad = torch.zeros(5000, dtype=torch.bool)
+    bad[[10, 4000, 4999]] = True
+    assert torch.isnan(ref[bad]).all() and torch.isnan(fast[bad]).all()
+    assert torch.isfinite(fast[~bad]).all()
+    _close(fast[~bad], ref[~bad])
+
+
 def test_a_nan_input_decodes_to_nan_in_its_row_only(variant, native_kernels):
     for basis_size in (0, 20):
-        dec = _decoder(8, basis_size)
-        z, ls, vs = _rows(5000)
-        z[10, 0] = float("nan")
-        ls[4000, 1] = float("nan")
-        vs[4999, 0] = float("nan")
-        with torch.inference_mode():
-            ref = dec._forward_reference(z, ls, vs)
-            fast = dec._forward_fast(z, ls, vs, native=True, workers=2)
-        bad = torch.zeros(5000, dtype=torch.bool)
-        bad[[10, 4000, 4999]] = True
-        assert torch.isnan(ref[bad]).all() and torch.isnan(fast[bad]).all()
-        assert torch.isfinite(fast[~bad]).all()
-        _close(fast[~bad], ref[~bad])
+        _nan_stays_in_its_row(_decoder(8, basis_size), *_rows(5000))
 
 
-def _count_native_calls(monkeypatch):
+def _count_native_calls(monkeypatch, op="decode_basis",
+                        record=lambda args, kwargs: kwargs.get("threads")):
+    """The calls of `NativeKernels`.``op`` from now on, each as ``record(args, kwargs)``
+    (its threads unless told)."""
     calls = []
-    original = NativeKernels.decode_basis
+    original = getattr(NativeKernels, op)
 
     def counting(self, *args, **kwargs):
-        calls.append(kwargs.get("threads"))
+        calls.append(record(args, kwargs))
         return original(self, *args, **kwargs)
 
-    monkeypatch.setattr(NativeKernels, "decode_basis", counting)
+    monkeypatch.setattr(NativeKernels, op, counting)
     return calls
 
 
@@ -175,14 +193,7 @@ def test_the_cached_weights_follow_parameter_writes_and_copies(native_kernels, e
 def test_native_true_and_false_semantics(native_kernels, monkeypatch):
     """native=True runs every encoding (the features computed in torch), the default takes
     the native kernels for them too, native=False the torch definition bit for bit."""
-    calls = []
-    original = NativeKernels.decode_basis_features
-
-    def counting(self, *args, **kwargs):
-        calls.append(kwargs.get("threads"))
-        return original(self, *args, **kwargs)
-
-    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    calls = _count_native_calls(monkeypatch, "decode_basis_features")
     fourier = _decoder(8, 0, encoding="fourier", frequencies=3)
     z, ls, vs = _hemisphere_rows(40)
     with torch.inference_mode():
@@ -220,25 +231,16 @@ def test_every_encoding_on_every_variant_equals_the_reference(variant, native_ke
     assert f == {"half": 40, "fourier": 28}[encoding]
     w = dec._native_weights()
     assert w.vector_width == width and w.kin[0] == f and w.weights_t[0].shape[0] == f
-    for n in (1, 7, 4099):
-        z, ls, vs = _hemisphere_rows(n, seed=n)
+
+    def features_op(z, ls, vs, **kw):
         feats = direction_features(ls, vs, encoding, frequencies)
-        with torch.inference_mode():
-            ref = dec._forward_reference(z, ls, vs)
-            for workers in (1, 2):
-                _close(dec._forward_fast(z, ls, vs, native=True, workers=workers), ref)
-            _close(dec._forward_fast(z, ls, vs, native=True, chunk=5), ref)
-            for chunk in (3, 64):
-                _close(native_kernels.decode_basis_features(w, z, feats, chunk=chunk,
-                                                            threads=2), ref)
-    blocks = []
-    original = NativeKernels.decode_basis_features
+        return native_kernels.decode_basis_features(w, z, feats, **kw)
 
-    def counting(self, weights, latents, features, **kwargs):
-        blocks.append(features.shape[0])
-        return original(self, weights, latents, features, **kwargs)
-
-    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    z, ls, vs, ref = _fast_paths_equal_the_reference(dec, _hemisphere_rows, features_op,
+                                                     chunks=(3, 64))
+    feats = direction_features(ls, vs, encoding, frequencies)
+    blocks = _count_native_calls(monkeypatch, "decode_basis_features",
+                                 lambda args, kwargs: args[2].shape[0])  # the feature rows
     monkeypatch.setattr(basis_decoder, "FEATURE_BLOCK", 1000)
     with torch.inference_mode():
         _close(dec._forward_fast(z, ls, vs, native=True, workers=2), ref)
@@ -253,19 +255,18 @@ def test_every_encoding_on_every_variant_equals_the_reference(variant, native_ke
 @pytest.mark.parametrize("encoding,frequencies", ENCODINGS, ids=["half-L2", "fourier-L3"])
 def test_a_nan_direction_decodes_to_nan_in_its_row_under_every_encoding(
         variant, native_kernels, encoding, frequencies):
-    dec = _decoder(8, 20, encoding=encoding, frequencies=frequencies)
-    z, ls, vs = _hemisphere_rows(5000, seed=4)
-    z[10, 0] = float("nan")
-    ls[4000, 1] = float("nan")
-    vs[4999, 0] = float("nan")
-    with torch.inference_mode():
-        ref = dec._forward_reference(z, ls, vs)
-        fast = dec._forward_fast(z, ls, vs, native=True, workers=2)
-    bad = torch.zeros(5000, dtype=torch.bool)
-    bad[[10, 4000, 4999]] = True
-    assert torch.isnan(ref[bad]).all() and torch.isnan(fast[bad]).all()
-    assert torch.isfinite(fast[~bad]).all()
-    _close(fast[~bad], ref[~bad])
+    _nan_stays_in_its_row(_decoder(8, 20, encoding=encoding, frequencies=frequencies),
+                          *_hemisphere_rows(5000, seed=4))
+
+
+def _decode_on_two_threads(codec, z, light, view):
+    """``codec.decode`` with torch set to 2 threads (restored after)."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        return codec.decode(z, light, view)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_a_half_encoded_codec_of_the_shipped_k256_shape_decodes_natively(native_kernels,
@@ -282,24 +283,12 @@ def test_a_half_encoded_codec_of_the_shipped_k256_shape_decodes_natively(native_
     with torch.no_grad():
         for layer in codec.decoder.linear_layers():
             layer.bias.normal_(0.0, 0.1)
-    calls = []
-    original = NativeKernels.decode_basis_features
-
-    def counting(self, *args, **kwargs):
-        calls.append(kwargs.get("threads"))
-        return original(self, *args, **kwargs)
-
-    monkeypatch.setattr(NativeKernels, "decode_basis_features", counting)
+    calls = _count_native_calls(monkeypatch, "decode_basis_features")
     g = torch.Generator().manual_seed(2)
     n = 4500
     z = torch.randn(n, 256, generator=g) * 0.3
     light, view = _hemisphere(n, g), _hemisphere(n, g)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        native = codec.decode(z, light, view)
-    finally:
-        torch.set_num_threads(threads)
+    native = _decode_on_two_threads(codec, z, light, view)
     assert calls == [2]
     with torch.inference_mode():
         ref = codec.postprocess(codec.decoder._forward_reference(
@@ -321,13 +310,8 @@ def test_the_shipped_k32_decodes_natively_as_on_the_torch_path(native_kernels, m
 
     z = rng.normal(0.0, 0.3, (n, 32)).astype(np.float32)
     light, view = hemisphere(n), hemisphere(n)
-    threads = torch.get_num_threads()
     calls = _count_native_calls(monkeypatch)
-    try:
-        torch.set_num_threads(2)
-        native = codec.decode(z, light, view)
-    finally:
-        torch.set_num_threads(threads)
+    native = _decode_on_two_threads(codec, z, light, view)
     assert calls == [2]  # one call, two row parts
     inputs = codec.direction_inputs(light, view)
     with torch.inference_mode():
@@ -338,30 +322,41 @@ def test_the_shipped_k32_decodes_natively_as_on_the_torch_path(native_kernels, m
     np.testing.assert_allclose(native, torch_path, rtol=2e-5, atol=1e-6)
 
 
-def test_the_fake_kernel_gives_shapes_and_tracing_sees_the_op(native_kernels):
-    dec = _decoder(8, 20)
-    w = dec._native_weights()
-    z, ls, vs = _rows(301)
+def _op_has_a_fake_kernel_and_traces(op, name, inputs, w, ref):
+    """``op`` (`torch.ops.unibtf`.``name``) on ``inputs`` (its leading tensors: z and
+    s(l), s(v), or z and the features) and the weights ``w``: the shapes under
+    FakeTensorMode, make_fx records it (its fake kernel) and the graph equals the eager
+    call, which equals ``ref``; opcheck."""
     nb, nc = len(w.weights_t), len(w.coef_weights_t)
     params = (*w.weights_t, *w.biases, *w.coef_weights_t, *w.coef_biases)
+    n_in = len(inputs)
 
-    def run(z, ls, vs, *p):
-        return torch.ops.unibtf.decode_basis(z, ls, vs, list(p[:nb]), list(p[nb:2 * nb]), w.kin,
-                                             list(p[2 * nb:2 * nb + nc]), list(p[2 * nb + nc:]),
-                                             w.coef_kin, w.basis_size, 64, 2)
+    def run(*t):
+        p = t[n_in:]
+        return op(*t[:n_in], list(p[:nb]), list(p[nb:2 * nb]), w.kin,
+                  list(p[2 * nb:2 * nb + nc]), list(p[2 * nb + nc:]), w.coef_kin,
+                  w.basis_size, 64, 2)
 
     with FakeTensorMode() as mode:
-        out = run(*(mode.from_tensor(t) for t in (z, ls, vs, *params)))
-        assert out.shape == (301, 3) and out.dtype == torch.float32
-    eager = run(z, ls, vs, *params)
-    graph = make_fx(run, tracing_mode="fake")(z, ls, vs, *params)  # the fake kernel
-    assert "unibtf.decode_basis" in graph.code
-    torch.testing.assert_close(graph(z, ls, vs, *params), eager, rtol=0, atol=0)
+        out = run(*(mode.from_tensor(t) for t in (*inputs, *params)))
+        assert out.shape == (len(inputs[0]), 3) and out.dtype == torch.float32
+    eager = run(*inputs, *params)
+    graph = make_fx(run, tracing_mode="fake")(*inputs, *params)  # the fake kernel
+    assert f"unibtf.{name}" in graph.code
+    torch.testing.assert_close(graph(*inputs, *params), eager, rtol=0, atol=0)
+    _close(eager, ref)
+    torch.library.opcheck(op.default, (*inputs, w.weights_t, w.biases, w.kin,
+                                       w.coef_weights_t, w.coef_biases, w.coef_kin,
+                                       w.basis_size, 64, 1))
+
+
+def test_the_fake_kernel_gives_shapes_and_tracing_sees_the_op(native_kernels):
+    dec = _decoder(8, 20)
+    z, ls, vs = _rows(301)
     with torch.inference_mode():
-        _close(eager, dec._forward_reference(z, ls, vs))
-    torch.library.opcheck(torch.ops.unibtf.decode_basis.default,
-                          (z, ls, vs, w.weights_t, w.biases, w.kin, w.coef_weights_t,
-                           w.coef_biases, w.coef_kin, w.basis_size, 64, 1))
+        ref = dec._forward_reference(z, ls, vs)
+    _op_has_a_fake_kernel_and_traces(torch.ops.unibtf.decode_basis, "decode_basis",
+                                     (z, ls, vs), dec._native_weights(), ref)
 
 
 def test_bad_inputs_are_refused_with_the_reason(native_kernels):
@@ -403,26 +398,10 @@ def test_the_features_op_fake_kernel_and_its_refusals(native_kernels):
     w = dec._native_weights()
     z, ls, vs = _hemisphere_rows(301)
     x = direction_features(ls, vs, "half", 2)
-    nb, nc = len(w.weights_t), len(w.coef_weights_t)
-    params = (*w.weights_t, *w.biases, *w.coef_weights_t, *w.coef_biases)
-
-    def run(z, x, *p):
-        return torch.ops.unibtf.decode_basis_features(
-            z, x, list(p[:nb]), list(p[nb:2 * nb]), w.kin, list(p[2 * nb:2 * nb + nc]),
-            list(p[2 * nb + nc:]), w.coef_kin, w.basis_size, 64, 2)
-
-    with FakeTensorMode() as mode:
-        out = run(*(mode.from_tensor(t) for t in (z, x, *params)))
-        assert out.shape == (301, 3) and out.dtype == torch.float32
-    eager = run(z, x, *params)
-    graph = make_fx(run, tracing_mode="fake")(z, x, *params)
-    assert "unibtf.decode_basis_features" in graph.code
-    torch.testing.assert_close(graph(z, x, *params), eager, rtol=0, atol=0)
     with torch.inference_mode():
-        _close(eager, dec._forward_reference(z, ls, vs))
-    torch.library.opcheck(torch.ops.unibtf.decode_basis_features.default,
-                          (z, x, w.weights_t, w.biases, w.kin, w.coef_weights_t,
-                           w.coef_biases, w.coef_kin, w.basis_size, 64, 1))
+        ref = dec._forward_reference(z, ls, vs)
+    _op_has_a_fake_kernel_and_traces(torch.ops.unibtf.decode_basis_features,
+                                     "decode_basis_features", (z, x), w, ref)
     with pytest.raises(ValueError, match="k = 8 basis decoder of 40 direction inputs"):
         native_kernels.decode_basis_features(w, z, x[:, :28].contiguous())
     with pytest.raises(ValueError, match="features .* must be \\[301, F >= 1\\]"):

@@ -44,14 +44,32 @@ def _eval(mi, bsdf, uv, view, light):
     return np.stack([np.array(c, dtype=np.float64) for c in out], axis=-1)
 
 
+def eval_at_texels(mi, bsdf, lat, uv, view, light):
+    """The plugin's eval at texture coordinates uv (the BSDF's v axis points up: 1 - v)
+    and the latents there, bilinear from ``lat``: (eval [N, 3], latents [N, k])."""
+    got = _eval(mi, bsdf, np.stack([uv[:, 0], 1 - uv[:, 1]], 1), view, light)
+    return got, lookup_bilinear(lat, uv[:, 0], uv[:, 1])
+
+
+def assert_plugin_loads_the_package(tmp_path, codec, lat, uv, view, light):
+    """``codec``'s material package of ``lat``, loaded by the plugin from its folder,
+    evaluates as the plugin built from the codec itself."""
+    mi = um._mitsuba()
+    out = export_material(codec, lat, tmp_path / "pkg", onnx=False)
+    from_pkg = mi.load_dict({"type": "unibtf", "material": str(out)})
+    direct = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
+    got, want = _eval(mi, from_pkg, uv, view, light), _eval(mi, direct, uv, view, light)
+    assert np.abs(want).max() > 0
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+
+
 @pytest.mark.parametrize("basis_size", [0, 5])
 def test_basis_eval_equals_codec_decode(basis_size):
     mi = um._mitsuba()
     codec = basis_codec(basis_size)
     lat, uv, view, light = _inputs(1500, 8, seed=basis_size)
     bsdf = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
-    got = _eval(mi, bsdf, np.stack([uv[:, 0], 1 - uv[:, 1]], 1), view, light)
-    z = lookup_bilinear(lat, uv[:, 0], uv[:, 1])
+    got, z = eval_at_texels(mi, bsdf, lat, uv, view, light)
     want = codec.decode(z, light.astype(np.float32), view.astype(np.float32))
     assert want.std() > 0.05  # a varied signal
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
@@ -63,12 +81,4 @@ def test_basis_eval_equals_codec_decode(basis_size):
 
 
 def test_plugin_loads_a_basis_package(tmp_path):
-    mi = um._mitsuba()
-    codec = basis_codec(5)
-    lat, uv, view, light = _inputs(500, 8, seed=3)
-    out = export_material(codec, lat, tmp_path / "pkg", onnx=False)
-    from_pkg = mi.load_dict({"type": "unibtf", "material": str(out)})
-    direct = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
-    got, want = _eval(mi, from_pkg, uv, view, light), _eval(mi, direct, uv, view, light)
-    assert np.abs(want).max() > 0
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    assert_plugin_loads_the_package(tmp_path, basis_codec(5), *_inputs(500, 8, seed=3))

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import test_mitsuba_basis
 import torch
+from test_mitsuba_basis import assert_plugin_loads_the_package, eval_at_texels
 
-from basis_codecs import reference_decode, small_basis_codec
-from unibtf.export.package import export_material
+from basis_codecs import encoded_basis_codec, reference_decode
 from unibtf.model.decoder import direction_features as torch_features
-from unibtf.render import lookup_bilinear
 from unibtf.render import mitsuba as um
 
 OK, WHY = um.available()
@@ -23,34 +23,19 @@ K = 8
 CASES = [("half", 2, 0), ("half", 2, 5), ("fourier", 3, 0)]
 
 
-def encoded_codec(encoding: str, frequencies: int, basis_size: int = 0, seed: int = 11):
-    return small_basis_codec(basis_size, K, seed, mu=-1.5, sigma=1.2,
-                             direction_encoding=encoding, direction_frequencies=frequencies,
-                             encoder_kind="projection")
+def encoded_codec(encoding: str, frequencies: int, basis_size: int = 0):
+    """test_mitsuba_basis' codec (seed 11) with another direction encoding."""
+    return encoded_basis_codec(encoding, frequencies, basis_size, K, 11, mu=-1.5, sigma=1.2)
 
 
 def _inputs(n: int, seed: int):
-    rng = np.random.default_rng(seed)
-    d = rng.normal(size=(2, n, 3))
-    d[..., 2] = np.abs(d[..., 2]) + 0.05
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    light, view = d[0].astype(np.float32), d[1].astype(np.float32)
+    """test_mitsuba_basis' inputs (its first direction as the light here), float32, with
+    the r <= 1e-9 guard's directions among them."""
+    lat, uv, d0, d1 = test_mitsuba_basis._inputs(n, K, seed)
+    light, view = d0.astype(np.float32), d1.astype(np.float32)
     light[:2] = view[:2] = [0.0, 0.0, 1.0]  # h at the pole: the r <= 1e-9 guard
     view[2] = [-light[2, 0], -light[2, 1], light[2, 2]]  # mirrored: r = 0 again
-    lat = rng.normal(0, 1, (5, 7, K)).astype(np.float32)
-    return lat, rng.uniform(0, 1, (n, 2)), view, light
-
-
-def _eval(mi, bsdf, uv, view, light):
-    import drjit as dr
-
-    si = dr.zeros(mi.SurfaceInteraction3f, len(view))
-    si.uv = mi.Point2f(*[mi.Float(uv[:, c].astype(np.float32)) for c in range(2)])
-    si.wi = mi.Vector3f(*[mi.Float(view[:, c]) for c in range(3)])
-    si.sh_frame = mi.Frame3f(mi.Normal3f(0, 0, 1))
-    wo = mi.Vector3f(*[mi.Float(light[:, c]) for c in range(3)])
-    out = bsdf.eval(mi.BSDFContext(), si, wo)
-    return np.stack([np.array(c, dtype=np.float64) for c in out], axis=-1)
+    return lat, uv, view, light
 
 
 @pytest.mark.parametrize("encoding,frequencies", [("half", 2), ("fourier", 3), ("half", 0)])
@@ -81,8 +66,7 @@ def test_eval_equals_the_torch_definition(encoding, frequencies, basis_size):
     assert (props["decoder_direction_encoding"], props["decoder_direction_frequencies"]) == (
         encoding, frequencies)
     bsdf = mi.load_dict(props)
-    got = _eval(mi, bsdf, np.stack([uv[:, 0], 1 - uv[:, 1]], 1), view, light)
-    z = lookup_bilinear(lat, uv[:, 0], uv[:, 1])
+    got, z = eval_at_texels(mi, bsdf, lat, uv, view, light)
     want = np.maximum(reference_decode(codec, z, light, view), 0)  # the plugin clamps at 0
     assert want.std() > 0.05  # a varied signal
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
@@ -93,15 +77,8 @@ def test_eval_equals_the_torch_definition(encoding, frequencies, basis_size):
 
 
 def test_plugin_loads_a_half_encoded_package(tmp_path):
-    mi = um._mitsuba()
-    codec = encoded_codec("half", 2, 5)
-    lat, uv, view, light = _inputs(500, seed=3)
-    out = export_material(codec, lat, tmp_path / "pkg", onnx=False)
-    from_pkg = mi.load_dict({"type": "unibtf", "material": str(out)})
-    direct = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
-    got, want = _eval(mi, from_pkg, uv, view, light), _eval(mi, direct, uv, view, light)
-    assert np.abs(want).max() > 0
-    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    assert_plugin_loads_the_package(tmp_path, encoded_codec("half", 2, 5),
+                                    *_inputs(500, seed=3))
 
 
 def test_bad_encoding_properties_are_refused():

@@ -14,56 +14,35 @@ rendering a half-encoded package.
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import io
 import json
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
+from test_parity_basis import (
+    K,
+    N,
+    assert_shader_equals,
+    package_latents,
+    parity_pixels,
+    random_case,
+)
 
-import unibtf
-from basis_codecs import reference_decode, small_basis_codec
-from unibtf.export import export_material, load_material_package
-from unibtf.render.texture import lookup_bilinear
-
-WIDTH = 32
-N = WIDTH * WIDTH
-K = 10  # not a multiple of 4: the latent's zero padding is exercised
+from basis_codecs import encoded_basis_codec, reference_decode, reference_preprocessed
+from unibtf.export import export_material
 
 
-def _dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    d[:, 2] = np.abs(d[:, 2]) + 0.05
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+def _guarded_directions(light, view):
+    light[:2] = view[:2] = [0.0, 0.0, 1.0]  # h at the pole: the r <= 1e-9 guard
+    view[2:8] = light[2:8] * [-1.0, -1.0, 1.0]  # mirrored pairs: r = 0 again
+    view[8:12] = light[8:12]  # light = view: d at the pole
 
 
 @pytest.fixture(scope="module")
 def encoding_case(served_root):
-    root, base = served_root
-    rng = np.random.default_rng(21)
-    latents = rng.normal(0, 1, (9, 13, K)).astype(np.float32)
-    uv = rng.uniform(-0.5, 1.5, (N, 2)).astype(np.float32)
-    light, view = _dirs(rng, N), _dirs(rng, N)
-    light[:2] = view[:2] = [0.0, 0.0, 1.0]  # h at the pole: the r <= 1e-9 guard
-    view[2:8] = light[2:8] * [-1.0, -1.0, 1.0]  # mirrored pairs: r = 0 again
-    view[8:12] = light[8:12]  # light = view: d at the pole
-    inputs = np.zeros((N, 12), np.float32)
-    inputs[:, 0:2], inputs[:, 4:7], inputs[:, 8:11] = uv, light, view
-    (root / "packages" / "encoding_inputs.bin").write_bytes(inputs.tobytes())
-    return root, base, latents, uv, light, view
-
-
-def _run(page, base, name, output="rgb"):
-    page.goto(f"{base}viewer/parity.html?pkg=../packages/{name}/&inputs=../packages/"
-              f"encoding_inputs.bin&width={WIDTH}&precision=f32&output={output}")
-    page.wait_for_function("window.parity && window.parity.done", timeout=60_000)
-    result = page.evaluate("window.parity")
-    assert result["error"] is None, result["error"]
-    assert page.console_errors == []
-    return np.frombuffer(base64.b64decode(result["data"]), np.float32).reshape(N, 4)[:, :3]
+    return random_case(served_root, 21, "encoding_inputs.bin", edit=_guarded_directions)
 
 
 @pytest.mark.parametrize("encoding,frequencies,basis_size,fmt", [
@@ -71,30 +50,14 @@ def _run(page, base, name, output="rgb"):
     ("fourier", 3, 0, "float32")])
 def test_glsl_runs_the_encoded_basis_decoder(page, encoding_case, encoding, frequencies,
                                              basis_size, fmt):
-    root, base, latents, uv, light, view = encoding_case
-    codec = small_basis_codec(basis_size, K, 31 + basis_size, mu=-1.5, sigma=1.2,
-                              direction_encoding=encoding, direction_frequencies=frequencies,
-                              encoder_kind="projection")
+    codec = encoded_basis_codec(encoding, frequencies, basis_size, K, 31 + basis_size,
+                                mu=-1.5, sigma=1.2)
     name = f"{encoding}{frequencies}_basis{basis_size}_{fmt}"
-    out = export_material(codec, latents, root / "packages" / name, onnx=False,
-                          latent_format=fmt)
-    z = lookup_bilinear(load_material_package(out).latents, uv[:, 0].astype(np.float64),
-                        uv[:, 1].astype(np.float64)).astype(np.float32)
-    want = reference_decode(codec, z, light, view)
-    assert want.std() > 0.05  # a varied signal
-    got = _run(page, base, name)
-    err = float(np.max(np.abs(got - want) / np.maximum(1.0, np.abs(want))))
-    print(f"\n{encoding} L = {frequencies}, basis_size {basis_size}, {fmt}: "
-          f"GLSL vs torch {err:.2e}")
-    assert err <= (1e-5 if fmt == "float32" else 2e-5)  # test_parity*'s bounds
-    if fmt == "float32":
-        with torch.no_grad():
-            want_pre = codec.decoder._forward_reference(
-                torch.from_numpy(z),
-                *(unibtf.stereographic(torch.from_numpy(d)) for d in (light, view))).numpy()
-        got_pre = _run(page, base, name, "pre")
-        print(f"preprocessed: {np.abs(got_pre - want_pre).max():.2e}")
-        assert np.abs(got_pre - want_pre).max() <= 1e-5
+    z = package_latents(encoding_case, codec, name, fmt).astype(np.float32)
+    light, view = encoding_case.light, encoding_case.view
+    assert_shader_equals(page, encoding_case, name, fmt, reference_decode(codec, z, light, view),
+                         reference_preprocessed(codec, z, light, view).numpy(),
+                         f"{encoding} L = {frequencies}, basis_size {basis_size}")
 
 
 SINCOSPI_PROBE = """highp vec3 unibtf_decode_preprocessed(highp vec4 z[UNIBTF_LAYERS],
@@ -123,8 +86,7 @@ def test_glsl_sincospi_is_accurate_on_the_gpu(page, served_root):
     inputs = np.zeros((N, 12), np.float32)
     inputs[:, 4], inputs[:, 10] = t, 1.0  # light (t, 0, 0): s(light) = (t, 0) exactly
     (root / "packages" / "sincospi_inputs.bin").write_bytes(inputs.tobytes())
-    codec = small_basis_codec(0, K, 3, mu=0.0, sigma=1.0, direction_encoding="half",
-                              direction_frequencies=2, encoder_kind="projection")
+    codec = encoded_basis_codec("half", 2, 0, K, 3, mu=0.0, sigma=1.0)
     out = export_material(codec, np.zeros((2, 2, K), np.float32), root / "packages" / "probe",
                           onnx=False)
     src = (out / "decoder.glsl").read_text()
@@ -135,12 +97,7 @@ def test_glsl_sincospi_is_accurate_on_the_gpu(page, served_root):
     m["files"]["decoder.glsl"] = {"bytes": len(src.encode()),
                                   "sha256": hashlib.sha256(src.encode()).hexdigest()}
     (out / "package.json").write_text(json.dumps(m))
-    page.goto(f"{base}viewer/parity.html?pkg=../packages/probe/&inputs=../packages/"
-              f"sincospi_inputs.bin&width={WIDTH}&precision=f32&output=pre")
-    page.wait_for_function("window.parity && window.parity.done", timeout=60_000)
-    result = page.evaluate("window.parity")
-    assert result["error"] is None, result["error"]
-    got = np.frombuffer(base64.b64decode(result["data"]), np.float32).reshape(N, 4)
+    got = parity_pixels(page, base, "probe", "sincospi_inputs.bin", "pre")
     t64 = t.astype(np.float64)
     err = max(np.abs(got[:, 0] - np.sin(np.pi * t64)).max(),
               np.abs(got[:, 1] - np.cos(np.pi * t64)).max())
@@ -152,8 +109,7 @@ def test_viewer_renders_a_half_encoded_package(page, encoding_case):
     """The viewer page itself (its decode shader splices in the same decoder.glsl) renders
     a half-encoded package on a sphere without console errors."""
     root, base, latents, *_ = encoding_case
-    codec = small_basis_codec(0, K, 31, mu=-1.5, sigma=1.2, direction_encoding="half",
-                              direction_frequencies=2, encoder_kind="projection")
+    codec = encoded_basis_codec("half", 2, 0, K, 31, mu=-1.5, sigma=1.2)
     export_material(codec, latents, root / "packages" / "half_view", onnx=False)
     page.goto(f"{base}viewer/index.html?pkg=../packages/half_view/&res=64x64&shape=1")
     page.wait_for_function("window.viewerState.refined || window.viewerState.error",
