@@ -8,7 +8,8 @@
 # Every table is measured in Table 1's fixed metric space (--metric table1). With
 # CUSTOM=--custom the first command also trains the custom network of [RJGW19] on each
 # material until converged (up to 10,000 steps; measured 2026-12-18: 5,000-8,250 steps,
-# 7-14 minutes per material on one shared AVX2 core, 67 minutes for the 7); its fits are
+# 7-14 minutes per material on one shared AVX2 core, 67 minutes for the 7; 2026-12-25 on
+# AVX-512: 4,750-7,000 steps, 45 minutes for the 7, mean 293 against 270); its fits are
 # cached in $O/db/custom_cache, so a rerun with new weights does not retrain them.
 # Measured 2026-12-25 (session 13, AVX-512), one shared core each: 267 s, 407 s and 149 s for
 # the first three commands (the custom network's fits cached), 4 processes on 2 cores.
