@@ -240,8 +240,9 @@ def main():
     ap.add_argument("--sweep", action="store_true", help="also time several chunk sizes")
     ap.add_argument("--compile", action="store_true", help="also time torch.compile")
     ap.add_argument("--direction-encoding", choices=["half", "fourier"], default=None,
-                    help="also time a basis decoder of the shipped k = 256 shape with this "
-                         "direction encoding beside the stereographic cpu_k256")
+                    help="also time basis decoders of the shipped k = 256 shape with the "
+                         "stereographic inputs and this direction encoding beside the "
+                         "shipped cpu_k256 (half-vector features)")
     ap.add_argument("--direction-frequencies", type=int, default=2,
                     help="L of --direction-encoding (default 2)")
     ap.add_argument("--direction-only", action="store_true",

@@ -332,7 +332,11 @@ def _check_manifest_fields(m: dict, mpath: Path) -> None:
 def _check_decoder_kind(m: dict, mpath: Path) -> None:
     """``decoder_kind`` (absent: the concatenating MLP), the direction encoding, and a
     basis decoder's ``basis_size`` and layer parts."""
-    from .model.decoder import DIRECTION_ENCODINGS
+    from .model.decoder import (
+        DIRECTION_ENCODINGS,
+        MAX_DIRECTION_FREQUENCIES,
+        is_direction_frequency_count,
+    )
 
     kind = m.get("decoder_kind", "mlp")
     if kind not in ("mlp", "basis"):
@@ -343,8 +347,9 @@ def _check_decoder_kind(m: dict, mpath: Path) -> None:
                           f"{sorted(DIRECTION_ENCODINGS)}, got {enc!r:.40}")
     if enc != "stereographic":
         freq = m.get("direction_frequencies")
-        if isinstance(freq, bool) or not isinstance(freq, int) or not 0 <= freq <= 16:
-            raise UnibtfError(f"{mpath}: direction_frequencies must be an integer in [0, 16] "
+        if not is_direction_frequency_count(freq):
+            raise UnibtfError(f"{mpath}: direction_frequencies must be an integer in "
+                              f"[0, {MAX_DIRECTION_FREQUENCIES}] "
                               f"for the {enc!r} encoding, got {freq!r:.40}")
         if kind != "basis":
             raise UnibtfError(f"{mpath}: the concatenating 'mlp' decoder takes only the "

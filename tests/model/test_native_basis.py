@@ -18,6 +18,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
 
+from basis_codecs import hemisphere
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig, UniversalCodec, basis_decoder, model_preset
 from unibtf.model.basis_decoder import BasisDecoder
@@ -302,14 +303,8 @@ def test_the_shipped_k32_decodes_natively_as_on_the_torch_path(native_kernels, m
     assert isinstance(codec.decoder, BasisDecoder) and codec.decoder.basis_size == 32
     rng = np.random.default_rng(5)
     n = 5003
-
-    def hemisphere(n):
-        d = rng.normal(size=(n, 3))
-        d[:, 2] = np.abs(d[:, 2]) + 0.05
-        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-
     z = rng.normal(0.0, 0.3, (n, 32)).astype(np.float32)
-    light, view = hemisphere(n), hemisphere(n)
+    light, view = hemisphere(rng, n, 0.05), hemisphere(rng, n, 0.05)
     calls = _count_native_calls(monkeypatch)
     native = _decode_on_two_threads(codec, z, light, view)
     assert calls == [2]  # one call, two row parts

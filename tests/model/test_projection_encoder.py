@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from basis_codecs import hemisphere
 from unibtf.errors import UnibtfError
 from unibtf.model import UniversalCodec, model_preset
 from unibtf.model.codec import CodecConfig
@@ -29,10 +30,7 @@ def _codec(k: int = 6) -> UniversalCodec:
 
 
 def _directions(n: int, seed: int) -> np.ndarray:
-    g = np.random.default_rng(seed)
-    d = g.normal(size=(n, 3))
-    d[:, 2] = np.abs(d[:, 2]) + 0.1
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+    return hemisphere(np.random.default_rng(seed), n, 0.1)
 
 
 def test_config_rules_and_default_records():

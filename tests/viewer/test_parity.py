@@ -14,18 +14,13 @@ import pytest
 import torch
 
 import unibtf
+from basis_codecs import hemisphere
 from unibtf.export import export_material
 from unibtf.model import model_preset
 from unibtf.render.texture import lookup_bilinear
 
 WIDTH = 64
 N = WIDTH * WIDTH
-
-
-def _random_dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    d[:, 2] = np.abs(d[:, 2]) + 0.05
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
 def _he_init(decoder, seed):
@@ -52,7 +47,7 @@ def parity_case(served_root):
     export_material(codec, latents, root / "packages" / "parity", onnx=False)
     uv = rng.uniform(-1.5, 2.5, (N, 2)).astype(np.float32)  # outside [0, 1): repeat wrap
     uv[:16] = [[(j + 0.5) / 13, 1 - (i + 0.5) / 9] for i, j in zip(range(16), range(16))]
-    light, view = _random_dirs(rng, N), _random_dirs(rng, N)
+    light, view = hemisphere(rng, N, 0.05), hemisphere(rng, N, 0.05)
     inputs = np.zeros((N, 12), np.float32)
     inputs[:, 0:2], inputs[:, 4:7], inputs[:, 8:11] = uv, light, view
     (root / "packages" / "parity_inputs.bin").write_bytes(inputs.tobytes())

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 import unibtf
+from basis_codecs import hemisphere
 from unibtf.export import export_material, load_material_package
 from unibtf.model import model_preset
 from unibtf.render.texture import lookup_bilinear
@@ -34,12 +35,6 @@ float32 (all measured at 3.6e-7 .. 4.8e-7 here, SwiftShader's BPTC decode of bc7
 IMAGE_RMSE_BOUND = {"float32": 1e-6, "float16": 2e-3, "uint8": 1e-2, "uint4": 0.06, "bc7": 0.2}
 """Relative RMSE of the GLSL image against the float32 latents' torch image: the format's
 own error (measured 2.1e-7, 5.4e-5, 1.6e-3, 0.020, 0.083)."""
-
-
-def _dirs(rng, n):
-    d = rng.normal(size=(n, 3))
-    d[:, 2] = np.abs(d[:, 2]) + 0.05
-    return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
 def _fixed_latents(h, w, k, seed=7):
@@ -66,7 +61,7 @@ def format_case(served_root):
     latents = _fixed_latents(12, 16, 8)  # WebGL2 takes BPTC in whole 4 x 4 blocks
     rng = np.random.default_rng(8)
     uv = rng.uniform(-0.5, 1.5, (N, 2)).astype(np.float32)
-    light, view = _dirs(rng, N), _dirs(rng, N)
+    light, view = hemisphere(rng, N, 0.05), hemisphere(rng, N, 0.05)
     inputs = np.zeros((N, 12), np.float32)
     inputs[:, 0:2], inputs[:, 4:7], inputs[:, 8:11] = uv, light, view
     (root / "packages" / "formats_inputs.bin").write_bytes(inputs.tobytes())

@@ -192,9 +192,13 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
     stopped_by = "steps"
     restarts = run_start = 0
     lr = c.lr
-    net = CustomNetwork(n, c)
-    net.train()
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
+
+    def fresh_run(lr: float) -> tuple[CustomNetwork, torch.optim.Adam]:
+        net = CustomNetwork(n, c)
+        net.train()
+        return net, torch.optim.Adam(net.parameters(), lr=lr)
+
+    net, opt = fresh_run(lr)
     sched = None if converge else torch.optim.lr_scheduler.CosineAnnealingLR(
         opt, T_max=max(1, total), eta_min=0.05 * c.lr)
     plateau = _Plateau(c) if converge else None
@@ -217,9 +221,7 @@ def train_custom_network(btf: Btf, preprocessing, config: CustomNetworkConfig | 
             restarts += 1
             lr *= c.lr_decay
             torch.manual_seed(c.seed + restarts)
-            net = CustomNetwork(n, c)
-            net.train()
-            opt = torch.optim.Adam(net.parameters(), lr=lr)
+            net, opt = fresh_run(lr)
             plateau = _Plateau(c)
             stopped_by = "steps"
             run_start = len(losses)

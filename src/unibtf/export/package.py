@@ -180,6 +180,7 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
     name = name or (getattr(reference_btf, "name", "") or out_dir.name)
     layers = decoder_layer_arrays(codec)
     basis = decoder_layout(codec)
+    encoding = direction_encoding_of(codec)  # (direction_encoding, L)
     pre = codec.preprocessing
 
     with atomic_output_dir(out_dir) as tmp:
@@ -253,8 +254,8 @@ def export_material(codec, latents, out_dir, reference_btf=None, name: str | Non
             "stereographic": "s(d) = (d.x, d.y) / (1 + d.z), d a unit vector in the material "
                              "frame (z = normal, x = texture u)",
             "decoder_input": "concat(latent[0:k], s(light), s(view))",
-            **_direction_manifest(*direction_encoding_of(codec)),
-            **({} if basis is None else _basis_manifest(basis, *direction_encoding_of(codec))),
+            **_direction_manifest(*encoding),
+            **({} if basis is None else _basis_manifest(basis, *encoding)),
             "layers": layer_records,
             "decoder_texture": {"file": "decoder_texture_f32.bin", "width": int(tex.shape[1]),
                                 "height": int(tex.shape[0]), "format": "RGBA32F",

@@ -65,9 +65,10 @@ from .native import (
 )
 from .row_threads import run_parts_in_pool, run_row_parts, split_bounds
 
-__all__ = ["Decoder", "DIRECTION_ENCODINGS", "direction_feature_count", "direction_features",
-           "fast_path_applies", "parameter_snapshot", "require_consumable", "require_stereographic",
-           "snapshot_matches"]
+__all__ = ["Decoder", "DIRECTION_ENCODINGS", "MAX_DIRECTION_FREQUENCIES",
+           "direction_feature_count", "direction_features", "fast_path_applies",
+           "is_direction_frequency_count", "parameter_snapshot", "require_consumable",
+           "require_stereographic", "snapshot_matches"]
 
 DIRECTION_ENCODINGS = {
     "stereographic": "s(light), s(view): 4 inputs (the shipped model)",
@@ -77,6 +78,18 @@ DIRECTION_ENCODINGS = {
             "8 + 16L inputs",
 }
 """How directions enter the decoder (``CodecConfig.direction_encoding``): name -> inputs."""
+
+
+MAX_DIRECTION_FREQUENCIES = 16
+"""The most octaves L a stored decoder (a material package, the Mitsuba plugin's
+properties) may declare for the ``fourier`` / ``half`` encodings."""
+
+
+def is_direction_frequency_count(value) -> bool:
+    """Whether a stored ``direction_frequencies`` is a valid L: an int (not a bool) in
+    [0, `MAX_DIRECTION_FREQUENCIES`]; the readers of stored decoders check it."""
+    return isinstance(value, int) and not isinstance(value, bool) \
+        and 0 <= value <= MAX_DIRECTION_FREQUENCIES
 
 
 def direction_feature_count(encoding: str, frequencies: int) -> int:

@@ -300,6 +300,20 @@ class NativeKernels:
                              f"{tuple(t.shape)} {t.dtype} on {t.device}")
         return t
 
+    @staticmethod
+    def _into(out: torch.Tensor | None, res: torch.Tensor) -> torch.Tensor:
+        """An op's result, or copied into the caller's ``out``."""
+        if out is None:
+            return res
+        with torch.inference_mode(out.is_inference()):  # a Python thread has no mode of its own
+            return out.copy_(res)
+
+    def _check_lanes(self, weights: BasisKernelWeights, op: str) -> None:
+        """Refuse basis weights laid out for another vector width than these kernels'."""
+        if weights.vector_width != self.vector_width:
+            raise ValueError(f"{op}: weights laid out for {weights.vector_width}-lane "
+                             f"vectors; the {self.isa} kernels run {self.vector_width}")
+
     def decode(self, weights: DecoderKernelWeights, latents: torch.Tensor,
                light_s: torch.Tensor, view_s: torch.Tensor, out: torch.Tensor | None = None,
                chunk: int = 512, threads: int = 1) -> torch.Tensor:
@@ -315,10 +329,7 @@ class NativeKernels:
                              f"do not match a k = {weights.latent_size} decoder")
         res = self._ops.decode(z, ls, vs, weights.weights_t, weights.biases, weights.kin,
                                weights.outputs, int(chunk), int(threads))
-        if out is None:
-            return res
-        with torch.inference_mode(out.is_inference()):  # a Python thread has no mode of its own
-            return out.copy_(res)
+        return self._into(out, res)
 
     def decode_basis(self, weights: BasisKernelWeights, latents: torch.Tensor,
                      light_s: torch.Tensor, view_s: torch.Tensor,
@@ -334,17 +345,12 @@ class NativeKernels:
             raise ValueError(f"decode_basis: shapes {tuple(z.shape)}, {tuple(ls.shape)}, "
                              f"{tuple(vs.shape)} -> {None if out is None else tuple(out.shape)} "
                              f"do not match a k = {weights.latent_size} basis decoder")
-        if weights.vector_width != self.vector_width:
-            raise ValueError(f"decode_basis: weights laid out for {weights.vector_width}-lane "
-                             f"vectors; the {self.isa} kernels run {self.vector_width}")
+        self._check_lanes(weights, "decode_basis")
         res = self._ops.decode_basis(z, ls, vs, weights.weights_t, weights.biases, weights.kin,
                                      weights.coef_weights_t, weights.coef_biases,
                                      weights.coef_kin, weights.basis_size, int(chunk),
                                      int(threads))
-        if out is None:
-            return res
-        with torch.inference_mode(out.is_inference()):
-            return out.copy_(res)
+        return self._into(out, res)
 
     def decode_basis_features(self, weights: BasisKernelWeights, latents: torch.Tensor,
                               features: torch.Tensor, out: torch.Tensor | None = None,
@@ -361,18 +367,12 @@ class NativeKernels:
                              f"{tuple(x.shape)} -> {None if out is None else tuple(out.shape)} "
                              f"do not match a k = {weights.latent_size} basis decoder of "
                              f"{weights.kin[0]} direction inputs")
-        if weights.vector_width != self.vector_width:
-            raise ValueError(f"decode_basis_features: weights laid out for "
-                             f"{weights.vector_width}-lane vectors; the {self.isa} kernels "
-                             f"run {self.vector_width}")
+        self._check_lanes(weights, "decode_basis_features")
         res = self._ops.decode_basis_features(z, x, weights.weights_t, weights.biases,
                                               weights.kin, weights.coef_weights_t,
                                               weights.coef_biases, weights.coef_kin,
                                               weights.basis_size, int(chunk), int(threads))
-        if out is None:
-            return res
-        with torch.inference_mode(out.is_inference()):
-            return out.copy_(res)
+        return self._into(out, res)
 
     def decoder_loss(self, latents: torch.Tensor, light_s: torch.Tensor, view_s: torch.Tensor,
                      targets: torch.Tensor, weights: list[torch.Tensor],

@@ -234,7 +234,11 @@ class NeuralBtfBSDF(mi.BSDF):
         """(encoding, L) of the properties ``decoder_direction_encoding`` and
         ``decoder_direction_frequencies`` (absent: stereographic); only the basis decoder
         takes another encoding than the stereographic one."""
-        from ..model.decoder import DIRECTION_ENCODINGS
+        from ..model.decoder import (
+            DIRECTION_ENCODINGS,
+            MAX_DIRECTION_FREQUENCIES,
+            is_direction_frequency_count,
+        )
 
         enc = str(props.get("decoder_direction_encoding", "stereographic"))
         if enc not in DIRECTION_ENCODINGS:
@@ -246,9 +250,10 @@ class NeuralBtfBSDF(mi.BSDF):
             raise ValueError(f"unibtf BSDF: the concatenating decoder takes only the "
                              f"'stereographic' direction encoding, not {enc!r}")
         freq = props.get("decoder_direction_frequencies", None)
-        if isinstance(freq, bool) or not isinstance(freq, int) or not 0 <= freq <= 16:
+        if not is_direction_frequency_count(freq):
             raise ValueError(f"unibtf BSDF: decoder_direction_frequencies must be an integer "
-                             f"in [0, 16] for the {enc!r} encoding, got {freq!r:.40}")
+                             f"in [0, {MAX_DIRECTION_FREQUENCIES}] for the {enc!r} encoding, "
+                             f"got {freq!r:.40}")
         return enc, int(freq)
 
     def _rebuild_table(self):
