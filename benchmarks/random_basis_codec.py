@@ -2,7 +2,8 @@ r"""Write a randomly initialised basis codec shaped like a shipped one, for `uni
 
 The shipped codec of ``--latent-size`` gives the shape and the preprocessing (its
 `CodecConfig`, e.g. k = 256: a 256-wide basis MLP of 4 hidden layers and the projection
-encoder); ``--direction-encoding`` / ``--direction-frequencies`` change how directions
+encoder); ``--decoder-hidden`` / ``--decoder-layers`` change the basis MLP's width and
+depth, ``--direction-encoding`` / ``--direction-frequencies`` change how directions
 enter it (`unibtf.model.decoder.DIRECTION_ENCODINGS`); the weights are torch's default
 initialisation under ``--seed``. Session 12's encoding ablation inside the span
 (docs/accuracy.md) started from these:
@@ -39,6 +40,10 @@ def main(argv=None) -> int:
                     default="stereographic")
     ap.add_argument("--direction-frequencies", type=int, default=4,
                     help="octaves L of the fourier / half encodings")
+    ap.add_argument("--decoder-hidden", type=int, default=None,
+                    help="width of the basis MLP's hidden layers (default: the shipped codec's)")
+    ap.add_argument("--decoder-layers", type=int, default=None,
+                    help="hidden layers of the basis MLP (default: the shipped codec's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True, help="model file to write (.safetensors)")
     a = ap.parse_args(argv)
@@ -47,6 +52,11 @@ def main(argv=None) -> int:
     shipped = load_default_codec(a.latent_size)
     config = dataclasses.replace(shipped.config, direction_encoding=a.direction_encoding,
                                  direction_frequencies=a.direction_frequencies)
+    for field, value in (("decoder_hidden", a.decoder_hidden), ("decoder_layers", a.decoder_layers)):
+        if value is not None:
+            if value < 1:
+                ap.error(f"--{field.replace('_', '-')} must be at least 1, got {value}")
+            config = dataclasses.replace(config, **{field: value})
     torch.manual_seed(a.seed)
     codec = UniversalCodec(config, shipped.preprocessing)
     a.out.parent.mkdir(parents=True, exist_ok=True)

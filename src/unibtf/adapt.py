@@ -19,10 +19,14 @@ texel in closed form, with no training:
    per-texel view does not see, so uncapped it over-shrinks; docs/accuracy.md,
    "Session 11");
 2. the material's principal subspace of those A in the metric of the decoded values
-   at its pairs, G = (1 / n) sum phi phi^T per channel (the top q eigenvectors of
-   L^T S L, G = L L^T, S their covariance): A ~ A_0 + sum_i z_i A_i, the decoded values'
-   least-squares optimum among rank-q affine codes of the A, z whitened scores (unit
-   variance per channel, as the shipped latents);
+   at every pair of its sampling, G = (1 / n) sum phi phi^T per channel (the top q
+   eigenvectors of L^T S L, G = L L^T, S their covariance): A ~ A_0 + sum_i z_i A_i, the
+   decoded values' least-squares optimum among rank-q affine codes of the A, z whitened
+   scores (unit variance per channel, as the shipped latents). When the fit sees only
+   some of the pairs, G is still taken at all of them (the features need only the
+   directions): the subspace is chosen for the values the codec will decode, which
+   measured lower at every fraction of the pairs than G at the fitted pairs alone
+   (docs/accuracy.md, "Session 14": 215.2 against 218.0 at 10 %);
 3. the fold: A_0 and sqrt(q) A_i become the output layer of a basis decoder of q + 1
    functions (the decoder scales by 1 / sqrt(q)).
 
@@ -35,7 +39,8 @@ material), stored beside the latents (``unibtf encode --adapt``; ``unibtf evalua
 --adapt`` scores it). Cost: one pass over the material (the universal encoder plus a
 [n, H + 1] GEMM per chunk) and one over at most 4,096 of its texels for the ridge, memory
 3 (H + 1) floats per texel, and one 3 (H + 1) square symmetric eigenproblem (and one
-H + 1 square for the ridge).
+H + 1 square for the ridge); fitted at a subset of the pairs, one more pass of the basis
+MLP over all of them for G.
 """
 
 from __future__ import annotations
@@ -231,7 +236,14 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     else:
         rule, ridge = "given", float(ridge)
     correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
-    chol = torch.linalg.cholesky(gram + GRAM_JITTER * mean_eig * eye)  # G = L L^T
+    metric, metric_mean = gram, mean_eig  # step 2's G: the decoded values at every pair
+    if idx is not None:
+        everywhere = _features(dec, *(torch.as_tensor(stereographic(d), dtype=torch.float32,
+                                                      device=device)
+                                      for d in (btf.sampling.light, btf.sampling.view))).cpu()
+        metric = everywhere.T @ everywhere / len(everywhere)
+        metric_mean = float(torch.trace(metric)) / len(metric)
+    chol = torch.linalg.cholesky(metric + GRAM_JITTER * metric_mean * eye)  # G = L L^T
     u = np.empty((texels, dims), np.float32)  # every texel's A in metric coordinates
     starts = range(0, texels, chunk)
     if progress:

@@ -148,7 +148,20 @@ def test_a_subset_of_the_pairs_adapts_close_to_all_of_them(small_sampling):
     adapted, latents, report = adapt_material(codec, btf, 4, pairs=pairs)
     assert report.pairs == 60
     part = _mse(_decoded(adapted, latents, small_sampling), target)  # scored at every pair
-    assert full <= part < 3 * full + 1e-6
+    assert full * (1 - 1e-6) <= part < 3 * full + 1e-6  # the all-pair fit's optimum, to rounding
+
+
+def test_a_subset_of_the_pairs_chooses_the_subspace_for_every_pair(small_sampling):
+    # a material exactly in the feature span: 60 pairs determine every texel's A, and the
+    # rank-q subspace is then taken in the metric of all the pairs (not the 60 fitted):
+    # the same codec as the all-pair fit's, to rounding
+    codec = _codec(seed=9)
+    rng = np.random.default_rng(7)
+    btf = _material(codec, small_sampling, rng.normal(size=(200, M)) * np.geomspace(1, 0.1, M))
+    full = _decoded(*adapt_material(codec, btf, 4)[:2], small_sampling)
+    pairs = np.sort(rng.choice(len(small_sampling), 60, replace=False))
+    part = _decoded(*adapt_material(codec, btf, 4, pairs=pairs)[:2], small_sampling)
+    assert _mse(part, full) < 1e-6 * _mse(full, full.mean((0, 1)))
 
 
 def test_an_adapted_codec_saves_and_loads(small_sampling, tmp_path):
