@@ -21,15 +21,19 @@ decoder ``encode --adapt 32`` makes of cpu_k128 (`unibtf.adapt`), at batch 65,53
 sizes (how `NATIVE_BASIS_CHUNK` was chosen).
 
 ``--direction-encoding half --direction-frequencies 2`` (or ``fourier``) adds basis
-decoders of the shipped k = 256 shape (src/unibtf/weights/cpu_k256: 4 x 256, M = 256;
-random weights) whose directions enter as s(light), s(view) and under that encoding
+decoders of the shipped k = 256 shape (src/unibtf/weights/cpu_k256: 2 x 512 since session
+14, M = 256; random weights) whose directions enter as s(light), s(view) and under that encoding
 (where the shipped one's is another; the native path computes the features in torch,
 `FEATURE_BLOCK` rows at a time, and runs op ``unibtf::decode_basis_features``) beside the
 shipped cpu_k256 (half-vector features since session 13), all at batch 65,536, native
-vs torch; ``--direction-only`` times just those.
+vs torch; ``--direction-only`` times just those. ``--adapted-shapes 256x4 384x3`` times
+only the decoders ``encode --adapt 32`` makes from basis MLPs of those widths x hidden
+layers with the shipped cpu_k256's direction features (random weights: the cost does
+not depend on them), the shape comparison of docs/accuracy.md, "Session 14".
 
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
         [--direction-encoding half --direction-frequencies 2 [--direction-only]]
+        [--adapted-shapes 256x4 384x3 512x2]
 """
 
 from __future__ import annotations
@@ -76,7 +80,9 @@ def encoded_k256_models(encoding: str, frequencies: int) -> dict[str, tuple[Univ
         return (f"{enc}{'' if enc == 'stereographic' else f' L = {dec.direction_frequencies}'}"
                 f": {dec.direction_width} inputs")
 
-    out = {f"shipped cpu_k256 (256 wide, M = 256, {words(shipped)})": (shipped, BATCH)}
+    dec = shipped.decoder
+    shape = f"{dec.net[0].out_features} wide x {len(dec.linear_layers()) - 1}"
+    out = {f"shipped cpu_k256 ({shape}, M = 256, {words(shipped)})": (shipped, BATCH)}
     ours = (shipped.decoder.direction_encoding, shipped.decoder.direction_frequencies)
     for enc, freq in (("stereographic", 0), (encoding, frequencies)):
         if (enc, freq) == ours or (enc == "stereographic" and ours[0] == enc):
@@ -153,14 +159,32 @@ def measure_basis(repeats: int, sweep: bool, roofline: Roofline,
     return out
 
 
-def measure_encoded_only(threads: int, repeats: int, sweep: bool, encoding: str,
-                         frequencies: int) -> dict:
-    """``--direction-only``: only `encoded_k256_models` on ``threads`` threads."""
+def adapted_shape_models(shapes: list[str]) -> dict[str, tuple[UniversalCodec, int]]:
+    """``--adapted-shapes``: per "WxL", a k = 32 basis codec (the form `unibtf.adapt` makes,
+    c = z) whose basis MLP has L hidden layers of W units and the shipped cpu_k256's
+    direction features; random weights (seed 0)."""
+    shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").config
+    out = {}
+    for shape in shapes:
+        width, _, layers = shape.partition("x")
+        if not (width.isdigit() and layers.isdigit() and int(width) > 0 and int(layers) > 0):
+            raise SystemExit(f"--adapted-shapes: {shape!r} is not WIDTHxLAYERS (e.g. 384x3)")
+        cfg = CodecConfig(**{**shipped.to_dict(), "latent_size": 32,
+                             "decoder_hidden": int(width), "decoder_layers": int(layers)})
+        torch.manual_seed(0)
+        out[f"adapted to 32, {width} wide x {layers} hidden layers, "
+            f"{shipped.direction_encoding} L = {shipped.direction_frequencies}"] = \
+            (UniversalCodec(cfg).eval(), BATCH)
+    return out
+
+
+def measure_only(threads: int, repeats: int, sweep: bool,
+                 models: dict[str, tuple[UniversalCodec, int]]) -> dict:
+    """``--direction-only`` / ``--adapted-shapes``: only ``models`` on ``threads`` threads."""
     torch.set_num_threads(threads)
     roofline = Roofline()
     with torch.inference_mode():
-        basis = measure_basis(repeats, sweep, roofline,
-                              basis_models(encoding, frequencies, only_encoded=True))
+        basis = measure_basis(repeats, sweep, roofline, models)
     return {"machine": machine(threads), "native": native_unavailable_reason() or "loaded",
             "native_isa": None if native_kernels() is None else native_kernels().isa,
             "roofline": roofline.describe(), "basis": basis}
@@ -247,13 +271,21 @@ def main():
                     help="L of --direction-encoding (default 2)")
     ap.add_argument("--direction-only", action="store_true",
                     help="time only the k = 256 decoders of --direction-encoding")
+    ap.add_argument("--adapted-shapes", nargs="+", metavar="WxL", default=None,
+                    help="time only adapted-to-32 decoders of these basis-MLP shapes "
+                         "(width x hidden layers, e.g. 256x4 384x3), with the shipped "
+                         "cpu_k256's direction features")
     args = ap.parse_args()
     if args.direction_only and not args.direction_encoding:
         ap.error("--direction-only needs --direction-encoding")
     repeats = args.repeats or (3 if args.quick else 11)
-    if args.direction_only:
-        runs = [measure_encoded_only(t, repeats, args.sweep, args.direction_encoding,
-                                     args.direction_frequencies) for t in args.threads]
+    if args.adapted_shapes:
+        models = adapted_shape_models(args.adapted_shapes)
+        runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
+    elif args.direction_only:
+        models = basis_models(args.direction_encoding, args.direction_frequencies,
+                              only_encoded=True)
+        runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
     else:
         runs = [measure(t, repeats, args.sweep, args.compile, args.direction_encoding,
                         args.direction_frequencies) for t in args.threads]
@@ -261,7 +293,7 @@ def main():
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        if "kernels" not in r:  # --direction-only
+        if "kernels" not in r:  # --direction-only, --adapted-shapes
             print(f"native kernels: {r['native_isa'] or r['native']}")
         else:
             print_concatenating(r)

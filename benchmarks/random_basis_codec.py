@@ -52,7 +52,8 @@ def main(argv=None) -> int:
     shipped = load_default_codec(a.latent_size)
     config = dataclasses.replace(shipped.config, direction_encoding=a.direction_encoding,
                                  direction_frequencies=a.direction_frequencies)
-    for field, value in (("decoder_hidden", a.decoder_hidden), ("decoder_layers", a.decoder_layers)):
+    for field, value in (("decoder_hidden", a.decoder_hidden),
+                         ("decoder_layers", a.decoder_layers)):
         if value is not None:
             if value < 1:
                 ap.error(f"--{field.replace('_', '-')} must be at least 1, got {value}")

@@ -16,8 +16,8 @@ SHIPPED = [k for k in (8, 16, 32, 64, 128, 256)
 CLAIMED = (32, 64, 128, 256)
 """Latent sizes for which the claim holds with the shipped weights (README Table 1: at
 k = 32, the default, 360 vs 1,808 mean MSE x 1e4; at k = 64, 262 vs 844; at k = 128, 180
-vs 401; at k = 256, 124 vs 254: the universal-basis generation of issue 18, k = 128 and 256
-span-trained on half-vector features; the previous
+vs 401; at k = 256, 119 vs 254: the universal-basis generation of issue 18, k = 128 and 256
+span-trained on half-vector features (k = 256 on a 512 x 2 basis MLP); the previous
 one, 611 at k = 128, did not beat 5-component PCA there)."""
 
 pytestmark = pytest.mark.skipif(

@@ -273,8 +273,9 @@ def _decode_on_two_threads(codec, z, light, view):
 def test_a_half_encoded_codec_of_the_shipped_k256_shape_decodes_natively(native_kernels,
                                                                          monkeypatch):
     """UniversalCodec.decode of a basis codec with the shipped cpu_k256 configuration
-    (4 x 256, M = 256) but the half encoding, L = 2 (random weights, biases N(0, 0.1^2)),
-    on two threads: the native op, and the values of the torch definition."""
+    (2 x 512 since session 14, M = 256) with the half encoding, L = 2 (random weights,
+    biases N(0, 0.1^2)), on two threads: the native op, and the values of the torch
+    definition."""
     shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").config
     cfg = CodecConfig(**{**shipped.to_dict(), "direction_encoding": "half",
                          "direction_frequencies": 2})

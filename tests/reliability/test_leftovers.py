@@ -179,9 +179,12 @@ def test_view_removes_its_temporary_package_on_a_signal(tmp_path, sig):
     live_run = tmpdir / f"unibtf-view-{host}-{os.getpid()}-l1ve_xyz"  # a running view's
     live_run.mkdir()
     env = dict(os.environ, TMPDIR=str(tmpdir), OMP_NUM_THREADS="1")
+    # SIGINT at its default in the child even where the suite itself runs with it ignored
+    # (a shell's background job): Python keeps an inherited SIG_IGN, as it should
     proc = subprocess.Popen([sys.executable, "-m", "unibtf.cli", "view", str(lat), "--model",
                              str(tmp_path / "m.safetensors"), "--port", str(_free_port())],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving ") and "http://127.0.0.1:" in line, proc.stderr.read()

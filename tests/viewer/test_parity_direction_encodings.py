@@ -119,3 +119,22 @@ def test_viewer_renders_a_half_encoded_package(page, encoding_case):
     assert page.console_errors == []
     shot = np.asarray(Image.open(io.BytesIO(page.locator("#canvas").screenshot())))[..., :3]
     assert shot.astype(float).std() > 5  # an image, not a blank canvas
+
+
+def test_glsl_runs_the_shipped_k256_adapted_to_a_material(page, encoding_case):
+    # the decoder `encode --adapt 32` makes of the shipped k = 256 (its basis MLP's shape
+    # and half-vector features as shipped, the output layer the material's own), through
+    # the package and the shader, on whitened latents like the adapted codec's own
+    from unibtf import Sampling, synth
+    from unibtf.adapt import adapt_material
+    from unibtf.model.codec import load_default_codec
+
+    material = synth.make_material("fabric", 12, texels=8, sampling=Sampling.rings81())
+    codec = adapt_material(load_default_codec(256), material, 32)[0]
+    rng = np.random.default_rng(4)
+    case = encoding_case._replace(latents=rng.normal(0, 1, (9, 13, 32)).astype(np.float32))
+    z = package_latents(case, codec, "shipped_k256_adapted32", "float32").astype(np.float32)
+    assert_shader_equals(page, case, "shipped_k256_adapted32", "float32",
+                         reference_decode(codec, z, case.light, case.view),
+                         reference_preprocessed(codec, z, case.light, case.view).numpy(),
+                         "shipped k = 256 adapted to 32")

@@ -20,11 +20,13 @@ class TrainSpan:
     Starts from a linear basis codec with the projection encoder: the shipped weights, a
     universal-PCA start of benchmarks/basis_init.py (better than a fine-tuned model), or
     a random one of benchmarks/random_basis_codec.py (how the shipped k = 128 and 256
-    were made, with the half-vector direction features: Table 1 universal k = 256 124,
-    adapted to 32 170). Method and measurements: docs/method.md and docs/accuracy.md.
+    were made, with the half-vector direction features; k = 256 on a basis MLP of 2
+    hidden layers of 512: Table 1 universal k = 256 119, adapted to 32 157). Method and
+    measurements: docs/method.md and docs/accuracy.md.
 
     Example: python benchmarks/random_basis_codec.py --latent-size 256
-    --direction-encoding half --direction-frequencies 2 --out out/rand_half_k256.safetensors
+    --direction-encoding half --direction-frequencies 2 --decoder-hidden 512
+    --decoder-layers 2 --out out/rand_half_k256.safetensors
     && unibtf train-span data/db --init out/rand_half_k256.safetensors --run-dir
     runs/span_k256
     Example: unibtf train-span data/db --init out/binit/init_k256_h256.safetensors
