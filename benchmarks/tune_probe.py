@@ -4,7 +4,8 @@ r"""Probe: tune the whole adapted decoder to one material (not adopted; docs/acc
 The adapted codec (`unibtf.adapt`) keeps the universal basis MLP's hidden layers and fits
 only the output layer to the material, in closed form. This probe asks what training the
 hidden layers on the material as well would buy (the material's own decoder: about
-1.5 floats per texel of a 400 x 400 material at the shipped k = 256 shape). Each Adam
+1.5 floats per texel of a 400 x 400 material at session 13's 256 x 4 k = 256, 2.1 at
+the 512 x 2 shipped since session 14). Each Adam
 step draws ``--pairs`` measured pairs, solves the step's latents for every texel in
 closed form at those pairs (variable projection: the loss is then a function of the
 decoder alone, and its gradient the partial one at the solved latents), and steps the
@@ -14,8 +15,12 @@ narrow valley). Reports the loss at every pair (the codec's space, latents solve
 there) every ``--every`` steps, and Table 1's error (`unibtf evaluate --metric table1`'s
 texels and pairs) before and after.
 
+    git show 5cef026:src/unibtf/weights/cpu_k256.safetensors > out/cpu_k256_s13.safetensors
+    git show 5cef026:src/unibtf/weights/cpu_k256.json > out/cpu_k256_s13.json
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/tune_probe.py --materials stone12 \
-        --steps 500 --lr 1e-5
+        --steps 500 --lr 1e-5 --model out/cpu_k256_s13.safetensors
+
+(session 14's measurement, with session 13's k = 256; the default --model is the shipped one)
 """
 
 from __future__ import annotations
