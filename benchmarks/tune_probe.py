@@ -44,12 +44,14 @@ def solve_latents(h0: torch.Tensor, w: torch.Tensor, y: torch.Tensor) -> torch.T
     return torch.linalg.solve(w @ w.T, w @ r.T).T
 
 
-def loss_everywhere(dec, y: torch.Tensor, ls: torch.Tensor, vs: torch.Tensor) -> float:
-    """MSE x 1e4 at every pair, each texel's latents solved there (the codec's space)."""
+def fit_everywhere(dec, y: torch.Tensor, ls: torch.Tensor, vs: torch.Tensor):
+    """Each texel's latents solved at every pair, and the MSE x 1e4 there (the codec's
+    space): (latents [T, q] float32, MSE)."""
     with torch.no_grad():
         h0, w = (t.double() for t in dec.pair_weights(ls, vs))
         z = solve_latents(h0, w, y.double())
-        return 1e4 * float((h0[None] + (z @ w).view(len(y), -1, 3) - y).square().mean())
+        mse = 1e4 * float((h0[None] + (z @ w).view(len(y), -1, 3) - y).square().mean())
+    return z.float(), mse
 
 
 def main(argv=None) -> int:
@@ -97,7 +99,7 @@ def main(argv=None) -> int:
         opt = torch.optim.Adam(params, lr=a.lr)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / a.warmup))
         gen = torch.Generator().manual_seed(0)
-        print(f"{name}: step 0, loss at every pair {loss_everywhere(dec, y, ls, vs):.2f}",
+        print(f"{name}: step 0, loss at every pair {fit_everywhere(dec, y, ls, vs)[1]:.2f}",
               flush=True)
         t0 = time.perf_counter()
         for step in range(1, a.steps + 1):
@@ -112,12 +114,10 @@ def main(argv=None) -> int:
             sched.step()
             if step % a.every == 0 or step == a.steps:
                 print(f"{name}: step {step}, loss at every pair "
-                      f"{loss_everywhere(dec, y, ls, vs):.2f} ({time.perf_counter() - t0:.0f} s)",
+                      f"{fit_everywhere(dec, y, ls, vs)[1]:.2f} ({time.perf_counter() - t0:.0f} s)",
                       flush=True)
         dec.eval()
-        with torch.no_grad():
-            h0, w = (t.double() for t in dec.pair_weights(ls, vs))
-            z = solve_latents(h0, w, y.double()).float().numpy()
+        z = fit_everywhere(dec, y, ls, vs)[0].numpy()
         print(f"{name}: Table 1 adapted to {a.adapt} {before:.2f} -> tuned {table1(z):.2f} "
               f"({a.steps} steps, {time.perf_counter() - t0:.0f} s)", flush=True)
     return 0

@@ -39,8 +39,8 @@ material), stored beside the latents (``unibtf encode --adapt``; ``unibtf evalua
 --adapt`` scores it). Cost: one pass over the material (the universal encoder plus a
 [n, H + 1] GEMM per chunk) and one over at most 4,096 of its texels for the ridge, memory
 3 (H + 1) floats per texel, and one 3 (H + 1) square symmetric eigenproblem (and one
-H + 1 square for the ridge); fitted at a subset of the pairs, one more pass of the basis
-MLP over all of them for G.
+H + 1 square for the ridge); the basis MLP runs once over every pair of the sampling (G's
+pairs), the fitted ones taken from those rows.
 """
 
 from __future__ import annotations
@@ -205,9 +205,11 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     idx, light, view = btf.sampling.directions_at(pairs, btf.name or "the BTF")
     n = len(light)
     device = codec.device
-    ls = torch.as_tensor(stereographic(light), dtype=torch.float32, device=device)
-    vs = torch.as_tensor(stereographic(view), dtype=torch.float32, device=device)
-    phi = _features(dec, ls, vs).cpu()  # [n, H + 1]
+    # the features at every pair of the sampling (step 2's metric), and at the fitted ones
+    everywhere = _features(dec, *(torch.as_tensor(stereographic(d), dtype=torch.float32,
+                                                  device=device)
+                                  for d in (btf.sampling.light, btf.sampling.view))).cpu()
+    phi = everywhere if idx is None else everywhere[torch.from_numpy(idx)]  # [n, H + 1]
     gram = phi.T @ phi / n
     mean_eig = float(torch.trace(gram)) / len(gram)
     eye = torch.eye(len(gram), dtype=torch.float64)
@@ -238,9 +240,6 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     correction = torch.linalg.solve(gram + ridge * mean_eig * eye, phi.T / n)  # [H+1, n]
     metric, metric_mean = gram, mean_eig  # step 2's G: the decoded values at every pair
     if idx is not None:
-        everywhere = _features(dec, *(torch.as_tensor(stereographic(d), dtype=torch.float32,
-                                                      device=device)
-                                      for d in (btf.sampling.light, btf.sampling.view))).cpu()
         metric = everywhere.T @ everywhere / len(everywhere)
         metric_mean = float(torch.trace(metric)) / len(metric)
     chol = torch.linalg.cholesky(metric + GRAM_JITTER * metric_mean * eye)  # G = L L^T
