@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 SYSSTAMP:= $(VENV)/.installed-system
 
-.PHONY: demo lint test test-fast bench install install-test system-deps database database-full clean
+.PHONY: demo lint test test-fast bench install install-test system-deps database database-mixed database-full clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -59,6 +59,11 @@ test-fast: $(TSTAMP)
 WORLD ?= data/world
 database: $(STAMP)
 	$(BIN)/unibtf make-database data/db --preview
+
+# the 7 Bonn classes x 12 draws at rings81 and at Dome 1 (about 12 GB): what the shipped
+# k = 256's span is trained on (unibtf train-span data/mixed; MODEL_CARD.md)
+database-mixed: $(STAMP)
+	$(BIN)/unibtf make-database data/mixed --sampling rings81 ubo2014
 
 database-full: $(TSTAMP)
 	$(BIN)/unibtf make-database $(WORLD) --classes all --count 24 --sampling rings81 sparse --preview

@@ -185,3 +185,61 @@ def test_the_command_line_defaults_are_the_recipe():
     shared = set(flags) & set(recipe)
     assert len(shared) == 9
     assert {name: flags[name] for name in shared} == {name: recipe[name] for name in shared}
+
+
+def _two_sampling_database(folder):
+    """wood and felt at tiny49 (3 each, the last validation), stone and leather at a
+    6 x 6 ring set (3 each): one database of two samplings, labelled."""
+    import json
+
+    from train_fixtures import write_tiny_database
+
+    from unibtf.sampling import Sampling, directions_from_degrees
+
+    d = directions_from_degrees([10, 40, 40, 40, 70, 70], [30, 90, 210, 330, 0, 180])
+    other = Sampling.product(d, d, name="ring36")
+    entries = []
+    for classes, sampling, label in ((("wood", "felt"), None, "tiny49"),
+                                     (("stone", "leather"), other, "ring36")):
+        write_tiny_database(folder, classes, sampling=sampling)
+        entries += [dict(e, sampling=label) for e in
+                    json.loads((folder / "database.json").read_text())]
+    (folder / "database.json").write_text(json.dumps(entries))
+    return folder
+
+
+def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
+    """Each sampling's texels train the span at that sampling's pairs (round robin), are
+    validated per sampling, and the run resumes exactly across the turns; --samplings
+    picks them, and a label the database lacks is refused with what it has."""
+    torch.set_num_threads(1)
+    db = _two_sampling_database(tmp_path / "db")
+    both = train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False)
+    rec = both.training_record
+    assert rec["samplings"] == ["tiny49", "ring36"] and rec["sampling"] == "tiny49"
+    assert rec["materials"] == 8 and rec["texels"] == 8 * 36
+    first, last = rec["span_validation_history"][0], rec["span_validation_history"][-1]
+    assert set(first["per_sampling"]) == {"tiny49", "ring36"}
+    assert set(first["per_material"]) == {"wood03", "felt03", "stone03", "leather03"}
+    for name in ("tiny49", "ring36"):  # both samplings' spans learn
+        assert last["per_sampling"][name] < 0.9 * first["per_sampling"][name]
+    assert set(rec["validation_mse_x1e4"]) == set(first["per_material"])
+    train_span(db, tmp_path / "b", init=start_codec, recipe=TINY, progress=False, stop_at=7)
+    with pytest.raises(UnibtfError, match="samplings differs"):
+        train_span(db, tmp_path / "b", init=start_codec, recipe=TINY, progress=False,
+                   resume=True, samplings=["ring36"])
+    resumed = train_span(db, tmp_path / "b", init=start_codec, recipe=TINY, progress=False,
+                         resume=True)
+    for (name, a), (_, b) in zip(both.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), name
+    one = train_span(db, tmp_path / "c", init=start_codec, recipe=TINY, progress=False,
+                     samplings=["ring36"])
+    assert one.training_record["samplings"] == ["ring36"]
+    assert set(one.training_record["validation_mse_x1e4"]) == {"stone03", "leather03"}
+    assert "per_sampling" not in one.training_record["span_validation_history"][0]
+    # trained on ring36 alone, the span is not the round robin's
+    assert not torch.equal(one.decoder.net[0].weight, both.decoder.net[0].weight)
+    with pytest.raises(UnibtfError, match="no training material has sampling 'ubo2014' "
+                                          r"\(it has 'tiny49', 'ring36'\)"):
+        train_span(db, tmp_path / "d", init=start_codec, recipe=TINY, progress=False,
+                   samplings=["ubo2014"])

@@ -14,9 +14,13 @@ class TrainSpan:
     --adapt), then refit its output layer in closed form to the training texels (the
     best universal code in the new span). Loss: every texel's least-squares fit in the
     span at random measured pairs, cut with --rank Q to each material's own rank-Q
-    subspace (the adapted codec's step). Validation: the validation split's rank-32
-    span error per material. Writes RUN_DIR/span_checkpoint.pt (every 5 minutes and at
-    the end; --resume continues it exactly) and RUN_DIR/model.safetensors (+ .json).
+    subspace (the adapted codec's step). Every sampling of the database trains the span
+    in turn (step i: sampling i mod S; --samplings picks them, the first also the head
+    refit's pair set; default all, the most common first): a span trained on rings81
+    alone fits Dome 1's directions worse (wood12 27 against 1.8). Validation: the
+    validation split's rank-32 span error per material, at every trained sampling.
+    Writes RUN_DIR/span_checkpoint.pt (every 5 minutes and at the end; --resume
+    continues it exactly) and RUN_DIR/model.safetensors (+ .json).
     Starts from a linear basis codec with the projection encoder: the shipped weights, a
     universal-PCA start of benchmarks/basis_init.py (better than a fine-tuned model), or
     a random one of benchmarks/random_basis_codec.py (how the shipped k = 128 and 256
@@ -34,6 +38,8 @@ class TrainSpan:
     Example: unibtf train-span data/db --init default --latent-size 256 --run-dir
     runs/span_k256 --minutes 30
     Example: unibtf train-span data/db --run-dir runs/span_k256 --resume
+    Example: unibtf make-database data/mixed --sampling rings81 ubo2014 && unibtf
+    train-span data/mixed --init default --steps 2000 --run-dir runs/span_mixed
     """
 
     # the recipe flags' defaults are unibtf.train.span.SpanRecipe's (a test checks it);
@@ -58,6 +64,9 @@ class TrainSpan:
     ridge: float = arg(1e-3, help="least-squares ridge, relative to the Gram matrix' mean "
                                   "eigenvalue")
     validation_interval: int = arg(500, help="steps between validations")
+    samplings: list[str] = arg([], help="sampling labels to train on, the first the head "
+                                        "refit's (default: every one of the training split, "
+                                        "the most common first)")
     seed: int = arg(0, help="random seed (texels, pairs, batches)")
     out: Path | None = arg(None, help="also save the final model here (.safetensors + .json)")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
@@ -84,7 +93,8 @@ class TrainSpan:
         codec = train_span(self.database, self.run_dir, init=self.init,
                            latent_size=self.latent_size, recipe=recipe, minutes=self.minutes,
                            resume=self.resume, seed=self.seed, progress=self.progress,
-                           out=self.out, log=lambda line: print(line, flush=True))
+                           out=self.out, log=lambda line: print(line, flush=True),
+                           samplings=self.samplings or None)
         rec = codec.training_record
         print(f"model: {self.run_dir / 'model.safetensors'} (+ .json)")
         if self.out:

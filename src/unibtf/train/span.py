@@ -31,8 +31,16 @@ Measured (docs/accuracy.md, "Session 11"): from the fine-tuned k = 256, 6,000 st
 minutes on one shared AVX2 core) take Table 1's k = 256 adapted to 32 from 205 to 182, and
 its universal code from 176 to 148.
 
-The span is fitted at one pair set (the training materials of the most common sampling,
-as `unibtf.train.pca_init` does); the MLP carries it to other directions.
+Every sampling of the database trains the span (``samplings``; default all the training
+split has): each one's materials are held as their own `TexelSample`, and step i draws its
+texels and pairs from sampling i mod S (round robin, so a resume stays exact). The basis
+MLP sees no directions but its training pairs: trained on rings81 alone, the shipped
+k = 256 fitted Dome 1's wood12 at 27 where rings81's was 1.8; with Dome 1's pairs beside
+rings81's the span holds both (docs/accuracy.md, "Session 15"). Validation covers every
+sampling's validation materials; the closed-form head refit (step 2) pools one pair set,
+the primary sampling's (the first of ``samplings``; by default the most common). The
+values are held linear and preprocessed per batch (elementwise, so equal to preprocessing
+them all at once): one copy of the texels, not two.
 """
 
 from __future__ import annotations
@@ -52,7 +60,8 @@ from ..sampling import Sampling, stereographic
 from .texel_sample import TexelSample, sample_texels
 
 __all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "refit_universal_head", "span_loss",
-           "span_validation", "train_span", "universal_validation"]
+           "span_validation", "train_span", "training_samplings", "universal_validation",
+           "validation_samplings"]
 
 SPAN_CHECKPOINT_NAME = "span_checkpoint.pt"
 CHECKPOINT_SECONDS = 300.0
@@ -203,10 +212,11 @@ class _SpanRun:
     """One span training's state: the trained hidden layers, the optimiser, the batch
     generator, the counters and the validation history (what the checkpoint holds)."""
 
-    def __init__(self, codec, recipe: SpanRecipe, seed: int, data: TexelSample,
-                 held: TexelSample, path: Path):
+    def __init__(self, codec, recipe: SpanRecipe, seed: int, data: list[TexelSample],
+                 held: list[TexelSample], path: Path):
         self.codec, self.recipe, self.seed, self.data, self.held = codec, recipe, seed, data, held
         self.path = path
+        self.samplings = [d.sampling_name for d in data]
         self.hidden = codec.decoder.net[:-1]
         self.params = list(self.hidden.parameters())
         for p in codec.parameters():
@@ -215,8 +225,7 @@ class _SpanRun:
             p.requires_grad_(True)
         self.opt = torch.optim.Adam(self.params, lr=recipe.lr)
         self.g = torch.Generator().manual_seed(seed)
-        self.x = _direction_inputs(codec.decoder, data.sampling)
-        self.y = codec.preprocess(torch.from_numpy(data.values)).float()  # [T, n, 3]
+        self.x = [_direction_inputs(codec.decoder, d.sampling) for d in data]
         self.config = codec.config.to_dict()
         self.step, self.seconds = 0, 0.0
         self.ema: float | None = None
@@ -233,7 +242,7 @@ class _SpanRun:
         if not isinstance(state, dict) or state.get("format") != "unibtf-span-checkpoint":
             raise UnibtfError(f"{self.path}: not a unibtf span-training checkpoint")
         for key, want in (("config", self.config), ("recipe", dataclasses.asdict(self.recipe)),
-                          ("seed", self.seed)):
+                          ("seed", self.seed), ("samplings", self.samplings)):
             if state.get(key) != want:
                 raise UnibtfError(f"{self.path}: the checkpoint's {key} differs from this "
                                   f"run's ({state.get(key)} vs {want}); resume with the same "
@@ -253,14 +262,21 @@ class _SpanRun:
             "history": self.history, "loss_ema": self.ema, "hidden": self.hidden.state_dict(),
             "optimizer": self.opt.state_dict(), "generator": self.g.get_state(),
             "config": self.config, "recipe": dataclasses.asdict(self.recipe),
-            "seed": self.seed})
+            "seed": self.seed, "samplings": self.samplings})
 
     def validate(self) -> dict:
         """Append the validation at this step to the history; returns it."""
-        per = span_validation(self.codec, self.held, self.recipe.validation_rank)
+        per: dict[str, float] = {}
+        per_sampling: dict[str, float] = {}
+        for held in self.held:
+            one = span_validation(self.codec, held, self.recipe.validation_rank)
+            per.update(one)
+            per_sampling[str(held.sampling_name)] = float(np.mean(list(one.values())))
         entry = {"step": self.step, "train_loss_ema": self.ema,
                  "validation_mse_x1e4": float(np.mean(list(per.values()))),
                  "per_material": per, "seconds": round(self.seconds, 1)}
+        if len(self.held) > 1:
+            entry["per_sampling"] = per_sampling
         self.history.append(entry)
         return entry
 
@@ -269,10 +285,13 @@ class _SpanRun:
         r = self.recipe
         for group in self.opt.param_groups:
             group["lr"] = _cosine(r, self.step)
-        pairs = torch.randperm(self.x.shape[0], generator=self.g)[:r.pairs]
-        rows, groups = _batch_rows(self.data, r, self.g)
-        loss = span_loss(self.hidden, self.x[pairs], self.y[rows][:, pairs], r.ridge, r.rank,
-                         groups)
+        which = self.step % len(self.data)  # round robin over the samplings
+        data, x = self.data[which], self.x[which]
+        pairs = torch.randperm(x.shape[0], generator=self.g)[:r.pairs]
+        rows, groups = _batch_rows(data, r, self.g)
+        values = data.values[rows.numpy()[:, None], pairs.numpy()[None, :]]  # [B, P, 3]
+        y = self.codec.preprocess(torch.from_numpy(values)).float()  # elementwise
+        loss = span_loss(self.hidden, x[pairs], y, r.ridge, r.rank, groups)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.params, r.grad_clip)
@@ -309,17 +328,22 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
     from ..record_paths import portable_path
     from .trainer import _hardware, _main_package, recorded_command
 
-    codec, data, recipe, history = run.codec.eval(), run.data, run.recipe, run.history
+    codec, recipe, history = run.codec.eval(), run.recipe, run.history
+    data = run.data[0]  # the primary sampling's texels: the refit needs one pair set
     for p in codec.parameters():
         p.requires_grad_(False)
     refit, explained = refit_universal_head(codec, data)
-    final = universal_validation(refit, run.held)
+    final: dict[str, dict[str, float]] = {}
+    for held in run.held:
+        final.update(universal_validation(refit, held))
     mean = {key: float(np.mean([v[key] for v in final.values()])) for key in ("l1", "mse_x1e4")}
     refit.training_record = {
         "recipe": "span (unibtf train-span)", "recipe_fields": dataclasses.asdict(recipe),
         "made_by": "span training (unibtf.train.span)",
         "database": portable_path(str(database)), "sampling": data.sampling_name,
-        "materials": len(data.paths), "texels": int(len(data.owner)), "seed": run.seed,
+        "samplings": run.samplings,
+        "materials": sum(len(d.paths) for d in run.data),
+        "texels": sum(int(len(d.owner)) for d in run.data), "seed": run.seed,
         "steps": run.step, "planned_steps": recipe.steps, "epochs": 0.0,
         "train_seconds": round(run.seconds, 1),
         "stopped_by_time_budget": run.step < recipe.steps,
@@ -338,15 +362,58 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
     return refit
 
 
+def _split_samplings(database, split: str) -> list:
+    """The sampling labels of ``database``'s ``split``, the most common first (ties: the
+    database's order)."""
+    import collections
+
+    from ..synth import load_database
+
+    counts = collections.Counter(e.get("sampling") for e in load_database(database)
+                                 if e.get("split") == split)
+    return [name for name, _ in counts.most_common()]
+
+
+def training_samplings(database, samplings: list[str] | None = None) -> list:
+    """The sampling labels span training draws from: ``samplings`` (each must label some
+    training material of ``database``; the first is the head refit's) or, by default,
+    every label of the training split, the most common first."""
+    have = _split_samplings(database, "train")
+    if not have:
+        raise UnibtfError(f"{database}: the database lists no training materials")
+    if not samplings:
+        return have
+    missing = [name for name in samplings if name not in have]
+    if missing:
+        raise UnibtfError(f"{database}: no training material has sampling "
+                          f"{', '.join(map(repr, missing))} (it has "
+                          f"{', '.join(map(repr, have))})")
+    return list(dict.fromkeys(samplings))
+
+
+def validation_samplings(database, trained: list) -> list:
+    """The labels among ``trained`` that the validation split has (refused if none)."""
+    have = _split_samplings(database, "validation")
+    chosen = [name for name in trained if name in have]
+    if not chosen:
+        raise UnibtfError(f"{database}: no validation material has a sampling the run trains "
+                          f"on ({', '.join(map(repr, trained))}; the validation split has "
+                          f"{', '.join(map(repr, have)) or 'none'})")
+    return chosen
+
+
 def _validation_line(entry: dict) -> str:
+    each = entry.get("per_sampling")
+    parts = f" ({', '.join(f'{k} {v:.3f}' for k, v in each.items())})" if each else ""
     return (f"step {entry['step']}: validation rank-q span MSE x1e4 "
-            f"{entry['validation_mse_x1e4']:.3f} ({entry['seconds']:.0f} s)")
+            f"{entry['validation_mse_x1e4']:.3f}{parts} ({entry['seconds']:.0f} s)")
 
 
 def train_span(database, run_dir, init="default", latent_size: int = 256,
                recipe: SpanRecipe | None = None, minutes: float | None = None,
                resume: bool = False, seed: int = 0, progress: bool = True,
-               out=None, stop_at: int | None = None, log=None):
+               out=None, stop_at: int | None = None, log=None,
+               samplings: list[str] | None = None):
     """Train ``init``'s hidden layers for the feature span and refit its output layer
     (module docstring) on ``database``'s train split, validating on its validation split.
     Writes ``run_dir``/span_checkpoint.pt (every few minutes and at the end) and
@@ -355,7 +422,9 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     `UniversalCodec` (copied, not changed). ``minutes`` / ``stop_at``: stop cleanly after
     this wall time / at this step (the schedule's horizon stays ``recipe.steps``; resume
     goes on). ``log``: takes each validation's line where there is no progress bar (the
-    bar prints them otherwise); None: silent. Returns the refitted codec."""
+    bar prints them otherwise); None: silent. ``samplings``: the sampling labels to train on
+    (`training_samplings`; default every one the training split has, the most common
+    first: the head refit's). Returns the refitted codec."""
     from ..adapt import check_adaptable
     from .trainer import _parent_codec
 
@@ -365,9 +434,10 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     check_adaptable(codec)
     codec = copy.deepcopy(codec).cpu().train()
     torch.manual_seed(seed)
-    data = sample_texels(database, "train", recipe.texels_per_material, seed)
-    held = sample_texels(database, "validation", recipe.validation_texels, seed + 1,
-                         data.sampling_name)
+    data = [sample_texels(database, "train", recipe.texels_per_material, seed, name)
+            for name in training_samplings(database, samplings)]
+    held = [sample_texels(database, "validation", recipe.validation_texels, seed + 1, name)
+            for name in validation_samplings(database, [d.sampling_name for d in data])]
     run = _SpanRun(codec, recipe, seed, data, held, run_dir / SPAN_CHECKPOINT_NAME)
     if resume:
         run.restore()
