@@ -14,6 +14,12 @@ q = 32 from the shipped k = 128). ``--span-layers L``: the same bound in the spa
 hidden layers concatenated (the span an output layer reading them all would have; session
 12), beside per-material PCA at 28 and 32 components.
 
+``directions``: where the adapted codec's error sits among a material's directions: 256
+seeded texels of each held-out material decoded at every measured pair, the error by light
+and by view elevation and by the angle of a pair to the nearest light and view of
+``--reference`` (default rings81, the sampling the span was once trained at only;
+docs/accuracy.md, "Session 15").
+
 ``formats``: the adapted latents stored in every latent format of the material package
 (`unibtf.export.latent_formats`: float32, float16, uint8, uint4, bc7) and decoded back.
 
@@ -28,6 +34,8 @@ Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
         --adapt 32 64 2307 --span-layers 1 2 3
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py formats --latent-size 256 \
         --adapt 32
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py directions --db data/dome \
+        --latent-size 256 --adapt 32
 """
 
 from __future__ import annotations
@@ -153,6 +161,59 @@ def probe_features(codec, db: Path, qs: list[int], span_layers: tuple[int, ...] 
     return rows
 
 
+ELEVATION_BINS = (0, 15, 30, 45, 60, 70, 90)
+"""Degrees from the normal, the ``directions`` probe's elevation bins."""
+NEAREST_BINS = (0, 0.5, 3, 6, 10, 90)
+"""Degrees to the nearest reference light / view (the larger of the two)."""
+
+
+def probe_directions(codec, db: Path, q: int, reference: str = "rings81") -> dict:
+    """The adapted codec's error (Table 1's space) per held-out material by light and view
+    elevation and by a pair's angle to the nearest pair of the ``reference`` sampling."""
+    from unibtf.adapt import adapt_material
+    from unibtf.encode import decode_at_pairs
+    from unibtf.evaluate.methods import stereo_pairs
+    from unibtf.evaluate.report import TABLE1_PREPROCESSING as ref
+    from unibtf.sampling import Sampling
+    from universal_basis import held_out_subsets
+
+    other = Sampling.by_name(reference)
+    rows: dict[str, dict[str, float]] = {}
+
+    def nearest(dirs, ref_dirs):
+        cos = np.clip(dirs @ np.unique(ref_dirs, axis=0).T, -1.0, 1.0)
+        return np.degrees(np.arccos(cos.max(1)))
+
+    for _, btf, _, _ in held_out_subsets(db):
+        adapted, latents, _ = adapt_material(codec, btf, q)
+        texels = btf.height * btf.width
+        flat = np.sort(np.random.default_rng(0).choice(texels, min(256, texels), replace=False))
+        ls, vs = stereo_pairs(btf.sampling, None)
+        z = torch.from_numpy(latents.reshape(-1, q)[flat])
+        y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
+        yh = ref.forward(np.clip(codec.postprocess(y), 0.0, None))
+        yt = ref.forward(np.clip(np.asarray(btf.read_flat(flat), np.float64), 0.0, None))
+        err = ((yh - yt) ** 2).mean((0, 2)) * 1e4  # per pair
+        s = btf.sampling
+        groups = {"light": np.degrees(np.arccos(np.clip(s.light[:, 2], -1, 1))),
+                  "view": np.degrees(np.arccos(np.clip(s.view[:, 2], -1, 1)))}
+        near = np.maximum(nearest(s.light, other.light), nearest(s.view, other.view))
+        rows.setdefault("all pairs", {})[btf.name] = float(err.mean())
+        for label, theta in groups.items():
+            for a, b in zip(ELEVATION_BINS, ELEVATION_BINS[1:]):
+                m = (theta >= a) & (theta < b)
+                if m.any():
+                    rows.setdefault(f"{label} elevation {a}-{b} deg", {})[btf.name] = \
+                        float(err[m].mean())
+        for a, b in zip(NEAREST_BINS, NEAREST_BINS[1:]):
+            m = (near >= a) & (near < b)
+            if m.any():
+                rows.setdefault(f"{a}-{b} deg from a {reference} pair", {})[btf.name] = \
+                    float(err[m].mean())
+        print(btf.name, round(rows["all pairs"][btf.name], 2), flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     """Run one probe, print and write its table."""
     from unibtf.model.codec import load_codec
@@ -160,7 +221,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=["pairs", "features", "formats"])
+    ap.add_argument("probe", choices=["pairs", "features", "formats", "directions"])
     ap.add_argument("--db", type=Path, default=Path("data/db"), help="database folder")
     ap.add_argument("--model", default=None, help="universal codec (default: the shipped one "
                                                   "of --latent-size)")
@@ -169,12 +230,16 @@ def main(argv=None) -> int:
     ap.add_argument("--span-layers", type=int, nargs="+", default=[1], metavar="L",
                     help="features: spans of the last L hidden layers, concatenated (1: the "
                          "adapted codec's own span)")
+    ap.add_argument("--reference", default="rings81",
+                    help="directions: the sampling whose nearest pair each pair is binned by")
     ap.add_argument("--out", type=Path, default=Path("out/adapt_probes"))
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     codec = load_codec(args.model, args.latent_size)
     if args.probe == "pairs":
         rows = probe_pairs(codec, args.db, args.adapt[0])
+    elif args.probe == "directions":
+        rows = probe_directions(codec, args.db, args.adapt[0], args.reference)
     elif args.probe == "formats":
         rows = probe_formats(codec, args.db, args.adapt[0])
     else:

@@ -29,7 +29,7 @@ class Encode:
     material's principal subspace folded into the decoder's output layer, written beside
     the maps as NAME.model.safetensors (decode, render, mipmap, synthesize and export find
     it there). It starts from the shipped k = 256 unless --latent-size or --model says
-    otherwise: adapted to 32 it scores 157 on README Table 1's materials (k = 128: 187,
+    otherwise: adapted to 32 it scores 156 on README Table 1's materials (k = 128: 187,
     with 3.4x fewer multiply-adds per evaluation) where the universal k = 32 scores 360
     (docs/accuracy.md).
 

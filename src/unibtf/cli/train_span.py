@@ -25,7 +25,8 @@ class TrainSpan:
     universal-PCA start of benchmarks/basis_init.py (better than a fine-tuned model), or
     a random one of benchmarks/random_basis_codec.py (how the shipped k = 128 and 256
     were made, with the half-vector direction features; k = 256 on a basis MLP of 2
-    hidden layers of 512: Table 1 universal k = 256 119, adapted to 32 157). Method and
+    hidden layers of 512, then 2,000 steps on rings81 and Dome 1 in turn: Table 1
+    universal k = 256 119, adapted to 32 156; Dome 1 adapted to 32 141). Method and
     measurements: docs/method.md and docs/accuracy.md.
 
     Example: python benchmarks/random_basis_codec.py --latent-size 256
