@@ -243,3 +243,36 @@ def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
                                           r"\(it has 'tiny49', 'ring36'\)"):
         train_span(db, tmp_path / "d", init=start_codec, recipe=TINY, progress=False,
                    samplings=["ubo2014"])
+
+
+def test_a_checkpoint_from_before_the_samplings_key_resumes(tiny_database, tmp_path,
+                                                            start_codec):
+    """A span checkpoint written before runs trained several samplings (no "samplings"
+    key) resumes a one-sampling run; a run of several samplings refuses it."""
+    from unibtf.train.checkpoint import _safe_load, save_checkpoint
+    from unibtf.train.span import SPAN_CHECKPOINT_NAME
+
+    torch.set_num_threads(1)
+    recipe = dataclasses.replace(TINY, steps=12)
+    whole = train_span(tiny_database, tmp_path / "a", init=start_codec, recipe=recipe,
+                       progress=False)
+    train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=recipe,
+               progress=False, stop_at=5)
+    path = tmp_path / "b" / SPAN_CHECKPOINT_NAME
+    state = _safe_load(path)
+    del state["samplings"]
+    save_checkpoint(path, state)
+    resumed = train_span(tiny_database, tmp_path / "b", init=start_codec, recipe=recipe,
+                         progress=False, resume=True)
+    for (name, a), (_, b) in zip(whole.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), name
+    db = _two_sampling_database(tmp_path / "db2")
+    train_span(db, tmp_path / "c", init=start_codec, recipe=recipe, progress=False,
+               stop_at=5)
+    path = tmp_path / "c" / SPAN_CHECKPOINT_NAME
+    state = _safe_load(path)
+    del state["samplings"]
+    save_checkpoint(path, state)
+    with pytest.raises(UnibtfError, match="samplings differs"):
+        train_span(db, tmp_path / "c", init=start_codec, recipe=recipe, progress=False,
+                   resume=True)

@@ -34,7 +34,7 @@ its universal code from 176 to 148.
 Every sampling of the database trains the span (``samplings``; default all the training
 split has): each one's materials are held as their own `TexelSample`, and step i draws its
 texels and pairs from sampling i mod S (round robin, so a resume stays exact). The basis
-MLP sees no directions but its training pairs: trained on rings81 alone, the shipped
+MLP sees no directions but its training pairs: trained on rings81 alone, session 14's
 k = 256 fitted Dome 1's wood12 at 27 where rings81's was 1.8; with Dome 1's pairs beside
 rings81's the span holds both (docs/accuracy.md, "Session 15"). Validation covers every
 sampling's validation materials; the closed-form head refit (step 2) pools one pair set,
@@ -241,6 +241,8 @@ class _SpanRun:
         state = _safe_load(self.path)
         if not isinstance(state, dict) or state.get("format") != "unibtf-span-checkpoint":
             raise UnibtfError(f"{self.path}: not a unibtf span-training checkpoint")
+        if "samplings" not in state and len(self.samplings) == 1:
+            state["samplings"] = self.samplings  # written before session 15: one sampling
         for key, want in (("config", self.config), ("recipe", dataclasses.asdict(self.recipe)),
                           ("seed", self.seed), ("samplings", self.samplings)):
             if state.get(key) != want:
