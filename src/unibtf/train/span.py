@@ -57,7 +57,7 @@ import torch
 
 from ..errors import UnibtfError
 from ..sampling import Sampling, stereographic
-from .texel_sample import TexelSample, sample_texels
+from .texel_sample import TexelSample, sample_texels, split_samplings
 
 __all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "refit_universal_head", "span_loss",
            "span_validation", "train_span", "training_samplings", "universal_validation",
@@ -364,23 +364,11 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
     return refit
 
 
-def _split_samplings(database, split: str) -> list:
-    """The sampling labels of ``database``'s ``split``, the most common first (ties: the
-    database's order)."""
-    import collections
-
-    from ..synth import load_database
-
-    counts = collections.Counter(e.get("sampling") for e in load_database(database)
-                                 if e.get("split") == split)
-    return [name for name, _ in counts.most_common()]
-
-
 def training_samplings(database, samplings: list[str] | None = None) -> list:
     """The sampling labels span training draws from: ``samplings`` (each must label some
     training material of ``database``; the first is the head refit's) or, by default,
     every label of the training split, the most common first."""
-    have = _split_samplings(database, "train")
+    have = split_samplings(database, "train")
     if not have:
         raise UnibtfError(f"{database}: the database lists no training materials")
     if not samplings:
@@ -395,7 +383,7 @@ def training_samplings(database, samplings: list[str] | None = None) -> list:
 
 def validation_samplings(database, trained: list) -> list:
     """The labels among ``trained`` that the validation split has (refused if none)."""
-    have = _split_samplings(database, "validation")
+    have = split_samplings(database, "validation")
     chosen = [name for name in trained if name in have]
     if not chosen:
         raise UnibtfError(f"{database}: no validation material has a sampling the run trains "

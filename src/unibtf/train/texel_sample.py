@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import UnibtfError
 from ..sampling import Sampling
 
-__all__ = ["TexelSample", "sample_texels"]
+__all__ = ["TexelSample", "sample_texels", "samplings_by_count", "split_samplings"]
 
 _SPLIT_WORDS = {"train": "training", "validation": "validation"}
 
@@ -49,6 +49,20 @@ class TexelSample:
         return [(int(s), int(e)) for s, e in zip(bounds[:-1], bounds[1:])]
 
 
+def samplings_by_count(entries) -> list:
+    """The sampling labels of database ``entries``, the most common first (ties: the first
+    seen first): the first is `sample_texels`' default."""
+    counts = collections.Counter(e.get("sampling") for e in entries)
+    return [name for name, _ in counts.most_common()]
+
+
+def split_samplings(database, split: str) -> list:
+    """`samplings_by_count` of ``database``'s ``split`` materials."""
+    from ..synth import load_database
+
+    return samplings_by_count(e for e in load_database(database) if e.get("split") == split)
+
+
 def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
                   sampling: str | None = None) -> TexelSample:
     """The module docstring's texels of ``database``'s ``split`` materials with
@@ -60,12 +74,13 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
     entries = [e for e in load_database(database) if e.get("split") == split]
     if not entries:
         raise UnibtfError(f"{database}: the database lists no {word} materials")
-    counts = collections.Counter(e.get("sampling") for e in entries)
-    chosen = sampling or counts.most_common(1)[0][0]
-    entries = [e for e in entries if e.get("sampling") == chosen]
-    if not entries:
+    chosen = sampling or samplings_by_count(entries)[0]
+    chosen_entries = [e for e in entries if e.get("sampling") == chosen]
+    if not chosen_entries:
+        counts = collections.Counter(e.get("sampling") for e in entries)
         raise UnibtfError(f"{database}: no {word} material has sampling {chosen!r} "
                           f"(it has {dict(counts)})")
+    entries = chosen_entries
     rows, owner, pairs = [], [], None
     for i, e in enumerate(entries):
         btf = open_btf(e["path"])
