@@ -6,6 +6,7 @@ and the command line's defaults are the recipe's."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -243,6 +244,61 @@ def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
                                           r"\(it has 'tiny49', 'ring36'\)"):
         train_span(db, tmp_path / "d", init=start_codec, recipe=TINY, progress=False,
                    samplings=["ubo2014"])
+
+
+def _two_source_database(folder):
+    """wood and felt from source "synth", stone and leather from "mitsuba" (3 each, the
+    last validation), all at tiny49: one sampling rendered by two sources."""
+    import json
+
+    from train_fixtures import write_tiny_database
+
+    write_tiny_database(folder, ("wood", "felt", "stone", "leather"))
+    entries = [dict(e, sampling="tiny49",
+                    source="synth" if e["class"] in ("wood", "felt") else "mitsuba")
+               for e in json.loads((folder / "database.json").read_text())]
+    (folder / "database.json").write_text(json.dumps(entries))
+    return folder
+
+
+def test_each_source_of_a_sampling_takes_its_own_turn(tmp_path, start_codec):
+    """Where two sources render one sampling, each is a pool of its own: trained in turn,
+    validated apart, the head refit pooling both (its output layer is the closed-form
+    refit of both pools' texels, not of one's); --no-by-source pools them in one turn."""
+    from unibtf.train.span import refit_universal_head
+    from unibtf.train.texel_sample import concat_samples, sample_texels
+
+    torch.set_num_threads(1)
+    db = _two_source_database(tmp_path / "db")
+    split = train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False)
+    rec = split.training_record
+    assert rec["samplings"] == ["tiny49/synth", "tiny49/mitsuba"] and rec["sampling"] == "tiny49"
+    assert rec["materials"] == 8 and rec["texels"] == 8 * 36
+    first, last = rec["span_validation_history"][0], rec["span_validation_history"][-1]
+    assert set(first["per_sampling"]) == {"tiny49/synth", "tiny49/mitsuba"}
+    for name in first["per_sampling"]:  # both sources' spans learn
+        assert last["per_sampling"][name] < 0.9 * first["per_sampling"][name]
+    pools = [sample_texels(db, "train", TINY.texels_per_material, 0, "tiny49", source)
+             for source in ("synth", "mitsuba")]
+    assert [p.label for p in pools] == ["tiny49/synth", "tiny49/mitsuba"]
+    # the run's head is the closed-form refit, from the start's head and the trained
+    # hidden layers, of both pools' texels, not of the first pool's
+    trained = copy.deepcopy(start_codec)
+    trained.decoder.net[:-1].load_state_dict(split.decoder.net[:-1].state_dict())
+    both, explained = refit_universal_head(trained, concat_samples(pools))
+    one, _ = refit_universal_head(trained, pools[0])
+    head = split.decoder.net[-1].weight
+    assert rec["head_refit_explained"] == pytest.approx(explained, abs=1e-9)
+    assert torch.allclose(both.decoder.net[-1].weight, head, atol=1e-6)
+    assert not torch.allclose(one.decoder.net[-1].weight, head, atol=1e-3)
+    pooled = train_span(db, tmp_path / "b", init=start_codec, recipe=TINY, progress=False,
+                        by_source=False)
+    assert pooled.training_record["samplings"] == ["tiny49"]
+    assert "per_sampling" not in pooled.training_record["span_validation_history"][0]
+    assert not torch.equal(pooled.decoder.net[0].weight, split.decoder.net[0].weight)
+    with pytest.raises(UnibtfError, match="samplings differs"):
+        train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False,
+                   resume=True, by_source=False)
 
 
 def test_a_checkpoint_from_before_the_samplings_key_resumes(tiny_database, tmp_path,

@@ -17,8 +17,11 @@ class TrainSpan:
     subspace (the adapted codec's step). Every sampling of the database trains the span
     in turn (step i: sampling i mod S; --samplings picks them, the first also the head
     refit's pair set; default all, the most common first): a span trained on rings81
-    alone fits Dome 1's directions worse (wood12 27 against 1.8). Validation: the
-    validation split's rank-32 span error per material, at every trained sampling.
+    alone fits Dome 1's directions worse (wood12 27 against 1.8). Where several sources
+    render one sampling (our renderer and Mitsuba's path tracer), each source is a turn
+    of its own (--no-by-source pools them, so a source's share is its material count).
+    Validation: the validation split's rank-32 span error per material, at every trained
+    sampling and source.
     Writes RUN_DIR/span_checkpoint.pt (every 5 minutes and at the end; --resume
     continues it exactly) and RUN_DIR/model.safetensors (+ .json).
     Starts from a linear basis codec with the projection encoder: the shipped weights, a
@@ -68,6 +71,8 @@ class TrainSpan:
     samplings: list[str] = arg([], help="sampling labels to train on, the first the head "
                                         "refit's (default: every one of the training split, "
                                         "the most common first)")
+    by_source: bool = arg(True, help="give each source of a sampling its own turn (default); "
+                                     "--no-by-source pools a sampling's sources")
     seed: int = arg(0, help="random seed (texels, pairs, batches)")
     out: Path | None = arg(None, help="also save the final model here (.safetensors + .json)")
     threads: int | None = arg(None, help="torch CPU threads (default: torch's choice)")
@@ -95,7 +100,7 @@ class TrainSpan:
                            latent_size=self.latent_size, recipe=recipe, minutes=self.minutes,
                            resume=self.resume, seed=self.seed, progress=self.progress,
                            out=self.out, log=lambda line: print(line, flush=True),
-                           samplings=self.samplings or None)
+                           samplings=self.samplings or None, by_source=self.by_source)
         rec = codec.training_record
         print(f"model: {self.run_dir / 'model.safetensors'} (+ .json)")
         if self.out:

@@ -32,13 +32,16 @@ minutes on one shared AVX2 core) take Table 1's k = 256 adapted to 32 from 205 t
 its universal code from 176 to 148.
 
 Every sampling of the database trains the span (``samplings``; default all the training
-split has): each one's materials are held as their own `TexelSample`, and step i draws its
-texels and pairs from sampling i mod S (round robin, so a resume stays exact). The basis
+split has), and with ``by_source`` (the default) every source of a sampling that several
+sources render: each (sampling, source) pool's materials are held as their own
+`TexelSample`, and step i draws its texels and pairs from pool i mod S (round robin, so a
+resume stays exact; a source gets its turns however few its materials). The basis
 MLP sees no directions but its training pairs: trained on rings81 alone, session 14's
 k = 256 fitted Dome 1's wood12 at 27 where rings81's was 1.8; with Dome 1's pairs beside
 rings81's the span holds both (docs/accuracy.md, "Session 15"). Validation covers every
-sampling's validation materials; the closed-form head refit (step 2) pools one pair set,
-the primary sampling's (the first of ``samplings``; by default the most common). The
+pool's validation materials; the closed-form head refit (step 2) pools one pair set,
+the primary sampling's (the first of ``samplings``; by default the most common), over all
+its sources. The
 values are held linear and preprocessed per batch (elementwise, so equal to preprocessing
 them all at once): one copy of the texels, not two.
 """
@@ -57,11 +60,11 @@ import torch
 
 from ..errors import UnibtfError
 from ..sampling import Sampling, stereographic
-from .texel_sample import TexelSample, sample_texels, split_samplings
+from .texel_sample import TexelSample, concat_samples, sample_texels, split_pools, split_samplings
 
 __all__ = ["SPAN_CHECKPOINT_NAME", "SpanRecipe", "refit_universal_head", "span_loss",
-           "span_validation", "train_span", "training_samplings", "universal_validation",
-           "validation_samplings"]
+           "span_validation", "train_span", "training_pools", "training_samplings",
+           "universal_validation", "validation_pools"]
 
 SPAN_CHECKPOINT_NAME = "span_checkpoint.pt"
 CHECKPOINT_SECONDS = 300.0
@@ -216,7 +219,7 @@ class _SpanRun:
                  held: list[TexelSample], path: Path):
         self.codec, self.recipe, self.seed, self.data, self.held = codec, recipe, seed, data, held
         self.path = path
-        self.samplings = [d.sampling_name for d in data]
+        self.samplings = [d.label for d in data]  # the pools' names
         self.hidden = codec.decoder.net[:-1]
         self.params = list(self.hidden.parameters())
         for p in codec.parameters():
@@ -273,7 +276,7 @@ class _SpanRun:
         for held in self.held:
             one = span_validation(self.codec, held, self.recipe.validation_rank)
             per.update(one)
-            per_sampling[str(held.sampling_name)] = float(np.mean(list(one.values())))
+            per_sampling[held.label] = float(np.mean(list(one.values())))
         entry = {"step": self.step, "train_loss_ema": self.ema,
                  "validation_mse_x1e4": float(np.mean(list(per.values()))),
                  "per_material": per, "seconds": round(self.seconds, 1)}
@@ -287,7 +290,7 @@ class _SpanRun:
         r = self.recipe
         for group in self.opt.param_groups:
             group["lr"] = _cosine(r, self.step)
-        which = self.step % len(self.data)  # round robin over the samplings
+        which = self.step % len(self.data)  # round robin over the pools
         data, x = self.data[which], self.x[which]
         pairs = torch.randperm(x.shape[0], generator=self.g)[:r.pairs]
         rows, groups = _batch_rows(data, r, self.g)
@@ -331,7 +334,8 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
     from .trainer import _hardware, _main_package, recorded_command
 
     codec, recipe, history = run.codec.eval(), run.recipe, run.history
-    data = run.data[0]  # the primary sampling's texels: the refit needs one pair set
+    primary = run.data[0].sampling_name  # the refit needs one pair set: the primary's
+    data = concat_samples([d for d in run.data if d.sampling_name == primary])
     for p in codec.parameters():
         p.requires_grad_(False)
     refit, explained = refit_universal_head(codec, data)
@@ -381,15 +385,34 @@ def training_samplings(database, samplings: list[str] | None = None) -> list:
     return list(dict.fromkeys(samplings))
 
 
-def validation_samplings(database, trained: list) -> list:
-    """The labels among ``trained`` that the validation split has (refused if none)."""
-    have = split_samplings(database, "validation")
-    chosen = [name for name in trained if name in have]
+def training_pools(database, samplings: list[str] | None = None,
+                   by_source: bool = True) -> list[tuple]:
+    """The (sampling, source) pools span training takes turns over: `training_samplings`,
+    each split by source where ``by_source`` and several sources render it
+    (`unibtf.train.texel_sample.split_pools`; source None: all of that sampling's)."""
+    return split_pools(database, "train", training_samplings(database, samplings), by_source)
+
+
+def validation_pools(database, trained: list[tuple]) -> list[tuple]:
+    """The pools among ``trained`` that the validation split has materials of (refused if
+    none): a pool with a source needs that source's validation materials."""
+    entries = [e for e in _load(database) if e.get("split") == "validation"]
+    have = {(e.get("sampling"), e.get("source")) for e in entries}
+    chosen = [(name, source) for name, source in trained
+              if any(n == name and (source is None or s == source) for n, s in have)]
     if not chosen:
+        names = ", ".join(name if source is None else f"{name}/{source}"
+                          for name, source in trained)
+        listed = ", ".join(map(repr, split_samplings(database, "validation"))) or "none"
         raise UnibtfError(f"{database}: no validation material has a sampling the run trains "
-                          f"on ({', '.join(map(repr, trained))}; the validation split has "
-                          f"{', '.join(map(repr, have)) or 'none'})")
+                          f"on ({names}; the validation split has {listed})")
     return chosen
+
+
+def _load(database):
+    from ..synth import load_database
+
+    return load_database(database)
 
 
 def _validation_line(entry: dict) -> str:
@@ -403,7 +426,7 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
                recipe: SpanRecipe | None = None, minutes: float | None = None,
                resume: bool = False, seed: int = 0, progress: bool = True,
                out=None, stop_at: int | None = None, log=None,
-               samplings: list[str] | None = None):
+               samplings: list[str] | None = None, by_source: bool = True):
     """Train ``init``'s hidden layers for the feature span and refit its output layer
     (module docstring) on ``database``'s train split, validating on its validation split.
     Writes ``run_dir``/span_checkpoint.pt (every few minutes and at the end) and
@@ -414,7 +437,8 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     goes on). ``log``: takes each validation's line where there is no progress bar (the
     bar prints them otherwise); None: silent. ``samplings``: the sampling labels to train on
     (`training_samplings`; default every one the training split has, the most common
-    first: the head refit's). Returns the refitted codec."""
+    first: the head refit's). ``by_source``: take turns over each sampling's sources too
+    (`training_pools`). Returns the refitted codec."""
     from ..adapt import check_adaptable
     from .trainer import _parent_codec
 
@@ -424,10 +448,11 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     check_adaptable(codec)
     codec = copy.deepcopy(codec).cpu().train()
     torch.manual_seed(seed)
-    data = [sample_texels(database, "train", recipe.texels_per_material, seed, name)
-            for name in training_samplings(database, samplings)]
-    held = [sample_texels(database, "validation", recipe.validation_texels, seed + 1, name)
-            for name in validation_samplings(database, [d.sampling_name for d in data])]
+    pools = training_pools(database, samplings, by_source)
+    data = [sample_texels(database, "train", recipe.texels_per_material, seed, name, source)
+            for name, source in pools]
+    held = [sample_texels(database, "validation", recipe.validation_texels, seed + 1, name,
+                          source) for name, source in validation_pools(database, pools)]
     run = _SpanRun(codec, recipe, seed, data, held, run_dir / SPAN_CHECKPOINT_NAME)
     if resume:
         run.restore()

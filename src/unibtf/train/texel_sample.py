@@ -5,7 +5,9 @@ one pair set: the universal PCA (`unibtf.train.pca_init`) and the span training 
 head refit (`unibtf.train.span`). `sample_texels` reads them: ``texels_per_material``
 seeded random texels (``numpy.random.default_rng([seed, i])`` for the i-th material, the
 same draw in both) of every material of a split with one sampling label (default: the
-split's most common), refusing materials whose pairs differ.
+split's most common) and, where asked, one source, refusing materials whose pairs differ.
+`split_pools` lists a split's (sampling, source) pools, the unit span training takes
+turns over; `concat_samples` joins samples of one pair set (the head refit pools them).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import numpy as np
 from ..errors import UnibtfError
 from ..sampling import Sampling
 
-__all__ = ["TexelSample", "sample_texels", "samplings_by_count", "split_samplings"]
+__all__ = ["TexelSample", "concat_samples", "sample_texels", "samplings_by_count",
+           "split_pools", "split_samplings"]
 
 _SPLIT_WORDS = {"train": "training", "validation": "validation"}
 
@@ -37,6 +40,14 @@ class TexelSample:
     """The materials' files."""
     sampling_name: str | None
     """The entries' sampling label (None where the database does not name one)."""
+    source: str | None = None
+    """The entries' source where the sample was drawn from one (None: every source)."""
+
+    @property
+    def label(self) -> str:
+        """The pool's name: the sampling label, with "/source" where one source was drawn."""
+        name = str(self.sampling_name)
+        return name if self.source is None else f"{name}/{self.source}"
 
     @property
     def starts(self) -> np.ndarray:
@@ -63,10 +74,48 @@ def split_samplings(database, split: str) -> list:
     return samplings_by_count(e for e in load_database(database) if e.get("split") == split)
 
 
+def split_pools(database, split: str, samplings: list | None = None,
+                by_source: bool = True) -> list[tuple]:
+    """(sampling, source) pools of ``database``'s ``split``: each of ``samplings``
+    (default `split_samplings`, in that order) once with source None, or, with
+    ``by_source``, once per source where the split holds that sampling from several
+    sources (the most common first; source None where it holds one)."""
+    from ..synth import load_database
+
+    entries = [e for e in load_database(database) if e.get("split") == split]
+    pools: list[tuple] = []
+    for name in samplings if samplings is not None else samplings_by_count(entries):
+        sources = collections.Counter(e.get("source") for e in entries
+                                      if e.get("sampling") == name).most_common()
+        if by_source and len(sources) > 1:
+            pools.extend((name, source) for source, _ in sources)
+        else:
+            pools.append((name, None))
+    return pools
+
+
+def concat_samples(samples: list[TexelSample]) -> TexelSample:
+    """``samples`` (one pair set) as one: rows in order, owners renumbered."""
+    first = samples[0]
+    if len(samples) == 1:
+        return first
+    for other in samples[1:]:
+        if len(other.sampling) != len(first.sampling) or not np.allclose(
+                other.sampling.light, first.sampling.light) or not np.allclose(
+                other.sampling.view, first.sampling.view):
+            raise UnibtfError(f"{other.paths[0]}: its pairs differ from {first.paths[0]}'s; "
+                              f"the pooled texels need one pair set")
+    offsets = np.cumsum([0] + [len(s.paths) for s in samples[:-1]])
+    return TexelSample(np.concatenate([s.values for s in samples]),
+                       np.concatenate([s.owner + o for s, o in zip(samples, offsets)]),
+                       first.sampling, [p for s in samples for p in s.paths],
+                       first.sampling_name)
+
+
 def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
-                  sampling: str | None = None) -> TexelSample:
+                  sampling: str | None = None, source: str | None = None) -> TexelSample:
     """The module docstring's texels of ``database``'s ``split`` materials with
-    ``sampling`` (default: the split's most common one)."""
+    ``sampling`` (default: the split's most common one) and, unless None, ``source``."""
     from ..formats import open as open_btf
     from ..synth import load_database
 
@@ -75,10 +124,13 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
     if not entries:
         raise UnibtfError(f"{database}: the database lists no {word} materials")
     chosen = sampling or samplings_by_count(entries)[0]
-    chosen_entries = [e for e in entries if e.get("sampling") == chosen]
+    chosen_entries = [e for e in entries if e.get("sampling") == chosen
+                      and (source is None or e.get("source") == source)]
     if not chosen_entries:
-        counts = collections.Counter(e.get("sampling") for e in entries)
-        raise UnibtfError(f"{database}: no {word} material has sampling {chosen!r} "
+        counts = collections.Counter(e.get("sampling") if source is None else
+                                     f"{e.get('sampling')}/{e.get('source')}" for e in entries)
+        what = repr(chosen) if source is None else f"{chosen!r} from source {source!r}"
+        raise UnibtfError(f"{database}: no {word} material has sampling {what} "
                           f"(it has {dict(counts)})")
     entries = chosen_entries
     rows, owner, pairs = [], [], None
@@ -98,4 +150,4 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
         owner.append(np.full(len(flat), i))
     assert pairs is not None  # entries is not empty
     return TexelSample(np.concatenate(rows), np.concatenate(owner), pairs,
-                       [str(e["path"]) for e in entries], chosen)
+                       [str(e["path"]) for e in entries], chosen, source)
