@@ -1,4 +1,4 @@
-r"""Three probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
+r"""Four probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
 
 ``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
 fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``),
