@@ -247,15 +247,16 @@ def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
 
 
 def _two_source_database(folder):
-    """wood and felt from source "synth", stone and leather from "mitsuba" (3 each, the
-    last validation), all at tiny49: one sampling rendered by two sources."""
+    """wood and felt from source "synth" (entries without a source key, as old databases
+    wrote them), stone and leather from "mitsuba" (3 each, the last validation), all at
+    tiny49: one sampling rendered by two sources."""
     import json
 
     from train_fixtures import write_tiny_database
 
     write_tiny_database(folder, ("wood", "felt", "stone", "leather"))
-    entries = [dict(e, sampling="tiny49",
-                    source="synth" if e["class"] in ("wood", "felt") else "mitsuba")
+    entries = [dict(e, sampling="tiny49") if e["class"] in ("wood", "felt") else
+               dict(e, sampling="tiny49", source="mitsuba")
                for e in json.loads((folder / "database.json").read_text())]
     (folder / "database.json").write_text(json.dumps(entries))
     return folder
@@ -266,10 +267,16 @@ def test_each_source_of_a_sampling_takes_its_own_turn(tmp_path, start_codec):
     validated apart, the head refit pooling both (its output layer is the closed-form
     refit of both pools' texels, not of one's); --no-by-source pools them in one turn."""
     from unibtf.train.span import refit_universal_head
-    from unibtf.train.texel_sample import concat_samples, sample_texels
+    from unibtf.train.texel_sample import concat_samples, sample_texels, split_pools
 
     torch.set_num_threads(1)
     db = _two_source_database(tmp_path / "db")
+    assert split_pools(db, "train") == [("tiny49", "synth"), ("tiny49", "mitsuba")]
+    assert split_pools(db, "train", by_source=False) == [("tiny49", None)]
+    with pytest.raises(UnibtfError, match="no training material has sampling 'tiny49' from "
+                                          r"source 'file' \(it has \{'tiny49/synth': 4, "
+                                          r"'tiny49/mitsuba': 4\}\)"):
+        sample_texels(db, "train", 8, 0, "tiny49", "file")
     split = train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False)
     rec = split.training_record
     assert rec["samplings"] == ["tiny49/synth", "tiny49/mitsuba"] and rec["sampling"] == "tiny49"

@@ -396,8 +396,11 @@ def training_pools(database, samplings: list[str] | None = None,
 def validation_pools(database, trained: list[tuple]) -> list[tuple]:
     """The pools among ``trained`` that the validation split has materials of (refused if
     none): a pool with a source needs that source's validation materials."""
-    entries = [e for e in _load(database) if e.get("split") == "validation"]
-    have = {(e.get("sampling"), e.get("source")) for e in entries}
+    from ..synth import load_database
+    from ..synth.database import entry_source
+
+    entries = [e for e in load_database(database) if e.get("split") == "validation"]
+    have = {(e.get("sampling"), entry_source(e)) for e in entries}
     chosen = [(name, source) for name, source in trained
               if any(n == name and (source is None or s == source) for n, s in have)]
     if not chosen:
@@ -408,11 +411,6 @@ def validation_pools(database, trained: list[tuple]) -> list[tuple]:
                           f"on ({names}; the validation split has {listed})")
     return chosen
 
-
-def _load(database):
-    from ..synth import load_database
-
-    return load_database(database)
 
 
 def _validation_line(entry: dict) -> str:

@@ -81,11 +81,12 @@ def split_pools(database, split: str, samplings: list | None = None,
     ``by_source``, once per source where the split holds that sampling from several
     sources (the most common first; source None where it holds one)."""
     from ..synth import load_database
+    from ..synth.database import entry_source
 
     entries = [e for e in load_database(database) if e.get("split") == split]
     pools: list[tuple] = []
     for name in samplings if samplings is not None else samplings_by_count(entries):
-        sources = collections.Counter(e.get("source") for e in entries
+        sources = collections.Counter(entry_source(e) for e in entries
                                       if e.get("sampling") == name).most_common()
         if by_source and len(sources) > 1:
             pools.extend((name, source) for source, _ in sources)
@@ -118,6 +119,7 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
     ``sampling`` (default: the split's most common one) and, unless None, ``source``."""
     from ..formats import open as open_btf
     from ..synth import load_database
+    from ..synth.database import entry_source
 
     word = _SPLIT_WORDS.get(split, split)
     entries = [e for e in load_database(database) if e.get("split") == split]
@@ -125,10 +127,10 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
         raise UnibtfError(f"{database}: the database lists no {word} materials")
     chosen = sampling or samplings_by_count(entries)[0]
     chosen_entries = [e for e in entries if e.get("sampling") == chosen
-                      and (source is None or e.get("source") == source)]
+                      and (source is None or entry_source(e) == source)]
     if not chosen_entries:
         counts = collections.Counter(e.get("sampling") if source is None else
-                                     f"{e.get('sampling')}/{e.get('source')}" for e in entries)
+                                     f"{e.get('sampling')}/{entry_source(e)}" for e in entries)
         what = repr(chosen) if source is None else f"{chosen!r} from source {source!r}"
         raise UnibtfError(f"{database}: no {word} material has sampling {what} "
                           f"(it has {dict(counts)})")
