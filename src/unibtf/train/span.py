@@ -334,8 +334,12 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
     from .trainer import _hardware, _main_package, recorded_command
 
     codec, recipe, history = run.codec.eval(), run.recipe, run.history
+    materials = sum(len(d.paths) for d in run.data)
+    texels = sum(int(len(d.owner)) for d in run.data)
     primary = run.data[0].sampling_name  # the refit needs one pair set: the primary's
-    data = concat_samples([d for d in run.data if d.sampling_name == primary])
+    run.data = [d for d in run.data if d.sampling_name == primary]  # the others' memory
+    data = concat_samples(run.data)  # freed before this copy; its pools' after it
+    run.data = []
     for p in codec.parameters():
         p.requires_grad_(False)
     refit, explained = refit_universal_head(codec, data)
@@ -348,8 +352,7 @@ def _refitted(run: _SpanRun, parent_summary: dict, database):
         "made_by": "span training (unibtf.train.span)",
         "database": portable_path(str(database)), "sampling": data.sampling_name,
         "samplings": run.samplings,
-        "materials": sum(len(d.paths) for d in run.data),
-        "texels": sum(int(len(d.owner)) for d in run.data), "seed": run.seed,
+        "materials": materials, "texels": texels, "seed": run.seed,
         "steps": run.step, "planned_steps": recipe.steps, "epochs": 0.0,
         "train_seconds": round(run.seconds, 1),
         "stopped_by_time_budget": run.step < recipe.steps,
@@ -452,6 +455,7 @@ def train_span(database, run_dir, init="default", latent_size: int = 256,
     held = [sample_texels(database, "validation", recipe.validation_texels, seed + 1, name,
                           source) for name, source in validation_pools(database, pools)]
     run = _SpanRun(codec, recipe, seed, data, held, run_dir / SPAN_CHECKPOINT_NAME)
+    del data  # the run holds the pools (and frees them before the head refit)
     if resume:
         run.restore()
     elif run.path.exists():

@@ -135,7 +135,7 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
         raise UnibtfError(f"{database}: no {word} material has sampling {what} "
                           f"(it has {dict(counts)})")
     entries = chosen_entries
-    rows, owner, pairs = [], [], None
+    pairs, picks = None, []  # first pass, headers only: the pairs and each one's texels
     for i, e in enumerate(entries):
         btf = open_btf(e["path"])
         if pairs is None:
@@ -147,9 +147,16 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
                               f"materials'; the fit needs one pair set")
         total = btf.height * btf.width
         rng = np.random.default_rng([seed, i])
-        flat = np.sort(rng.choice(total, min(texels_per_material, total), replace=False))
-        rows.append(np.clip(np.asarray(btf.read_flat(flat), np.float32), 0.0, None))
-        owner.append(np.full(len(flat), i))
+        picks.append(np.sort(rng.choice(total, min(texels_per_material, total), replace=False)))
     assert pairs is not None  # entries is not empty
-    return TexelSample(np.concatenate(rows), np.concatenate(owner), pairs,
+    counts = [len(flat) for flat in picks]
+    values = np.empty((sum(counts), len(pairs), 3), np.float32)  # filled in place: one copy
+    row = 0
+    for e, flat in zip(entries, picks):
+        block = values[row:row + len(flat)]
+        block[...] = open_btf(e["path"]).read_flat(flat)
+        np.clip(block, 0.0, None, out=block)
+        row += len(flat)
+    owner = np.repeat(np.arange(len(entries)), counts)
+    return TexelSample(values, owner, pairs,
                        [str(e["path"]) for e in entries], chosen, source)
