@@ -209,6 +209,19 @@ def _two_sampling_database(folder):
     return folder
 
 
+def _check_every_pool_learns(rec: dict, pools: list[str]) -> dict:
+    """The record of a run on 8 training materials (36 texels each) names ``pools`` in
+    turn order, the first's sampling the head refit's, validates each apart and lowers
+    each one's error by 10 %; returns the first validation."""
+    assert rec["samplings"] == pools and rec["sampling"] == pools[0].split("/")[0]
+    assert rec["materials"] == 8 and rec["texels"] == 8 * 36
+    first, last = rec["span_validation_history"][0], rec["span_validation_history"][-1]
+    assert set(first["per_sampling"]) == set(pools)
+    for name in pools:  # every pool's span learns
+        assert last["per_sampling"][name] < 0.9 * first["per_sampling"][name]
+    return first
+
+
 def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
     """Each sampling's texels train the span at that sampling's pairs (round robin), are
     validated per sampling, and the run resumes exactly across the turns; --samplings
@@ -217,13 +230,8 @@ def test_every_sampling_trains_the_span_in_turn(tmp_path, start_codec):
     db = _two_sampling_database(tmp_path / "db")
     both = train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False)
     rec = both.training_record
-    assert rec["samplings"] == ["tiny49", "ring36"] and rec["sampling"] == "tiny49"
-    assert rec["materials"] == 8 and rec["texels"] == 8 * 36
-    first, last = rec["span_validation_history"][0], rec["span_validation_history"][-1]
-    assert set(first["per_sampling"]) == {"tiny49", "ring36"}
+    first = _check_every_pool_learns(rec, ["tiny49", "ring36"])
     assert set(first["per_material"]) == {"wood03", "felt03", "stone03", "leather03"}
-    for name in ("tiny49", "ring36"):  # both samplings' spans learn
-        assert last["per_sampling"][name] < 0.9 * first["per_sampling"][name]
     assert set(rec["validation_mse_x1e4"]) == set(first["per_material"])
     train_span(db, tmp_path / "b", init=start_codec, recipe=TINY, progress=False, stop_at=7)
     with pytest.raises(UnibtfError, match="samplings differs"):
@@ -279,12 +287,7 @@ def test_each_source_of_a_sampling_takes_its_own_turn(tmp_path, start_codec):
         sample_texels(db, "train", 8, 0, "tiny49", "file")
     split = train_span(db, tmp_path / "a", init=start_codec, recipe=TINY, progress=False)
     rec = split.training_record
-    assert rec["samplings"] == ["tiny49/synth", "tiny49/mitsuba"] and rec["sampling"] == "tiny49"
-    assert rec["materials"] == 8 and rec["texels"] == 8 * 36
-    first, last = rec["span_validation_history"][0], rec["span_validation_history"][-1]
-    assert set(first["per_sampling"]) == {"tiny49/synth", "tiny49/mitsuba"}
-    for name in first["per_sampling"]:  # both sources' spans learn
-        assert last["per_sampling"][name] < 0.9 * first["per_sampling"][name]
+    _check_every_pool_learns(rec, ["tiny49/synth", "tiny49/mitsuba"])
     pools = [sample_texels(db, "train", TINY.texels_per_material, 0, "tiny49", source)
              for source in ("synth", "mitsuba")]
     assert [p.label for p in pools] == ["tiny49/synth", "tiny49/mitsuba"]
