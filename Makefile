@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 TSTAMP  := $(VENV)/.installed-test
 SYSSTAMP:= $(VENV)/.installed-system
 
-.PHONY: demo lint test test-fast bench install install-test system-deps database database-mixed database-full clean
+.PHONY: demo lint test test-fast bench install install-test system-deps database database-mixed database-ptmix database-full clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -64,6 +64,12 @@ database: $(STAMP)
 # k = 256's span is trained on (unibtf train-span data/mixed; MODEL_CARD.md)
 database-mixed: $(STAMP)
 	$(BIN)/unibtf make-database data/mixed --sampling rings81 ubo2014
+
+# data/mixed (hard links, no copy) plus Mitsuba's path-traced renders of the same 84 draws at
+# rings81 (about 26 minutes on 2 cores): the database the shipped k = 256 spans both sources on
+database-ptmix: database-mixed $(TSTAMP)
+	test -e data/ptmix || cp -al data/mixed data/ptmix
+	$(BIN)/unibtf make-database data/ptmix --source mitsuba --sampling rings81 --workers 2
 
 database-full: $(TSTAMP)
 	$(BIN)/unibtf make-database $(WORLD) --classes all --count 24 --sampling rings81 sparse --preview
