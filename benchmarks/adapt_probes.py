@@ -1,4 +1,8 @@
-r"""Four probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
+r"""Five probes of the material-adapted codec (`unibtf.adapt`, ``encode --adapt``; issue 18).
+
+``adapted``: the adapted codec's error per held-out material at each ``--adapt`` q, fitted
+at every measured pair: how a span-trained candidate (``--model RUN/model.safetensors``)
+is compared with the shipped one before it ships (docs/accuracy.md, "Session 16").
 
 ``pairs``: the adapted codec encoded from a random fraction of the pairs (the metric, the
 fit and the latents all from that subset, `unibtf.adapt.adapt_material` with ``pairs``),
@@ -27,6 +31,8 @@ Scored as README Table 1 (`unibtf evaluate --metric table1`): every texel of eac
 held-out material of ``--db`` at its seeded 1,024 pairs.
 
 Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py adapted --db data/pt \
+        --model runs/span_k256_ptmix/model.safetensors --adapt 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 128 --adapt 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 128 \
         --adapt 16 32
@@ -59,6 +65,26 @@ def materials(db: Path):
 
     for _, btf, flat, pairs in held_out_subsets(db):
         yield btf, flat, pairs, _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)[1]
+
+
+def probe_adapted(codec, db: Path, qs: list[int]) -> dict:
+    """The adapted codec's error per material at each q of ``qs`` (every measured pair
+    fitted): how a span-trained candidate is compared before it ships."""
+    from unibtf.adapt import adapt_material
+    from unibtf.encode import decode_at_pairs
+    from unibtf.evaluate.methods import stereo_pairs
+
+    rows: dict[str, dict[str, float]] = {}
+    for btf, flat, pairs, y_true in materials(db):
+        ls, vs = stereo_pairs(btf.sampling, pairs)
+        for q in qs:
+            adapted, latents, _ = adapt_material(codec, btf, q)
+            z = torch.from_numpy(latents.reshape(-1, q)[flat])
+            y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
+            rows.setdefault(f"adapted to {q}", {})[btf.name] = \
+                float(np.mean((y - y_true) ** 2) * 1e4)
+        print(btf.name, {k: round(v[btf.name], 2) for k, v in rows.items()}, flush=True)
+    return rows
 
 
 def probe_pairs(codec, db: Path, q: int) -> dict:
@@ -221,7 +247,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("probe", choices=["pairs", "features", "formats", "directions"])
+    ap.add_argument("probe", choices=["adapted", "pairs", "features", "formats", "directions"])
     ap.add_argument("--db", type=Path, default=Path("data/db"), help="database folder")
     ap.add_argument("--model", default=None, help="universal codec (default: the shipped one "
                                                   "of --latent-size)")
@@ -236,7 +262,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     codec = load_codec(args.model, args.latent_size)
-    if args.probe == "pairs":
+    if args.probe == "adapted":
+        rows = probe_adapted(codec, args.db, args.adapt)
+    elif args.probe == "pairs":
         rows = probe_pairs(codec, args.db, args.adapt[0])
     elif args.probe == "directions":
         rows = probe_directions(codec, args.db, args.adapt[0], args.reference)
