@@ -67,30 +67,35 @@ def materials(db: Path):
         yield btf, flat, pairs, _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)[1]
 
 
+def _adapted_error(codec, btf, q: int, flat, ls, vs, y_true, pairs=None) -> float:
+    """MSE x 1e4 at Table 1's texels ``flat`` and pairs (``ls``, ``vs``; ``y_true``) of
+    ``codec`` adapted to ``btf`` at q, fitted at ``pairs`` (default every measured pair)."""
+    from unibtf.adapt import adapt_material
+    from unibtf.encode import decode_at_pairs
+
+    adapted, latents, _ = adapt_material(codec, btf, q, pairs=pairs)
+    z = torch.from_numpy(latents.reshape(-1, q)[flat])
+    y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
+    return float(np.mean((y - y_true) ** 2) * 1e4)
+
+
 def probe_adapted(codec, db: Path, qs: list[int]) -> dict:
     """The adapted codec's error per material at each q of ``qs`` (every measured pair
     fitted): how a span-trained candidate is compared before it ships."""
-    from unibtf.adapt import adapt_material
-    from unibtf.encode import decode_at_pairs
     from unibtf.evaluate.methods import stereo_pairs
 
     rows: dict[str, dict[str, float]] = {}
     for btf, flat, pairs, y_true in materials(db):
         ls, vs = stereo_pairs(btf.sampling, pairs)
         for q in qs:
-            adapted, latents, _ = adapt_material(codec, btf, q)
-            z = torch.from_numpy(latents.reshape(-1, q)[flat])
-            y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
-            rows.setdefault(f"adapted to {q}", {})[btf.name] = \
-                float(np.mean((y - y_true) ** 2) * 1e4)
+            rows.setdefault(f"adapted to {q}", {})[btf.name] = _adapted_error(
+                codec, btf, q, flat, ls, vs, y_true)
         print(btf.name, {k: round(v[btf.name], 2) for k, v in rows.items()}, flush=True)
     return rows
 
 
 def probe_pairs(codec, db: Path, q: int) -> dict:
     """The adapted codec's error per material and fraction of pairs encoded from."""
-    from unibtf.adapt import adapt_material
-    from unibtf.encode import decode_at_pairs
     from unibtf.evaluate.methods import stereo_pairs
 
     rows: dict[str, dict[str, float]] = {}
@@ -98,11 +103,8 @@ def probe_pairs(codec, db: Path, q: int) -> dict:
         ls, vs = stereo_pairs(btf.sampling, pairs)
         for frac in FRACTIONS:
             idx = None if frac == 1.0 else btf.sampling.random_subset_indices(fraction=frac, rng=0)
-            adapted, latents, _ = adapt_material(codec, btf, q, pairs=idx)
-            z = torch.from_numpy(latents.reshape(-1, q)[flat])
-            y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
-            rows.setdefault(f"{100 * frac:g} % of the pairs", {})[btf.name] = \
-                float(np.mean((y - y_true) ** 2) * 1e4)
+            rows.setdefault(f"{100 * frac:g} % of the pairs", {})[btf.name] = _adapted_error(
+                codec, btf, q, flat, ls, vs, y_true, idx)
         print(btf.name, {k: round(v[btf.name], 1) for k, v in rows.items()}, flush=True)
     return rows
 
