@@ -41,9 +41,9 @@ k = 256 fitted Dome 1's wood12 at 27 where rings81's was 1.8; with Dome 1's pair
 rings81's the span holds both (docs/accuracy.md, "Session 15"). Validation covers every
 pool's validation materials; the closed-form head refit (step 2) pools one pair set,
 the primary sampling's (the first of ``samplings``; by default the most common), over all
-its sources. The
-values are held linear and preprocessed per batch (elementwise, so equal to preprocessing
-them all at once): one copy of the texels, not two.
+its sources. The values are held linear and preprocessed per batch (elementwise, so equal
+to preprocessing them all at once): one copy of the texels, filled in place
+(`sample_texels`), not two.
 """
 
 from __future__ import annotations
@@ -249,9 +249,11 @@ class _SpanRun:
         for key, want in (("config", self.config), ("recipe", dataclasses.asdict(self.recipe)),
                           ("seed", self.seed), ("samplings", self.samplings)):
             if state.get(key) != want:
+                hint = " (--samplings and --by-source / --no-by-source set them)" \
+                    if key == "samplings" else ""
                 raise UnibtfError(f"{self.path}: the checkpoint's {key} differs from this "
                                   f"run's ({state.get(key)} vs {want}); resume with the same "
-                                  f"settings or use another run folder")
+                                  f"settings{hint} or use another run folder")
         self.hidden.load_state_dict(state["hidden"])
         self.opt.load_state_dict(state["optimizer"])
         self.g.set_state(state["generator"])
@@ -413,7 +415,6 @@ def validation_pools(database, trained: list[tuple]) -> list[tuple]:
         raise UnibtfError(f"{database}: no validation material has a sampling the run trains "
                           f"on ({names}; the validation split has {listed})")
     return chosen
-
 
 
 def _validation_line(entry: dict) -> str:
