@@ -66,7 +66,7 @@ database-mixed: $(STAMP)
 	$(BIN)/unibtf make-database data/mixed --sampling rings81 ubo2014
 
 # data/mixed (hard links, no copy) plus Mitsuba's path-traced renders of the same 84 draws at
-# rings81 (about 26 minutes on 2 cores): the database the shipped k = 256 spans both sources on
+# rings81 (about 31 minutes on 2 cores, 6.7 GB): the database the shipped k = 256 spans both sources on
 database-ptmix: database-mixed $(TSTAMP)
 	test -e data/ptmix || cp -al data/mixed data/ptmix
 	$(BIN)/unibtf make-database data/ptmix --source mitsuba --sampling rings81 --workers 2
