@@ -95,15 +95,19 @@ def split_pools(database, split: str, samplings: list | None = None,
     return pools
 
 
+def _same_pairs(a: Sampling, b: Sampling) -> bool:
+    """Whether two samplings hold the same pairs, in order, to float tolerance (renders of
+    one sampling by different sources parse their directions differently)."""
+    return len(a) == len(b) and np.allclose(a.light, b.light) and np.allclose(a.view, b.view)
+
+
 def concat_samples(samples: list[TexelSample]) -> TexelSample:
     """``samples`` (one pair set) as one: rows in order, owners renumbered."""
     first = samples[0]
     if len(samples) == 1:
         return first
     for other in samples[1:]:
-        if len(other.sampling) != len(first.sampling) or not np.allclose(
-                other.sampling.light, first.sampling.light) or not np.allclose(
-                other.sampling.view, first.sampling.view):
+        if not _same_pairs(other.sampling, first.sampling):
             raise UnibtfError(f"{other.paths[0]}: its pairs differ from {first.paths[0]}'s; "
                               f"the pooled texels need one pair set")
     offsets = np.cumsum([0] + [len(s.paths) for s in samples[:-1]])
@@ -135,26 +139,26 @@ def sample_texels(database, split: str, texels_per_material: int, seed: int = 0,
         raise UnibtfError(f"{database}: no {word} material has sampling {what} "
                           f"(it has {dict(counts)})")
     entries = chosen_entries
-    pairs, picks = None, []  # first pass, headers only: the pairs and each one's texels
+    pairs, btfs, picks = None, [], []  # first pass, headers only: pairs and texels drawn
     for i, e in enumerate(entries):
-        btf = open_btf(e["path"])
+        btf = open_btf(e["path"])  # kept for the second pass: a UTIA folder opens in ~1 s
         if pairs is None:
             pairs = btf.sampling
-        elif len(btf.sampling) != len(pairs) or not np.allclose(
-                btf.sampling.light, pairs.light) or not np.allclose(btf.sampling.view,
-                                                                      pairs.view):
+        elif not _same_pairs(btf.sampling, pairs):
             raise UnibtfError(f"{e['path']}: its pairs differ from the other {chosen!r} "
                               f"materials'; the fit needs one pair set")
         total = btf.height * btf.width
         rng = np.random.default_rng([seed, i])
         picks.append(np.sort(rng.choice(total, min(texels_per_material, total), replace=False)))
+        btfs.append(btf)
     assert pairs is not None  # entries is not empty
     counts = [len(flat) for flat in picks]
     values = np.empty((sum(counts), len(pairs), 3), np.float32)  # filled in place: one copy
     row = 0
-    for e, flat in zip(entries, picks):
+    for i, flat in enumerate(picks):
         block = values[row:row + len(flat)]
-        block[...] = open_btf(e["path"]).read_flat(flat)
+        block[...] = btfs[i].read_flat(flat)
+        btfs[i] = None  # each reader freed once read
         np.clip(block, 0.0, None, out=block)
         row += len(flat)
     owner = np.repeat(np.arange(len(entries)), counts)
