@@ -96,12 +96,17 @@ class AdaptReport:
         return dataclasses.asdict(self)
 
 
-def adapted_head_floats(codec, latent_size: int | None = None) -> int:
+def adapted_head_floats(codec, latent_size: int | None = None,
+                        reads_layers: int | None = None) -> int:
     """Floats of a linear basis codec's output layer adapted to ``latent_size`` = q
     (default: the codec's own k): the part `adapt_material` makes per material, the weights
-    and biases of 3 (q + 1) outputs on the H hidden units."""
+    and biases of 3 (q + 1) outputs on the hidden units it reads, the last N =
+    ``reads_layers`` hidden layers (default: what the codec's own output layer reads). Where
+    N > 1 the adapted decoder holds it factored through its carrying layers
+    (`unibtf.model.basis_decoder.hidden_widths`), in about as many floats."""
     q = codec.latent_size if latent_size is None else int(latent_size)
-    return 3 * (q + 1) * (codec.decoder.net[-1].in_features + 1)
+    reads = codec.config.decoder_reads_layers if reads_layers is None else int(reads_layers)
+    return 3 * (q + 1) * (codec.config.decoder_hidden * reads + 1)
 
 
 def _not_adaptable(config) -> str | None:
@@ -128,13 +133,26 @@ def check_adaptable(codec) -> None:
         raise UnibtfError(why)
 
 
-def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor) -> torch.Tensor:
-    """phi [n, H + 1] float64: the basis MLP's last hidden layer at the pairs, and 1."""
+def _features(decoder, light_s: torch.Tensor, view_s: torch.Tensor,
+              reads_layers: int | None = None) -> torch.Tensor:
+    """phi [n, F] float64 at the pairs: the hidden layers the adapted output layer reads
+    and 1. ``reads_layers`` None: what ``decoder``'s own output layer reads (its last
+    hidden layer, F = H + 1); N: its last N hidden layers concatenated, earliest first
+    (F = N H + 1: the order of `unibtf.model.basis_decoder.hidden_widths`' widest layer),
+    from a decoder whose output layer reads one."""
     from .model.decoder import direction_features
 
-    feats = direction_features(light_s, view_s, decoder.direction_encoding,
-                               decoder.direction_frequencies)
-    phi = decoder.net[:-1](feats).double()
+    x = direction_features(light_s, view_s, decoder.direction_encoding,
+                           decoder.direction_frequencies)
+    if reads_layers is None:
+        phi = decoder.net[:-1](x).double()
+    else:
+        hidden = []
+        for module in decoder.net[:-1]:
+            x = module(x)
+            if isinstance(module, torch.nn.ReLU):
+                hidden.append(x)
+        phi = torch.cat(hidden[len(hidden) - reads_layers:], 1).double()
     return torch.cat([phi, torch.ones(phi.shape[0], 1, dtype=phi.dtype, device=phi.device)], 1)
 
 
@@ -178,16 +196,52 @@ def _gcv_ridge(gram: torch.Tensor, phi: torch.Tensor, fit, texels: int, chunk: i
     return best
 
 
+def _carry(universal, wide, state: dict, out_weight: torch.Tensor, width: int,
+           reads: int) -> torch.Tensor:
+    """Write into ``state`` the carrying hidden layers of ``wide`` (an adapted decoder whose
+    output layer reads the last ``reads`` hidden layers of ``universal``, each ``width``
+    units: `unibtf.model.basis_decoder.hidden_widths`) and return its output layer's
+    weights, given them on the concatenated layers (``out_weight`` [3 (q + 1), reads
+    width] float64). Each earlier layer's part W_b is carried by an identity block, or,
+    where `carried_width` is narrower, as the projection V^T of its SVD W_b = U S V^T and
+    its negation, read back by [U S, -U S]."""
+    from .model.basis_decoder import carried_width, carry_layer
+
+    layers = len(universal.net) // 2
+    first = layers - reads  # the first hidden layer the output reads
+    c = carried_width(width, out_weight.shape[0] // 3 - 1)
+    columns = []
+    for j in range(first + 1, layers):  # hidden layer j carries layer j - 1
+        part = out_weight[:, (j - 1 - first) * width:(j - first) * width]
+        if c == width:
+            block, cols = torch.eye(width, dtype=torch.float64), part
+        else:
+            u, sv, vh = torch.linalg.svd(part, full_matrices=False)
+            block = torch.cat([vh[:c // 2], -vh[:c // 2]])
+            us = u[:, :c // 2] * sv[:c // 2]
+            cols = torch.cat([us, -us], 1)
+        layer = carry_layer(universal.net[2 * j], wide.net[2 * j].in_features, block)
+        state[f"decoder.net.{2 * j}.weight"] = layer.weight.detach().clone()
+        state[f"decoder.net.{2 * j}.bias"] = layer.bias.detach().clone()
+        columns.append(cols)
+    return torch.cat([*columns, out_weight[:, (reads - 1) * width:]], 1)
+
+
 @torch.no_grad()
 def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
                    chunk_texels: int | None = None, progress: bool = False,
-                   ridge: float | str | None = None):
+                   ridge: float | str | None = None, reads_layers: int = 1):
     """The universal ``codec`` adapted to ``btf`` at ``latent_size`` = q floats per texel
     (module docstring), fitted at ``pairs`` (pair indices; default every measured pair);
     ``ridge``: the feature-span correction's, relative to G's mean eigenvalue (default:
     the material's generalised cross-validation choice `_gcv_ridge`, capped by the
-    pair-count rule `feature_ridge`; ``"rule"``: the rule alone).
+    pair-count rule `feature_ridge`; ``"rule"``: the rule alone). ``reads_layers`` N: the
+    adapted output layer reads the universal decoder's last N hidden layers (its features
+    phi are theirs, the universal A is zero on the earlier ones; the adapted codec has
+    ``CodecConfig.decoder_reads_layers`` N; docs/method.md, "An output layer that reads
+    more layers").
     Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
+    from .model.basis_decoder import carry_layer
     from .model.codec import UniversalCodec
     from .sampling import stereographic
 
@@ -195,7 +249,17 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     t0 = time.perf_counter()
     dec = codec.decoder.eval()
     m = codec.latent_size
-    hidden = dec.net[-1].weight.shape[1]
+    reads = int(reads_layers)
+    own = codec.config.decoder_reads_layers
+    if reads != own and own != 1:
+        raise UnibtfError(f"this codec's output layer already reads {own} hidden layers: adapt "
+                          f"it at {own}, or adapt the universal codec it came from")
+    if not 1 <= reads <= codec.config.decoder_layers:
+        raise UnibtfError(f"the adapted output layer can read 1 to "
+                          f"{codec.config.decoder_layers} hidden layers of this codec, got "
+                          f"{reads_layers}")
+    universal_width = dec.net[-1].weight.shape[1]  # what the universal output layer reads
+    hidden = universal_width * (reads if own == 1 else 1)
     dims = 3 * (hidden + 1)
     q = int(latent_size)
     texels = btf.height * btf.width
@@ -208,13 +272,16 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     # the features at every pair of the sampling (step 2's metric), and at the fitted ones
     everywhere = _features(dec, *(torch.as_tensor(stereographic(d), dtype=torch.float32,
                                                   device=device)
-                                  for d in (btf.sampling.light, btf.sampling.view))).cpu()
+                                  for d in (btf.sampling.light, btf.sampling.view)),
+                           None if reads == own else reads).cpu()
     phi = everywhere if idx is None else everywhere[torch.from_numpy(idx)]  # [n, H + 1]
     gram = phi.T @ phi / n
     mean_eig = float(torch.trace(gram)) / len(gram)
     eye = torch.eye(len(gram), dtype=torch.float64)
     last = dec.net[-1]
-    head = torch.cat([last.weight, last.bias[:, None]], 1).double().cpu().view(m + 1, 3, -1)
+    head = torch.zeros((m + 1, 3, hidden + 1), dtype=torch.float64)  # zero on carried layers
+    head[..., hidden - universal_width:] = torch.cat(
+        [last.weight, last.bias[:, None]], 1).double().cpu().view(m + 1, 3, -1)
     head[1:] /= math.sqrt(m)  # A = head[0] + sum_j c_j head[1 + j]
     weights = codec.angular_weights(codec.direction_inputs(light, view, device))
     chunk = chunk_texels or max(16, min(4096, (64 << 20) // max(1, n * 3 * 8)))
@@ -275,17 +342,22 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     rows = rows.view(q + 1, 3, hidden + 1)
     coords = torch.linalg.solve_triangular(chol.T, rows.reshape(-1, hidden + 1).T, upper=True)
     coords = coords.T.reshape(q + 1, 3, hidden + 1)
-    adapted = UniversalCodec(dataclasses.replace(codec.config, latent_size=q), codec.preprocessing)
+    adapted = UniversalCodec(dataclasses.replace(codec.config, latent_size=q,
+                                                 decoder_reads_layers=reads),
+                             codec.preprocessing)
     state = {k: t.clone() for k, t in codec.state_dict().items()}
     key = f"decoder.net.{len(dec.net) - 1}"
-    state[f"{key}.weight"] = coords[..., :hidden].reshape(3 * (q + 1), hidden).float()
+    out_weight = coords[..., :hidden].reshape(3 * (q + 1), hidden)
+    if reads != own:  # carry the earlier layers the output reads to it (exact; hidden_widths)
+        out_weight = _carry(dec, adapted.decoder, state, out_weight, universal_width, reads)
+    state[f"{key}.weight"] = out_weight.float()
     state[f"{key}.bias"] = coords[..., hidden].reshape(-1).float()
     adapted.load_state_dict(state)
     adapted.training_record = {
         "adapted": {"universal": str(getattr(codec, "source_path", "in-memory")),
                     "universal_latent_size": m, "latent_size": q, "explained": explained,
                     "material": btf.name, "texels": texels, "pairs": n,
-                    "feature_ridge": ridge, "ridge_rule": rule},
+                    "feature_ridge": ridge, "ridge_rule": rule, "reads_layers": reads},
         "universal_training": dict(codec.training_record),
     }
     report = AdaptReport(latent_size=q, universal_latent_size=m, explained=explained,

@@ -16,7 +16,9 @@ concatenating decoder on the mean of the held-out materials, and lower on every 
 build the products of z and the directions out of ReLUs.
 
 The directions enter as in the concatenating decoder (`direction_features`); the basis
-MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1). In
+MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1)
+(with ``reads_layers`` N > 1 the output layer reads the last N hidden layers: the layers
+widen to carry the earlier activations through identity blocks, `hidden_widths`). In
 training it runs once per distinct direction pair of the batch, and a whole material is
 decoded with one GEMM per chunk of texels (`pair_weights`). The torch paths run it
 (inference, and training through autograd), and so do the exporters: ONNX, GLSL and the
@@ -59,7 +61,8 @@ from .native import (
     native_unavailable_reason,
 )
 
-__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "FEATURE_BLOCK", "NATIVE_BASIS_CHUNK"]
+__all__ = ["BasisDecoder", "DEDUPLICATE_MIN_ROWS", "FEATURE_BLOCK", "NATIVE_BASIS_CHUNK",
+           "carried_width", "carry_layer", "hidden_widths"]
 
 DEDUPLICATE_MIN_ROWS = 1024
 """From this many rows on, the basis MLP runs once per distinct direction pair when at
@@ -76,6 +79,50 @@ NATIVE_BASIS_CHUNK = 256
 threads, M = 32 and 512) put them all within the noise of a loaded 2-core machine."""
 
 
+def carried_width(hidden: int, latent_size: int) -> int:
+    """Units that carry one earlier hidden layer of ``hidden`` units to an output layer of
+    3 (k + 1) outputs reading it (`hidden_widths`): the layer itself (``hidden``, an
+    identity block), or, where fewer, the output layer's part on it as a rank-3 (k + 1)
+    projection P h and its negation, 6 (k + 1) units: relu(P h) - relu(-P h) = P h."""
+    return min(int(hidden), 6 * (int(latent_size) + 1))
+
+
+def hidden_widths(hidden: int, layers: int, reads_layers: int = 1,
+                  latent_size: int = 0) -> list[int]:
+    """The basis MLP's hidden widths when its output layer (3 (k + 1) outputs, k =
+    ``latent_size``) reads the last ``reads_layers`` = N of its ``layers`` hidden layers of
+    ``hidden`` units: layer j (from 0) writes [the n = max(0, j - (layers - N)) earlier
+    layers it carries, h_j], each carried layer `carried_width` wide, so it is
+    ``hidden`` + n `carried_width` units; every carried block is passed on unchanged by an
+    identity block (post-ReLU values are non-negative, so ReLU returns them as they are;
+    `carry_layer`). The output layer reads the widest, last one."""
+    if not 1 <= reads_layers <= layers:
+        raise UnibtfError(f"the output layer can read 1 to {layers} hidden layers, got "
+                          f"{reads_layers}")
+    c = carried_width(hidden, latent_size)
+    return [hidden + c * max(0, j - (layers - reads_layers)) for j in range(layers)]
+
+
+def carry_layer(layer: nn.Linear, in_width: int, block: torch.Tensor) -> nn.Linear:
+    """``layer`` (hidden -> hidden, ReLU after it) as a carrying layer of `hidden_widths`:
+    it reads ``in_width`` = [the blocks carried so far, h_{j-1}] and writes [those blocks
+    (identity), ``block`` h_{j-1} (``block`` [c, hidden]: the identity, or a projection
+    and its negation), W h_{j-1} + b]."""
+    hidden = layer.in_features
+    kept = in_width - hidden
+    c = block.shape[0]
+    out = nn.Linear(in_width, kept + c + layer.out_features,
+                    device=layer.weight.device, dtype=layer.weight.dtype)
+    with torch.no_grad():
+        out.weight.zero_()
+        out.bias.zero_()
+        out.weight[:kept, :kept] = torch.eye(kept, dtype=layer.weight.dtype)
+        out.weight[kept:kept + c, kept:] = block.to(layer.weight.dtype)
+        out.weight[kept + c:, kept:] = layer.weight
+        out.bias[kept + c:] = layer.bias
+    return out
+
+
 class BasisDecoder(nn.Module):
     """Latent [k] + light and view -> preprocessed RGB [3], linear in the basis
     coefficients c(z) (module docstring). Attributes shared with `Decoder`:
@@ -86,7 +133,7 @@ class BasisDecoder(nn.Module):
 
     def __init__(self, latent_size: int = 32, hidden: int = 106, layers: int = 4,
                  direction_encoding: str = "stereographic", direction_frequencies: int = 4,
-                 basis_size: int = 0):
+                 basis_size: int = 0, reads_layers: int = 1):
         super().__init__()
         if direction_encoding not in DIRECTION_ENCODINGS:
             raise UnibtfError(f"unknown direction encoding {direction_encoding!r}; choose one "
@@ -100,7 +147,9 @@ class BasisDecoder(nn.Module):
         self.direction_frequencies = int(direction_frequencies)
         self.direction_width = direction_feature_count(direction_encoding,
                                                        direction_frequencies)
-        dims = [self.direction_width] + [hidden] * layers
+        self.reads_layers = int(reads_layers)
+        dims = [self.direction_width,
+                *hidden_widths(hidden, layers, self.reads_layers, self.basis_size)]
         mods: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
             mods += [nn.Linear(a, b), nn.ReLU()]

@@ -57,6 +57,14 @@ class CodecConfig:
     """Width of the decoder's hidden layers."""
     decoder_layers: int = 4
     """Number of hidden layers of the decoder."""
+    decoder_reads_layers: int = 1
+    """N: the basis decoder's output layer reads its last N hidden layers, not only the
+    last (a material-adapted codec's option, ``unibtf encode --adapt Q --adapt-layers N``;
+    docs/method.md, "An output layer that reads more layers"). It is built as a plain
+    ReLU MLP of wider layers: hidden layer j carries the activations of the layers before
+    it through identity blocks (they are post-ReLU, so non-negative, and ReLU passes them
+    unchanged), so every consumer that runs a basis decoder of any layer widths runs it
+    (`unibtf.model.basis_decoder.hidden_widths`). 1 for the ``mlp`` kind."""
     direction_encoding: str = "stereographic"
     """How light and view enter the decoder (`unibtf.model.decoder.DIRECTION_ENCODINGS`):
     ``"stereographic"`` (s(light), s(view)), ``"fourier"`` (plus sin/cos at L octave
@@ -97,6 +105,13 @@ class CodecConfig:
         if self.encoder_kind not in ENCODER_KINDS:
             raise UnibtfError(f"codec config encoder_kind must be one of "
                               f"{sorted(ENCODER_KINDS)}, got {self.encoder_kind!r:.40}")
+        if self.decoder_reads_layers != 1 and (
+                self.decoder_kind != "basis" or not isinstance(self.decoder_layers, numbers.Integral)
+                or not isinstance(self.decoder_reads_layers, numbers.Integral)
+                or not 1 <= self.decoder_reads_layers <= self.decoder_layers):
+            raise UnibtfError(f"codec config decoder_reads_layers must be 1, or at most "
+                              f"decoder_layers ({self.decoder_layers!r:.20}) for decoder_kind "
+                              f"'basis', got {self.decoder_reads_layers!r:.20}")
         if self.encoder_kind == "projection" and self.decoder_kind != "basis":
             raise UnibtfError("codec config encoder_kind 'projection' needs decoder_kind "
                               "'basis' (it fits the basis decoder's coefficients)")
@@ -127,7 +142,11 @@ class CodecConfig:
         inputs = direction_feature_count(self.direction_encoding, self.direction_frequencies)
         if self.decoder_kind == "basis":
             m = self.basis_size or self.latent_size
-            decoder = inputs * dh + (self.decoder_layers - 1) * dh * dh + dh * 3 * (m + 1)
+            from .basis_decoder import hidden_widths
+
+            widths = [inputs, *hidden_widths(dh, self.decoder_layers, self.decoder_reads_layers, m)]
+            decoder = sum(a * b for a, b in zip(widths[:-1], widths[1:])) + \
+                widths[-1] * 3 * (m + 1)
             if self.basis_size:
                 decoder += self.latent_size * dh + dh * m
                 if self.encoder_kind == "projection":  # the coefficient encoder
@@ -186,7 +205,8 @@ ENCODER_KINDS = {
 _CONFIG_RANGES = {"latent_size": (1, 1024), "angular_width": (1, 8192),
                   "angular_hidden": (1, 4096), "angular_layers": (1, 32),
                   "encoder_hidden": (1, 4096), "decoder_hidden": (1, 4096),
-                  "decoder_layers": (1, 32), "direction_frequencies": (0, 16),
+                  "decoder_layers": (1, 32), "decoder_reads_layers": (1, 32),
+                  "direction_frequencies": (0, 16),
                   "basis_size": (0, 4096)}
 MAX_PARAMETERS = 1 << 26
 """Most weights a codec config may ask for (256 MiB of float32; the paper model has ~0.6 M)."""
@@ -239,7 +259,7 @@ class UniversalCodec(nn.Module):
         if c.decoder_kind == "basis":
             self.decoder: Decoder | BasisDecoder = BasisDecoder(
                 c.latent_size, c.decoder_hidden, c.decoder_layers, c.direction_encoding,
-                c.direction_frequencies, c.basis_size)
+                c.direction_frequencies, c.basis_size, c.decoder_reads_layers)
         else:
             self.decoder = Decoder(c.latent_size, c.decoder_hidden, c.decoder_layers,
                                    c.direction_encoding, c.direction_frequencies)
