@@ -241,7 +241,6 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
     ``CodecConfig.decoder_reads_layers`` N; docs/method.md, "An output layer that reads
     more layers").
     Returns (adapted codec, latent maps (H, W, q) float32, `AdaptReport`)."""
-    from .model.basis_decoder import carry_layer
     from .model.codec import UniversalCodec
     from .sampling import stereographic
 

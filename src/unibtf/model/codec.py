@@ -105,10 +105,10 @@ class CodecConfig:
         if self.encoder_kind not in ENCODER_KINDS:
             raise UnibtfError(f"codec config encoder_kind must be one of "
                               f"{sorted(ENCODER_KINDS)}, got {self.encoder_kind!r:.40}")
-        if self.decoder_reads_layers != 1 and (
-                self.decoder_kind != "basis" or not isinstance(self.decoder_layers, numbers.Integral)
-                or not isinstance(self.decoder_reads_layers, numbers.Integral)
-                or not 1 <= self.decoder_reads_layers <= self.decoder_layers):
+        reads, layers = self.decoder_reads_layers, self.decoder_layers
+        if reads != 1 and (self.decoder_kind != "basis" or not isinstance(layers, numbers.Integral)
+                           or not isinstance(reads, numbers.Integral)
+                           or not 1 <= reads <= layers):
             raise UnibtfError(f"codec config decoder_reads_layers must be 1, or at most "
                               f"decoder_layers ({self.decoder_layers!r:.20}) for decoder_kind "
                               f"'basis', got {self.decoder_reads_layers!r:.20}")
