@@ -88,6 +88,8 @@ class AdaptReport:
     """Floats of the adapted output layer (the material's own part of the decoder)."""
     pairs: int
     """Pairs the fit and the metric were taken at."""
+    reads_layers: int
+    """Hidden layers the adapted output layer reads."""
     seconds: float
     """Wall time of the whole adaptation."""
 
@@ -360,6 +362,6 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         "universal_training": dict(codec.training_record),
     }
     report = AdaptReport(latent_size=q, universal_latent_size=m, explained=explained,
-                         head_floats=adapted_head_floats(adapted), pairs=n,
+                         head_floats=adapted_head_floats(adapted), pairs=n, reads_layers=reads,
                          seconds=time.perf_counter() - t0)
     return adapted.to(device).eval(), latents.reshape(btf.height, btf.width, q), report

@@ -295,7 +295,7 @@ def decode_latents(codec, latents: np.ndarray, light, view, chunk: int = 65536) 
 
 # ------------------------------------------------------------- file level (CLI)
 def _adapt_file(codec, btf: Btf, latent_size: int, mode: str, subset_fraction: float, seed: int,
-                chunk_texels, progress: bool):
+                chunk_texels, progress: bool, reads_layers: int = 1):
     """`encode_file`'s ``adapt``: the codec adapted to ``btf`` (`unibtf.adapt`) from the
     pairs `encode_material` would give the encoder (every pair, or the subset path's)
     -> (adapted codec, latents, `EncodeReport` with ``adapt``)."""
@@ -307,7 +307,7 @@ def _adapt_file(codec, btf: Btf, latent_size: int, mode: str, subset_fraction: f
     n = len(btf.sampling)
     pairs = _subset_pairs(btf, mode, subset_fraction, seed)
     adapted, latents, done = adapt_material(codec, btf, latent_size, pairs, chunk_texels,
-                                            progress)
+                                            progress, reads_layers=reads_layers)
     report = EncodeReport("full" if pairs is None else "subset",
                           n if pairs is None else len(pairs), n, done.seconds,
                           "adapted to the material (--adapt)", None if pairs is None else seed)
@@ -349,9 +349,10 @@ def codec_for_latents(latents_path, meta: dict, model=None, latent_size: int | N
 def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str = "auto",
                 subset_fraction: float = SUBSET_FRACTION, seed: int = 0,
                 chunk_texels: int | None = None, progress: bool = False, refine=None,
-                adapt: int | None = None):
+                adapt: int | None = None, adapt_layers: int = 1):
     """Open ``btf_path``, encode it (`encode_material`), optionally adapt the codec to the
-    material at ``adapt`` floats per texel (`unibtf.adapt`; the adapted codec is written
+    material at ``adapt`` floats per texel (`unibtf.adapt`, its output layer reading the
+    last ``adapt_layers`` hidden layers; the adapted codec is written
     to `adapted_model_path`), optionally refine the latents against the material's values
     (``refine``: a `unibtf.refine.RefineConfig`), write the latent maps to ``output`` with
     their metadata; atomic. Returns (output path, `EncodeReport`); the adaptation's and the
@@ -368,7 +369,7 @@ def encode_file(btf_path, output, model=None, latent_size: int = 32, mode: str =
     with open_btf(btf_path) as btf:
         if adapt:
             codec, latents, report = _adapt_file(codec, btf, int(adapt), mode, subset_fraction,
-                                                 seed, chunk_texels, progress)
+                                                 seed, chunk_texels, progress, int(adapt_layers))
             codec.save(adapted_model_path(output))
             codec.source_path = adapted_model_path(output)
         else:

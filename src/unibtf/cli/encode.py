@@ -31,10 +31,13 @@ class Encode:
     it there). It starts from the shipped k = 256 unless --latent-size or --model says
     otherwise: adapted to 32 it scores 156 on README Table 1's materials (k = 128: 187,
     with 3.4x fewer multiply-adds per evaluation) where the universal k = 32 scores 360
-    (docs/accuracy.md).
+    (docs/accuracy.md). --adapt-layers 2 lets the adapted output layer read the last 2
+    hidden layers: 150 instead of 156, for 1.36x the multiply-adds per evaluation (the
+    decoder stays a plain ReLU MLP: every consumer runs it).
 
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --adapt 32
+    Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --adapt 32 --adapt-layers 2
     Example: unibtf encode data/db/fabric12.h5 -o fabric12.exr --refine 50
     """
 
@@ -52,6 +55,10 @@ class Encode:
     )
     adapt: int = arg(0, help="adapt the model to this material at this many floats per texel "
                              "(below the model's k; 0: the universal latents)", metavar="K")
+    adapt_layers: int = arg(1, help="with --adapt: the hidden layers the adapted output layer "
+                                    "reads (1: the last, as the universal model; 2: the last "
+                                    "two, lower error for 1.36x the multiply-adds)",
+                            metavar="N")
     refine: int = arg(0, help="refine the latents for this many Adam steps per chunk, "
                               "decoder frozen (0: the encoder's latents as they are)",
                       metavar="STEPS")
@@ -79,6 +86,8 @@ class Encode:
         if self.adapt and self.model is None and self.adapt >= latent_size:
             raise UnibtfError(f"--adapt {self.adapt} needs a larger universal model than "
                               f"k = {latent_size}: pass --latent-size 128 or 256 (or --model)")
+        if self.adapt_layers != 1 and not self.adapt:
+            raise UnibtfError("--adapt-layers needs --adapt K")
         if not 0 <= self.refine <= 100000:
             raise UnibtfError(f"--refine must be 0 .. 100000 steps, got {self.refine}")
         refine = RefineConfig(steps=self.refine, pairs_per_step=self.refine_pairs,
@@ -87,7 +96,8 @@ class Encode:
                                   latent_size=latent_size, mode=self.mode,
                                   subset_fraction=self.subset_fraction, seed=self.seed,
                                   chunk_texels=self.chunk_texels, progress=self.progress,
-                                  refine=refine, adapt=self.adapt or None)
+                                  refine=refine, adapt=self.adapt or None,
+                                  adapt_layers=self.adapt_layers)
         print(f"encoded {self.btf} ({report.path} path: {report.pairs_used} of "
               f"{report.pairs_total} pairs, {report.reason}) in {report.seconds:.1f} s")
         if report.adapt is not None:

@@ -31,6 +31,8 @@ class Evaluate:
     --adapt-from 128 256: each of those) adapted to each material at 32 floats per texel:
     each texel refitted in the decoder's feature span and the material's principal
     subspace folded into the decoder's output layer (encode --adapt; no training).
+    --adapt-layers 1 2 adds each of those rows again with an output layer that reads the
+    last 2 hidden layers (encode --adapt-layers 2).
 
     Example: unibtf evaluate --db data/db -o eval_out
     Example: unibtf evaluate --db data/db --metric table1 --no-custom --adapt 16 32 -o eval_out
@@ -38,6 +40,7 @@ class Evaluate:
     """
 
     parameter_flags = {"adapt_sizes": "--adapt", "adapt_from": "--adapt-from",
+                       "adapt_layers": "--adapt-layers",
                        "refine_steps": "--refine", "models": "--model", "out_dir": "--output"}
     """run_evaluation_command's parameters named otherwise here (its errors name them)."""
 
@@ -68,6 +71,9 @@ class Evaluate:
                                     "per size", metavar="K")
     adapt_from: list[int] = arg([], help="with --adapt: start from the evaluated codecs of these "
                                          "latent sizes (default: the largest)", metavar="K")
+    adapt_layers: list[int] = arg([1], help="with --adapt: a row for each of these counts of "
+                                            "hidden layers the adapted output layer reads "
+                                            "(encode --adapt-layers)", metavar="N")
     metric: str = arg("model", help="the preprocessing the MSE is measured in: 'model' (the "
                                     "k = 32 codec's own) or 'table1' (README Table 1's fixed "
                                     "space, comparable across weights)",
@@ -94,7 +100,7 @@ class Evaluate:
             eval_pairs=self.eval_pairs, max_texels=self.max_texels,
             fig7_texels=self.fig7_texels, threads=self.threads, progress=self.progress,
             refine_steps=self.refine, metric=self.metric, adapt_sizes=self.adapt,
-            adapt_from=self.adapt_from)
+            adapt_from=self.adapt_from, adapt_layers=self.adapt_layers)
         print(Path(result.paths["table_md"]).read_text())
         print(f"evaluated {len(result.materials)} material(s) in {result.seconds:.0f} s")
         for key, path in result.paths.items():

@@ -112,15 +112,17 @@ class AdaptedMethod(UniversalMethod):
 
     family = "universal_adapted"
 
-    def __init__(self, codec, latent_size: int, reference):
+    def __init__(self, codec, latent_size: int, reference, reads_layers: int = 1):
         from ..adapt import adapted_head_floats, check_adaptable
 
         check_adaptable(codec)
         super().__init__(codec, reference)
         self.universal = codec
         self.latent_size = int(latent_size)
-        self.label = f"Universal ({codec.latent_size}) adapted to {self.latent_size}"
-        head = adapted_head_floats(codec, self.latent_size)
+        self.reads_layers = int(reads_layers)
+        self.label = f"Universal ({codec.latent_size}) adapted to {self.latent_size}" + (
+            f", output reads {self.reads_layers} layers" if self.reads_layers > 1 else "")
+        head = adapted_head_floats(codec, self.latent_size, self.reads_layers)
         self.floats_per_texel = round(self.latent_size + head / REFERENCE_TEXELS, 2)
         self.report = None
 
@@ -128,7 +130,8 @@ class AdaptedMethod(UniversalMethod):
         """Adapt the universal codec to ``btf`` (timed)."""
         from ..adapt import adapt_material
 
-        self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size)
+        self.codec, latents, self.report = adapt_material(self.universal, btf, self.latent_size,
+                                                          reads_layers=self.reads_layers)
         self.seconds = {"adapt": self.report.seconds}
         self.latents = latents.reshape(-1, self.latent_size)
         self._sampling = btf.sampling

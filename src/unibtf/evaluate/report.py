@@ -103,6 +103,9 @@ class EvaluationConfig:
     adapt_from: tuple[int, ...] = ()
     """The latent sizes of the evaluated codecs the adapted rows start from (empty: the
     largest adaptable one)."""
+    adapt_layers: tuple[int, ...] = (1,)
+    """The hidden layers the adapted output layer reads (``encode --adapt-layers``): a row
+    per (source, size, N)."""
     refine_steps: int = 0
     """With > 0: a row per latent size for the encoder's latents refined this many steps
     against each material, decoder frozen (`unibtf.refine`, default pairs and rate)."""
@@ -315,8 +318,9 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
 
             refine = RefineConfig(steps=int(config.refine_steps), seed=config.seed)
             methods += [UniversalMethod(c, reference, refine) for c in codecs.values()]
-        methods += [AdaptedMethod(src, q, reference) for src in adapt_sources
-                    for q in config.adapt_sizes if q < src.latent_size]
+        methods += [AdaptedMethod(src, q, reference, n) for src in adapt_sources
+                    for n in config.adapt_layers for q in config.adapt_sizes
+                    if q < src.latent_size]
         pca_rows = [PcaMethod(b, k) for b in config.pca_budgets for k in codecs]
         if pca_rows:
             pca_rows.insert(0, MeanAbrdfMethod())
@@ -456,7 +460,7 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
                            eval_pairs=None, max_texels=None, fig7_texels=None, threads=None,
                            progress: bool = False, log: Callable[[str], None] = print,
                            refine_steps=None, metric: str | None = None,
-                           adapt_sizes=(), adapt_from=()) -> EvaluationResult:
+                           adapt_sizes=(), adapt_from=(), adapt_layers=()) -> EvaluationResult:
     """``unibtf evaluate``: resolve materials and codecs from the flags, then
     `evaluate_materials`."""
     from ..model.codec import UniversalCodec, load_default_codecs
@@ -521,4 +525,6 @@ def run_evaluation_command(btfs=(), db=None, synth: bool = False,  # noqa: C901
     if adapt_sizes:
         config = replace(config, adapt_sizes=tuple(int(q) for q in adapt_sizes),
                          adapt_from=tuple(int(k) for k in adapt_from))
+    if adapt_layers:
+        config = replace(config, adapt_layers=tuple(int(n) for n in adapt_layers))
     return evaluate_materials(materials, codecs, out_dir, config, progress=progress, log=log)
