@@ -34,6 +34,8 @@ Examples (1 thread of a 2-core AVX2 machine, 2-4 minutes each):
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py adapted --db data/pt \
         --model runs/span_k256_ptmix/model.safetensors --adapt 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 128 --adapt 32
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py pairs --latent-size 256 \
+        --adapt 32 --adapt-layers 2 --out out/adapt_probes/layers2
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 128 \
         --adapt 16 32
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/adapt_probes.py features --latent-size 256 \
@@ -67,19 +69,21 @@ def materials(db: Path):
         yield btf, flat, pairs, _ground_truth(btf, flat, pairs, TABLE1_PREPROCESSING)[1]
 
 
-def _adapted_error(codec, btf, q: int, flat, ls, vs, y_true, pairs=None) -> float:
+def _adapted_error(codec, btf, q: int, flat, ls, vs, y_true, pairs=None,
+                   reads_layers: int = 1) -> float:
     """MSE x 1e4 at Table 1's texels ``flat`` and pairs (``ls``, ``vs``; ``y_true``) of
-    ``codec`` adapted to ``btf`` at q, fitted at ``pairs`` (default every measured pair)."""
+    ``codec`` adapted to ``btf`` at q (its output layer reading the last ``reads_layers``
+    hidden layers), fitted at ``pairs`` (default every measured pair)."""
     from unibtf.adapt import adapt_material
     from unibtf.encode import decode_at_pairs
 
-    adapted, latents, _ = adapt_material(codec, btf, q, pairs=pairs)
+    adapted, latents, _ = adapt_material(codec, btf, q, pairs=pairs, reads_layers=reads_layers)
     z = torch.from_numpy(latents.reshape(-1, q)[flat])
     y = decode_at_pairs(adapted.decoder, z, ls, vs).numpy().astype(np.float64)
     return float(np.mean((y - y_true) ** 2) * 1e4)
 
 
-def probe_adapted(codec, db: Path, qs: list[int]) -> dict:
+def probe_adapted(codec, db: Path, qs: list[int], reads_layers: int = 1) -> dict:
     """The adapted codec's error per material at each q of ``qs`` (every measured pair
     fitted): how a span-trained candidate is compared before it ships."""
     from unibtf.evaluate.methods import stereo_pairs
@@ -89,12 +93,12 @@ def probe_adapted(codec, db: Path, qs: list[int]) -> dict:
         ls, vs = stereo_pairs(btf.sampling, pairs)
         for q in qs:
             rows.setdefault(f"adapted to {q}", {})[btf.name] = _adapted_error(
-                codec, btf, q, flat, ls, vs, y_true)
+                codec, btf, q, flat, ls, vs, y_true, reads_layers=reads_layers)
         print(btf.name, {k: round(v[btf.name], 2) for k, v in rows.items()}, flush=True)
     return rows
 
 
-def probe_pairs(codec, db: Path, q: int) -> dict:
+def probe_pairs(codec, db: Path, q: int, reads_layers: int = 1) -> dict:
     """The adapted codec's error per material and fraction of pairs encoded from."""
     from unibtf.evaluate.methods import stereo_pairs
 
@@ -104,7 +108,7 @@ def probe_pairs(codec, db: Path, q: int) -> dict:
         for frac in FRACTIONS:
             idx = None if frac == 1.0 else btf.sampling.random_subset_indices(fraction=frac, rng=0)
             rows.setdefault(f"{100 * frac:g} % of the pairs", {})[btf.name] = _adapted_error(
-                codec, btf, q, flat, ls, vs, y_true, idx)
+                codec, btf, q, flat, ls, vs, y_true, idx, reads_layers)
         print(btf.name, {k: round(v[btf.name], 1) for k, v in rows.items()}, flush=True)
     return rows
 
@@ -258,6 +262,9 @@ def main(argv=None) -> int:
     ap.add_argument("--span-layers", type=int, nargs="+", default=[1], metavar="L",
                     help="features: spans of the last L hidden layers, concatenated (1: the "
                          "adapted codec's own span)")
+    ap.add_argument("--adapt-layers", type=int, default=1, metavar="N",
+                    help="adapted, pairs: the hidden layers the adapted output layer reads "
+                         "(encode --adapt-layers)")
     ap.add_argument("--reference", default="rings81",
                     help="directions: the sampling whose nearest pair each pair is binned by")
     ap.add_argument("--out", type=Path, default=Path("out/adapt_probes"))
@@ -265,9 +272,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     codec = load_codec(args.model, args.latent_size)
     if args.probe == "adapted":
-        rows = probe_adapted(codec, args.db, args.adapt)
+        rows = probe_adapted(codec, args.db, args.adapt, args.adapt_layers)
     elif args.probe == "pairs":
-        rows = probe_pairs(codec, args.db, args.adapt[0])
+        rows = probe_pairs(codec, args.db, args.adapt[0], args.adapt_layers)
     elif args.probe == "directions":
         rows = probe_directions(codec, args.db, args.adapt[0], args.reference)
     elif args.probe == "formats":
@@ -281,7 +288,7 @@ def main(argv=None) -> int:
     (args.out / f"{args.probe}.md").write_text(table + "\n")
     (args.out / f"{args.probe}.json").write_text(json.dumps(
         {"rows": rows, "model": str(getattr(codec, "source_path", args.model)),
-         "adapt": args.adapt}, indent=1) + "\n")
+         "adapt": args.adapt, "adapt_layers": args.adapt_layers}, indent=1) + "\n")
     return 0
 
 

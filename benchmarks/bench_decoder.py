@@ -30,10 +30,13 @@ vs torch; ``--direction-only`` times just those. ``--adapted-shapes 256x4 384x3`
 only the decoders ``encode --adapt 32`` makes from basis MLPs of those widths x hidden
 layers with the shipped cpu_k256's direction features (random weights: the cost does
 not depend on them), the shape comparison of docs/accuracy.md, "Session 14".
+``--adapted-layers 1 2`` times only the decoders ``encode --adapt 32 --adapt-layers N``
+makes from the shipped cpu_k256 (its output layer reading the last N hidden layers:
+hidden widths 512, 512 + 198 (N - 1); docs/accuracy.md, "Session 17").
 
     .venv/bin/python benchmarks/bench_decoder.py [--quick] [--sweep] [--compile] [--threads 1 2]
         [--direction-encoding half --direction-frequencies 2 [--direction-only]]
-        [--adapted-shapes 256x4 384x3 512x2]
+        [--adapted-shapes 256x4 384x3 512x2] [--adapted-layers 1 2]
 """
 
 from __future__ import annotations
@@ -92,6 +95,24 @@ def encoded_k256_models(encoding: str, frequencies: int) -> dict[str, tuple[Univ
         torch.manual_seed(0)
         codec = UniversalCodec(cfg).eval()
         out[f"cpu_k256 shape, {words(codec)}; random weights"] = (codec, BATCH)
+    return out
+
+
+def adapted_layer_models(reads: list[int]) -> dict[str, tuple[UniversalCodec, int]]:
+    """The decoders ``encode --adapt 32 --adapt-layers N`` makes from the shipped cpu_k256
+    for each N of ``reads`` (on a small held-out procedural material: the cost does not
+    depend on it): name -> (codec, rows)."""
+    from unibtf.adapt import adapt_material
+    from unibtf.synth import make_material
+
+    k256 = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").eval()
+    material = make_material("fabric", 12, texels=16)
+    out = {}
+    for n in reads:
+        codec = adapt_material(k256, material, 32, reads_layers=n)[0]
+        widths = ", ".join(str(l.out_features) for l in codec.decoder.linear_layers()[:-1])
+        out[f"cpu_k256 adapted to 32, output reads {n} layer(s) (hidden {widths})"] = \
+            (codec, BATCH)
     return out
 
 
@@ -275,11 +296,17 @@ def main():
                     help="time only adapted-to-32 decoders of these basis-MLP shapes "
                          "(width x hidden layers, e.g. 256x4 384x3), with the shipped "
                          "cpu_k256's direction features")
+    ap.add_argument("--adapted-layers", nargs="+", type=int, metavar="N", default=None,
+                    help="time only the decoders encode --adapt 32 --adapt-layers N makes "
+                         "from the shipped cpu_k256")
     args = ap.parse_args()
     if args.direction_only and not args.direction_encoding:
         ap.error("--direction-only needs --direction-encoding")
     repeats = args.repeats or (3 if args.quick else 11)
-    if args.adapted_shapes:
+    if args.adapted_layers:
+        models = adapted_layer_models(args.adapted_layers)
+        runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
+    elif args.adapted_shapes:
         models = adapted_shape_models(args.adapted_shapes)
         runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
     elif args.direction_only:
@@ -293,7 +320,7 @@ def main():
         m = r["machine"]
         print(f"# {m['date']} {m['cpu']}, {m['cores']} cores, torch {m['torch']}, "
               f"{m['threads']} threads, load {m['load_average_1_5_15']}")
-        if "kernels" not in r:  # --direction-only, --adapted-shapes
+        if "kernels" not in r:  # --direction-only, --adapted-shapes, --adapted-layers
             print(f"native kernels: {r['native_isa'] or r['native']}")
         else:
             print_concatenating(r)
