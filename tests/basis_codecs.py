@@ -3,6 +3,8 @@ importable from every test folder (tests/ is on sys.path through its conftest.py
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -67,3 +69,35 @@ def reference_decode(codec: unibtf.UniversalCodec, latents, light, view):
     takes."""
     with torch.no_grad():
         return codec.postprocess(reference_preprocessed(codec, latents, light, view)).numpy()
+
+
+@functools.cache
+def shipped_k256_adapted(reads_layers: int) -> unibtf.UniversalCodec:
+    """The codec `unibtf encode --adapt 32` makes of the shipped k = 256 (its output layer
+    reading the last ``reads_layers`` hidden layers) for an 8 x 8-texel synthetic fabric:
+    the half-encoded basis MLP of the shipped shape, 2 x 512 (reads_layers 2: layers 512 x
+    40, 710 x 512, 99 x 710), M = 32. Once per process (about 10 s at 2 layers): do not
+    modify it."""
+    from unibtf import Sampling, synth
+    from unibtf.adapt import adapt_material
+    from unibtf.model.codec import load_default_codec
+
+    material = synth.make_material("fabric", 12, texels=8, sampling=Sampling.rings81())
+    return adapt_material(load_default_codec(256), material, 32, reads_layers=reads_layers)[0]
+
+
+@functools.cache
+def small_adapted_codec(latent_size: int, reads_layers: int = 2) -> unibtf.UniversalCodec:
+    """`small_basis_codec` (2 x 24, k = 12, the half encoding at L = 2 and the projection
+    encoder) adapted at ``latent_size`` = q to the 8 x 8-texel synthetic fabric, its output
+    layer reading the last ``reads_layers`` hidden layers: at 2, the first hidden layer is
+    carried as a rank-3 (q + 1) projection and its negation where 6 (q + 1) < 24 (q = 2:
+    widths 24, 42), else by an identity block (q = 4: 24, 48). In milliseconds; cached: do
+    not modify it."""
+    from unibtf import Sampling, synth
+    from unibtf.adapt import adapt_material
+
+    universal = small_basis_codec(0, 12, 5, mu=-1.2, sigma=1.1, direction_encoding="half",
+                                  direction_frequencies=2, encoder_kind="projection")
+    material = synth.make_material("fabric", 12, texels=8, sampling=Sampling.rings81())
+    return adapt_material(universal, material, latent_size, reads_layers=reads_layers)[0]

@@ -9,7 +9,10 @@ are documented in `unibtf.export.package` (and for users in ``docs/viewer.md``).
 Two decoder kinds: the concatenating MLP (no ``decoder_kind`` key, or ``"mlp"``) and the
 basis decoder (``"decoder_kind": "basis"``, ``basis_size`` M, each layer's ``part``
 ``"basis"`` (first: the F direction features -> 3 (M + 1)) or ``"coefficients"``
-(latent -> M; none when c = latent); `unibtf.model.basis_decoder`).
+(latent -> M; none when c = latent); `unibtf.model.basis_decoder`). A basis decoder whose
+output layer reads its last N hidden layers (a material-adapted codec's
+``decoder_reads_layers``) has wider later hidden layers (`hidden_widths`): the reader takes
+N from the manifest's codec config, or, in a package without one, from the widths.
 
 The direction encoding (``direction_encoding``, absent in packages written before it:
 ``"stereographic"``; ``direction_frequencies`` L for ``"fourier"`` and ``"half"``): how
@@ -97,6 +100,27 @@ class MaterialPackage:
         return sum(1 for r in self.manifest["layers"] if r.get("part") == "basis")
 
     @property
+    def decoder_reads_layers(self) -> int:
+        """N: the hidden layers the basis decoder's output layer reads (its hidden widths,
+        `unibtf.model.basis_decoder.hidden_widths`): the manifest's codec config's, where it
+        records one (1 in a config written before the field), else inferred from the layer
+        widths where they fit exactly one N (else 1, and `build_decoder` names the widths);
+        1 for the concatenating decoder."""
+        if self.decoder_kind != "basis":
+            return 1
+        record = self.manifest.get("codec")
+        config = record.get("config") if isinstance(record, dict) else None
+        if isinstance(config, dict):
+            return _count(config.get("decoder_reads_layers", 1),
+                          "codec.config.decoder_reads_layers", self.path / "package.json")
+        from .model.basis_decoder import hidden_widths
+
+        widths = [int(w.shape[0]) for w, _ in self.layers[:self.basis_layers - 1]]
+        fits = [n for n in range(1, len(widths) + 1)
+                if hidden_widths(widths[0], len(widths), n, self.basis_size) == widths]
+        return fits[0] if len(fits) == 1 else 1
+
+    @property
     def basis_size(self) -> int:
         """M, the basis decoder's number of basis functions (0 for the concatenating one)."""
         return int(self.manifest["basis_size"]) if self.decoder_kind == "basis" else 0
@@ -136,20 +160,27 @@ class MaterialPackage:
 
         hidden = self.layers[0][0].shape[0]
         n_net = self.basis_layers
+        reads = self.decoder_reads_layers
         if self.decoder_kind == "basis":
             own = n_net < len(self.layers)  # a coefficient MLP of its own
-            dec = BasisDecoder(self.latent_size, hidden, n_net - 1,
-                               direction_encoding=self.direction_encoding,
-                               direction_frequencies=self.direction_frequencies,
-                               basis_size=self.basis_size if own else 0)
+            try:
+                dec = BasisDecoder(self.latent_size, hidden, n_net - 1,
+                                   direction_encoding=self.direction_encoding,
+                                   direction_frequencies=self.direction_frequencies,
+                                   basis_size=self.basis_size if own else 0, reads_layers=reads)
+            except UnibtfError as e:  # the config's decoder_reads_layers past the layers
+                raise UnibtfError(f"{self.path / 'package.json'}: {e}") from None
         else:
             dec = Decoder(self.latent_size, hidden, len(self.layers) - 1)
+        widths = "equal hidden widths" if reads == 1 else (
+            f"the hidden widths of an output layer reading {reads} hidden layers, "
+            "unibtf.model.basis_decoder.hidden_widths")
         with torch.no_grad():
             for lin, (w, b) in zip(dec.linear_layers(), self.layers):
                 if tuple(lin.weight.shape) != w.shape:
                     raise UnibtfError(
                         f"{self.path}: decoder layers {[w.shape for w, _ in self.layers]}"
-                        " are not a unibtf decoder (equal hidden widths)"
+                        f" are not a unibtf decoder ({widths})"
                     )
                 lin.weight.copy_(torch.from_numpy(w))
                 lin.bias.copy_(torch.from_numpy(b))
@@ -168,6 +199,7 @@ class MaterialPackage:
                else CodecConfig(latent_size=self.latent_size,
                                 decoder_hidden=int(self.layers[0][0].shape[0]),
                                 decoder_layers=(self.basis_layers or len(self.layers)) - 1,
+                                decoder_reads_layers=self.decoder_reads_layers,
                                 decoder_kind=self.decoder_kind,
                                 direction_encoding=self.direction_encoding,
                                 direction_frequencies=self.direction_frequencies,

@@ -1,7 +1,8 @@
 """The ONNX decoder (onnxruntime) against the torch codec on random inputs: the
 concatenating decoder, and basis decoders of the "half" (L = 2) and "fourier" (L = 3)
 direction encodings, whose graphs compute the features themselves (the rounding model
-of those features against a float64 decode too)."""
+of those features against a float64 decode too), and adapted codecs whose output layer
+reads 2 hidden layers (wider later layers)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from test_basis_exports import (
     encoded_codec,
 )
 
+from basis_codecs import shipped_k256_adapted, small_adapted_codec
 from unibtf.export.onnx import ONNX_TOLERANCE, check_onnx, export_onnx, float32_rounding_sd
 
 
@@ -108,6 +110,32 @@ def test_onnx_runs_a_basis_decoder_of_another_direction_encoding(tmp_path, encod
         cols = torch.arange(w.shape[1]).view(-1, len(order))  # one row per block
         w.copy_(w[:, cols[:, order].flatten()])
     assert check_onnx(swapped, path) > 100 * ONNX_TOLERANCE
+
+
+@pytest.mark.parametrize("adapted", ["shipped-k256-to-32", "small-to-2", "small-to-4"])
+def test_onnx_runs_an_adapted_codec_whose_output_layer_reads_two_hidden_layers(tmp_path,
+                                                                              adapted):
+    """The shipped k = 256 adapted to 32 reading 2 hidden layers (hidden widths 512, 710),
+    and a small codec adapted to 2 and 4 (24, 42: the earlier layer carried as a projection;
+    24, 48: by an identity block): onnxruntime equals `UniversalCodec.decode` and the torch
+    definition, and the graph holds those widths."""
+    import onnxruntime as ort
+
+    codec = shipped_k256_adapted(2) if adapted.startswith("shipped") else \
+        small_adapted_codec(int(adapted[-1]))
+    widths = [l.out_features for l in codec.decoder.linear_layers()[:-1]]
+    assert widths == {"shipped-k256-to-32": [512, 710], "small-to-2": [24, 42],
+                      "small-to-4": [24, 48]}[adapted]
+    path = export_onnx(codec, tmp_path / "decoder.onnx")  # its own check passed
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model)
+    shapes = {tuple(t.dims) for t in model.graph.initializer}
+    assert {(widths[0], widths[1]), (widths[1], widths[0])} & shapes  # W or W^T
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    lat, light, view = _inputs(np.random.default_rng(8), 1500, codec.latent_size)
+    _, pre, want = _run_and_compare(sess, codec, lat, light, view)
+    assert np.abs(pre - _preprocessed(codec, lat, light, view, reference=True)).max() <= 1e-4
+    assert want.std() > 1e-2
 
 
 def test_the_rounding_model_of_the_half_features_is_close_to_measured():

@@ -6,10 +6,13 @@ on 1 and 2 threads, NaN rows included, for the stereographic, "half" (L = 2) and
 "fourier" (L = 3) encodings, the latter over several feature blocks; `BasisDecoder`
 takes them in inference only (training stays on autograd), by default for every
 encoding; `UniversalCodec.decode` of the shipped k = 32 weights and of a half-encoded
-codec of the shipped k = 256 shape runs them and equals the torch path; their fake
+codec of the shipped k = 256 shape runs them and equals the torch path, as does, on
+every variant, the shipped k = 256 adapted to 32 with its output layer reading 2 hidden
+layers (hidden widths 512, 710) and a random codec of that shape; their fake
 kernels give the shapes; bad inputs are refused with the reason."""
 
 import copy
+import dataclasses
 import pickle
 
 import numpy as np
@@ -18,7 +21,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
 
-from basis_codecs import hemisphere
+from basis_codecs import hemisphere, shipped_k256_adapted
 from unibtf.errors import UnibtfError
 from unibtf.model import CodecConfig, UniversalCodec, basis_decoder, model_preset
 from unibtf.model.basis_decoder import BasisDecoder
@@ -297,6 +300,46 @@ def test_a_half_encoded_codec_of_the_shipped_k256_shape_decodes_natively(native_
             z, stereographic(light), stereographic(view)))
     assert torch.isfinite(native).all() and float(native.std()) > 1e-2
     torch.testing.assert_close(native, ref, rtol=2e-5, atol=1e-6)
+
+
+def _reads2_shipped_shape(weights: str) -> UniversalCodec:
+    """The shipped k = 256 adapted to 32 with its output layer reading 2 hidden layers
+    (``"adapted"``: `adapt_material` on a synthetic fabric; identity and projection blocks
+    among its weights), or a codec of its configuration with random weights and biases
+    N(0, 0.1^2) (``"random"``: no zero blocks to hide a misplaced row or column)."""
+    if weights == "adapted":
+        return shipped_k256_adapted(2)
+    shipped = UniversalCodec.load(default_weights_dir() / "cpu_k256.safetensors").config
+    torch.manual_seed(3)
+    codec = UniversalCodec(dataclasses.replace(shipped, latent_size=32,
+                                               decoder_reads_layers=2)).eval()
+    with torch.no_grad():
+        for layer in codec.decoder.linear_layers():
+            layer.bias.normal_(0.0, 0.1)
+    return codec
+
+
+@pytest.mark.parametrize("weights", ["adapted", "random"])
+def test_a_reads2_codec_of_the_shipped_shape_decodes_natively_on_every_variant(
+        variant, native_kernels, weights):
+    """Hidden widths 512 and 710 (`hidden_widths`: 512 + 6 (32 + 1); 710 is padded to 720
+    columns, of which the last layer reads 710 rows): 1, 7 and 2100 rows at random
+    upper-hemisphere directions through `_forward_fast` on 1 and 2 threads (2100 rows: two
+    parts) and in chunks of 5, against the torch definition."""
+    width = {"generic": 4, "avx2": 8, "avx512": 16}[variant]
+    dec = _reads2_shipped_shape(weights).decoder
+    assert [l.out_features for l in dec.linear_layers()] == [512, 710, 99]
+    w = dec._native_weights()
+    assert w.vector_width == width and w.kin == [40, 512, 710]
+    assert w.weights_t[1].shape == (512, 720) and w.weights_t[2].shape[0] == 710
+    for n in (1, 7, 2100):
+        z, ls, vs = _hemisphere_rows(n, k=32, seed=n)
+        with torch.inference_mode():
+            ref = dec._forward_reference(z, ls, vs)
+            for workers in (1, 2):
+                _close(dec._forward_fast(z, ls, vs, native=True, workers=workers), ref)
+            _close(dec._forward_fast(z[:300], ls[:300], vs[:300], native=True, chunk=5),
+                   ref[:300])
 
 
 def test_the_shipped_k32_decodes_natively_as_on_the_torch_path(native_kernels, monkeypatch):

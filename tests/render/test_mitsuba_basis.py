@@ -1,6 +1,8 @@
 """The Mitsuba plugin runs the basis decoder (``decoder_kind = "basis"``, issue 18): its
 eval equals `UniversalCodec.decode` for c = z (basis_size 0) and a coefficient MLP, from
-the codec and from a material package."""
+the codec and from a material package; and the torch definition for a codec adapted to a
+material whose output layer reads 2 hidden layers (wider later layers,
+`unibtf.model.basis_decoder.hidden_widths`)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import pytest
 import torch
 
 import unibtf
-from basis_codecs import small_basis_codec
+from basis_codecs import reference_decode, small_adapted_codec, small_basis_codec
 from unibtf.export.package import export_material
 from unibtf.render import lookup_bilinear
 from unibtf.render import mitsuba as um
@@ -82,3 +84,25 @@ def test_basis_eval_equals_codec_decode(basis_size):
 
 def test_plugin_loads_a_basis_package(tmp_path):
     assert_plugin_loads_the_package(tmp_path, basis_codec(5), *_inputs(500, 8, seed=3))
+
+
+@pytest.mark.parametrize("q", [2, 4])
+def test_eval_of_an_adapted_codec_reading_two_layers_equals_the_torch_definition(tmp_path, q):
+    """A small codec adapted to a material, its output layer reading 2 hidden layers (half
+    features; hidden widths 24, 42: the earlier layer carried as a projection, or 24, 48:
+    by an identity block), from its properties and from its package. The shipped k = 256
+    shape runs as well, but Dr.Jit's LLVM backend takes about 15 s to trace 1,000
+    evaluations of its 512-wide layers."""
+    mi = um._mitsuba()
+    codec = small_adapted_codec(q)
+    props = um.unibtf_bsdf_dict(codec, np.zeros((2, 2, q), np.float32))
+    wide = 24 + {2: 18, 4: 24}[q]
+    assert [tuple(props[f"decoder_layer_{i}"].shape) for i in range(3)] == [
+        (41, 24), (25, wide), (wide + 1, 3 * (q + 1))]
+    lat, uv, view, light = _inputs(1500, q, seed=q)
+    bsdf = mi.load_dict(um.unibtf_bsdf_dict(codec, lat))
+    got, z = eval_at_texels(mi, bsdf, lat, uv, view, light)
+    want = np.maximum(reference_decode(codec, z, light, view), 0)  # the plugin clamps at 0
+    assert want.std() > 1e-2  # a varied signal (of a real material's scale: 0.03)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert_plugin_loads_the_package(tmp_path, codec, lat, uv, view, light)

@@ -3,7 +3,9 @@
 headless chromium): the features computed in the shader, the basis MLP of their width,
 against the torch definition pixel by pixel, with the r <= 1e-9 guard's directions (h at
 the pole) among the inputs; float32 latents and uint8 ones (their ranges folded by
-package.js into the basis MLP's last layer, or the coefficient MLP's first).
+package.js into the basis MLP's last layer, or the coefficient MLP's first); the shipped
+k = 256 adapted to a material, its output layer reading 1 or 2 hidden layers (wider
+later layers).
 
 Metric as test_parity_basis.py: max over pixels and channels of |shader - torch| /
 max(1, |torch|) on linear RGB, against the torch definition on the package's own
@@ -30,7 +32,12 @@ from test_parity_basis import (
     random_case,
 )
 
-from basis_codecs import encoded_basis_codec, reference_decode, reference_preprocessed
+from basis_codecs import (
+    encoded_basis_codec,
+    reference_decode,
+    reference_preprocessed,
+    shipped_k256_adapted,
+)
 from unibtf.export import export_material
 
 
@@ -121,20 +128,20 @@ def test_viewer_renders_a_half_encoded_package(page, encoding_case):
     assert shot.astype(float).std() > 5  # an image, not a blank canvas
 
 
-def test_glsl_runs_the_shipped_k256_adapted_to_a_material(page, encoding_case):
+@pytest.mark.parametrize("reads", [1, 2])
+def test_glsl_runs_the_shipped_k256_adapted_to_a_material(page, encoding_case, reads):
     # the decoder `encode --adapt 32` makes of the shipped k = 256 (its basis MLP's shape
-    # and half-vector features as shipped, the output layer the material's own), through
-    # the package and the shader, on whitened latents like the adapted codec's own
-    from unibtf import Sampling, synth
-    from unibtf.adapt import adapt_material
-    from unibtf.model.codec import load_default_codec
-
-    material = synth.make_material("fabric", 12, texels=8, sampling=Sampling.rings81())
-    codec = adapt_material(load_default_codec(256), material, 32)[0]
+    # and half-vector features as shipped, the output layer the material's own, reading
+    # the last 1 or 2 hidden layers: hidden widths 512, 512 or 512, 710), through the
+    # package and the shader, on whitened latents like the adapted codec's own
+    codec = shipped_k256_adapted(reads)
+    widths = [l.out_features for l in codec.decoder.linear_layers()[:-1]]
+    assert widths == {1: [512, 512], 2: [512, 710]}[reads]
     rng = np.random.default_rng(4)
     case = encoding_case._replace(latents=rng.normal(0, 1, (9, 13, 32)).astype(np.float32))
-    z = package_latents(case, codec, "shipped_k256_adapted32", "float32").astype(np.float32)
-    assert_shader_equals(page, case, "shipped_k256_adapted32", "float32",
+    name = f"shipped_k256_adapted32_reads{reads}"
+    z = package_latents(case, codec, name, "float32").astype(np.float32)
+    assert_shader_equals(page, case, name, "float32",
                          reference_decode(codec, z, case.light, case.view),
                          reference_preprocessed(codec, z, case.light, case.view).numpy(),
-                         "shipped k = 256 adapted to 32")
+                         f"shipped k = 256 adapted to 32, reads_layers {reads}")
