@@ -198,6 +198,25 @@ def _gcv_ridge(gram: torch.Tensor, phi: torch.Tensor, fit, texels: int, chunk: i
     return best
 
 
+def _principal_directions(u: np.ndarray, mean: torch.Tensor, q: int):
+    """The covariance of the rows of ``u`` [T, D] (their ``mean`` removed): its eigenvalues,
+    descending, and its top ``q`` eigenvectors [D, q], float64. From the D x D covariance,
+    accumulated in blocks (bounded memory), or, where there are fewer texels than
+    dimensions (a small material, or an output layer reading several layers), from the
+    SVD of the centred texels (T x D: the same subspace, without a D x D eigenproblem)."""
+    texels, dims = u.shape
+    if texels < dims:
+        _, sv, vh = torch.linalg.svd(torch.from_numpy(u).double() - mean, full_matrices=False)
+        return sv.square() / texels, vh[:q].T
+    cov = torch.zeros((dims, dims), dtype=torch.float64)
+    for s in range(0, texels, 16384):  # float64 in blocks: bounded memory
+        block = torch.from_numpy(u[s:s + 16384]).double() - mean
+        cov += block.T @ block
+    cov /= texels
+    evals, evecs = torch.linalg.eigh(cov)  # ascending
+    return evals.flip(0).clamp_min(0.0), evecs.flip(1)[:, :q]
+
+
 def _carry(universal, wide, state: dict, out_weight: torch.Tensor, width: int,
            reads: int) -> torch.Tensor:
     """Write into ``state`` the carrying hidden layers of ``wide`` (an adapted decoder whose
@@ -323,14 +342,7 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         a = a + torch.einsum("hn,bnc->bch", correction, residual)
         u[flat] = torch.einsum("bch,hk->bck", a, chol).reshape(len(flat), dims).numpy()
     mean = torch.from_numpy(u.mean(0, dtype=np.float64))
-    cov = torch.zeros((dims, dims), dtype=torch.float64)
-    for s in range(0, texels, 16384):  # float64 in blocks: bounded memory
-        block = torch.from_numpy(u[s:s + 16384]).double() - mean
-        cov += block.T @ block
-    cov /= texels
-    evals, evecs = torch.linalg.eigh(cov)  # ascending
-    lam = evals.flip(0).clamp_min(0.0)
-    vecs = evecs.flip(1)[:, :q]  # [D, q]
+    lam, vecs = _principal_directions(u, mean, q)
     total = float(lam.sum())
     explained = float(lam[:q].sum()) / total if total > 0 else 1.0
     scale = lam[:q].clamp_min(1e-12 * max(total, 1e-300)).sqrt()  # [q]
