@@ -12,7 +12,9 @@
 # AVX-512: 4,750-7,000 steps, 45 minutes for the 7, mean 293 against 270); its fits are
 # cached in $O/db/custom_cache, so a rerun with new weights does not retrain them.
 # Measured 2026-12-25 (session 13, AVX-512), one shared core each: 267 s, 407 s and 149 s for
-# the first three commands (the custom network's fits cached), 4 processes on 2 cores.
+# the first three commands (the custom network's fits cached), 4 processes on 2 cores;
+# session 17 (AVX-512, with --adapt-layers 1 2): 1,367 s, 1,393 s and 215 s, the first
+# and third in one lane, the second in another, 1-2 more jobs on the machine.
 set -e
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
@@ -20,17 +22,18 @@ U=.venv/bin/unibtf
 O=${1:-eval}
 mkdir -p "$O"
 # Table 1: the 7 procedural held-out materials at rings81, every shipped k, Fig. 7, and
-# the shipped k = 128 and 256 adapted to each material (encode --adapt) at 16, 32 and 64
+# the shipped k = 128 and 256 adapted to each material (encode --adapt) at 16, 32 and 64,
+# the adapted output layer reading the last hidden layer and the last two (--adapt-layers)
 $U evaluate --db data/db -o "$O/db" --metric table1 --threads 1 ${CUSTOM:---no-custom} \
-    --adapt 16 32 64 --adapt-from 128 256
+    --adapt 16 32 64 --adapt-from 128 256 --adapt-layers 1 2
 # the same materials rendered at Bonn Dome 1 (22,801 pairs): k = 32 against PCA at 22 components
 $U evaluate data/world/{wood,wallpaper,stone,leather,felt,carpet,fabric}12-ubo2014.h5 \
     -o "$O/dome1" --metric table1 --threads 1 --latent-sizes 32 128 256 --no-custom \
-    --fig7-texels 64 --adapt 32 --adapt-from 128 256
+    --fig7-texels 64 --adapt 32 --adapt-from 128 256 --adapt-layers 1 2
 # the path-traced held-out materials (Mitsuba 3, rings81)
 $U evaluate data/pt/{wood,wallpaper,stone,leather,felt,carpet,fabric}12-mitsuba \
     -o "$O/pt" --metric table1 --threads 1 --latent-sizes 32 128 256 --no-custom \
-    --fig7-texels 64 --adapt 32 --adapt-from 128 256
+    --fig7-texels 64 --adapt 32 --adapt-from 128 256 --adapt-layers 1 2
 # encode-time refinement, k = 32 (Table 1's "+ refine 50" row)
 $U evaluate --db data/db -o "$O/refine" --metric table1 --threads 1 --latent-sizes 32 \
     --no-custom --refine 50 --fig7-texels 16
