@@ -30,6 +30,11 @@ texel in closed form, with no training:
 3. the fold: A_0 and sqrt(q) A_i become the output layer of a basis decoder of q + 1
    functions (the decoder scales by 1 / sqrt(q)).
 
+With ``reads_layers`` N > 1 (``encode --adapt-layers N``; docs/method.md, "An output layer
+that reads more layers") phi is the last N hidden layers concatenated (N H + 1), and the
+adapted decoder's later hidden layers widen to carry the earlier ones to its output layer
+exactly (`unibtf.model.basis_decoder.hidden_widths`; `_carry`).
+
 The result is an ordinary `UniversalCodec` of k = q (a linear basis decoder, the
 projection encoder), so every consumer runs it unchanged: the native kernels, ONNX,
 GLSL, the material package and viewer, the Mitsuba plugin. Its hidden layers are the
@@ -38,7 +43,8 @@ universal model's; the material's own part is the output layer, 3 (q + 1) (H + 1
 material), stored beside the latents (``unibtf encode --adapt``; ``unibtf evaluate
 --adapt`` scores it). Cost: one pass over the material (the universal encoder plus a
 [n, H + 1] GEMM per chunk) and one over at most 4,096 of its texels for the ridge, memory
-3 (H + 1) floats per texel, and one 3 (H + 1) square symmetric eigenproblem (and one
+3 (H + 1) floats per texel, and one 3 (H + 1) square symmetric eigenproblem (an SVD of the
+texels where they are fewer; and one
 H + 1 square for the ridge); the basis MLP runs once over every pair of the sampling (G's
 pairs), the fitted ones taken from those rows.
 """

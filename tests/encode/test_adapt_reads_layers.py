@@ -74,6 +74,8 @@ def test_the_widths_carry_each_earlier_layer_at_its_cheapest():
     assert hidden_widths(24, 3, 2, 2) == [24, 24, 42]
     with pytest.raises(UnibtfError, match="1 to 2 hidden layers"):
         hidden_widths(24, 2, 3, 2)
+    with pytest.raises(UnibtfError, match="needs the latent size"):
+        hidden_widths(24, 2, 2)
 
 
 def test_the_config_counts_and_checks_the_wider_layers():
@@ -166,6 +168,11 @@ def test_evaluate_adds_a_row_per_reading(tmp_path, small_sampling):
         "Universal (12) adapted to 3, output reads 2 layers"]
     assert two["floats_per_texel"] == round(3 + 3 * 4 * (2 * HIDDEN + 1) / 160_000, 2)
     assert two["mse_x1e4"] < 0.01 * one["mse_x1e4"]  # the material is in the wider span
+    from unibtf.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"must be in 1 \.\. 2 .*got \[3\]"):
+        evaluate_materials([btf], [codec], tmp_path / "bad", replace(cfg, adapt_layers=(1, 3)),
+                           log=lambda s: None)
 
 
 def test_the_encode_command_refuses_adapt_layers_without_adapt(tmp_path, capsys):

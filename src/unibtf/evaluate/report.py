@@ -290,6 +290,12 @@ def evaluate_materials(materials: Sequence, codecs, out_dir: str | os.PathLike, 
                              f"{', '.join(METRICS)}, got {config.metric!r}")
     reference = TABLE1_PREPROCESSING if config.metric == "table1" else main_codec.preprocessing
     adapt_sources = _adaptable_codecs(codecs, config.adapt_sizes, config.adapt_from)
+    bad = [n for n in config.adapt_layers
+           if not all(1 <= int(n) <= c.config.decoder_layers for c in adapt_sources)]
+    if bad:
+        raise ParameterError("adapt_layers", f"{ParameterError.NAME} must be in 1 .. "
+                             f"{min(c.config.decoder_layers for c in adapt_sources)} (the "
+                             f"hidden layers of the adapted codecs), got {bad}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

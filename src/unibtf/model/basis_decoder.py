@@ -99,6 +99,9 @@ def hidden_widths(hidden: int, layers: int, reads_layers: int = 1,
     if not 1 <= reads_layers <= layers:
         raise UnibtfError(f"the output layer can read 1 to {layers} hidden layers, got "
                           f"{reads_layers}")
+    if reads_layers > 1 and latent_size < 1:
+        raise UnibtfError("an output layer reading several hidden layers needs the latent "
+                          "size (its 3 (k + 1) outputs set the carried widths)")
     c = carried_width(hidden, latent_size)
     return [hidden + c * max(0, j - (layers - reads_layers)) for j in range(layers)]
 
