@@ -246,10 +246,20 @@ def probe_directions(codec, db: Path, q: int, reference: str = "rings81") -> dic
     return rows
 
 
+def write_probe(out: Path, probe: str, rows: dict, record: dict) -> None:
+    """Print a probe's table and write it to ``out``/PROBE.md and .json (with ``record``)."""
+    from universal_basis import markdown_table
+
+    table = markdown_table(probe, rows, list(next(iter(rows.values()))))
+    print(table)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{probe}.md").write_text(table + "\n")
+    (out / f"{probe}.json").write_text(json.dumps({"rows": rows, **record}, indent=1) + "\n")
+
+
 def main(argv=None) -> int:
     """Run one probe, print and write its table."""
     from unibtf.model.codec import load_codec
-    from universal_basis import markdown_table
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -281,14 +291,9 @@ def main(argv=None) -> int:
         rows = probe_formats(codec, args.db, args.adapt[0])
     else:
         rows = probe_features(codec, args.db, args.adapt, tuple(args.span_layers))
-    names = list(next(iter(rows.values())))
-    table = markdown_table(args.probe, rows, names)
-    print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.probe}.md").write_text(table + "\n")
-    (args.out / f"{args.probe}.json").write_text(json.dumps(
-        {"rows": rows, "model": str(getattr(codec, "source_path", args.model)),
-         "adapt": args.adapt, "adapt_layers": args.adapt_layers}, indent=1) + "\n")
+    write_probe(args.out, args.probe, rows, {
+        "model": str(getattr(codec, "source_path", args.model)), "adapt": args.adapt,
+        "adapt_layers": args.adapt_layers})
     return 0
 
 

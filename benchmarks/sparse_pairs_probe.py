@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from adapt_probes import materials
+from adapt_probes import materials, write_probe
 
 FRACTION = 0.1
 """The fraction of the pairs the sparse fits see (issue 18's target)."""
@@ -112,6 +112,18 @@ class Fitter:
         back = torch.linalg.solve_triangular(chol.T, u.reshape(-1, self.h1).T, upper=True)
         return back.T.reshape(len(a), 3, self.h1)
 
+    def held_out(self, db: Path):
+        """Per held-out material of ``db``: (Btf, Table 1's texels, their values, Table 1's
+        pairs stereographic (ls, vs), phi at every pair, step 2's metric factor, every
+        texel, the seeded 10 % of the pairs)."""
+        from unibtf.evaluate.methods import stereo_pairs
+
+        for btf, flat, pairs, y_true in materials(db):
+            every = self.everywhere(btf)
+            yield (btf, flat, y_true, *stereo_pairs(btf.sampling, pairs), every,
+                   self.metric_factor(every), np.arange(btf.height * btf.width),
+                   btf.sampling.random_subset_indices(fraction=FRACTION, rng=0))
+
     def score(self, a, flat_eval, ls, vs, y_true) -> float:
         """MSE x 1e4 of the A of texels ``flat_eval`` at Table 1's pairs."""
         y = torch.einsum("ph,bch->bpc", self.features(ls, vs), a[flat_eval]).numpy()
@@ -121,16 +133,9 @@ class Fitter:
 @torch.no_grad()
 def probe_split(codec, db: Path, q: int) -> dict:
     """The subspace of one fit with the texels of the other, per material."""
-    from unibtf.evaluate.methods import stereo_pairs
-
     f = Fitter(codec, q)
     rows: dict[str, dict[str, float]] = {}
-    for btf, flat, pairs, y_true in materials(db):
-        ls, vs = stereo_pairs(btf.sampling, pairs)
-        every = f.everywhere(btf)
-        chol = f.metric_factor(every)
-        texels = np.arange(btf.height * btf.width)
-        idx = btf.sampling.random_subset_indices(fraction=FRACTION, rng=0)
+    for btf, flat, y_true, ls, vs, every, chol, texels, idx in f.held_out(db):
         uni_all, full, _, _ = f.fit(btf, None, texels, every)
         uni_sub, sub, _, _ = f.fit(btf, idx, texels, every)
         s_full, s_sub = f.subspace(full, chol), f.subspace(sub, chol)
@@ -178,17 +183,10 @@ def training_prior(f: Fitter, prior_db: Path, texels: int):
 def probe_prior(codec, db: Path, q: int, prior_db: Path, texels: int,
                 noises: list[float]) -> dict:
     """The shipped 10 % fit beside the posterior means under each learned prior."""
-    from unibtf.evaluate.methods import stereo_pairs
-
     f = Fitter(codec, q)
     priors = training_prior(f, prior_db, texels)
     rows: dict[str, dict[str, float]] = {}
-    for btf, flat, pairs, y_true in materials(db):
-        ls, vs = stereo_pairs(btf.sampling, pairs)
-        every = f.everywhere(btf)
-        chol = f.metric_factor(every)
-        texels_all = np.arange(btf.height * btf.width)
-        idx = btf.sampling.random_subset_indices(fraction=FRACTION, rng=0)
+    for btf, flat, y_true, ls, vs, every, chol, texels_all, idx in f.held_out(db):
         a_u, a, r, phi = f.fit(btf, idx, texels_all, every)
         rows.setdefault("10 %, shipped (ridge towards the universal A)", {})[btf.name] = \
             f.score(f.cut(a, chol), flat, ls, vs, y_true)
@@ -210,7 +208,6 @@ def probe_prior(codec, db: Path, q: int, prior_db: Path, texels: int,
 def main(argv=None) -> int:
     """Run one probe, print and write its table."""
     from unibtf.model.codec import load_codec
-    from universal_basis import markdown_table
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -235,14 +232,8 @@ def main(argv=None) -> int:
     else:
         rows = probe_prior(codec, args.db, args.adapt, args.prior_db or args.db,
                            args.prior_texels, args.noise)
-    names = list(next(iter(rows.values())))
-    table = markdown_table(args.probe, rows, names)
-    print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.probe}.md").write_text(table + "\n")
-    (args.out / f"{args.probe}.json").write_text(json.dumps(
-        {"rows": rows, "model": str(getattr(codec, "source_path", args.model)),
-         "adapt": args.adapt}, indent=1) + "\n")
+    write_probe(args.out, args.probe, rows, {
+        "model": str(getattr(codec, "source_path", args.model)), "adapt": args.adapt})
     return 0
 
 

@@ -21,8 +21,8 @@ M = 12
 HIDDEN = 24
 
 
-def _codec(seed: int = 0, kind: str = "basis", encoder: str = "projection"):
-    cfg = CodecConfig(latent_size=M, decoder_hidden=HIDDEN, decoder_layers=2, angular_width=16,
+def _codec(seed: int = 0, kind: str = "basis", encoder: str = "projection", layers: int = 2):
+    cfg = CodecConfig(latent_size=M, decoder_hidden=HIDDEN, decoder_layers=layers, angular_width=16,
                       angular_hidden=16, encoder_hidden=16, decoder_kind=kind,
                       encoder_kind=encoder)
     torch.manual_seed(seed)

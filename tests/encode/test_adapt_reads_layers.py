@@ -10,34 +10,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from test_adapt import HIDDEN, M, _decoded, _pairs
+from test_adapt import _codec as small_adaptable_codec
 
-import unibtf
 from unibtf import ArrayBtf, BtfMetadata
 from unibtf.adapt import _features, adapt_material, adapted_head_floats
 from unibtf.encode import decode_at_pairs
 from unibtf.errors import UnibtfError
 from unibtf.model.basis_decoder import carried_width, hidden_widths
 from unibtf.model.codec import CodecConfig, UniversalCodec
-from unibtf.sampling import stereographic
-
-M = 12
-HIDDEN = 24
 
 
 def _codec(layers: int = 2, seed: int = 0) -> UniversalCodec:
-    cfg = CodecConfig(latent_size=M, decoder_hidden=HIDDEN, decoder_layers=layers,
-                      decoder_kind="basis", encoder_kind="projection")
-    torch.manual_seed(seed)
-    codec = unibtf.UniversalCodec(cfg).eval()
-    with torch.no_grad():
-        for layer in codec.decoder.linear_layers():
-            layer.bias.normal_(0, 0.3)
-    return codec
-
-
-def _pairs(sampling):
-    return (torch.as_tensor(stereographic(sampling.light), dtype=torch.float32),
-            torch.as_tensor(stereographic(sampling.view), dtype=torch.float32))
+    return small_adaptable_codec(seed=seed, layers=layers)
 
 
 def _material_in_span(codec, sampling, reads: int, rank: int, seed: int = 1):
@@ -56,12 +41,6 @@ def _material_in_span(codec, sampling, reads: int, rank: int, seed: int = 1):
     btf = ArrayBtf(values.reshape(10, 20, len(sampling), 3), sampling,
                    BtfMetadata(name="span", material_class="test"))
     return btf, codec.preprocess(values.reshape(200, len(sampling), 3).astype(np.float64))
-
-
-def _decoded(codec, latents, sampling) -> np.ndarray:
-    ls, vs = _pairs(sampling)
-    z = torch.as_tensor(latents.reshape(-1, codec.latent_size), dtype=torch.float32)
-    return decode_at_pairs(codec.decoder, z, ls, vs).numpy().astype(np.float64)
 
 
 def test_the_widths_carry_each_earlier_layer_at_its_cheapest():
