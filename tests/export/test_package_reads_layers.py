@@ -106,7 +106,7 @@ def test_widths_that_fit_no_n_keep_the_readers_error(tmp_path):
         pkg.build_codec()
 
 
-def test_decode_export_and_render_find_a_reads2_model_written_by_encode_adapt(tmp_path):
+def test_decode_export_and_render_find_a_reads2_model_written_by_encode_adapt(tmp_path, capsys):
     """``unibtf encode --adapt 2 --adapt-layers 2`` of a small universal codec (2 x 24,
     k = 12: the earlier layer carried as a projection, 24 + 18 units): the model beside the
     latents loads as written, and ``decode``, ``export`` and ``render`` (of the latents and
@@ -127,6 +127,7 @@ def test_decode_export_and_render_find_a_reads2_model_written_by_encode_adapt(tm
     assert main(["encode", str(src), "--model", str(tmp_path / "universal.safetensors"),
                  "--adapt", "2", "--adapt-layers", "2", "-o", str(lat_path),
                  "--no-progress"]) == 0
+    assert "its output layer reading the last 2 hidden layers" in capsys.readouterr().out
     adapted = unibtf.UniversalCodec.load(adapted_model_path(lat_path))
     assert adapted.config.decoder_reads_layers == 2
     assert [tuple(l.weight.shape) for l in adapted.decoder.linear_layers()] == [

@@ -102,8 +102,10 @@ class Encode:
               f"{report.pairs_total} pairs, {report.reason}) in {report.seconds:.1f} s")
         if report.adapt is not None:
             a = report.adapt
+            reads = (f", its output layer reading the last {a['reads_layers']} hidden layers"
+                     if a["reads_layers"] > 1 else "")
             print(f"adapted the k = {a['universal_latent_size']} model to the material at "
-                  f"k = {a['latent_size']} ({100 * a['explained']:.2f} % of its texels' "
+                  f"k = {a['latent_size']}{reads} ({100 * a['explained']:.2f} % of its texels' "
                   f"variance kept) in {a['seconds']:.1f} s; its model: "
                   f"{adapted_model_path(self.output)}")
         if report.refine is not None:
