@@ -284,6 +284,16 @@ def adapt_material(codec, btf: Btf, latent_size: int, pairs=None,
         raise UnibtfError(f"the adapted output layer can read 1 to "
                           f"{codec.config.decoder_layers} hidden layers of this codec, got "
                           f"{reads_layers}")
+    if own > 1:  # its carried units were sized for its own k: another q must fit them
+        from .model.basis_decoder import hidden_widths
+
+        widths = [layer.out_features for layer in dec.linear_layers()[:-1]]
+        c = codec.config
+        if hidden_widths(c.decoder_hidden, c.decoder_layers, own, int(latent_size)) != widths:
+            raise UnibtfError(f"this codec's output layer reads {own} hidden layers through "
+                              f"units sized for k = {codec.latent_size} (hidden widths "
+                              f"{widths}); adapt at k = {latent_size} from the universal codec "
+                              f"it came from")
     universal_width = dec.net[-1].weight.shape[1]  # what the universal output layer reads
     hidden = universal_width * (reads if own == 1 else 1)
     dims = 3 * (hidden + 1)

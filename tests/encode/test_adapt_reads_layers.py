@@ -129,6 +129,11 @@ def test_an_adapted_codec_adapts_again_only_at_its_own_reading(small_sampling):
         adapt_material(adapted, btf, 3, reads_layers=1)
     again = adapt_material(adapted, btf, 3, reads_layers=2)[0]
     assert again.config.decoder_reads_layers == 2
+    # carried as a projection (18 units at q = 2): another q would need other widths
+    narrow = adapt_material(codec, btf, 2, reads_layers=2)[0]
+    with pytest.raises(UnibtfError, match=r"units sized for k = 2 \(hidden widths \[24, 42\]\)"):
+        adapt_material(narrow, btf, 1, reads_layers=2)
+    assert adapt_material(narrow, btf, 2, reads_layers=2)[0].config.latent_size == 2
     with pytest.raises(UnibtfError, match="1 to 2 hidden layers"):
         adapt_material(codec, btf, 3, reads_layers=3)
 

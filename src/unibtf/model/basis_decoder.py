@@ -17,8 +17,8 @@ build the products of z and the directions out of ReLUs.
 
 The directions enter as in the concatenating decoder (`direction_features`); the basis
 MLP has ``layers`` ReLU layers of ``hidden`` units and an output layer of 3 (M + 1)
-(with ``reads_layers`` N > 1 the output layer reads the last N hidden layers: the layers
-widen to carry the earlier activations through identity blocks, `hidden_widths`). In
+(with ``reads_layers`` N > 1 the output layer reads the last N hidden layers: the later
+layers widen to carry the earlier ones to it exactly, `hidden_widths`). In
 training it runs once per distinct direction pair of the batch, and a whole material is
 decoded with one GEMM per chunk of texels (`pair_weights`). The torch paths run it
 (inference, and training through autograd), and so do the exporters: ONNX, GLSL and the

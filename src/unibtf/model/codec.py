@@ -61,9 +61,9 @@ class CodecConfig:
     """N: the basis decoder's output layer reads its last N hidden layers, not only the
     last (a material-adapted codec's option, ``unibtf encode --adapt Q --adapt-layers N``;
     docs/method.md, "An output layer that reads more layers"). It is built as a plain
-    ReLU MLP of wider layers: hidden layer j carries the activations of the layers before
-    it through identity blocks (they are post-ReLU, so non-negative, and ReLU passes them
-    unchanged), so every consumer that runs a basis decoder of any layer widths runs it
+    ReLU MLP of wider layers: the later hidden layers carry the earlier ones to the output
+    layer through extra units (an identity block, or a projection and its negation; exact),
+    so every consumer that runs a basis decoder of any layer widths runs it
     (`unibtf.model.basis_decoder.hidden_widths`). 1 for the ``mlp`` kind."""
     direction_encoding: str = "stereographic"
     """How light and view enter the decoder (`unibtf.model.decoder.DIRECTION_ENCODINGS`):
@@ -105,13 +105,6 @@ class CodecConfig:
         if self.encoder_kind not in ENCODER_KINDS:
             raise UnibtfError(f"codec config encoder_kind must be one of "
                               f"{sorted(ENCODER_KINDS)}, got {self.encoder_kind!r:.40}")
-        reads, layers = self.decoder_reads_layers, self.decoder_layers
-        if reads != 1 and (self.decoder_kind != "basis" or not isinstance(layers, numbers.Integral)
-                           or not isinstance(reads, numbers.Integral)
-                           or not 1 <= reads <= layers):
-            raise UnibtfError(f"codec config decoder_reads_layers must be 1, or at most "
-                              f"decoder_layers ({self.decoder_layers!r:.20}) for decoder_kind "
-                              f"'basis', got {self.decoder_reads_layers!r:.20}")
         if self.encoder_kind == "projection" and self.decoder_kind != "basis":
             raise UnibtfError("codec config encoder_kind 'projection' needs decoder_kind "
                               "'basis' (it fits the basis decoder's coefficients)")
@@ -124,6 +117,11 @@ class CodecConfig:
                 raise UnibtfError(f"codec config {f.name} must be an integer in [{lo}, {hi}], "
                                   f"got {v!r}")
             object.__setattr__(self, f.name, int(v))  # numpy integers -> int (JSON, hashing)
+        if self.decoder_reads_layers != 1 and (self.decoder_kind != "basis"
+                                               or self.decoder_reads_layers > self.decoder_layers):
+            raise UnibtfError(f"codec config decoder_reads_layers must be 1, or at most "
+                              f"decoder_layers ({self.decoder_layers}) for decoder_kind "
+                              f"'basis', got {self.decoder_reads_layers}")
         if self.parameter_count() > MAX_PARAMETERS:
             raise UnibtfError(f"codec config has about {self.parameter_count():,} weights, more "
                               f"than the {MAX_PARAMETERS:,} this unibtf allocates")
