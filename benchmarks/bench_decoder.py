@@ -303,15 +303,15 @@ def main():
     if args.direction_only and not args.direction_encoding:
         ap.error("--direction-only needs --direction-encoding")
     repeats = args.repeats or (3 if args.quick else 11)
+    models = None  # the basis decoders alone, where a flag names them
     if args.adapted_layers:
         models = adapted_layer_models(args.adapted_layers)
-        runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
     elif args.adapted_shapes:
         models = adapted_shape_models(args.adapted_shapes)
-        runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
     elif args.direction_only:
         models = basis_models(args.direction_encoding, args.direction_frequencies,
                               only_encoded=True)
+    if models is not None:
         runs = [measure_only(t, repeats, args.sweep, models) for t in args.threads]
     else:
         runs = [measure(t, repeats, args.sweep, args.compile, args.direction_encoding,
